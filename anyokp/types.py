@@ -1,0 +1,57 @@
+"""Result types of detection: instances with keypoints by identity, and the candidates before grouping."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Instance:
+    """One object instance: its keypoints by 0-based identity k -> (u, v) in query-image pixels."""
+
+    keypoints: dict[int, tuple[float, float]]
+    score: float
+    keypoint_scores: dict[int, float] = field(default_factory=dict)
+    edges: list[tuple[int, int]] = field(default_factory=list)  # identity pairs kept in the sub-graph
+    id: int = 0
+
+
+@dataclass
+class Detection:
+    """What `AnyOKP.detect` returns for one image."""
+
+    instances: list[Instance]
+    candidates: np.ndarray  # (M, 4) float rows (k, u, v, score), query-image pixels, before grouping
+    width: int
+    height: int
+    names: list[str]
+    backbone: str
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    objectness: np.ndarray | None = None  # (64, 64) activation map in [-1, 1] (eq. 4 + min-max), for drawing
+
+    def to_json(self, image: str | None = None) -> dict:
+        """The detection JSON of DESIGN.md."""
+        return {
+            "image": image,
+            "width": int(self.width),
+            "height": int(self.height),
+            "backbone": self.backbone,
+            "instances": [
+                {
+                    "id": int(inst.id),
+                    "score": float(inst.score),
+                    "keypoints": [
+                        {
+                            "k": int(k),
+                            "name": self.names[k],
+                            "u": float(uv[0]),
+                            "v": float(uv[1]),
+                            "score": float(inst.keypoint_scores.get(k, inst.score)),
+                        }
+                        for k, uv in sorted(inst.keypoints.items())
+                    ],
+                }
+                for inst in self.instances
+            ],
+        }
