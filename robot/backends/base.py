@@ -1,0 +1,91 @@
+"""The one interface `robot.pick` and `calib.handeye` use to drive a UR5, real or simulated."""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class CameraInfo:
+    """Pinhole intrinsics in the OpenCV convention (x right, y down, z forward)."""
+
+    width: int
+    height: int
+    K: np.ndarray  # (3, 3)
+    dist: np.ndarray  # (N,) OpenCV distortion coefficients
+
+    def to_dict(self) -> dict:
+        """The camera file of DESIGN.md."""
+        return {"width": int(self.width), "height": int(self.height),
+                "K": np.asarray(self.K, float).tolist(), "dist": np.asarray(self.dist, float).ravel().tolist()}
+
+
+class RobotBackend(ABC):
+    """A UR5 with a gripper and a wrist camera. Poses are 4x4 matrices of tool0 (flange) in the `base` frame."""
+
+    #: UR joint order: shoulder_pan, shoulder_lift, elbow, wrist_1, wrist_2, wrist_3
+    n_joints: int = 6
+
+    @abstractmethod
+    def joint_positions(self) -> np.ndarray:
+        """Measured joint angles (6,) in radians."""
+
+    @abstractmethod
+    def tcp_pose(self) -> np.ndarray:
+        """Measured pose of tool0 in the base frame (4x4)."""
+
+    @abstractmethod
+    def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
+        """Blocking joint-space move to q (rad) with joint speed (rad/s) and acceleration (rad/s^2) limits."""
+
+    @abstractmethod
+    def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
+        """Blocking straight-line Cartesian move of tool0 to a pose (4x4), speed in m/s, accel in m/s^2."""
+
+    @abstractmethod
+    def servo_joints(self, q: np.ndarray, dt: float) -> None:
+        """One step of streaming joint servoing toward q; returns after dt seconds (sim or real time)."""
+
+    @abstractmethod
+    def servo_stop(self) -> None:
+        """Leave streaming servo mode, decelerating to rest."""
+
+    @abstractmethod
+    def gripper_open(self) -> None:
+        """Release (suction off / jaws open) and wait until released."""
+
+    @abstractmethod
+    def gripper_close(self) -> None:
+        """Grasp (suction on / jaws closed) and wait for the grasp to settle."""
+
+    @abstractmethod
+    def gripper_grasped(self) -> bool:
+        """Whether an object is held (vacuum/contact or jaw-width sensing)."""
+
+    @abstractmethod
+    def camera_frame(self) -> np.ndarray:
+        """The newest wrist-camera image, HxWx3 uint8 RGB."""
+
+    @abstractmethod
+    def camera_info(self) -> CameraInfo:
+        """Intrinsics of the wrist camera in use."""
+
+    @abstractmethod
+    def time(self) -> float:
+        """Seconds on this backend's clock (simulated time in sim, wall time on hardware)."""
+
+    @abstractmethod
+    def stop(self) -> None:
+        """Stop all motion now and leave the robot safe (idempotent, never raises for an already stopped robot)."""
+
+    def close(self) -> None:
+        """Release connections and resources; calls `stop` first."""
+        self.stop()
+
+    def __enter__(self) -> "RobotBackend":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

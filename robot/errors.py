@@ -1,0 +1,9 @@
+"""Exceptions of the robot side; each message is one line for the user."""
+
+
+class RobotError(RuntimeError):
+    """A robot-side failure (no pose, unreachable target, lost connection): the pick stops safely."""
+
+
+class SafetyError(RobotError):
+    """A command was refused because it would leave the workspace box or exceed a speed or joint limit."""
