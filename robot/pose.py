@@ -1,0 +1,145 @@
+"""Object pose in the camera frame from an instance's 2D keypoints and the card's 3D keypoints (OpenCV PnP).
+
+A pose is given only when it is trustworthy: enough non-degenerate points, in front of the camera and a small
+reprojection error; otherwise `T_camera_object` is None and `reason` says why.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from itertools import combinations
+from typing import Mapping
+
+import cv2
+import numpy as np
+
+from .errors import RobotError
+
+MIN_POINTS = 4
+
+
+@dataclass
+class PoseEstimate:
+    """PnP result: T_camera_object (4x4) or None, RMS reprojection error over the inliers, inlier keypoint ids."""
+
+    T_camera_object: np.ndarray | None
+    reproj_error_px: float
+    inliers: list[int] = field(default_factory=list)
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        """Whether a pose was found."""
+        return self.T_camera_object is not None
+
+
+def _rvec_tvec_to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, float).reshape(3))[0]
+    T[:3, 3] = np.asarray(tvec, float).reshape(3)
+    return T
+
+
+def _reproj_errors(obj: np.ndarray, img: np.ndarray, rvec, tvec, K, dist) -> np.ndarray:
+    proj = cv2.projectPoints(obj, rvec, tvec, K, dist)[0].reshape(-1, 2)
+    return np.linalg.norm(proj - img, axis=1)
+
+
+def _spread(points: np.ndarray) -> np.ndarray:
+    """Singular values of the centred point set (its extents along its principal axes)."""
+    return np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+
+
+def _degenerate(obj: np.ndarray, img: np.ndarray, min_spread_m: float, min_spread_px: float) -> str:
+    s3, s2 = _spread(obj), _spread(img)
+    if s3[0] < min_spread_m:
+        return "the 3D keypoints are (nearly) coincident"
+    if s3[1] < 1e-3 * s3[0] or s3[1] < min_spread_m / 4:
+        return "the 3D keypoints are (nearly) colinear"
+    if s2[0] < min_spread_px:
+        return "the image keypoints are (nearly) coincident"
+    if s2[1] < 0.02 * s2[0] or s2[1] < min_spread_px / 4:
+        return "the image keypoints are (nearly) colinear"
+    return ""
+
+
+def _solve_refine(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray):
+    """SQPNP initial guess refined with Levenberg-Marquardt; returns (rvec, tvec) or None."""
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        return None
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec)
+    return rvec, tvec
+
+
+def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np.ndarray, K: np.ndarray,
+                  dist: np.ndarray | None = None, max_reproj_px: float = 4.0, ransac_px: float = 6.0,
+                  max_depth_m: float = 5.0) -> PoseEstimate:
+    """Pose of the object in the camera frame from keypoint id -> (u, v) and the (N, 3) model keypoints.
+
+    Uses SQPNP (or EPnP inside RANSAC for 6+ points), rejects outliers, refines with solvePnPRefineLM and refuses
+    the result when fewer than 4 inliers remain, the set is degenerate, the object would be behind the camera or
+    beyond max_depth_m, or the RMS reprojection error exceeds max_reproj_px.
+    """
+    P = np.asarray(keypoints_3d, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise RobotError(f"keypoints_3d has shape {P.shape}: expected (N, 3) metres in the object frame")
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+    bad = [k for k in keypoints if not 0 <= int(k) < len(P)]
+    if bad:
+        raise RobotError(f"keypoint ids {bad} are outside the card's {len(P)} keypoints: use the matching card")
+    ids = sorted(int(k) for k in keypoints)
+    if len(ids) < MIN_POINTS:
+        return PoseEstimate(None, float("inf"), [], f"only {len(ids)} keypoints (PnP needs at least {MIN_POINTS})")
+    obj = P[ids]
+    img = np.array([keypoints[k] for k in ids], dtype=np.float64).reshape(-1, 2)
+    if not np.isfinite(img).all():
+        return PoseEstimate(None, float("inf"), [], "non-finite image keypoints")
+    size = float(_spread(P)[0]) if len(P) > 1 else 0.0
+    reason = _degenerate(obj, img, min_spread_m=max(0.05 * size, 1e-4), min_spread_px=3.0)
+    if reason:
+        return PoseEstimate(None, float("inf"), [], reason)
+
+    sel = np.arange(len(ids))
+    if len(ids) >= 6:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, dist, flags=cv2.SOLVEPNP_EPNP,
+                                                 reprojectionError=ransac_px, iterationsCount=200,
+                                                 confidence=0.999)
+        if ok and inl is not None and len(inl) >= MIN_POINTS:
+            sel = np.sort(inl.ravel())
+    best = None
+    for subset in _subsets(sel):
+        if _degenerate(obj[subset], img[subset], max(0.05 * size, 1e-4), 3.0):
+            continue
+        sol = _solve_refine(obj[subset], img[subset], K, dist)
+        if sol is None:
+            continue
+        err = _reproj_errors(obj[subset], img[subset], *sol, K, dist)
+        rms = float(np.sqrt(np.mean(err ** 2)))
+        if best is None or rms < best[0]:
+            best = (rms, subset, sol)
+        if rms <= max_reproj_px:
+            break
+    if best is None:
+        return PoseEstimate(None, float("inf"), [], "PnP found no solution")
+    rms, subset, (rvec, tvec) = best
+    inliers = [ids[i] for i in subset]
+    if len(subset) < MIN_POINTS:
+        return PoseEstimate(None, rms, inliers, f"only {len(subset)} inliers (need {MIN_POINTS})")
+    T = _rvec_tvec_to_T(rvec, tvec)
+    depths = (T[:3, :3] @ obj[subset].T).T[:, 2] + T[2, 3]
+    if (depths <= 0).any():
+        return PoseEstimate(None, rms, inliers, "the pose puts keypoints behind the camera")
+    if T[2, 3] > max_depth_m:
+        return PoseEstimate(None, rms, inliers, f"the pose is {T[2, 3]:.1f} m away (limit {max_depth_m} m)")
+    if rms > max_reproj_px:
+        return PoseEstimate(None, rms, inliers, f"reprojection error {rms:.1f} px exceeds {max_reproj_px} px")
+    return PoseEstimate(T, rms, inliers, "")
+
+
+def _subsets(sel: np.ndarray):
+    """The RANSAC inlier set first, then (for small sets) every leave-one-out subset with at least 4 points."""
+    yield sel
+    if len(sel) > MIN_POINTS:
+        for sub in combinations(sel.tolist(), len(sel) - 1):
+            yield np.array(sub)

@@ -1,0 +1,106 @@
+"""PnP pose from keypoints: exact recovery, noise tolerance, outlier rejection, refusal of degenerate input."""
+import cv2
+import numpy as np
+import pytest
+
+from robot.errors import RobotError
+from robot.pose import estimate_pose
+
+K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+# A drill-sized set of 6 non-coplanar keypoints (metres, object frame).
+P = np.array([[0.10, 0.00, 0.15], [-0.05, 0.02, 0.16], [0.00, 0.00, 0.03], [0.03, -0.03, 0.10],
+              [-0.06, -0.02, 0.02], [0.02, 0.04, 0.20]])
+
+
+def _pose(rot=(0.3, -0.2, 0.5), t=(0.03, -0.02, 0.5)) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array(rot, float))[0]
+    T[:3, 3] = t
+    return T
+
+
+def _project(T, pts=P):
+    uv = (K @ (T[:3, :3] @ pts.T + T[:3, 3:4])).T
+    return uv[:, :2] / uv[:, 2:]
+
+
+def _errors(T_est, T_gt):
+    dt = np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3])
+    ang = np.degrees(np.linalg.norm(cv2.Rodrigues(T_est[:3, :3] @ T_gt[:3, :3].T)[0]))
+    return dt, ang
+
+
+def test_exact_projection_recovers_pose():
+    T = _pose()
+    uv = _project(T)
+    est = estimate_pose({k: tuple(uv[k]) for k in range(6)}, P, K)
+    assert est.ok and est.reason == ""
+    assert np.abs(est.T_camera_object - T).max() < 1e-6
+    assert est.reproj_error_px < 1e-6 and est.inliers == list(range(6))
+
+
+def test_four_points_are_enough():
+    T = _pose(rot=(-0.4, 0.1, 1.0))
+    uv = _project(T)
+    est = estimate_pose({k: tuple(uv[k]) for k in (0, 1, 3, 5)}, P, K)
+    assert est.ok and np.abs(est.T_camera_object - T).max() < 1e-6
+
+
+def test_one_pixel_noise_at_half_metre():
+    """Mean position error under 5 mm and every rotation error under 2 deg, 8 keypoints of a drill-sized object."""
+    P8 = np.array([[0.12, 0, 0.18], [-0.06, 0.03, 0.20], [0, 0, 0.02], [0.04, -0.04, 0.12], [-0.07, -0.03, 0.03],
+                   [0.03, 0.05, 0.24], [0.08, 0.04, 0.05], [-0.03, -0.05, 0.22]])
+    rng = np.random.default_rng(0)
+    errs = []
+    for _ in range(40):
+        T = _pose(rot=rng.uniform(-0.5, 0.5, 3), t=(rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.5))
+        uv = _project(T, P8) + rng.normal(0, 1.0, (8, 2))
+        est = estimate_pose({k: tuple(uv[k]) for k in range(8)}, P8, K)
+        assert est.ok, est.reason
+        assert est.reproj_error_px < 2.0
+        errs.append(_errors(est.T_camera_object, T))
+    errs = np.array(errs)
+    assert errs[:, 0].mean() < 0.005 and errs[:, 1].max() < 2.0
+
+
+def test_gross_outlier_rejected():
+    T = _pose()
+    uv = _project(T)
+    uv[2] += (80.0, -60.0)
+    est = estimate_pose({k: tuple(uv[k]) for k in range(6)}, P, K)
+    assert est.ok
+    assert 2 not in est.inliers and len(est.inliers) == 5
+    assert np.abs(est.T_camera_object - T).max() < 1e-6
+
+
+def test_outlier_among_five_rejected_by_leave_one_out():
+    T = _pose()
+    uv = _project(T)
+    uv[4] += (50.0, 40.0)
+    est = estimate_pose({k: tuple(uv[k]) for k in range(5)}, P, K)
+    assert est.ok and 4 not in est.inliers
+
+
+def test_too_few_points_no_pose():
+    uv = _project(_pose())
+    est = estimate_pose({k: tuple(uv[k]) for k in range(3)}, P, K)
+    assert not est.ok and "at least 4" in est.reason
+
+
+def test_colinear_points_no_pose():
+    line = np.array([[0.0, 0, 0], [0.05, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0.3, 0, 0]])
+    uv = _project(_pose(), line)
+    est = estimate_pose({k: tuple(uv[k]) for k in range(5)}, line, K)
+    assert not est.ok and "colinear" in est.reason
+
+
+def test_inconsistent_points_refused_not_wild():
+    rng = np.random.default_rng(1)
+    uv = rng.uniform(0, 640, (6, 2))
+    est = estimate_pose({k: tuple(uv[k]) for k in range(6)}, P, K, max_reproj_px=3.0)
+    assert not est.ok and est.T_camera_object is None and est.reason
+
+
+def test_bad_keypoint_id_raises():
+    with pytest.raises(RobotError, match="outside"):
+        estimate_pose({0: (1, 2), 1: (3, 4), 2: (5, 6), 9: (7, 8)}, P, K)
