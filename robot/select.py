@@ -1,0 +1,72 @@
+"""Which detected instance to pick: nearest to the camera, leftmost in the image, highest score, or an index.
+
+Only instances with a valid pose are candidates; an index counts them left to right in the image (0 = leftmost).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from anyokp.types import Instance
+
+from .errors import RobotError
+from .pose import PoseEstimate
+
+POLICIES = ("nearest", "leftmost", "highest-score")
+
+
+@dataclass
+class Candidate:
+    """A detected instance with its pose estimate (camera frame) and, when known, its pose in the base frame."""
+
+    instance: Instance
+    pose: PoseEstimate
+    T_base_object: np.ndarray | None = None
+
+    @property
+    def centroid_uv(self) -> np.ndarray:
+        """Mean image position of the instance's keypoints."""
+        return np.mean(np.array(list(self.instance.keypoints.values()), float).reshape(-1, 2), axis=0)
+
+
+def parse_policy(text: str | int) -> str | int:
+    """'nearest' | 'leftmost' | 'highest-score' | a non-negative integer index; anything else is a RobotError."""
+    if isinstance(text, (int, np.integer)):
+        idx = int(text)
+    else:
+        t = str(text).strip().lower()
+        if t in POLICIES:
+            return t
+        try:
+            idx = int(t)
+        except ValueError:
+            raise RobotError(f"unknown instance policy '{text}': use one of {', '.join(POLICIES)} or an index "
+                             "(0 = leftmost)") from None
+    if idx < 0:
+        raise RobotError(f"instance index {idx} is negative: use 0 for the leftmost instance")
+    return idx
+
+
+def left_to_right(candidates: list[Candidate]) -> list[int]:
+    """Indices of the candidates with a valid pose, ordered by the image u of their keypoint centroid."""
+    valid = [i for i, c in enumerate(candidates) if c.pose.ok and c.instance.keypoints]
+    return sorted(valid, key=lambda i: float(candidates[i].centroid_uv[0]))
+
+
+def select_instance(candidates: list[Candidate], policy: str | int) -> int:
+    """Index into `candidates` of the instance to pick under `policy`; RobotError when none qualifies."""
+    policy = parse_policy(policy)
+    order = left_to_right(candidates)
+    if not order:
+        raise RobotError(f"no instance with a valid pose among {len(candidates)} detected: nothing to pick")
+    if isinstance(policy, int):
+        if policy >= len(order):
+            raise RobotError(f"instance index {policy} is out of range: {len(order)} instance(s) with a valid pose "
+                             f"(use 0..{len(order) - 1})")
+        return order[policy]
+    if policy == "leftmost":
+        return order[0]
+    if policy == "highest-score":
+        return max(order, key=lambda i: float(candidates[i].instance.score))
+    return min(order, key=lambda i: float(np.linalg.norm(candidates[i].pose.T_camera_object[:3, 3])))

@@ -1,0 +1,47 @@
+"""Instance choice: each policy picks the instance whose answer is known; bad policies and indices are refused."""
+import numpy as np
+import pytest
+
+from anyokp.types import Instance
+from robot.errors import RobotError
+from robot.pose import PoseEstimate
+from robot.select import Candidate, left_to_right, parse_policy, select_instance
+
+
+def _cand(u: float, depth: float, score: float, ok: bool = True) -> Candidate:
+    T = np.eye(4)
+    T[:3, 3] = (0.0, 0.0, depth)
+    kps = {0: (u - 10, 100.0), 1: (u + 10, 120.0), 2: (u, 140.0), 3: (u + 5, 90.0)}
+    return Candidate(Instance(keypoints=kps, score=score), PoseEstimate(T if ok else None, 0.5, [0, 1, 2, 3],
+                                                                       "" if ok else "too few"))
+
+
+CANDS = [_cand(400, 0.45, 0.9), _cand(100, 0.60, 0.5), _cand(250, 0.40, 0.7), _cand(20, 0.30, 0.99, ok=False)]
+
+
+def test_nearest_leftmost_score():
+    assert select_instance(CANDS, "nearest") == 2
+    assert select_instance(CANDS, "leftmost") == 1       # candidate 3 is further left but has no pose
+    assert select_instance(CANDS, "highest-score") == 0  # 3 scores higher but has no pose
+
+
+def test_index_counts_left_to_right():
+    assert left_to_right(CANDS) == [1, 2, 0]
+    assert [select_instance(CANDS, i) for i in range(3)] == [1, 2, 0]
+    assert select_instance(CANDS, "1") == 2
+
+
+def test_out_of_range_and_unknown():
+    with pytest.raises(RobotError, match="out of range"):
+        select_instance(CANDS, 3)
+    with pytest.raises(RobotError, match="unknown instance policy"):
+        parse_policy("biggest")
+    with pytest.raises(RobotError, match="negative"):
+        parse_policy("-1")
+
+
+def test_no_valid_pose():
+    with pytest.raises(RobotError, match="no instance with a valid pose"):
+        select_instance([CANDS[3]], "nearest")
+    with pytest.raises(RobotError, match="no instance"):
+        select_instance([], "leftmost")
