@@ -1,0 +1,76 @@
+"""pink IK: reaches FK-generated targets within 2 mm / 1 deg, respects joint limits, straight-line paths stay straight."""
+import numpy as np
+import pytest
+
+from robot.controller import Controller, interpolate_pose, pose_error
+from robot.errors import RobotError
+from robot.kinematics import UR5Kinematics
+
+Q_HOME = np.array([np.pi, -1.9, 1.9, -1.57, -1.57, 0.0])
+
+
+def _kin():
+    T = np.eye(4)
+    T[2, 3] = 0.06
+    return UR5Kinematics(T_tool0_tcp=T)
+
+
+def test_reaches_random_targets():
+    k = _kin()
+    c = Controller(k)
+    rng = np.random.default_rng(3)
+    for _ in range(15):
+        T = k.fk(Q_HOME + rng.uniform(-0.5, 0.5, 6), "tcp")
+        r = c.solve_ik(Q_HOME, T, "tcp")
+        assert r.converged
+        dp, dr = pose_error(k.fk(r.q, "tcp"), T)
+        assert dp < 0.002 and np.degrees(dr) < 1.0
+        assert k.within_limits(r.q)
+
+
+def test_never_leaves_joint_limits():
+    k = _kin()
+    c = Controller(k)
+    q0 = Q_HOME.copy()
+    q0[2] = 3.0  # elbow near its +pi limit; target asks for more bend
+    q_far = q0.copy()
+    q_far[2] = 3.6
+    T = k.fk(q_far, "tcp")
+    r = c.solve_ik(q0, T, "tcp", max_steps=200)
+    assert k.within_limits(r.q)
+    assert r.q[2] <= k.upper[2]
+
+
+def test_unreachable_target_not_converged():
+    k = _kin()
+    c = Controller(k)
+    T = k.fk(Q_HOME, "tcp")
+    T[:3, 3] = (2.0, 0.0, 0.3)  # 2 m away: beyond the UR5's 0.85 m reach
+    r = c.solve_ik(Q_HOME, T, "tcp", max_steps=150)
+    assert not r.converged and r.pos_err > 0.5
+    with pytest.raises(RobotError, match="unreachable"):
+        c.linear_path(Q_HOME, T, "tcp")
+
+
+def test_linear_path_is_straight():
+    k = _kin()
+    c = Controller(k)
+    T0 = k.fk(Q_HOME)
+    T1 = T0.copy()
+    T1[:3, 3] += (0.10, -0.08, -0.12)
+    path = c.linear_path(Q_HOME, T1, "tool0", step_m=0.01)
+    assert len(path) >= 17
+    d = T1[:3, 3] - T0[:3, 3]
+    for q in path:
+        p = k.fk(q)[:3, 3] - T0[:3, 3]
+        off_line = np.linalg.norm(p - d * (p @ d) / (d @ d))
+        assert off_line < 0.001
+    assert pose_error(k.fk(path[-1]), T1)[0] < 0.001
+    steps = np.abs(np.diff(np.vstack([Q_HOME] + path), axis=0)).max()
+    assert steps < 0.1
+
+
+def test_interpolate_pose_endpoints():
+    k = _kin()
+    T0, T1 = k.fk(Q_HOME), k.fk(Q_HOME + 0.3)
+    assert np.allclose(interpolate_pose(T0, T1, 0.0), T0) and np.allclose(interpolate_pose(T0, T1, 1.0), T1)
