@@ -1,0 +1,93 @@
+"""Object card, camera file and hand-eye file loading: valid files load exactly, malformed ones give one-line errors."""
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from robot.errors import RobotError
+from robot.objects import load_camera_file, load_card, load_handeye_file
+
+CARD = {
+    "name": "drill",
+    "keypoint_names": ["a", "b", "c", "d", "e"],
+    "keypoints_3d": [[0.1, 0, 0.1], [-0.1, 0, 0.1], [0, 0.05, 0.2], [0, -0.05, 0.0], [0.02, 0.02, 0.15]],
+    "grasp": {"position": [0.0, 0.0, 0.2], "quaternion": [1.0, 0.0, 0.0, 0.0]},
+    "approach_axis": [0.0, 0.0, -1.0],
+    "size": [0.2, 0.1, 0.2],
+    "mass": 0.3,
+    "prototypes": "drill.okp",
+    "support_image": "drill_support.png",
+    "support_keypoints": None,
+}
+
+
+def _write(tmp_path, card, name="drill.yaml"):
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(card))
+    return p
+
+
+def test_valid_card(tmp_path):
+    c = load_card(_write(tmp_path, CARD))
+    assert c.name == "drill" and c.keypoints_3d.shape == (5, 3)
+    assert np.allclose(c.grasp_pose[:3, :3], np.diag([1.0, -1.0, -1.0]))  # 180 deg about x: z points down
+    assert np.allclose(c.grasp_pose[:3, 3], [0, 0, 0.2])
+    assert c.prototypes == tmp_path / "drill.okp" and c.support_keypoints is None
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"grasp": None}, "missing field"),
+    ({"keypoints_3d": CARD["keypoints_3d"][:4]}, "5 keypoint_names but 4"),
+    ({"grasp": {"position": [0, 0, 0], "quaternion": [1.0, 0.2, 0, 0]}}, "unit quaternion"),
+    ({"approach_axis": [0, 0, -2]}, "unit vector"),
+    ({"keypoints_3d": [[0, 0]] * 5}, "shape"),
+    ({"size": [0.1, -0.1, 0.1]}, "positive"),
+])
+def test_invalid_cards(tmp_path, change, match):
+    card = dict(CARD, **change)
+    if change.get("grasp", 1) is None:
+        del card["grasp"]
+    with pytest.raises(RobotError, match=match):
+        load_card(_write(tmp_path, card))
+
+
+def test_missing_prototypes_when_needed(tmp_path):
+    p = _write(tmp_path, CARD)
+    with pytest.raises(RobotError, match="learn them first"):
+        load_card(p, need_prototypes=True)
+    (tmp_path / "drill.okp").write_bytes(b"x")
+    assert load_card(p, need_prototypes=True).prototypes.is_file()
+    with pytest.raises(RobotError, match="not found"):
+        load_card(tmp_path / "nope.yaml")
+
+
+def test_camera_file(tmp_path):
+    K = [[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]
+    p = tmp_path / "camera.json"
+    p.write_text(json.dumps({"width": 640, "height": 480, "K": K, "dist": [0.1, 0, 0, 0, 0]}))
+    cam = load_camera_file(p)
+    assert cam.width == 640 and np.allclose(cam.K, K) and cam.dist[0] == 0.1
+    p.write_text(json.dumps({"width": 640, "K": K}))
+    with pytest.raises(RobotError, match="height"):
+        load_camera_file(p)
+
+
+def test_handeye_both_forms(tmp_path):
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    T[:3, 3] = [0.01, -0.08, 0.03]
+    p = tmp_path / "he.yaml"
+    p.write_text(yaml.safe_dump({"T_flange_camera": {"position": [0.01, -0.08, 0.03],
+                                                     "quaternion": [0, 0, float(np.sqrt(0.5)), float(np.sqrt(0.5))]},
+                                 "matrix": T.tolist()}))
+    assert np.allclose(load_handeye_file(p), T)
+    p.write_text(yaml.safe_dump({"T_flange_camera": T.tolist()}))
+    assert np.allclose(load_handeye_file(p), T)
+    p.write_text(yaml.safe_dump({"T_flange_camera": {"matrix": T.tolist()}}))
+    assert np.allclose(load_handeye_file(p), T)
+    bad = T.copy()
+    bad[0, 0] = 3
+    p.write_text(yaml.safe_dump({"T_flange_camera": bad.tolist()}))
+    with pytest.raises(RobotError, match="rigid"):
+        load_handeye_file(p)
