@@ -74,3 +74,20 @@ def test_interpolate_pose_endpoints():
     k = _kin()
     T0, T1 = k.fk(Q_HOME), k.fk(Q_HOME + 0.3)
     assert np.allclose(interpolate_pose(T0, T1, 0.0), T0) and np.allclose(interpolate_pose(T0, T1, 1.0), T1)
+
+
+def test_trajectories_respect_speed_and_acceleration():
+    from robot.trajectory import JointTrajectory, joint_move
+
+    tr = joint_move(np.zeros(6), np.array([1.0, 0.5, 0, 0, 0, -0.2]), speed=0.5, accel=1.0)
+    assert tr.duration == pytest.approx(2.5)
+    t = np.arange(0, tr.duration + 0.004, 0.002)
+    q = tr.sample(t)
+    v = np.diff(q, axis=0) / 0.002
+    assert np.abs(v).max() <= 0.5 + 1e-9 and np.abs(np.diff(v, axis=0) / 0.002).max() <= 1.0 + 1e-6
+    assert np.allclose(q[-1], [1.0, 0.5, 0, 0, 0, -0.2])
+    # A 0.1 m path whose joints would need 2 rad/s at 0.5 m/s is slowed to the 1 rad/s joint limit.
+    wp = np.linspace(0, 0.4, 11)[:, None] * np.ones((1, 6))
+    slow = JointTrajectory(wp, 0.1, vmax=0.5, amax=5.0, joint_vmax=np.ones(6))
+    v = np.diff(slow.sample(np.arange(0, slow.duration, 0.001)), axis=0) / 0.001
+    assert np.abs(v).max() <= 1.0 + 1e-6

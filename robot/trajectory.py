@@ -1,0 +1,71 @@
+"""Time-parameterised joint trajectories: trapezoidal speed profiles for joint moves and joint waypoint paths.
+
+Backends that stream joint targets (the sim) sample these at their control rate.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import RobotError
+
+
+def trapezoid_duration(distance: float, vmax: float, amax: float) -> float:
+    """Time to cover `distance` from rest to rest under speed vmax and acceleration amax."""
+    if vmax <= 0 or amax <= 0:
+        raise RobotError(f"speed {vmax} and acceleration {amax} must be positive")
+    d = abs(float(distance))
+    if d * amax <= vmax * vmax:  # triangular profile: never reaches vmax
+        return 2.0 * np.sqrt(d / amax)
+    return d / vmax + vmax / amax
+
+
+def trapezoid_progress(t: np.ndarray, distance: float, vmax: float, amax: float) -> np.ndarray:
+    """Fraction s(t) in [0, 1] of the distance covered at times t along the trapezoidal profile."""
+    d = abs(float(distance))
+    t = np.asarray(t, float)
+    if d == 0:
+        return np.ones_like(t)
+    T = trapezoid_duration(d, vmax, amax)
+    ta = min(vmax / amax, T / 2)
+    v = amax * ta
+    t = np.clip(t, 0.0, T)
+    s = np.where(t < ta, 0.5 * amax * t ** 2,
+                 np.where(t <= T - ta, 0.5 * amax * ta ** 2 + v * (t - ta), d - 0.5 * amax * (T - t) ** 2))
+    return np.clip(s / d, 0.0, 1.0)
+
+
+class JointTrajectory:
+    """Joint waypoints equally spaced along a path of `path_length`, timed by a trapezoidal profile on that path.
+
+    With joint_vmax the profile is slowed until no joint exceeds its speed limit on the steepest segment.
+    """
+
+    def __init__(self, waypoints: np.ndarray, path_length: float, vmax: float, amax: float,
+                 joint_vmax: np.ndarray | None = None) -> None:
+        self.q = np.atleast_2d(np.asarray(waypoints, float))
+        if len(self.q) < 2:
+            raise RobotError("a trajectory needs a start and at least one more waypoint")
+        self.length = max(float(path_length), 1e-9)
+        self.vmax, self.amax = float(vmax), float(amax)
+        if joint_vmax is not None:
+            n_seg = len(self.q) - 1
+            dq_ds = (np.abs(np.diff(self.q, axis=0)) * n_seg / self.length).max(axis=0)  # rad per path metre
+            peak = min(self.vmax, np.sqrt(self.amax * self.length))
+            worst = float((dq_ds * peak / np.asarray(joint_vmax, float)).max())
+            if worst > 1.0:
+                self.vmax /= worst
+                self.amax /= worst
+        self.duration = trapezoid_duration(self.length, self.vmax, self.amax)
+
+    def sample(self, t: np.ndarray | float) -> np.ndarray:
+        """Joint targets at time(s) t (clamped to [0, duration])."""
+        s = trapezoid_progress(np.atleast_1d(t), self.length, self.vmax, self.amax) * (len(self.q) - 1)
+        idx = np.arange(len(self.q))
+        out = np.column_stack([np.interp(s, idx, self.q[:, j]) for j in range(self.q.shape[1])])
+        return out[0] if np.ndim(t) == 0 else out
+
+
+def joint_move(q0: np.ndarray, q1: np.ndarray, speed: float, accel: float) -> JointTrajectory:
+    """Straight joint-space move timed so that the joint moving furthest obeys speed and accel (rad/s, rad/s^2)."""
+    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
+    return JointTrajectory(np.vstack([q0, q1]), float(np.abs(q1 - q0).max()), speed, accel)
