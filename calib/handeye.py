@@ -1,0 +1,315 @@
+"""Eye-in-hand calibration: move the robot around a board, take its pose per view, solve AX = XB for T_flange_camera.
+
+`python -m calib.handeye --backend sim|rtde [--robot-ip IP] --board SPEC --camera-file camera.yaml --out handeye.yaml`
+Residual (how methods are ranked): with X solved, each view gives the board in the base frame,
+T_base_board_i = T_base_tool_i X T_camera_board_i; the board is fixed, so these should agree. We report the spread of
+the board corners over views (RMS distance to their mean, mm; the ranking number), of the board origin (mm) and of
+its orientation (RMS angle to the mean rotation, deg).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from anyokp.errors import AnyOKPError
+from anyokp.fileio import atomic_write_yaml, check_output_path
+
+from .boards import BoardDetector, BoardSpec, board_pose, parse_board_spec
+
+METHODS = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK,
+           "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS}
+
+
+@dataclass
+class HandEyeSolution:
+    """One method's T_flange_camera and its residuals over the views (see module doc)."""
+
+    method: str
+    T_flange_camera: np.ndarray
+    board_spread_mm: float
+    translation_spread_mm: float
+    rotation_spread_deg: float
+
+    def residuals(self) -> dict:
+        """Residuals as plain floats for the file and the report."""
+        return {"board_spread_mm": round(self.board_spread_mm, 4),
+                "translation_spread_mm": round(self.translation_spread_mm, 4),
+                "rotation_spread_deg": round(self.rotation_spread_deg, 4)}
+
+
+@dataclass
+class BoardView:
+    """One calibration view: the flange pose (base frame), the board pose seen by the camera, and fit quality."""
+
+    T_base_tool: np.ndarray
+    T_camera_board: np.ndarray
+    reproj_px: float
+    n_corners: int
+    image: np.ndarray | None = None
+
+
+def _mean_rotation(Rs: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(Rs.sum(axis=0))
+    return U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def hand_eye_residual(X: np.ndarray, T_base_tool: Sequence[np.ndarray], T_camera_board: Sequence[np.ndarray],
+                      points: np.ndarray) -> tuple[float, float, float]:
+    """Spread of the board over views given X: corners (mm), origin (mm), orientation (deg) — module doc."""
+    B = np.stack([A @ X @ C for A, C in zip(T_base_tool, T_camera_board)])
+    pts = np.einsum("nij,kj->nki", B[:, :3, :3], points) + B[:, None, :3, 3]
+    corner = np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=2)))
+    trans = np.sqrt(np.mean(np.sum((B[:, :3, 3] - B[:, :3, 3].mean(axis=0)) ** 2, axis=1)))
+    Rm = _mean_rotation(B[:, :3, :3])
+    ang = Rotation.from_matrix(np.einsum("ij,njk->nik", Rm.T, B[:, :3, :3])).magnitude()
+    return 1000 * float(corner), 1000 * float(trans), float(np.degrees(np.sqrt(np.mean(ang ** 2))))
+
+
+def check_rotation_diversity(T_base_tool: Sequence[np.ndarray], min_angle_deg: float = 5.0,
+                             min_axis_ratio: float = 0.2) -> None:
+    """Refuse view sets whose relative rotations are too small or all about one axis (AX = XB is then degenerate).
+
+    The axes of all pairwise relative rotations larger than `min_angle_deg` are stacked; the second singular
+    value over the first must reach `min_axis_ratio` (rotations about at least two distinct axes).
+    """
+    Rs = np.stack([np.asarray(T)[:3, :3] for T in T_base_tool])
+    if len(Rs) < 3:
+        raise AnyOKPError(f"only {len(Rs)} views: hand-eye calibration needs at least 3 (use 10 or more)")
+    i, j = np.triu_indices(len(Rs), 1)
+    rv = Rotation.from_matrix(np.einsum("nji,njk->nik", Rs[i], Rs[j])).as_rotvec()
+    ang = np.linalg.norm(rv, axis=1)
+    keep = ang > np.radians(min_angle_deg)
+    if keep.sum() < 2:
+        raise AnyOKPError(f"the views differ by less than {min_angle_deg} deg in rotation: "
+                          "tilt the tool about two different axes between views")
+    s = np.linalg.svd(rv[keep] / ang[keep, None], compute_uv=False)
+    if s[1] / s[0] < min_axis_ratio:
+        raise AnyOKPError("all view rotations are about one axis: hand-eye calibration needs rotations about "
+                          "at least two axes (tilt the tool both ways)")
+
+
+def solve_hand_eye(views: Sequence[BoardView], points: np.ndarray,
+                   methods: Sequence[str] = ("tsai", "park", "daniilidis")) -> list[HandEyeSolution]:
+    """Eye-in-hand AX = XB with cv2.calibrateHandEye for each method, best (lowest board spread) first."""
+    A = [v.T_base_tool for v in views]
+    C = [v.T_camera_board for v in views]
+    check_rotation_diversity(A)
+    sols = []
+    for name in methods:
+        if name not in METHODS:
+            raise AnyOKPError(f"unknown hand-eye method '{name}': use {', '.join(METHODS)}")
+        R, t = cv2.calibrateHandEye([a[:3, :3] for a in A], [a[:3, 3] for a in A],
+                                    [c[:3, :3] for c in C], [c[:3, 3] for c in C], method=METHODS[name])
+        X = np.eye(4)
+        X[:3, :3], X[:3, 3] = R, np.ravel(t)
+        if not np.isfinite(X).all():
+            continue
+        sols.append(HandEyeSolution(name, X, *hand_eye_residual(X, A, C, points)))
+    if not sols:
+        raise AnyOKPError("every hand-eye method failed on these views: take more varied views")
+    return sorted(sols, key=lambda s: s.board_spread_mm)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, down: np.ndarray, roll: float = 0.0) -> np.ndarray:
+    """OpenCV camera pose at `eye` looking at `target` (z forward, image y as close to `down` as it gets), rolled."""
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(down, z)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross([0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.column_stack([x, np.cross(z, x), z]) @ Rotation.from_rotvec([0, 0, roll]).as_matrix()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, eye
+    return T
+
+
+def plan_camera_views(center: np.ndarray, n: int, distance: float = 0.4, cap_deg: float = 30.0,
+                      roll_deg: float = 20.0, distance_jitter: float = 0.05,
+                      down: np.ndarray | None = None) -> list[np.ndarray]:
+    """Camera poses in the board frame on a spherical cap facing the board centre (board z points into the board).
+
+    Polar angles fill the cap on a sunflower spiral, azimuths go round in order (short moves between views),
+    the roll about the optical axis alternates sign and the distance varies, so the set rotates about three axes.
+    `down` (board frame) is the image-down direction before the roll (default board y: the board as printed).
+    """
+    if n < 3:
+        raise AnyOKPError(f"{n} views are too few: use at least 3 (10 or more for a good calibration)")
+    k = np.arange(n)
+    theta = np.radians(cap_deg) * np.sqrt((k + 0.5) / n)
+    phi = k * np.pi * (3 - np.sqrt(5))
+    order = np.argsort(np.mod(phi, 2 * np.pi))
+    poses = []
+    for i, idx in enumerate(order):
+        th, ph = theta[idx], phi[idx]
+        d = distance + distance_jitter * np.sin(2.3 * i)
+        eye = center + d * np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)])
+        roll = np.radians(roll_deg) * np.sin(1.7 * i + 0.5)
+        poses.append(look_at(eye, center, np.array([0.0, 1.0, 0.0]) if down is None else down, roll))
+    return poses
+
+
+def quat_pose(T: np.ndarray) -> dict:
+    """A pose as the file form: position, quaternion (x, y, z, w) and the 4x4 matrix."""
+    return {"position": [float(v) for v in T[:3, 3]],
+            "quaternion": [float(v) for v in Rotation.from_matrix(T[:3, :3]).as_quat()],
+            "matrix": np.asarray(T, float).tolist()}
+
+
+def write_handeye_file(path: str | os.PathLike, solutions: Sequence[HandEyeSolution], n_views: int,
+                       board: str, camera_file: str | None = None) -> Path:
+    """Write the best solution's T_flange_camera with its residuals, and all methods side by side (YAML)."""
+    best = solutions[0]
+    doc = {"T_flange_camera": quat_pose(best.T_flange_camera), "method": best.method,
+           "residuals": best.residuals(), "n_views": int(n_views), "board": board, "camera_file": camera_file,
+           "methods": {s.method: {**quat_pose(s.T_flange_camera), "residuals": s.residuals()} for s in solutions}}
+    return atomic_write_yaml(path, doc)
+
+
+def format_solutions(solutions: Sequence[HandEyeSolution]) -> str:
+    """Methods side by side: residuals and the translation of T_flange_camera."""
+    lines = [f"{'method':<11} {'board mm':>9} {'origin mm':>9} {'rot deg':>8}   position (m)"]
+    for s in solutions:
+        p = ", ".join(f"{v:+.4f}" for v in s.T_flange_camera[:3, 3])
+        lines.append(f"{s.method:<11} {s.board_spread_mm:9.3f} {s.translation_spread_mm:9.3f} "
+                     f"{s.rotation_spread_deg:8.3f}   [{p}]")
+    lines.append(f"best: {solutions[0].method}")
+    return "\n".join(lines)
+
+
+@dataclass
+class CollectConfig:
+    """How the views are taken: how many, from how far (None: the start view's distance), cap and roll spread."""
+
+    n_views: int = 16
+    distance: float | None = None
+    cap_deg: float = 28.0
+    roll_deg: float = 20.0
+    bootstrap_deg: float = 10.0
+    speed: float = 0.6
+    accel: float = 1.0
+    min_corners: int = 12
+    max_reproj_px: float = 1.5
+    return_to_start: bool = True
+
+
+IKFunction = Callable[[np.ndarray, np.ndarray], "np.ndarray | None"]
+
+
+def pink_ik() -> IKFunction:
+    """IK for tool0 targets with robot.controller (pink), starting from the current joints; None if unreachable."""
+    from robot.controller import Controller
+    from robot.kinematics import UR5Kinematics
+
+    ctrl = Controller(UR5Kinematics())
+
+    def ik(q0: np.ndarray, T_base_tool: np.ndarray) -> np.ndarray | None:
+        res = ctrl.solve_ik(q0, T_base_tool, frame="tool0", pos_tol=2e-4, rot_tol=2e-3, max_steps=600)
+        return res.q if res.converged else None
+
+    return ik
+
+
+def _about_point(R: np.ndarray, c: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, c - R @ c
+    return T
+
+
+class ViewCollector:
+    """Drives a backend through board views: a few small tilts around the start view give a first X, which then
+    aims the camera at the board from a spherical cap (`plan_camera_views`). Every view is detected and kept or
+    skipped with a printed reason."""
+
+    def __init__(self, backend, spec: BoardSpec, K: np.ndarray, dist: np.ndarray, ik: IKFunction,
+                 X_guess: np.ndarray | None = None, config: CollectConfig | None = None,
+                 log: Callable[[str], None] = print):
+        self.backend, self.spec, self.ik, self.log = backend, spec, ik, log
+        self.K, self.dist = np.asarray(K, float), np.asarray(dist, float).ravel()
+        self.X = np.eye(4) if X_guess is None else np.asarray(X_guess, float)
+        self.config = config or CollectConfig()
+        self.detector = BoardDetector(spec)
+        self.views: list[BoardView] = []
+        self.skipped: list[str] = []
+
+    def observe(self, keep_image: bool = False) -> BoardView | None:
+        """Detect the board in the current frame; a view with too few corners or a poor PnP fit gives None."""
+        rgb = self.backend.camera_frame()
+        det = self.detector.detect(rgb)
+        n = 0 if det is None else len(det.ids)
+        if n < self.config.min_corners:
+            self.skipped.append(f"{n} board corners (need {self.config.min_corners})")
+            return None
+        T, err = board_pose(det, self.K, self.dist)
+        if err > self.config.max_reproj_px:
+            self.skipped.append(f"board reprojection error {err:.2f} px")
+            return None
+        return BoardView(self.backend.tcp_pose(), T, err, n, rgb if keep_image else None)
+
+    def _board_in_base(self) -> np.ndarray:
+        B = np.stack([v.T_base_tool @ self.X @ v.T_camera_board for v in self.views])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = _mean_rotation(B[:, :3, :3]), B[:, :3, 3].mean(axis=0)
+        return T
+
+    def _visit(self, T_board_camera: np.ndarray, T_base_board: np.ndarray, keep_images: bool) -> bool:
+        T_tool = T_base_board @ T_board_camera @ np.linalg.inv(self.X)
+        q = self.ik(self.backend.joint_positions(), T_tool)
+        if q is None:
+            self.skipped.append("view pose unreachable")
+            self.log(f"  view {len(self.views) + len(self.skipped)}: skipped (unreachable)")
+            return False
+        self.backend.move_joints(q, self.config.speed, self.config.accel)
+        v = self.observe(keep_images)
+        if v is None:
+            self.log(f"  view {len(self.views) + len(self.skipped)}: skipped ({self.skipped[-1]})")
+            return False
+        self.views.append(v)
+        self.log(f"  view {len(self.views) + len(self.skipped)}: {v.n_corners} corners, "
+                 f"reprojection {v.reproj_px:.2f} px")
+        return True
+
+    def run(self, keep_images: bool = False) -> list[BoardView]:
+        """Collect the views (the robot ends back at its start joints unless config says otherwise)."""
+        cfg = self.config
+        q_start = self.backend.joint_positions()
+        v0 = self.observe(keep_images)
+        if v0 is None:
+            raise AnyOKPError(f"the camera does not see the board at the start pose ({self.skipped[-1]}): "
+                              "move the robot so the whole board is in view, then start again")
+        self.views.append(v0)
+        center = self.spec.center
+        T_board_cam0 = np.linalg.inv(v0.T_camera_board)
+        distance = cfg.distance or float(np.linalg.norm(T_board_cam0[:3, 3] - center))
+        self.log(f"start view: {v0.n_corners} corners, board at {distance:.3f} m")
+        try:
+            a = np.radians(cfg.bootstrap_deg)
+            ax, ay, az = (T_board_cam0[:3, i] for i in range(3))
+            tilts = [Rotation.from_rotvec(r).as_matrix() for r in
+                     (a * ax, a * ay, 2 * a * az, -a * (ax + ay) / np.sqrt(2))]
+            T_base_board = self._board_in_base()
+            for R in tilts:
+                self._visit(_about_point(R, center) @ T_board_cam0, T_base_board, keep_images)
+            try:
+                first = solve_hand_eye(self.views, self.spec.object_points())[0]
+                self.X = first.T_flange_camera
+                self.log(f"first estimate from {len(self.views)} views ({first.method}): "
+                         f"board spread {first.board_spread_mm:.2f} mm")
+            except AnyOKPError as e:
+                self.log(f"first estimate failed ({e}); aiming with the initial guess")
+            T_base_board = self._board_in_base()
+            for T_bc in plan_camera_views(center, max(3, cfg.n_views - len(self.views)), distance,
+                                          cfg.cap_deg, cfg.roll_deg, down=T_board_cam0[:3, 1]):
+                self._visit(T_bc, T_base_board, keep_images)
+        finally:
+            if cfg.return_to_start:
+                self.backend.move_joints(q_start, cfg.speed, cfg.accel)
+        return self.views

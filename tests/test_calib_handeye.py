@@ -1,0 +1,165 @@
+"""Hand-eye calibration: AX = XB on exact poses, the residual, diversity checks, view planning, and the whole
+view-collection loop on a fake arm (Pinocchio FK + an exact homography render of the board)."""
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from anyokp.errors import AnyOKPError
+from calib.boards import board_image, parse_board_spec, warp_board_view
+from calib.handeye import (BoardView, CollectConfig, ViewCollector, check_rotation_diversity, hand_eye_residual,
+                           look_at, pink_ik, plan_camera_views, solve_hand_eye, write_handeye_file)
+from robot.backends.base import CameraInfo, RobotBackend
+from robot.kinematics import UR5Kinematics
+from robot.objects import load_handeye_file
+
+SPEC = parse_board_spec("charuco:7x5:0.03:0.022:DICT_5X5_100")
+K = np.array([[520.0, 0, 318.0], [0, 520.0, 243.0], [0, 0, 1]])
+
+
+def _pose(euler_deg, t):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", euler_deg, degrees=True).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+X_TRUE = _pose([-12, 3, 90], [0.0, -0.07, 0.03])
+B_TRUE = _pose([180, 0, -90], [0.40, 0.05, 0.0])  # board face up on the table: board z points down
+B_TRUE[:3, 3] -= B_TRUE[:3, :3] @ SPEC.center
+
+
+def _err(Xa, Xb):
+    return (1000 * np.linalg.norm(Xa[:3, 3] - Xb[:3, 3]),
+            np.degrees(Rotation.from_matrix(Xa[:3, :3].T @ Xb[:3, :3]).magnitude()))
+
+
+def _exact_views(n=10, seed=0):
+    rng = np.random.default_rng(seed)
+    views = []
+    for _ in range(n):
+        A = _pose(rng.uniform(-30, 30, 3) + [180, 0, 0], rng.uniform([0.3, -0.1, 0.3], [0.5, 0.1, 0.5]))
+        C = np.linalg.inv(A @ X_TRUE) @ B_TRUE
+        views.append(BoardView(A, C, 0.0, 24))
+    return views
+
+
+def test_exact_poses_give_the_true_hand_eye_with_all_methods():
+    sols = solve_hand_eye(_exact_views(), SPEC.object_points())
+    assert sorted(s.method for s in sols) == ["daniilidis", "park", "tsai"]
+    for s in sols:
+        dt, dr = _err(s.T_flange_camera, X_TRUE)
+        assert dt < 1e-3 and dr < 1e-4
+        assert s.board_spread_mm < 1e-3 and s.rotation_spread_deg < 1e-3
+    assert [s.board_spread_mm for s in sols] == sorted(s.board_spread_mm for s in sols)
+
+
+def test_residual_grows_with_a_wrong_hand_eye():
+    views = _exact_views()
+    A = [v.T_base_tool for v in views]
+    C = [v.T_camera_board for v in views]
+    X_bad = X_TRUE @ _pose([0, 1.0, 0], [0.002, 0, 0])
+    good = hand_eye_residual(X_TRUE, A, C, SPEC.object_points())
+    bad = hand_eye_residual(X_bad, A, C, SPEC.object_points())
+    assert max(good) < 1e-6
+    assert bad[0] > 1.0 and bad[1] > 1.0 and bad[2] > 0.3
+
+
+def test_diversity_check_refuses_degenerate_view_sets():
+    one_axis = [_pose([0, 0, a], [0.4, 0, 0.4]) for a in (0, 10, 20, 30)]
+    with pytest.raises(AnyOKPError, match="one axis"):
+        check_rotation_diversity(one_axis)
+    with pytest.raises(AnyOKPError, match="less than"):
+        check_rotation_diversity([_pose([0, 0, a], [0.4, 0, 0.4]) for a in (0, 1, 2)])
+    with pytest.raises(AnyOKPError, match="at least 3"):
+        check_rotation_diversity(one_axis[:2])
+    check_rotation_diversity([_pose(e, [0.4, 0, 0.4]) for e in ([0, 0, 0], [10, 0, 0], [0, 10, 0])])
+
+
+def test_planned_views_face_the_board_and_are_diverse():
+    poses = plan_camera_views(SPEC.center, 16, distance=0.4, cap_deg=28)
+    for T in poses:
+        to_center = SPEC.center - T[:3, 3]
+        assert np.linalg.norm(to_center) == pytest.approx(0.4, abs=0.051)
+        assert np.dot(T[:3, 2], to_center / np.linalg.norm(to_center)) > 0.9999
+        assert T[2, 3] < 0  # on the viewer's side of the board
+        assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9)
+    check_rotation_diversity(poses)
+    with pytest.raises(AnyOKPError):
+        plan_camera_views(SPEC.center, 2)
+
+
+class FakeArm(RobotBackend):
+    """Joints -> Pinocchio FK; the wrist camera (mounted at X_TRUE) sees the board through an exact homography."""
+
+    def __init__(self, q, board=B_TRUE):
+        self.kin, self.q, self.board, self.img = UR5Kinematics(), np.array(q, float), board, board_image(SPEC, 100)
+        self.moves = []
+
+    def joint_positions(self):
+        return self.q.copy()
+
+    def tcp_pose(self):
+        return self.kin.fk(self.q)
+
+    def move_joints(self, q, speed=0.5, accel=1.0):
+        self.moves.append(np.array(q, float))
+        self.q = np.array(q, float)
+
+    def move_linear(self, T, speed=0.1, accel=0.5):
+        raise AssertionError("the hand-eye collector moves in joint space")
+
+    def servo_joints(self, q, dt):
+        self.q = np.array(q, float)
+
+    def servo_stop(self): ...
+    def gripper_open(self): ...
+    def gripper_close(self): ...
+    def gripper_grasped(self): return False
+    def time(self): return 0.0
+    def stop(self): ...
+
+    def camera_frame(self):
+        return warp_board_view(self.img, K, np.linalg.inv(self.tcp_pose() @ X_TRUE) @ self.board, 640, 480)
+
+    def camera_info(self):
+        return CameraInfo(640, 480, K, np.zeros(5))
+
+
+@pytest.fixture(scope="module")
+def ik():
+    return pink_ik()
+
+
+def _start_q(ik):
+    c = B_TRUE[:3, 3] + B_TRUE[:3, :3] @ SPEC.center
+    T_cam = look_at(c + [0.02, 0.01, 0.4], c, B_TRUE[:3, 1])
+    return ik(np.array([np.pi, -1.57, 1.57, -1.57, -1.57, 0]), T_cam @ np.linalg.inv(X_TRUE))
+
+
+def test_collector_on_fake_arm_recovers_the_mount(ik, tmp_path):
+    q0 = _start_q(ik)
+    arm = FakeArm(q0)
+    col = ViewCollector(arm, SPEC, K, np.zeros(5), ik, X_guess=np.eye(4), config=CollectConfig(n_views=14),
+                        log=lambda s: None)
+    views = col.run()
+    assert len(views) >= 12
+    assert np.allclose(arm.q, q0)  # back at the start
+    sols = solve_hand_eye(views, SPEC.object_points())
+    dt, dr = _err(sols[0].T_flange_camera, X_TRUE)
+    assert dt < 2.0 and dr < 0.5
+    out = write_handeye_file(tmp_path / "he.yaml", sols, len(views), str(SPEC))
+    doc = yaml.safe_load(out.read_text())
+    assert doc["method"] == sols[0].method and set(doc["methods"]) == {"tsai", "park", "daniilidis"}
+    assert np.allclose(load_handeye_file(out), sols[0].T_flange_camera, atol=1e-9)
+    q = np.array(doc["T_flange_camera"]["quaternion"])
+    assert np.allclose(Rotation.from_quat(q).as_matrix(), sols[0].T_flange_camera[:3, :3], atol=1e-9)
+
+
+def test_collector_refuses_when_the_board_is_not_in_view(ik):
+    away = B_TRUE.copy()
+    away[:3, 3] += [0.0, 1.0, 0.0]
+    arm = FakeArm(_start_q(ik), board=away)
+    with pytest.raises(AnyOKPError, match="does not see the board"):
+        ViewCollector(arm, SPEC, K, np.zeros(5), ik, log=lambda s: None).run()
+    assert arm.moves == []
