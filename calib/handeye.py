@@ -54,6 +54,8 @@ class BoardView:
     reproj_px: float
     n_corners: int
     image: np.ndarray | None = None
+    image_points: np.ndarray | None = None  # (N, 2) detected corners, for the reprojection refinement
+    object_points: np.ndarray | None = None  # (N, 3) their board-frame points
 
 
 def _mean_rotation(Rs: np.ndarray) -> np.ndarray:
@@ -115,6 +117,53 @@ def solve_hand_eye(views: Sequence[BoardView], points: np.ndarray,
         sols.append(HandEyeSolution(name, X, *hand_eye_residual(X, A, C, points)))
     if not sols:
         raise AnyOKPError("every hand-eye method failed on these views: take more varied views")
+    return sorted(sols, key=lambda s: s.board_spread_mm)
+
+
+def _vec_to_T(v: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Rotation.from_rotvec(v[:3]).as_matrix(), v[3:]
+    return T
+
+
+def _T_to_vec(T: np.ndarray) -> np.ndarray:
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+
+
+def refine_reprojection(views: Sequence[BoardView], X0: np.ndarray, K: np.ndarray, dist: np.ndarray,
+                        points: np.ndarray) -> HandEyeSolution:
+    """Jointly refine X and the fixed board pose in base by minimising the corners' reprojection error over all
+    views (robot poses taken as exact), started from a closed-form X; returned as method 'reprojection'."""
+    from scipy.optimize import least_squares
+
+    if any(v.image_points is None for v in views):
+        raise AnyOKPError("the reprojection refinement needs the detected corners of every view")
+    A_inv = [np.linalg.inv(v.T_base_tool) for v in views]
+    B0 = np.mean([v.T_base_tool @ X0 @ v.T_camera_board for v in views], axis=0)
+    B0[:3, :3] = _mean_rotation(np.stack([(v.T_base_tool @ X0 @ v.T_camera_board)[:3, :3] for v in views]))
+    K, dist = np.asarray(K, float), np.asarray(dist, float).ravel()
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        X_inv, B = np.linalg.inv(_vec_to_T(p[:6])), _vec_to_T(p[6:])
+        out = []
+        for Ai, v in zip(A_inv, views):
+            C = X_inv @ Ai @ B
+            proj, _ = cv2.projectPoints(v.object_points, cv2.Rodrigues(C[:3, :3])[0], C[:3, 3], K, dist)
+            out.append((proj.reshape(-1, 2) - v.image_points).ravel())
+        return np.concatenate(out)
+
+    res = least_squares(residuals, np.concatenate([_T_to_vec(X0), _T_to_vec(B0)]), method="lm", x_scale="jac")
+    X = _vec_to_T(res.x[:6])
+    A = [v.T_base_tool for v in views]
+    return HandEyeSolution("reprojection", X, *hand_eye_residual(X, A, [v.T_camera_board for v in views], points))
+
+
+def calibrate_hand_eye(views: Sequence[BoardView], K: np.ndarray, dist: np.ndarray,
+                       points: np.ndarray) -> list[HandEyeSolution]:
+    """Tsai, Park, Daniilidis and the reprojection refinement of the best of them, lowest board spread first."""
+    sols = solve_hand_eye(views, points)
+    if all(v.image_points is not None for v in views):
+        sols.append(refine_reprojection(views, sols[0].T_flange_camera, K, dist, points))
     return sorted(sols, key=lambda s: s.board_spread_mm)
 
 
@@ -252,7 +301,8 @@ class ViewCollector:
         if err > self.config.max_reproj_px:
             self.skipped.append(f"board reprojection error {err:.2f} px")
             return None
-        return BoardView(self.backend.tcp_pose(), T, err, n, rgb if keep_image else None)
+        return BoardView(self.backend.tcp_pose(), T, err, n, rgb if keep_image else None,
+                         det.image_points, det.object_points)
 
     def _board_in_base(self) -> np.ndarray:
         B = np.stack([v.T_base_tool @ self.X @ v.T_camera_board for v in self.views])

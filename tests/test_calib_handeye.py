@@ -7,7 +7,8 @@ from scipy.spatial.transform import Rotation
 
 from anyokp.errors import AnyOKPError
 from calib.boards import board_image, parse_board_spec, warp_board_view
-from calib.handeye import (BoardView, CollectConfig, ViewCollector, check_rotation_diversity, hand_eye_residual,
+from calib.handeye import (BoardView, CollectConfig, ViewCollector, calibrate_hand_eye, check_rotation_diversity,
+                           hand_eye_residual,
                            look_at, pink_ik, plan_camera_views, solve_hand_eye, write_handeye_file)
 from robot.backends.base import CameraInfo, RobotBackend
 from robot.kinematics import UR5Kinematics
@@ -145,12 +146,14 @@ def test_collector_on_fake_arm_recovers_the_mount(ik, tmp_path):
     views = col.run()
     assert len(views) >= 12
     assert np.allclose(arm.q, q0)  # back at the start
-    sols = solve_hand_eye(views, SPEC.object_points())
-    dt, dr = _err(sols[0].T_flange_camera, X_TRUE)
-    assert dt < 2.0 and dr < 0.5
+    sols = calibrate_hand_eye(views, K, np.zeros(5), SPEC.object_points())
+    assert sorted(s.method for s in sols) == ["daniilidis", "park", "reprojection", "tsai"]
+    for s in sols:
+        dt, dr = _err(s.T_flange_camera, X_TRUE)
+        assert dt < 2.0 and dr < 0.5, s.method
     out = write_handeye_file(tmp_path / "he.yaml", sols, len(views), str(SPEC))
     doc = yaml.safe_load(out.read_text())
-    assert doc["method"] == sols[0].method and set(doc["methods"]) == {"tsai", "park", "daniilidis"}
+    assert doc["method"] == sols[0].method and set(doc["methods"]) == {"tsai", "park", "daniilidis", "reprojection"}
     assert np.allclose(load_handeye_file(out), sols[0].T_flange_camera, atol=1e-9)
     q = np.array(doc["T_flange_camera"]["quaternion"])
     assert np.allclose(Rotation.from_quat(q).as_matrix(), sols[0].T_flange_camera[:3, :3], atol=1e-9)
