@@ -1,0 +1,70 @@
+"""Edge-based grouping on crafted graphs: two instances plus a false positive, the pruning rule, min keypoints."""
+import numpy as np
+import torch
+
+from anyokp.grouping import connected_components, edge_descriptors, edge_similarity, group_candidates, prune_edges
+from anyokp.metrics import min_keypoints
+
+
+def _all_pairs(ident):
+    return np.array([(a, b) for a in range(len(ident)) for b in range(a + 1, len(ident)) if ident[a] != ident[b]])
+
+
+def test_two_instances_and_a_false_positive():
+    # instance A: candidates 0,1,2 (ids 0,1,2); instance B: 3,4,5 (ids 0,1,2); 6 is a false positive of id 1
+    ident = np.array([0, 1, 2, 0, 1, 2, 1])
+    score = np.array([0.9, 0.8, 0.85, 0.9, 0.7, 0.8, 0.4])
+    pairs = _all_pairs(ident)
+    inst = {0: "A", 1: "A", 2: "A", 3: "B", 4: "B", 5: "B", 6: "F"}
+    phi = np.array([0.8 if inst[a] == inst[b] else (0.2 if "F" in (inst[a], inst[b]) else 0.35) for a, b in pairs])
+    groups = group_candidates(ident, score, pairs, phi, tau_e=0.3, min_keypoints=min_keypoints(3))
+    got = sorted(sorted(g.vertices) for g in groups)
+    assert got == [[0, 1, 2], [3, 4, 5]]
+    for g in groups:
+        assert all(s >= 0.3 for s in g.edge_scores)
+
+
+def test_pruning_rule_drops_the_lower_of_two_edges_to_the_same_identity():
+    ident = np.array([0, 1, 1])
+    pairs = np.array([[0, 1], [0, 2]])
+    keep = prune_edges(ident, pairs, np.array([0.5, 0.7]))
+    assert keep.tolist() == [False, True]
+    # edges to different identities are both kept
+    ident2 = np.array([0, 1, 2])
+    assert prune_edges(ident2, pairs, np.array([0.5, 0.7])).tolist() == [True, True]
+
+
+def test_pruning_is_checked_at_both_ends():
+    # 0(id0)-2(id1) is 0's best toward id1, but 2 prefers 1(id0)
+    ident = np.array([0, 0, 1])
+    pairs = np.array([[0, 2], [1, 2]])
+    keep = prune_edges(ident, pairs, np.array([0.6, 0.9]))
+    assert keep.tolist() == [False, True]
+
+
+def test_minimum_keypoint_rule_and_one_keypoint_per_identity():
+    assert [min_keypoints(n) for n in (2, 3, 4, 5, 8)] == [2, 2, 3, 4, 4]
+    # a chain a0-b1-c2-d0 bridges two candidates of identity 0: the weaker (3) is removed
+    ident = np.array([0, 1, 2, 0])
+    score = np.array([0.9, 0.9, 0.9, 0.3])
+    pairs = np.array([[0, 1], [1, 2], [2, 3]])
+    groups = group_candidates(ident, score, pairs, np.array([0.9, 0.9, 0.9]), 0.3, min_keypoints=2)
+    assert [sorted(g.vertices) for g in groups] == [[0, 1, 2]]
+    # with 4 identities, min keypoints is 3: a pair is dropped
+    groups = group_candidates(np.array([0, 1]), np.array([1.0, 1.0]), np.array([[0, 1]]), np.array([0.9]), 0.3, min_keypoints(4))
+    assert groups == []
+
+
+def test_connected_components():
+    lab = connected_components(5, np.array([[0, 1], [3, 4]]))
+    assert lab[0] == lab[1] and lab[3] == lab[4] and len({lab[0], lab[2], lab[3]}) == 3
+
+
+def test_edge_descriptors_average_each_segment():
+    z = torch.zeros(2, 8, 8)
+    z[0, :, :4] = 1.0  # left half channel 0
+    z[1, :, 4:] = 1.0  # right half channel 1
+    d = edge_descriptors(z, torch.tensor([[0.5, 4.0]]), torch.tensor([[7.5, 4.0]]), n_seg=2, samples_per_seg=4)
+    assert d.shape == (1, 2, 2)
+    assert d[0, 0, 0] > 0.9 and d[0, 0, 1] < 0.1 and d[0, 1, 1] > 0.9
+    assert torch.isclose(edge_similarity(d, d), torch.tensor([1.0])).all()
