@@ -1,0 +1,178 @@
+"""MuJoCo backend: a `sim_scenes` scene stepped in simulated time behind the `RobotBackend` interface.
+
+Motions are streamed to the position actuators at the physics rate from limit-respecting trajectories; the suction
+pad grasps by MuJoCo adhesion contact. Ground-truth poses are exposed for tests and metrics only.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import mujoco
+import numpy as np
+
+from ..controller import Controller, pose_error
+from ..errors import RobotError
+from ..kinematics import UR5Kinematics
+from ..trajectory import JointTrajectory, joint_move
+from .base import CameraInfo, RobotBackend
+
+FrameHook = Callable[[np.ndarray], None]
+
+
+class SimBackend(RobotBackend):
+    """A UR5 in a `sim_scenes.scene.Scene`: physics at the scene's dt, wrist camera rendered offscreen."""
+
+    def __init__(self, scene, width: int = 640, height: int = 480, camera: str = "wrist",
+                 settle_tol: float = 2e-3, frame_hook: FrameHook | None = None, video_dt: float = 0.1) -> None:
+        from sim_scenes.render import Renderer
+
+        self.scene = scene
+        self.model, self.data = scene.model, scene.data
+        self.width, self.height, self.camera = int(width), int(height), camera
+        self.renderer = Renderer(scene, width=self.width, height=self.height)
+        self.kin = UR5Kinematics(T_tool0_tcp=scene.T_tool0_tcp, T_tool0_camera=scene.T_tool0_camera)
+        self.ctrl = Controller(self.kin)
+        self.T_base_world = np.linalg.inv(scene.T_world_base)
+        self.dt = float(self.model.opt.timestep)
+        self.settle_tol = settle_tol
+        self.frame_hook = frame_hook
+        self.video_dt = video_dt
+        self._next_frame_t = 0.0
+        self._suction = False
+        self._pad_bodies = self._find_pad_bodies()
+
+    # --- state ---------------------------------------------------------------------------------------------------
+    def _find_pad_bodies(self) -> set[int]:
+        tool0 = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "tool0")
+        if tool0 < 0:
+            raise RobotError("the sim scene has no 'tool0' body: build it with sim_scenes.scene.build_scene")
+        kids = {tool0}
+        for b in range(self.model.nbody):  # bodies are ordered parents first
+            if self.model.body_parentid[b] in kids and b != 0:
+                kids.add(b)
+        return kids
+
+    def joint_positions(self) -> np.ndarray:
+        """Measured arm joints from the MuJoCo state."""
+        return np.asarray(self.scene.arm_qpos(), float).copy()
+
+    def tcp_pose(self) -> np.ndarray:
+        """tool0 in the base frame, from MuJoCo's body pose."""
+        tool0 = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "tool0")
+        return self.T_base_world @ self.scene.body_pose(tool0)
+
+    def time(self) -> float:
+        """Simulated seconds."""
+        return float(self.data.time)
+
+    def camera_info(self) -> CameraInfo:
+        """Exact renderer intrinsics, no distortion."""
+        return CameraInfo(self.width, self.height, self.scene.camera_K(self.camera, self.width, self.height),
+                          np.zeros(5))
+
+    def camera_frame(self) -> np.ndarray:
+        """Render the wrist camera now."""
+        return self.renderer.rgb(self.camera)
+
+    # --- stepping ------------------------------------------------------------------------------------------------
+    def _step(self, q_target: np.ndarray) -> None:
+        self.scene.set_arm_ctrl(q_target)
+        self.scene.step(1)
+        if self.frame_hook is not None and self.data.time >= self._next_frame_t:
+            self._next_frame_t = self.data.time + self.video_dt
+            self.frame_hook(self.renderer.rgb(self.camera))
+
+    def _check_limits(self, q: np.ndarray) -> None:
+        if not self.kin.within_limits(q):
+            raise RobotError("target joints are outside the UR5 joint limits: refusing the move")
+
+    def _run(self, traj: JointTrajectory, settle_s: float = 1.0) -> None:
+        n = int(np.ceil(traj.duration / self.dt))
+        for q in traj.sample(np.arange(1, n + 1) * self.dt):
+            self._step(q)
+        q_end = traj.q[-1]
+        t_end = self.data.time + settle_s
+        while self.data.time < t_end and np.abs(self.joint_positions() - q_end).max() > self.settle_tol:
+            self._step(q_end)
+
+    def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
+        """Trapezoidal joint move streamed to the actuators, then settle at the target."""
+        q = np.asarray(q, float).ravel()
+        self._check_limits(q)
+        speed = min(speed, float(self.kin.velocity_limit.min()))
+        self._run(joint_move(self.joint_positions(), q, speed, accel))
+
+    def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
+        """Straight tool0 line by IK of interpolated poses (1 cm apart), timed to the speed and joint limits."""
+        q0 = self.joint_positions()
+        T0 = self.kin.fk(q0, "tool0")
+        path = self.ctrl.linear_path(q0, T_base_tool, "tool0", step_m=0.01)
+        dp, dr = pose_error(T0, T_base_tool)
+        length = max(dp, 0.1 * dr, 1e-4)  # 0.1 m per radian: rotation-only moves still take time
+        traj = JointTrajectory(np.vstack([q0] + path), length, speed, accel, joint_vmax=0.5 * self.kin.velocity_limit)
+        self._run(traj)
+
+    def servo_joints(self, q: np.ndarray, dt: float) -> None:
+        """Hold q as the actuator target for dt simulated seconds."""
+        q = np.asarray(q, float).ravel()
+        self._check_limits(q)
+        for _ in range(max(1, int(round(dt / self.dt)))):
+            self._step(q)
+
+    def servo_stop(self) -> None:
+        """Nothing to leave in sim: the last target is held."""
+        self.scene.set_arm_ctrl(self.joint_positions())
+
+    # --- gripper -------------------------------------------------------------------------------------------------
+    def _settle_gripper(self, seconds: float) -> None:
+        q = self.joint_positions()
+        for _ in range(int(seconds / self.dt)):
+            self._step(q)
+
+    def gripper_open(self) -> None:
+        """Suction off; wait 0.3 s for release."""
+        self._suction = False
+        self.scene.set_suction(False)
+        self._settle_gripper(0.3)
+
+    def gripper_close(self) -> None:
+        """Suction on; wait 0.5 s for the adhesion to hold."""
+        self._suction = True
+        self.scene.set_suction(True)
+        self._settle_gripper(0.5)
+
+    def held_instances(self) -> set[int]:
+        """Indices of the scene instances in contact with the pad (or tool) bodies now."""
+        held = set()
+        body_to_inst = {inst.body_id: i for i, inst in enumerate(self.scene.instances)}
+        for c in self.data.contact[: self.data.ncon]:
+            b1 = int(self.model.geom_bodyid[c.geom1])
+            b2 = int(self.model.geom_bodyid[c.geom2])
+            for a, b in ((b1, b2), (b2, b1)):
+                root = int(self.model.body_rootid[b])
+                if a in self._pad_bodies and root in body_to_inst:
+                    held.add(body_to_inst[root])
+        return held
+
+    def gripper_grasped(self) -> bool:
+        """Suction on and an object touching the pad (a vacuum sensor's answer)."""
+        return self._suction and bool(self.held_instances())
+
+    def stop(self) -> None:
+        """Hold the current joints."""
+        self.scene.set_arm_ctrl(self.joint_positions())
+
+    def close(self) -> None:
+        """Stop and free the renderer."""
+        self.stop()
+        self.renderer.close()
+
+    # --- ground truth (tests and metrics only) -------------------------------------------------------------------
+    def gt_instance_poses(self) -> list[np.ndarray]:
+        """Object-frame poses of every scene instance in the robot's base frame."""
+        return [self.T_base_world @ self.scene.instance_pose(i) for i in range(len(self.scene.instances))]
+
+    def reset_arm(self, q: np.ndarray) -> None:
+        """Scene setup only: teleport the arm to q and let objects settle (never used during a pick)."""
+        self.scene.set_arm_qpos(np.asarray(q, float))
+        self.scene.settle()

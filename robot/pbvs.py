@@ -1,0 +1,191 @@
+"""Position-based visual servoing of a pick: view the target, re-detect and correct, approach, grasp, lift, verify.
+
+Perception arrives as a callable returning the base-frame poses of the instances seen now, so this module drives
+any `RobotBackend` without knowing the detector.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .backends.base import RobotBackend
+from .controller import Controller, pose_error
+from .errors import RobotError
+from .objects import ObjectCard
+
+Perceive = Callable[[], list[np.ndarray]]  # T_base_object (4x4) of every instance with a valid pose in view now
+
+
+@dataclass
+class PBVSConfig:
+    """Tolerances, distances (m) and speeds of the pick."""
+
+    fill: float = 0.55  # the object's largest extent over this fraction of the image's short side at the view pose
+    min_view_m: float = 0.25
+    max_view_m: float = 0.45
+    pose_tol_m: float = 0.003
+    pose_tol_deg: float = 2.0
+    max_iters: int = 4
+    match_radius_m: float = 0.08
+    pregrasp_m: float = 0.10
+    push_m: float = 0.004
+    lift_m: float = 0.15
+    hold_s: float = 1.0
+    free_yaw: bool = True  # suction: any rotation about the approach axis grasps equally
+    joint_speed: float = 1.0
+    joint_accel: float = 2.0
+    linear_speed: float = 0.15
+    approach_speed: float = 0.05
+    linear_accel: float = 0.5
+
+
+@dataclass
+class ServoStep:
+    """One correction of the target estimate: its change in position (m) and rotation (deg)."""
+
+    iteration: int
+    delta_m: float
+    delta_deg: float
+    T_base_object: np.ndarray
+
+
+@dataclass
+class PickOutcome:
+    """What happened: success, the final target estimate, the servo corrections and the lift measured by the TCP."""
+
+    success: bool
+    reason: str
+    T_base_object: np.ndarray | None
+    steps: list[ServoStep] = field(default_factory=list)
+    lifted_m: float = 0.0
+
+
+def look_down_pose(point: np.ndarray, distance: float, x_hint: np.ndarray) -> np.ndarray:
+    """Camera pose (base frame, OpenCV axes) `distance` above `point` looking straight down, x axis near x_hint."""
+    z = np.array([0.0, 0.0, -1.0])
+    x = np.asarray(x_hint, float) - z * (np.asarray(x_hint, float) @ z)
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-3 else np.array([0.0, -1.0, 0.0])
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = np.asarray(point, float) - z * distance
+    return T
+
+
+class PBVSPicker:
+    """Drives a backend through view -> refine -> approach -> grasp -> lift for one target instance."""
+
+    def __init__(self, backend: RobotBackend, ctrl: Controller, card: ObjectCard, config: PBVSConfig | None = None,
+                 log: Callable[[str], None] = print) -> None:
+        self.backend = backend
+        self.ctrl = ctrl
+        self.kin = ctrl.kin
+        self.card = card
+        self.cfg = config or PBVSConfig()
+        self.log = log
+
+    # --- poses -------------------------------------------------------------------------------------------------
+    def view_distance(self) -> float:
+        """Camera-to-object distance at which the object fills `fill` of the image's short side."""
+        cam = self.backend.camera_info()
+        short_px, f = (cam.height, cam.K[1, 1]) if cam.height <= cam.width else (cam.width, cam.K[0, 0])
+        d = float(np.max(self.card.size)) * f / (self.cfg.fill * short_px) + 0.5 * float(self.card.size[2])
+        return float(np.clip(d, self.cfg.min_view_m, self.cfg.max_view_m))
+
+    def view_pose(self, T_base_object: np.ndarray) -> np.ndarray:
+        """Camera pose (base frame) straight above the object's centre looking down, x kept near the current x."""
+        centre = T_base_object[:3, :3] @ np.array([0.0, 0.0, 0.5 * self.card.size[2]]) + T_base_object[:3, 3]
+        x_now = self.kin.fk(self.backend.joint_positions(), "camera")[:3, 0]
+        return look_down_pose(centre, self.view_distance(), x_now)
+
+    def grasp_tcp_pose(self, T_base_object: np.ndarray) -> np.ndarray:
+        """TCP pose at grasp in the base frame; with free_yaw, rotated about the approach axis to the current yaw."""
+        T = T_base_object @ self.card.grasp_pose
+        if self.cfg.free_yaw:
+            x_now = self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 0]
+            z = T[:3, 2]
+            x = x_now - z * (x_now @ z)
+            if np.linalg.norm(x) > 1e-3:
+                x /= np.linalg.norm(x)
+                T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+        return T
+
+    # --- motions -----------------------------------------------------------------------------------------------
+    def move_frame(self, T_base_frame: np.ndarray, frame: str, what: str) -> None:
+        """Joint-space move that puts `frame` at the pose (IK from the current joints); RobotError if unreachable."""
+        q0 = self.backend.joint_positions()
+        res = self.ctrl.solve_ik(q0, T_base_frame, frame, max_steps=600)
+        if not res.converged:
+            raise RobotError(f"{what} is unreachable ({1000 * res.pos_err:.0f} mm, {np.degrees(res.rot_err):.0f} deg "
+                             "from the closest reachable pose): move the object closer to the robot")
+        self.backend.move_joints(res.q, self.cfg.joint_speed, self.cfg.joint_accel)
+
+    def move_tcp_linear(self, T_base_tcp: np.ndarray, speed: float) -> None:
+        """Straight-line move of the TCP (the backend moves tool0)."""
+        T_tool0 = T_base_tcp @ np.linalg.inv(self.kin.frame_offset("tcp"))
+        self.backend.move_linear(T_tool0, speed, self.cfg.linear_accel)
+
+    def hold(self, seconds: float, dt: float = 0.02) -> None:
+        """Keep the current joints for a while (servo in place), on the backend's clock."""
+        q = self.backend.joint_positions()
+        t_end = self.backend.time() + seconds
+        while self.backend.time() < t_end:
+            self.backend.servo_joints(q, dt)
+        self.backend.servo_stop()
+
+    # --- the loop ----------------------------------------------------------------------------------------------
+    def _match(self, seen: list[np.ndarray], T_prev: np.ndarray) -> np.ndarray | None:
+        if not seen:
+            return None
+        d = [np.linalg.norm(T[:3, 3] - T_prev[:3, 3]) for T in seen]
+        i = int(np.argmin(d))
+        return seen[i] if d[i] <= self.cfg.match_radius_m else None
+
+    def refine(self, T_base_object: np.ndarray, perceive: Perceive) -> tuple[np.ndarray, list[ServoStep]]:
+        """Move the camera over the estimate, re-detect, correct; stop once the update is below tolerance."""
+        steps: list[ServoStep] = []
+        T_est = T_base_object
+        for it in range(1, self.cfg.max_iters + 1):
+            self.move_frame(self.view_pose(T_est), "camera", "the view pose above the target")
+            T_new = self._match(perceive(), T_est)
+            if T_new is None:
+                raise RobotError("the target was lost from view while servoing: nothing picked")
+            dm, dr = pose_error(T_est, T_new)
+            steps.append(ServoStep(it, dm, float(np.degrees(dr)), T_new))
+            self.log(f"servo step {it}: pose update {1000 * dm:.1f} mm, {np.degrees(dr):.1f} deg")
+            T_est = T_new
+            if dm <= self.cfg.pose_tol_m and np.degrees(dr) <= self.cfg.pose_tol_deg:
+                break
+        return T_est, steps
+
+    def grasp_and_lift(self, T_base_object: np.ndarray) -> tuple[bool, float, str]:
+        """Approach along the grasp axis, grasp, lift straight up, hold; returns (held, lift in m, reason)."""
+        T_grasp = self.grasp_tcp_pose(T_base_object)
+        approach = T_grasp[:3, 2]
+        T_pre = T_grasp.copy()
+        T_pre[:3, 3] -= approach * self.cfg.pregrasp_m
+        T_press = T_grasp.copy()
+        T_press[:3, 3] += approach * self.cfg.push_m
+        self.backend.gripper_open()
+        self.move_frame(T_pre, "tcp", "the pre-grasp pose")
+        self.move_tcp_linear(T_press, self.cfg.approach_speed)
+        self.backend.gripper_close()
+        z0 = self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3]
+        T_up = self.kin.fk(self.backend.joint_positions(), "tcp")
+        T_up[2, 3] += self.cfg.lift_m
+        self.move_tcp_linear(T_up, self.cfg.linear_speed)
+        self.hold(self.cfg.hold_s)
+        lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)
+        held = self.backend.gripper_grasped()
+        if not held:
+            return False, lifted, "the object was not held after the lift"
+        if lifted < 0.1:
+            return False, lifted, f"the lift reached only {100 * lifted:.1f} cm"
+        return True, lifted, ""
+
+    def pick(self, T_base_object: np.ndarray, perceive: Perceive) -> PickOutcome:
+        """Refine the estimate by servoing, then grasp and lift; RobotError for unreachable or lost targets."""
+        T_est, steps = self.refine(T_base_object, perceive)
+        ok, lifted, reason = self.grasp_and_lift(T_est)
+        return PickOutcome(ok, reason, T_est, steps, lifted)
