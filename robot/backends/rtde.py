@@ -1,0 +1,511 @@
+"""A real UR5 through ur-rtde: monitored moveJ/moveL, paced servoJ, suction on digital IO, and a stop on any fault.
+
+Every command first checks the connection and the safety status (protective stop, emergency stop, safety mode,
+control script running) and raises RobotError with one line. Moves are sent asynchronously and watched, so a
+protective stop, a lost connection or Ctrl-C mid-move stops the arm (stopJ/stopL) and raises. `stop()` sends
+servoStop/stopJ/stopL as needed and stopScript; `close()` also disconnects; both are idempotent.
+The UR's TCP is set to `T_tool0_tcp` (`setTcp`) and converted back, so `tcp_pose()` is always tool0 (the flange).
+Robotiq grippers are not in ur-rtde 1.6.5's Python package: grasping is a digital output (suction) only.
+"""
+from __future__ import annotations
+
+import datetime
+import logging
+import time as _time
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+
+import cv2
+import numpy as np
+
+from ..errors import RobotError
+from .base import CameraInfo, RobotBackend
+
+log = logging.getLogger(__name__)
+
+#: UR safety modes in which motion is allowed (1 NORMAL, 2 REDUCED); the others are stops, faults or violations.
+SAFETY_MODES = {1: "normal", 2: "reduced", 3: "protective stop", 4: "recovery", 5: "safeguard stop",
+                6: "system emergency stop", 7: "robot emergency stop", 8: "violation", 9: "fault",
+                10: "validate joint id", 11: "undefined", 12: "automatic mode safeguard stop",
+                13: "three-position enabling stop"}
+_MOVABLE_SAFETY_MODES = (1, 2)
+
+
+def pose_to_ur(T: np.ndarray) -> list[float]:
+    """4x4 pose -> UR's [x, y, z, rx, ry, rz] (rotation vector, axis * angle)."""
+    T = np.asarray(T, dtype=float)
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    return [float(v) for v in T[:3, 3]] + [float(v) for v in rvec.ravel()]
+
+
+def ur_to_pose(p) -> np.ndarray:
+    """UR's [x, y, z, rx, ry, rz] -> 4x4 pose."""
+    a = np.asarray(p, dtype=float).ravel()
+    if a.shape != (6,) or not np.isfinite(a).all():
+        raise RobotError(f"the robot reported a malformed pose {list(a)}: expected [x, y, z, rx, ry, rz]")
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(a[3:].reshape(3, 1))[0]
+    T[:3, 3] = a[:3]
+    return T
+
+
+@dataclass
+class SuctionIO:
+    """Suction gripper on UR digital IO. `vacuum_input` indexes the digital input bits: 0-7 standard, 8-15
+    configurable, 16-17 tool; None means no sensor (then `gripper_grasped` raises)."""
+
+    output: int = 0
+    output_kind: str = "standard"        # standard | configurable | tool
+    active_high: bool = True
+    vacuum_input: int | None = None
+    vacuum_active_high: bool = True
+    blowoff_output: int | None = None     # same kind as `output`; pulsed on release when given
+    grasp_timeout_s: float = 1.0          # wait this long for the vacuum sensor after switching suction on
+    settle_s: float = 0.3                 # wait after switching on (no sensor) and after release
+
+    def __post_init__(self) -> None:
+        top = {"standard": 7, "configurable": 7, "tool": 1}
+        if self.output_kind not in top:
+            raise RobotError(f"gripper output_kind '{self.output_kind}' unknown: use standard, configurable or tool")
+        for name in ("output", "blowoff_output"):
+            v = getattr(self, name)
+            if v is not None and not (0 <= v <= top[self.output_kind]):
+                raise RobotError(f"gripper {name} {v} out of range 0..{top[self.output_kind]} for {self.output_kind} outputs")
+        if self.vacuum_input is not None and not (0 <= self.vacuum_input <= 17):
+            raise RobotError(f"gripper vacuum_input {self.vacuum_input} out of range 0..17")
+
+
+@dataclass
+class RTDEConfig:
+    """How to talk to the robot; see docs/real_robot.md."""
+
+    robot_ip: str
+    frequency: float = 500.0              # RTDE rate: 500 Hz on e-Series, 125 Hz on CB3
+    servo_lookahead_time: float = 0.1     # servoJ lookahead, s, ur-rtde range [0.03, 0.2]
+    servo_gain: float = 300.0             # servoJ proportional gain, range [100, 2000]
+    T_tool0_tcp: np.ndarray = field(default_factory=lambda: np.eye(4))
+    gripper: SuctionIO = field(default_factory=SuctionIO)
+    reconnect_attempts: int = 2           # before a command, a lost connection is retried this often (never mid-move)
+    reconnect_delay_s: float = 0.5
+    poll_s: float = 0.01                  # how often a running move is checked
+    move_start_timeout_s: float = 1.0     # a move must show as started within this
+    move_timeout_s: float = 60.0          # and end within this
+    joint_tolerance: float = 0.005        # rad: a finished moveJ must be this close to its target
+    position_tolerance: float = 0.002     # m:   a finished moveL must be this close to its target
+    stop_joint_accel: float = 2.0         # rad/s^2 for stopJ / servoStop
+    stop_linear_accel: float = 1.0        # m/s^2 for stopL
+    fk_check_tolerance: float = 0.01      # m: the model's FK must match the robot's flange pose at connect
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.robot_ip, str) or not self.robot_ip.strip():
+            raise RobotError("robot_ip is empty: pass --robot-ip with the robot's address")
+        if not 0.03 <= self.servo_lookahead_time <= 0.2:
+            raise RobotError(f"servo_lookahead_time {self.servo_lookahead_time} outside ur-rtde's range [0.03, 0.2] s")
+        if not 100 <= self.servo_gain <= 2000:
+            raise RobotError(f"servo_gain {self.servo_gain} outside ur-rtde's range [100, 2000]")
+        if not 1 <= self.frequency <= 500:
+            raise RobotError(f"frequency {self.frequency} Hz outside 1..500 (500 on e-Series, 125 on CB3)")
+        T = np.asarray(self.T_tool0_tcp, dtype=float)
+        if T.shape != (4, 4):
+            raise RobotError(f"T_tool0_tcp must be 4x4, got shape {T.shape}")
+        self.T_tool0_tcp = T
+
+    @classmethod
+    def from_dict(cls, d: dict, robot_ip: str | None = None) -> "RTDEConfig":
+        """From a YAML mapping (`gripper:` a sub-mapping, `tcp_offset: {position, quaternion}`); unknown keys refused."""
+        from scipy.spatial.transform import Rotation
+
+        d = dict(d or {})
+        if robot_ip is not None:
+            d["robot_ip"] = robot_ip
+        known = {f.name for f in fields(cls)} - {"T_tool0_tcp"} | {"tcp_offset"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise RobotError(f"robot config: unknown key(s) {unknown}: known are {sorted(known)}")
+        if "gripper" in d:
+            g = d["gripper"] or {}
+            bad = sorted(set(g) - {f.name for f in fields(SuctionIO)})
+            if bad:
+                raise RobotError(f"robot config: unknown gripper key(s) {bad}")
+            d["gripper"] = SuctionIO(**g)
+        if d.get("tcp_offset") is not None:
+            t = d.pop("tcp_offset")
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_quat(t["quaternion"]).as_matrix()
+            T[:3, 3] = t["position"]
+            d["T_tool0_tcp"] = T
+        d.pop("tcp_offset", None)
+        if "robot_ip" not in d:
+            raise RobotError("robot config: robot_ip missing: pass --robot-ip")
+        return cls(**d)
+
+
+@dataclass
+class RTDEInterfaces:
+    """The three ur-rtde classes; tests swap in a recording fake."""
+
+    control: Callable
+    receive: Callable
+    io: Callable
+
+    @classmethod
+    def ur_rtde(cls) -> "RTDEInterfaces":
+        """The real ur-rtde classes."""
+        try:
+            import rtde_control
+            import rtde_io
+            import rtde_receive
+        except ImportError:
+            raise RobotError("ur-rtde is not installed: pip install ur-rtde") from None
+        return cls(rtde_control.RTDEControlInterface, rtde_receive.RTDEReceiveInterface, rtde_io.RTDEIOInterface)
+
+
+class RTDEBackend(RobotBackend):
+    """A UR5 over RTDE. `read_only=True` opens only the receive interface (no script upload, cannot move)."""
+
+    def __init__(self, config: RTDEConfig, camera=None, camera_info: CameraInfo | None = None,
+                 interfaces: RTDEInterfaces | None = None, read_only: bool = False,
+                 fk: Callable[[np.ndarray], np.ndarray] | None = None,
+                 sleep: Callable[[float], None] = _time.sleep, clock: Callable[[], float] = _time.monotonic) -> None:
+        self.config = config
+        self.camera = camera
+        self._camera_info = camera_info
+        self.read_only = read_only
+        self.fk = fk
+        self._sleep, self._clock = sleep, clock
+        self._ifs = interfaces or RTDEInterfaces.ur_rtde()
+        self._T_tcp_tool0 = np.linalg.inv(config.T_tool0_tcp)
+        self.rtde_c = self.rtde_r = self.rtde_io = None
+        self._servoing = False
+        self._moving: str | None = None     # "moveJ" / "moveL" while one runs
+        self._script_stopped = False
+        self._closed = False
+        self._servo_next: float | None = None
+        self._connect()
+
+    # -- connection and status -------------------------------------------------------------------------------
+    def _connect(self) -> None:
+        ip = self.config.robot_ip
+        hint = ("check the cable/IP (ping it), that the robot is powered on, brakes released, and in Remote Control "
+                "mode (e-Series)")
+        try:
+            self.rtde_r = self._ifs.receive(ip, self.config.frequency)
+            self._check_safety("connect")
+            if not self.read_only:
+                self.rtde_c = self._ifs.control(ip, self.config.frequency)
+                self.rtde_io = self._ifs.io(ip)
+                if not self.rtde_c.setTcp(pose_to_ur(self.config.T_tool0_tcp)):
+                    raise RobotError("the robot refused setTcp: check the TCP offset in the robot config")
+            self._check_fk()
+        except RobotError:
+            self._disconnect()
+            raise
+        except RuntimeError as e:
+            self._disconnect()
+            raise RobotError(f"cannot connect to the UR at {ip} ({str(e).splitlines()[0] if str(e) else 'no reply'}): "
+                             f"{hint}") from None
+
+    def _check_fk(self) -> None:
+        if self.fk is None or self.rtde_c is None:
+            return
+        q = self.joint_positions()
+        err = float(np.linalg.norm(self.fk(q)[:3, 3] - self.tcp_pose()[:3, 3]))
+        if err > self.config.fk_check_tolerance:
+            raise RobotError(f"the robot's flange pose differs from the UR5 model's by {1000 * err:.0f} mm: "
+                             f"is this a UR5 (not a UR5e/UR10), with the TCP offset given in the config?")
+
+    def _connected(self) -> bool:
+        ifs = [self.rtde_r] + ([] if self.read_only else [self.rtde_c, self.rtde_io])
+        return all(i is not None and i.isConnected() for i in ifs)
+
+    def _ensure_connected(self, what: str, allow_reconnect: bool) -> None:
+        if self._closed:
+            raise RobotError(f"{what}: the robot connection is closed")
+        if self._connected():
+            return
+        if allow_reconnect:
+            for _ in range(self.config.reconnect_attempts):
+                self._sleep(self.config.reconnect_delay_s)
+                for i in (self.rtde_r, self.rtde_c, self.rtde_io):
+                    if i is not None and not i.isConnected():
+                        try:
+                            i.reconnect()
+                        except RuntimeError:
+                            pass
+                if self._connected():
+                    log.warning("reconnected to the robot at %s", self.config.robot_ip)
+                    return
+        raise RobotError(f"{what}: lost the connection to the robot at {self.config.robot_ip}: check the network "
+                         f"and the robot, then rerun")
+
+    def _check_safety(self, what: str) -> None:
+        r = self.rtde_r
+        if r.isEmergencyStopped():
+            raise RobotError(f"{what}: the robot is emergency-stopped: release the E-stop, re-enable it on the "
+                             f"pendant, then rerun")
+        if r.isProtectiveStopped():
+            raise RobotError(f"{what}: the robot is protective-stopped: find the cause, unlock it on the pendant, "
+                             f"then rerun")
+        mode = int(r.getSafetyMode())
+        if mode not in _MOVABLE_SAFETY_MODES:
+            raise RobotError(f"{what}: the robot's safety mode is '{SAFETY_MODES.get(mode, mode)}': clear it on the "
+                             f"pendant, then rerun")
+
+    def _ready(self, what: str, moving: bool = False) -> None:
+        """Connection (reconnect only when not moving), safety status, and a running control script."""
+        if self.read_only:
+            raise RobotError(f"{what}: this connection is read-only (dry run): nothing is sent to the robot")
+        self._ensure_connected(what, allow_reconnect=not moving)
+        self._check_safety(what)
+        if not moving and (self._script_stopped or not self.rtde_c.isProgramRunning()):
+            if not self.rtde_c.reuploadScript():
+                raise RobotError(f"{what}: the control script is not running and could not be restarted: "
+                                 f"check Remote Control mode on the pendant")
+            self._script_stopped = False
+        elif moving and not self.rtde_c.isProgramRunning():
+            raise RobotError(f"{what}: the robot's control script stopped during the motion")
+
+    # -- state ---------------------------------------------------------------------------------------------------
+    def joint_positions(self) -> np.ndarray:
+        self._ensure_connected("joint_positions", allow_reconnect=True)
+        q = np.asarray(self.rtde_r.getActualQ(), dtype=float)
+        if q.shape != (6,) or not np.isfinite(q).all():
+            raise RobotError(f"the robot reported malformed joint angles {q.tolist()}")
+        return q
+
+    def tcp_pose(self) -> np.ndarray:
+        """tool0 in base: the UR TCP pose (TCP set to T_tool0_tcp) times its inverse; FK of q when read-only."""
+        self._ensure_connected("tcp_pose", allow_reconnect=True)
+        if self.read_only:
+            if self.fk is None:
+                raise RobotError("a read-only connection needs the UR5 model (fk) to give the flange pose")
+            return self.fk(self.joint_positions())
+        return ur_to_pose(self.rtde_r.getActualTCPPose()) @ self._T_tcp_tool0
+
+    def time(self) -> float:
+        return self._clock()
+
+    # -- motion --------------------------------------------------------------------------------------------------
+    def _leave_servo(self) -> None:
+        if self._servoing:
+            self.servo_stop()
+
+    def _watch_move(self, kind: str, send: Callable[[], bool], error: Callable[[], float], tol: float) -> None:
+        """Send an asynchronous move and watch it to its end; any fault stops the arm and raises."""
+        c = self.rtde_c
+        before = c.getAsyncOperationProgressEx().operationId()
+        self._moving = kind
+        try:
+            if not send():
+                raise RobotError(f"{kind}: the robot refused the move (unreachable or outside its safety limits)")
+            t0 = self._clock()
+            seen = False
+            while True:
+                self._ready(kind, moving=True)
+                st = c.getAsyncOperationProgressEx()
+                seen = seen or st.isAsyncOperationRunning() or st.operationId() != before
+                if seen and not st.isAsyncOperationRunning():
+                    break
+                elapsed = self._clock() - t0
+                if not seen and elapsed > self.config.move_start_timeout_s:
+                    if error() <= tol:
+                        break  # too short to be seen running, and already there
+                    raise RobotError(f"{kind}: the move never started on the robot within "
+                                     f"{self.config.move_start_timeout_s:.1f} s")
+                if elapsed > self.config.move_timeout_s:
+                    raise RobotError(f"{kind}: the move did not finish within {self.config.move_timeout_s:.0f} s")
+                self._sleep(self.config.poll_s)
+            self._ready(kind, moving=True)  # a protective stop also ends the operation: it is no arrival
+            err = error()
+            if err > tol:
+                raise RobotError(f"{kind}: the move ended {err:.4f} away from its target (tolerance {tol}): "
+                                 f"check for a collision or a safety limit on the pendant")
+        except BaseException:
+            self.stop()
+            raise
+        self._moving = None
+
+    def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
+        """Blocking moveJ (joint-linear), watched to its end."""
+        q = np.asarray(q, dtype=float).ravel()
+        if q.shape != (6,) or not np.isfinite(q).all():
+            raise RobotError(f"moveJ: target must be 6 finite joint angles, got shape {q.shape}")
+        self._leave_servo()
+        self._ready("moveJ")
+        target = [float(v) for v in q]
+        self._watch_move("moveJ", lambda: self.rtde_c.moveJ(target, float(speed), float(accel), True),
+                         lambda: float(np.abs(self.joint_positions() - q).max()), self.config.joint_tolerance)
+
+    def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
+        """Blocking moveL of the TCP to T_base_tool @ T_tool0_tcp, watched to its end."""
+        T = np.asarray(T_base_tool, dtype=float)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise RobotError(f"moveL: target must be a finite 4x4 pose, got shape {T.shape}")
+        self._leave_servo()
+        self._ready("moveL")
+        target = pose_to_ur(T @ self.config.T_tool0_tcp)
+        self._watch_move("moveL", lambda: self.rtde_c.moveL(target, float(speed), float(accel), True),
+                         lambda: float(np.linalg.norm(self.tcp_pose()[:3, 3] - T[:3, 3])),
+                         self.config.position_tolerance)
+
+    def servo_joints(self, q: np.ndarray, dt: float) -> None:
+        """One servoJ step (configured lookahead and gain), then wait out the period: waitPeriod when dt is the
+        RTDE period, else sleep to a deadline carried across calls so the loop does not drift."""
+        q = np.asarray(q, dtype=float).ravel()
+        if q.shape != (6,) or not np.isfinite(q).all():
+            raise RobotError(f"servoJ: target must be 6 finite joint angles, got shape {q.shape}")
+        if not dt > 0:
+            raise RobotError(f"servoJ: dt must be positive, got {dt}")
+        self._ready("servoJ", moving=self._servoing)
+        c = self.rtde_c
+        t_start = c.initPeriod()
+        try:
+            ok = c.servoJ([float(v) for v in q], 0.0, 0.0, float(dt), self.config.servo_lookahead_time,
+                          self.config.servo_gain)
+            self._servoing = True
+            if not ok:
+                raise RobotError("servoJ: the robot refused the servo target")
+        except BaseException:
+            self.stop()
+            raise
+        if abs(dt - 1.0 / self.config.frequency) < 1e-6:
+            c.waitPeriod(t_start)
+            return
+        now = self._clock()
+        if self._servo_next is None or now - self._servo_next > dt:
+            self._servo_next = now  # first step, or fell behind by more than a period: restart the schedule
+        self._servo_next += dt
+        left = self._servo_next - now
+        if left > 0:
+            self._sleep(left)
+
+    def servo_stop(self) -> None:
+        """servoStop (decelerate) and leave servo mode."""
+        self._servo_next = None
+        if not self._servoing:
+            return
+        self._servoing = False
+        self._ensure_connected("servoStop", allow_reconnect=False)
+        self.rtde_c.servoStop(self.config.stop_joint_accel)
+
+    # -- gripper -------------------------------------------------------------------------------------------------
+    def _set_output(self, pin: int, on: bool) -> None:
+        g = self.config.gripper
+        setter = {"standard": self.rtde_io.setStandardDigitalOut, "configurable": self.rtde_io.setConfigurableDigitalOut,
+                  "tool": self.rtde_io.setToolDigitalOut}[g.output_kind]
+        if not setter(pin, bool(on) == g.active_high):
+            raise RobotError(f"the robot refused to set {g.output_kind} digital output {pin}")
+
+    def _vacuum(self) -> bool:
+        g = self.config.gripper
+        if g.vacuum_input is None:
+            raise RobotError("no vacuum sensor configured: set gripper.vacuum_input in the robot config to sense a grasp")
+        self._ensure_connected("gripper_grasped", allow_reconnect=True)
+        return bool(self.rtde_r.getDigitalInState(g.vacuum_input)) == g.vacuum_active_high
+
+    def gripper_close(self) -> None:
+        """Suction on; wait for the vacuum sensor (up to grasp_timeout_s), or settle_s without a sensor."""
+        self._ready("gripper_close", moving=self._servoing)
+        g = self.config.gripper
+        self._set_output(g.output, True)
+        if g.vacuum_input is None:
+            self._sleep(g.settle_s)
+            return
+        t0 = self._clock()
+        while not self._vacuum() and self._clock() - t0 < g.grasp_timeout_s:
+            self._sleep(self.config.poll_s)
+
+    def gripper_open(self) -> None:
+        """Suction off (a blow-off pulse when configured) and wait settle_s."""
+        self._ready("gripper_open", moving=self._servoing)
+        g = self.config.gripper
+        self._set_output(g.output, False)
+        if g.blowoff_output is not None:
+            self._set_output(g.blowoff_output, True)
+            self._sleep(g.settle_s)
+            self._set_output(g.blowoff_output, False)
+        self._sleep(g.settle_s)
+
+    def gripper_grasped(self) -> bool:
+        return self._vacuum()
+
+    # -- camera --------------------------------------------------------------------------------------------------
+    def camera_frame(self) -> np.ndarray:
+        if self.camera is None:
+            raise RobotError("no camera: pass --camera SOURCE")
+        img = self.camera.read()
+        info = self._camera_info
+        if info is not None and img.shape[:2] != (info.height, info.width):
+            raise RobotError(f"the camera gives {img.shape[1]}x{img.shape[0]} frames but the camera file is for "
+                             f"{info.width}x{info.height}: recalibrate or set the camera resolution")
+        return img
+
+    def camera_info(self) -> CameraInfo:
+        if self._camera_info is None:
+            raise RobotError("no camera intrinsics: pass --camera-file camera.yaml")
+        return self._camera_info
+
+    # -- stopping ------------------------------------------------------------------------------------------------
+    def stop(self) -> None:
+        """servoStop / stopJ / stopL as needed, then stopScript; never raises (best effort on a lost link)."""
+        c = self.rtde_c
+        servoing, moving = self._servoing, self._moving
+        self._servoing, self._moving, self._servo_next = False, None, None
+        if c is None or self._script_stopped:
+            return
+        steps = []
+        if servoing:
+            steps.append(lambda: c.servoStop(self.config.stop_joint_accel))
+        if moving == "moveJ":
+            steps.append(lambda: c.stopJ(self.config.stop_joint_accel, False))
+        elif moving == "moveL":
+            steps.append(lambda: c.stopL(self.config.stop_linear_accel, False))
+        steps.append(c.stopScript)
+        for step in steps:
+            try:
+                step()
+            except Exception as e:  # keep going: the script stop matters most
+                log.warning("while stopping the robot: %s", e)
+        self._script_stopped = True
+
+    def close(self) -> None:
+        """stop(), disconnect, release the camera (idempotent). Suction stays as it is: a held object is not dropped."""
+        if self._closed:
+            return
+        self.stop()
+        self._disconnect()
+        if self.camera is not None:
+            try:
+                self.camera.close()
+            finally:
+                self.camera = None
+        self._closed = True
+
+    def _disconnect(self) -> None:
+        for name in ("rtde_io", "rtde_c", "rtde_r"):
+            i = getattr(self, name)
+            if i is not None:
+                try:
+                    i.disconnect()
+                except Exception as e:
+                    log.warning("while disconnecting %s: %s", name, e)
+                setattr(self, name, None)
+
+
+def open_rtde_backend(config: RTDEConfig, limits=None, dry_run: bool = False, camera=None,
+                      camera_info: CameraInfo | None = None, fk=None,
+                      interfaces: RTDEInterfaces | None = None) -> RobotBackend:
+    """The backend `robot.pick --backend rtde` uses: always behind SafeBackend; `dry_run` connects read-only
+    (no control script, nothing can move) and prints every command instead of sending it."""
+    from ..safety import DryRunBackend, SafeBackend, SafetyLimits
+
+    if fk is None:
+        from ..kinematics import UR5Kinematics
+
+        fk = UR5Kinematics().fk
+    limits = limits or SafetyLimits.default_ur5()
+    if dry_run:
+        inner = RTDEBackend(config, camera=None, camera_info=camera_info, interfaces=interfaces, read_only=True, fk=fk)
+        return SafeBackend(DryRunBackend(inner, fk=fk, camera=camera, camera_info=camera_info, limits=limits),
+                           limits, fk)
+    return SafeBackend(RTDEBackend(config, camera, camera_info, interfaces, fk=fk), limits, fk)

@@ -1,0 +1,1 @@
+"""Test doubles for hardware interfaces (a recording fake of ur-rtde)."""
