@@ -1,0 +1,35 @@
+"""Object card YAML (the file robot/objects.py loads): keypoints, grasp, approach axis, size, mass, file paths."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from scipy.spatial.transform import Rotation
+
+from anyokp.fileio import atomic_write_yaml
+
+from .model import ObjectModel
+
+
+def card_dict(obj: ObjectModel, prototypes: str | None = None, support_image: str | None = None,
+              support_keypoints: str | None = None) -> dict:
+    """The card as plain Python data, numbers at full float precision (so a round trip is exact)."""
+    R = obj.grasp_pose[:3, :3]
+    return {
+        "name": obj.name,
+        "keypoint_names": list(obj.keypoint_names),
+        "keypoints_3d": [[float(c) for c in p] for p in obj.keypoints_3d],
+        "grasp": {"position": [float(c) for c in obj.grasp_pose[:3, 3]],
+                  "quaternion": [float(c) for c in Rotation.from_matrix(R).as_quat()]},
+        "approach_axis": [float(c) for c in obj.approach_axis],
+        "size": [float(c) for c in obj.size],
+        "mass": float(obj.mass),
+        "prototypes": prototypes,
+        "support_image": support_image,
+        "support_keypoints": support_keypoints,
+    }
+
+
+def write_card(obj: ObjectModel, path: Path, prototypes: str | None = None, support_image: str | None = None,
+               support_keypoints: str | None = None) -> Path:
+    """Write the object card atomically; file paths are stored as given (relative to the card's folder)."""
+    return atomic_write_yaml(path, card_dict(obj, prototypes, support_image, support_keypoints))

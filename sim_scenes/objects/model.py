@@ -1,0 +1,211 @@
+"""One rigid, textured object built from primitive parts: its keypoints, grasp frame and how it goes into an MjSpec."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import mujoco
+import numpy as np
+
+from anyokp.errors import AnyOKPError
+
+from .skins import CUBE_FACES, FaceCanvas, WrapCanvas
+
+KINDS = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+         "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE, "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+         "sphere": mujoco.mjtGeom.mjGEOM_SPHERE}
+FRICTION = (1.0, 0.005, 0.0001)   # sliding, torsional, rolling: a rubbery table contact, so objects do not slide away
+PAD_HALF = 0.015                  # half side of the 3x3 cm suction pad: the grasp point keeps it on the face
+TEXTURE_RES = 2000.0              # texels per metre on the object's surfaces (0.5 mm)
+GRASP_R = np.diag([1.0, -1.0, -1.0])  # TCP axes in the object frame: z down into the object, x along the object's x
+
+
+def rot(axis: str, deg: float) -> np.ndarray:
+    """Rotation matrix about a principal axis ('x', 'y' or 'z') by an angle in degrees."""
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    i = "xyz".index(axis)
+    R = np.eye(3)
+    j, k = (i + 1) % 3, (i + 2) % 3
+    R[j, j], R[j, k], R[k, j], R[k, k] = c, -s, s, c
+    return R
+
+
+@dataclass(frozen=True)
+class Part:
+    """One geom of an object: MuJoCo half-sizes, centre and orientation in the object frame, mass, material name."""
+
+    name: str
+    kind: str
+    size: tuple[float, ...]
+    pos: tuple[float, float, float]
+    mass: float
+    material: str
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def local(self, p: np.ndarray) -> np.ndarray:
+        """A point of the object frame in this part's frame."""
+        return self.R.T @ (np.asarray(p, float) - np.asarray(self.pos, float))
+
+    def half_extents(self) -> np.ndarray:
+        """Half-extents of the part's axis-aligned bounding box in the object frame."""
+        s, R = np.asarray(self.size, float), self.R
+        if self.kind == "box":
+            return np.abs(R) @ s
+        if self.kind == "sphere":
+            return np.full(3, s[0])
+        if self.kind == "ellipsoid":
+            return np.sqrt((R * s[None, :]) ** 2 @ np.ones(3))
+        a = np.abs(R[:, 2])
+        if self.kind == "capsule":
+            return a * s[1] + s[0]
+        return a * s[1] + s[0] * np.sqrt(np.clip(1 - a ** 2, 0, 1))  # cylinder
+
+    def face_canvases(self, color, res: float = TEXTURE_RES) -> dict[str, FaceCanvas]:
+        """Six natural face canvases of a box part, filled with `color`."""
+        if self.kind != "box":
+            raise AnyOKPError(f"part '{self.name}' is a {self.kind}: face canvases need a box")
+        return {f: FaceCanvas(self.size, f, res, color) for f in CUBE_FACES}
+
+    def wrap_canvas(self, color, res: float = TEXTURE_RES) -> WrapCanvas:
+        """The side canvas of a cylinder part, filled with `color`."""
+        if self.kind != "cylinder":
+            raise AnyOKPError(f"part '{self.name}' is a {self.kind}: a wrapped label needs a cylinder")
+        return WrapCanvas(self.size[0], self.size[1], res, color)
+
+
+@dataclass(frozen=True)
+class Material:
+    """Colour and shine of some parts; `texture` is None, 'cube' (one image per box face) or 'wrap' (a 2D image)."""
+
+    name: str
+    rgba: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    specular: float = 0.3
+    shininess: float = 0.3
+    texture: str | None = None
+
+
+Painter = Callable[["ObjectModel"], dict]
+
+
+@dataclass
+class ObjectModel:
+    """A procedurally built object: keypoints, grasp and card data, plus the parts and textures that make it."""
+
+    name: str
+    keypoint_names: list[str]
+    keypoints_3d: np.ndarray
+    grasp_pose: np.ndarray
+    approach_axis: np.ndarray
+    size: np.ndarray
+    footprint_radius: float
+    mass: float
+    parts: tuple[Part, ...] = field(repr=False, default=())
+    materials: tuple[Material, ...] = field(repr=False, default=())
+    painter: Painter | None = field(repr=False, default=None)
+    com: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(3))
+    _painted: dict | None = field(repr=False, default=None)
+
+    def part(self, name: str) -> Part:
+        """The part called `name`."""
+        for p in self.parts:
+            if p.name == name:
+                return p
+        raise AnyOKPError(f"object '{self.name}' has no part '{name}': parts are {', '.join(p.name for p in self.parts)}")
+
+    def keypoint(self, name: str) -> np.ndarray:
+        """The 3D keypoint called `name` (object frame)."""
+        if name not in self.keypoint_names:
+            raise AnyOKPError(f"object '{self.name}' has no keypoint '{name}': it has {', '.join(self.keypoint_names)}")
+        return self.keypoints_3d[self.keypoint_names.index(name)]
+
+    def texture_images(self) -> dict[str, np.ndarray | list[np.ndarray]]:
+        """Material name -> its texture (six cube faces or one wrap image), painted once per process."""
+        if self._painted is None:
+            painted = self.painter(self) if self.painter is not None else {}
+            wanted = {m.name for m in self.materials if m.texture}
+            if set(painted) != wanted:
+                raise AnyOKPError(f"object '{self.name}': painted textures {sorted(painted)} != textured materials "
+                                  f"{sorted(wanted)}")
+            self._painted = painted
+        return self._painted
+
+    def add_to(self, spec: mujoco.MjSpec, parent: mujoco.MjsBody, prefix: str, asset_dir: Path | None,
+               pose: np.ndarray, rng: np.random.Generator | None = None) -> mujoco.MjsBody:
+        """Add one free-floating instance named `prefix` at `pose` (4x4, parent frame); textures go to asset_dir once.
+
+        With an rng the instance gets a slight colour tint (at most 4 % per channel); the printed patterns stay.
+        """
+        from sim_scenes.textures import save_texture
+
+        if not prefix or not prefix.replace("_", "").isalnum():
+            raise AnyOKPError(f"instance prefix '{prefix}' must be a non-empty name of letters, digits and '_'")
+        T = np.asarray(pose, float)
+        if T.shape != (4, 4) or not np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-6):
+            raise AnyOKPError(f"pose for '{prefix}' must be a 4x4 rigid transform, got shape {T.shape}")
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.ascontiguousarray(T[:3, :3]).ravel())
+        body = parent.add_body(name=prefix, pos=T[:3, 3].tolist(), quat=quat.tolist())
+        body.add_freejoint(name=f"{prefix}_free")
+        tint = np.ones(3) if rng is None else 1.0 + rng.uniform(-0.04, 0.04, 3)
+        images = self.texture_images()
+        for m in self.materials:
+            rgba = [*np.clip(np.asarray(m.rgba[:3]) * tint, 0, 1).tolist(), m.rgba[3]]
+            mat = spec.add_material(name=f"{prefix}_{m.name}", rgba=rgba, specular=m.specular, shininess=m.shininess)
+            if m.texture:
+                tex = f"{prefix}_{m.name}_tex"
+                if m.texture == "cube":
+                    files = [str(save_texture(img, asset_dir, f"{self.name}_{m.name}_{i}"))
+                             for i, img in enumerate(images[m.name])]
+                    spec.add_texture(name=tex, type=mujoco.mjtTexture.mjTEXTURE_CUBE).cubefiles = files
+                else:
+                    spec.add_texture(name=tex, type=mujoco.mjtTexture.mjTEXTURE_2D,
+                                     file=str(save_texture(images[m.name], asset_dir, f"{self.name}_{m.name}")))
+                mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex
+        for p in self.parts:
+            q = np.zeros(4)
+            mujoco.mju_mat2Quat(q, np.ascontiguousarray(p.R).ravel())
+            size = list(p.size) + [0.0] * (3 - len(p.size))
+            body.add_geom(name=f"{prefix}_{p.name}", type=KINDS[p.kind], size=size, pos=list(p.pos), quat=q.tolist(),
+                          mass=p.mass, material=f"{prefix}_{p.material}", friction=list(FRICTION))
+        return body
+
+
+def assemble(name: str, parts: list[Part], materials: list[Material], keypoints: list[tuple[str, np.ndarray]],
+             grasp_part: str, painter: Painter, grasp_xy: tuple[float, float] | None = None) -> ObjectModel:
+    """Build an ObjectModel: shift everything so the origin is the bottom centre, derive size, mass, COM and grasp.
+
+    The grasp is the pad centre on the top face of box `grasp_part`, over the centre of mass (or at `grasp_xy`),
+    kept far enough inside the face that the whole 3x3 cm pad touches it.
+    """
+    if not 4 <= len(keypoints) <= 8:
+        raise AnyOKPError(f"object '{name}' has {len(keypoints)} keypoints: give 4 to 8")
+    mats = {m.name for m in materials}
+    for p in parts:
+        if p.kind not in KINDS or p.material not in mats:
+            raise AnyOKPError(f"part '{p.name}' of '{name}': unknown kind '{p.kind}' or material '{p.material}'")
+    centres = np.array([p.pos for p in parts], float)
+    ext = np.array([p.half_extents() for p in parts])
+    lo, hi = (centres - ext).min(0), (centres + ext).max(0)
+    shift = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
+    parts = [replace(p, pos=tuple((np.asarray(p.pos) + shift).tolist())) for p in parts]
+    centres = centres + shift
+    masses = np.array([p.mass for p in parts])
+    com = masses @ centres / masses.sum()
+    footprint = float(max(np.linalg.norm(c[:2]) + np.linalg.norm(e[:2]) for c, e in zip(centres, ext)))
+
+    gp = next((p for p in parts if p.name == grasp_part), None)
+    if gp is None or gp.kind != "box" or not np.allclose(np.abs(gp.R[:, 2]), [0, 0, 1]):
+        raise AnyOKPError(f"grasp part '{grasp_part}' of '{name}' must be a box with a horizontal top face")
+    half_xy = (np.abs(gp.R) @ np.asarray(gp.size))[:2]
+    target = com[:2] if grasp_xy is None else np.asarray(grasp_xy, float) + shift[:2]
+    xy = np.clip(target, np.asarray(gp.pos[:2]) - half_xy + PAD_HALF, np.asarray(gp.pos[:2]) + half_xy - PAD_HALF)
+    grasp = np.eye(4)
+    grasp[:3, :3] = GRASP_R
+    grasp[:3, 3] = [xy[0], xy[1], gp.pos[2] + gp.size[2]]
+    return ObjectModel(name=name, keypoint_names=[k for k, _ in keypoints],
+                       keypoints_3d=np.array([np.asarray(v, float) + shift for _, v in keypoints]),
+                       grasp_pose=grasp, approach_axis=grasp[:3, 2].copy(), size=hi - lo,
+                       footprint_radius=footprint, mass=float(masses.sum()), parts=tuple(parts),
+                       materials=tuple(materials), painter=painter, com=com)
