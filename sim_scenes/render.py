@@ -1,0 +1,116 @@
+"""Offscreen RGB / depth / instance segmentation of a Scene, and ground-truth 2D keypoints with visibility
+(out of frame, behind the camera, or hidden behind any body by a depth test against the rendered depth)."""
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from anyokp.errors import AnyOKPError
+
+from .scene import Scene
+
+
+class Renderer:
+    """One MuJoCo offscreen renderer for a scene (re-use it: creating one costs far more than a frame)."""
+
+    def __init__(self, scene: Scene, width: int = 640, height: int = 480):
+        gw, gh = int(scene.model.vis.global_.offwidth), int(scene.model.vis.global_.offheight)
+        if not (8 <= width <= gw and 8 <= height <= gh):
+            raise AnyOKPError(f"render size {width}x{height} not supported: use at most {gw}x{gh} (and at least 8x8)")
+        self.scene = scene
+        self.width, self.height = int(width), int(height)
+        self._r = mujoco.Renderer(scene.model, self.height, self.width)
+        self._opt = mujoco.MjvOption()
+        self._opt.sitegroup[:] = 0  # never draw sites (the TCP marker)
+
+    def _update(self, camera: str) -> None:
+        self.scene._camera_id(camera)
+        self._r.update_scene(self.scene.data, camera=camera, scene_option=self._opt)
+
+    def rgb(self, camera: str) -> np.ndarray:
+        """HxWx3 uint8 colour image from a named camera."""
+        self._update(camera)
+        return self._r.render().copy()
+
+    def depth(self, camera: str) -> np.ndarray:
+        """HxW float32 depth in metres along the camera's optical axis."""
+        self._update(camera)
+        self._r.enable_depth_rendering()
+        try:
+            d = self._r.render().astype(np.float32, copy=True)
+        finally:
+            self._r.disable_depth_rendering()
+        return d
+
+    def segmentation(self, camera: str) -> np.ndarray:
+        """HxW int32 map of instance indices (scene.instances order), -1 on everything else."""
+        self._update(camera)
+        self._r.enable_segmentation_rendering()
+        try:
+            seg = self._r.render()
+        finally:
+            self._r.disable_segmentation_rendering()
+        objid, objtype = seg[..., 0], seg[..., 1]
+        is_geom = (objtype == int(mujoco.mjtObj.mjOBJ_GEOM)) & (objid >= 0)
+        out = np.full(objid.shape, -1, np.int32)
+        out[is_geom] = self.scene.geom_instance[objid[is_geom]]
+        return out
+
+    def close(self) -> None:
+        """Free the GL context."""
+        if self._r is not None:
+            self._r.close()
+            self._r = None
+
+    def __enter__(self) -> "Renderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def project_points(points_world: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of (N, 3) world points: (N, 2) pixel coordinates and (N,) depths along the optical axis."""
+    T = np.asarray(T_world_camera, float)
+    Xc = (np.asarray(points_world, float) - T[:3, 3]) @ T[:3, :3]
+    z = Xc[:, 2]
+    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    uv = (Xc[:, :2] / zs[:, None]) * np.diag(K)[:2] + np.asarray(K)[:2, 2]
+    return uv, z
+
+
+def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: float = 0.012, window: int = 1,
+               znear: float = 0.01) -> np.ndarray:
+    """(N,) bool: in the image, in front of the camera, and not hidden (some pixel within `window` of the point
+    sees no surface nearer than the point's depth minus `tol`)."""
+    h, w = depth.shape
+    inside = (z > znear) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
+    offs = np.arange(-window, window + 1)
+    uu = np.clip(ui[:, None, None] + offs[None, None, :], 0, w - 1)
+    vv = np.clip(vi[:, None, None] + offs[None, :, None], 0, h - 1)
+    seen = depth[vv, uu].reshape(len(z), -1).max(axis=1)
+    return inside & (seen >= z - tol)
+
+
+def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int = 480,
+                      renderer: Renderer | None = None, tol: float = 0.012) -> list[dict]:
+    """Ground-truth keypoints of every target instance seen from a camera:
+    [{"instance": i, "uv": (K, 2), "visible": (K,) bool, "depth": (K,)}, ...]."""
+    own = renderer is None
+    r = Renderer(scene, width, height) if own else renderer
+    if (r.width, r.height) != (width, height):
+        raise AnyOKPError(f"renderer is {r.width}x{r.height} but keypoints were asked for {width}x{height}: use one size")
+    try:
+        depth = r.depth(camera)
+    finally:
+        if own:
+            r.close()
+    K = scene.camera_K(camera, width, height)
+    T = scene.camera_pose(camera)
+    out = []
+    for i in scene.target_indices():
+        uv, z = project_points(scene.keypoints_world(i), T, K)
+        out.append({"instance": i, "uv": uv, "visible": visibility(uv, z, depth, tol), "depth": z})
+    return out

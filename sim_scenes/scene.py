@@ -1,0 +1,670 @@
+"""The MuJoCo world: a textured table, the UR5 of example-robot-data with a suction cup and a wrist camera,
+and 1-4 instances of one object (plus distractors) at random non-overlapping poses, all generated from a seed.
+
+World frame: z up, table top at z = 0, the UR5 `base_link` at the origin. The robot's `base` frame (the URDF's,
+which Pinocchio and the controller use) is yawed by pi from `base_link`, so "in front of the robot" is world -x;
+`Scene.T_world_base` converts. Cameras are reported in the OpenCV convention (x right, y down, z forward).
+"""
+from __future__ import annotations
+
+import math
+import site
+import sysconfig
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from anyokp.errors import AnyOKPError
+
+from . import textures
+
+ARM_JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
+              "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]
+_URDF_REL = Path("cmeel.prefix/share/example-robot-data/robots/ur_description")
+_ARM_BODIES = ["shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link"]
+
+# Position servos (DESIGN.md sim facts): big joints kp 3500 / 150 Nm, wrist joints kp 3000 / 28 Nm.
+_KP = [3500.0, 3500.0, 3500.0, 3000.0, 3000.0, 3000.0]
+_ARMATURE = 0.1
+_JOINT_DAMPING = 2.0
+# The URDF's wrist inertias are ~40x too large; solid-cylinder values for the same masses (radius, length in m).
+_WRIST_CYLINDERS = {"wrist_1_link": (0.045, 0.12), "wrist_2_link": (0.045, 0.12), "wrist_3_link": (0.045, 0.03)}
+
+# Suction tool on the flange: a stem and a 3x3x2 cm pad whose face is the TCP.
+STEM_LENGTH = 0.08
+PAD_HALF = np.array([0.015, 0.015, 0.01])
+TCP_OFFSET = STEM_LENGTH + 2 * PAD_HALF[2]  # pad face along tool0 z
+SUCTION_GAP = 0.004
+SUCTION_GAIN = 50.0  # N, about 10x the weight of the heaviest (0.5 kg) object
+
+# Wrist camera: 640x480 with fx = fy = 500 px (65.2 deg horizontal field of view), on a bracket 8 cm to the
+# side of the tool axis at the flange plane, tilted 17 deg toward the axis so that both the pad's lower edge
+# (bottom of the image) and the objects under the pad at pre-grasp height are in view.
+CAMERA_WIDTH, CAMERA_HEIGHT, CAMERA_FOCAL_PX = 640, 480, 500.0
+WRIST_FOVY_DEG = math.degrees(2 * math.atan(CAMERA_HEIGHT / 2 / CAMERA_FOCAL_PX))
+WRIST_CAMERA_OFFSET = np.array([0.0, -0.085, 0.01])
+WRIST_CAMERA_TILT_DEG = 17.0
+
+# Objects are placed in this rectangle of the robot's `base` frame (reachable, in front of the robot).
+WORKSPACE_X = (0.30, 0.65)
+WORKSPACE_Y = (-0.30, 0.30)
+SUPPORT_POSITION_BASE = np.array([0.47, 0.0])
+
+# Arm configurations: HOME looks down at the workspace centre with the wrist camera; PARK lies back, behind the
+# robot (world +x), out of every dataset camera's view.
+HOME_Q = np.array([2.8652, -1.7941, 1.5921, -1.3688, -1.5708, 2.8652])  # tool0 at base (0.40, 0, 0.50), z down
+PARK_Q = np.array([0.0, -0.34, 0.32, -0.38, 1.57, 0.0])  # every link at world x > 0.12 m, z < 0.25 m
+
+_CV_FROM_MJ = np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up; OpenCV along +z with y down
+
+
+@dataclass
+class TexturedPlane:
+    """A flat textured board (e.g. a ChArUco target) of `size` = (w, h) metres with `pose` (4x4, world).
+
+    The plane frame's origin is the image centre and its z axis the visible normal; image column u runs
+    along +x and image row v along -y, so the image's top-left corner is at (-w/2, +h/2, 0) in the plane frame.
+    """
+
+    name: str
+    image: np.ndarray
+    size: tuple[float, float]
+    pose: np.ndarray
+
+
+@dataclass
+class SceneConfig:
+    """What to build. `object` is a name in `sim_scenes.objects.OBJECTS` (or an ObjectModel-like object)."""
+
+    object: Any = "drill"
+    n_instances: int = 2
+    seed: int = 0
+    yaw_range_deg: float = 60.0
+    distractors: int = 0
+    with_robot: bool = True
+    support: bool = False  # one instance, canonical pose, clean background, other lighting
+    planes: list[TexturedPlane] = field(default_factory=list)
+    randomize_appearance: bool = True
+    asset_dir: Path | None = None  # where texture PNGs go (default: a per-process cache dir)
+
+
+@dataclass
+class SceneInstance:
+    """One object in the scene: body name (= prefix), category, body id, whether it is a target instance."""
+
+    name: str
+    object: str
+    body_id: int
+    is_target: bool
+
+
+def ur5_urdf_path() -> Path:
+    """The example-robot-data `ur5_robot.urdf` (the same file Pinocchio loads)."""
+    roots = [Path(p) for p in site.getsitepackages()] + [Path(sysconfig.get_paths()["purelib"])]
+    for r in roots:
+        p = r / _URDF_REL / "urdf" / "ur5_robot.urdf"
+        if p.is_file():
+            return p
+    raise AnyOKPError("example-robot-data's ur5_robot.urdf not found: install it with `pip install example-robot-data`")
+
+
+def _resolve_object(obj: Any):
+    """A name from the objects registry, or an ObjectModel-like object passed through."""
+    if isinstance(obj, str):
+        from .objects import get_object
+
+        return get_object(obj)
+    if not hasattr(obj, "add_to") or not hasattr(obj, "keypoints_3d"):
+        raise AnyOKPError(f"SceneConfig.object must be an object name or an ObjectModel, not {type(obj).__name__}")
+    return obj
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """3x3 rotation about z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def make_pose(R: np.ndarray, t) -> np.ndarray:
+    """4x4 pose from a rotation and a translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0), roll_deg: float = 0.0) -> np.ndarray:
+    """OpenCV-convention camera pose (4x4, world) at `eye` looking at `target`, image up as close to `up` as possible."""
+    eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
+    z = target - eye
+    n = np.linalg.norm(z)
+    if n < 1e-9:
+        raise AnyOKPError("look_at: the camera position equals the target: move the camera away from it")
+    z /= n
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=1)
+    if roll_deg:
+        R = R @ rot_z(math.radians(roll_deg))
+    return make_pose(R, eye)
+
+
+def orbit_pose(target, azimuth_deg: float, elevation_deg: float, distance: float, roll_deg: float = 0.0) -> np.ndarray:
+    """Camera pose on a sphere around `target` (world azimuth from +x, elevation above the table), looking at it."""
+    a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
+    eye = np.asarray(target, float) + distance * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+    return look_at(eye, target, roll_deg=roll_deg)
+
+
+def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, float).ravel())
+    return q
+
+
+class Scene:
+    """A compiled scene with its physics state; poses are 4x4 world matrices unless named otherwise."""
+
+    def __init__(self, config: SceneConfig, spec: mujoco.MjSpec, instances: list[tuple[str, str, bool]],
+                 obj_model: Any, T_world_base: np.ndarray):
+        self.config = config
+        self.spec = spec
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.object_model = obj_model
+        self.T_world_base = T_world_base
+        self.arm_joint_names = list(ARM_JOINTS)
+        m = self.model
+        self.instances = [SceneInstance(n, o, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n), t)
+                          for n, o, t in instances]
+        self.has_robot = config.with_robot
+        self.T_tool0_camera = make_pose(_wrist_camera_R(), WRIST_CAMERA_OFFSET)
+        self.T_tool0_tcp = make_pose(np.eye(3), [0.0, 0.0, TCP_OFFSET])
+        if self.has_robot:
+            self._arm_qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
+            self._arm_dadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
+            self._arm_act = np.array([m.actuator(f"{j}_pos").id for j in ARM_JOINTS])
+            self._suction_act = m.actuator("suction").id
+            self._pad_body = m.body("suction_pad").id
+        self._free_dadr = np.array([m.jnt_dofadr[m.body_jntadr[i.body_id]] for i in self.instances], int)
+        root = m.body_rootid
+        inst_of_root = np.full(m.nbody, -1, np.int32)
+        for k, inst in enumerate(self.instances):
+            inst_of_root[inst.body_id] = k
+        self.geom_instance = inst_of_root[root[m.geom_bodyid]]  # geom id -> instance index or -1
+        if self.has_robot:
+            self.set_arm_qpos(HOME_Q)
+        mujoco.mj_forward(m, self.data)
+
+    # --- robot ---------------------------------------------------------------------------------------------
+    def _need_robot(self) -> None:
+        if not self.has_robot:
+            raise AnyOKPError("this scene was built with with_robot=False: build it with the robot to move the arm")
+
+    def set_arm_qpos(self, q) -> None:
+        """Teleport the arm joints and set the servo targets to match (scene setup and datasets only)."""
+        self._need_robot()
+        q = np.asarray(q, float).ravel()
+        if q.shape != (6,):
+            raise AnyOKPError(f"arm joint vector has {q.size} values: give 6 (shoulder_pan .. wrist_3)")
+        self.data.qpos[self._arm_qadr] = q
+        self.data.qvel[self._arm_dadr] = 0.0
+        self.data.ctrl[self._arm_act] = q
+        mujoco.mj_forward(self.model, self.data)
+
+    def arm_qpos(self) -> np.ndarray:
+        """Current arm joint angles (6,), UR order."""
+        self._need_robot()
+        return self.data.qpos[self._arm_qadr].copy()
+
+    def set_arm_ctrl(self, q) -> None:
+        """Position-servo targets for the 6 arm joints (clipped to the actuators' ranges by MuJoCo)."""
+        self._need_robot()
+        q = np.asarray(q, float).ravel()
+        if q.shape != (6,):
+            raise AnyOKPError(f"arm joint vector has {q.size} values: give 6 (shoulder_pan .. wrist_3)")
+        self.data.ctrl[self._arm_act] = q
+
+    def set_suction(self, on: bool) -> None:
+        """Switch the suction cup's adhesion on or off."""
+        self._need_robot()
+        self.data.ctrl[self._suction_act] = 1.0 if on else 0.0
+
+    def pad_contacts(self) -> list[int]:
+        """Instance indices whose geoms touch the suction pad (within the adhesion gap)."""
+        self._need_robot()
+        d = self.data
+        n = d.ncon
+        if n == 0:
+            return []
+        g = np.stack([d.contact.geom1[:n], d.contact.geom2[:n]], 1)
+        dist = d.contact.dist[:n]
+        bodies = self.model.geom_bodyid[g]
+        hits = set()
+        for side in (0, 1):
+            sel = (bodies[:, side] == self._pad_body) & (dist < SUCTION_GAP)
+            hits.update(int(k) for k in self.geom_instance[g[sel, 1 - side]] if k >= 0)
+        return sorted(hits)
+
+    # --- physics -------------------------------------------------------------------------------------------
+    def step(self, n: int = 1) -> None:
+        """Advance physics by n timesteps."""
+        mujoco.mj_step(self.model, self.data, nstep=int(n))
+
+    def object_speeds(self) -> tuple[float, float]:
+        """Largest linear (m/s) and angular (rad/s) speed of any instance."""
+        if len(self.instances) == 0:
+            return 0.0, 0.0
+        idx = self._free_dadr[:, None] + np.arange(6)[None, :]
+        v = self.data.qvel[idx]
+        return float(np.linalg.norm(v[:, :3], axis=1).max()), float(np.linalg.norm(v[:, 3:], axis=1).max())
+
+    def settle(self, max_time: float = 2.0, lin_tol: float = 2e-3, ang_tol: float = 2e-2) -> None:
+        """Step until every instance is at rest (speeds below tolerance for 0.1 s) or max_time has passed."""
+        dt = self.model.opt.timestep
+        still_needed = max(1, int(round(0.1 / dt)))
+        still, chunk = 0, 10
+        for _ in range(int(math.ceil(max_time / dt / chunk))):
+            self.step(chunk)
+            lin, ang = self.object_speeds()
+            still = still + chunk if (lin < lin_tol and ang < ang_tol) else 0
+            if still >= still_needed:
+                break
+        mujoco.mj_forward(self.model, self.data)
+
+    # --- poses ---------------------------------------------------------------------------------------------
+    def body_pose(self, body_id: int) -> np.ndarray:
+        """4x4 world pose of a body."""
+        return make_pose(self.data.xmat[body_id].reshape(3, 3), self.data.xpos[body_id])
+
+    def instance_pose(self, i: int) -> np.ndarray:
+        """4x4 world pose of instance i's object frame."""
+        if not 0 <= i < len(self.instances):
+            raise AnyOKPError(f"instance index {i} out of range: the scene has {len(self.instances)} instances")
+        return self.body_pose(self.instances[i].body_id)
+
+    def target_indices(self) -> list[int]:
+        """Indices of the target-object instances (they come first)."""
+        return [k for k, inst in enumerate(self.instances) if inst.is_target]
+
+    def _camera_id(self, camera: str) -> int:
+        cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cid < 0:
+            names = [self.model.camera(i).name for i in range(self.model.ncam)]
+            raise AnyOKPError(f"unknown camera '{camera}': this scene has {', '.join(names)}")
+        return cid
+
+    def camera_pose(self, camera: str) -> np.ndarray:
+        """4x4 world pose of an OpenCV-convention camera frame ("wrist", "overview", "survey")."""
+        cid = self._camera_id(camera)
+        R = self.data.cam_xmat[cid].reshape(3, 3) @ _CV_FROM_MJ
+        return make_pose(R, self.data.cam_xpos[cid])
+
+    def camera_K(self, camera: str, width: int = CAMERA_WIDTH, height: int = CAMERA_HEIGHT) -> np.ndarray:
+        """3x3 intrinsics of a camera rendered at width x height (square pixels, pixel centres at integers)."""
+        fovy = math.radians(float(self.model.cam_fovy[self._camera_id(camera)]))
+        f = 0.5 * height / math.tan(0.5 * fovy)
+        return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+    def set_survey_camera(self, T_world_camera: np.ndarray) -> None:
+        """Place the free "survey" camera (the wrist camera's intrinsics, no robot needed) at an OpenCV pose."""
+        T = np.asarray(T_world_camera, float)
+        if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+            raise AnyOKPError("survey camera pose must be a 4x4 rigid transform (orthonormal rotation)")
+        cid = self._camera_id("survey")
+        self.model.cam_pos[cid] = T[:3, 3]
+        self.model.cam_quat[cid] = _quat_wxyz(T[:3, :3] @ _CV_FROM_MJ)
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+
+    def keypoints_world(self, i: int) -> np.ndarray:
+        """(K, 3) world coordinates of instance i's keypoints (its category's 3D keypoints)."""
+        name = self.instances[i].object
+        model = self.object_model if name == self.object_model.name else _resolve_object(name)
+        T = self.instance_pose(i)
+        return np.asarray(model.keypoints_3d, float) @ T[:3, :3].T + T[:3, 3]
+
+    def penetrations(self) -> list[tuple[int, int, float]]:
+        """Contacts between two different instances deeper than zero: (instance a, instance b, depth in m)."""
+        d = self.data
+        out = []
+        for c in range(d.ncon):
+            a = self.geom_instance[d.contact.geom1[c]]
+            b = self.geom_instance[d.contact.geom2[c]]
+            if a >= 0 and b >= 0 and a != b and d.contact.dist[c] < 0:
+                out.append((int(a), int(b), float(-d.contact.dist[c])))
+        return out
+
+
+def _wrist_camera_R() -> np.ndarray:
+    """OpenCV-convention wrist camera orientation in tool0: z tilted from tool0 z toward tool0 +y."""
+    t = math.radians(WRIST_CAMERA_TILT_DEG)
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+
+
+def _robot_spec() -> mujoco.MjSpec:
+    """The UR5 URDF as a spec (meshes re-pointed, tool0 kept) with servos, gravity compensation, suction cup
+    and wrist camera; the scene is built inside it so that joint and body names keep the URDF's."""
+    urdf = ur5_urdf_path()
+    robot = mujoco.MjSpec.from_string(urdf.read_text())
+    pkg = str(urdf.parent.parent)
+    for mesh in robot.meshes:
+        mesh.file = mesh.file.replace("package://example-robot-data/robots/ur_description", pkg)
+    robot.compiler.discardvisual = False
+    robot.body("tool0").fuse = False
+    robot.body("base").fuse = False
+    for g in robot.body("ee_link").geoms:
+        robot.delete(g)
+    for name, (r, length) in _WRIST_CYLINDERS.items():
+        b = robot.body(name)
+        m = b.mass
+        ixx = m * (3 * r * r + length * length) / 12.0
+        b.fullinertia = [ixx, ixx, m * r * r / 2.0, 0.0, 0.0, 0.0]
+    colors = {"shoulder_link": (0.35, 0.55, 0.75, 1), "upper_arm_link": (0.8, 0.8, 0.82, 1),
+              "forearm_link": (0.8, 0.8, 0.82, 1), "wrist_1_link": (0.35, 0.55, 0.75, 1),
+              "wrist_2_link": (0.35, 0.55, 0.75, 1), "wrist_3_link": (0.25, 0.25, 0.28, 1),
+              "base_link": (0.25, 0.25, 0.28, 1)}
+    for bname, rgba in colors.items():
+        for g in robot.body(bname).geoms:
+            g.rgba = list(rgba)
+            g.contype, g.conaffinity = 2, 1  # arm links touch the world and objects, never each other
+    for bname in _ARM_BODIES:
+        robot.body(bname).gravcomp = 1.0
+    for jn, kp in zip(ARM_JOINTS, _KP):
+        j = robot.joint(jn)
+        j.armature = _ARMATURE
+        j.damping = [_JOINT_DAMPING, 0.0, 0.0]
+        act = robot.add_actuator(name=f"{jn}_pos", target=jn, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.set_to_position(kp=kp, dampratio=1.0)
+        act.ctrlrange = list(j.range)
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = list(j.actfrcrange)
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+
+    tool0 = robot.body("tool0")
+    tool = tool0.add_body(name="suction_tool", gravcomp=1.0)
+    tool.add_geom(name="suction_stem", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.011, STEM_LENGTH / 2, 0],
+                  pos=[0, 0, STEM_LENGTH / 2], rgba=[0.2, 0.2, 0.22, 1], mass=0.08, contype=2, conaffinity=1)
+    tool.add_geom(name="camera_housing", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.045, 0.012, 0.012],
+                  pos=WRIST_CAMERA_OFFSET + np.array([0.0, 0.0, -0.014]), rgba=[0.1, 0.1, 0.1, 1], mass=0.05,
+                  contype=0, conaffinity=0)
+    pad = tool.add_body(name="suction_pad", pos=[0, 0, STEM_LENGTH + PAD_HALF[2]], gravcomp=1.0)
+    pad.add_geom(name="suction_pad", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(PAD_HALF), rgba=[0.1, 0.3, 0.8, 1],
+                 mass=0.02, friction=[1.0, 0.005, 0.0001], margin=SUCTION_GAP, gap=SUCTION_GAP,
+                 contype=2, conaffinity=1)
+    pad.add_site(name="tcp", pos=[0, 0, PAD_HALF[2]], size=[0.004, 0, 0], rgba=[1, 0, 0, 0], group=4)
+    act = robot.add_actuator(name="suction", target="suction_pad", trntype=mujoco.mjtTrn.mjTRN_BODY)
+    act.set_to_adhesion(SUCTION_GAIN)
+    act.ctrlrange = [0.0, 1.0]
+    act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    tool0.add_camera(name="wrist", pos=list(WRIST_CAMERA_OFFSET), quat=list(_quat_wxyz(_wrist_camera_R() @ _CV_FROM_MJ)),
+                     fovy=WRIST_FOVY_DEG)
+    return robot
+
+
+def _add_table(spec: mujoco.MjSpec, rng: np.random.Generator, config: SceneConfig, asset_dir: Path) -> None:
+    """Table top (plane at z = 0, random wood/cloth/noise or a clean paper texture), frame, legs, floor, sky."""
+    if config.support:
+        img = textures.paper(rng, 256)
+        tile = 0.5
+    elif config.randomize_appearance:
+        kind, img = textures.table_texture(rng)
+        tile = {"wood": 0.9, "cloth": 0.35, "noise": 0.6}[kind] * rng.uniform(0.8, 1.25)
+    else:
+        img, tile = textures.wood(np.random.default_rng(12345)), 0.9
+    textures.add_textured_material(spec, "table_top", img, asset_dir, texrepeat=(1 / tile, 1 / tile),
+                                   texuniform=True, specular=0.15, shininess=0.2)
+    cx, hx, hy = -0.35, 0.75, 0.8
+    spec.worldbody.add_geom(name="table_top", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[hx, hy, 0.05],
+                            pos=[cx, 0, 0], material="table_top", friction=[0.8, 0.005, 0.0001])
+    spec.worldbody.add_geom(name="table_frame", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, 0.02],
+                            pos=[cx, 0, -0.0205], rgba=[0.3, 0.25, 0.2, 1], contype=0, conaffinity=0)
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.03, 0.37],
+                                    pos=[cx + sx * (hx - 0.05), sy * (hy - 0.05), -0.41],
+                                    rgba=[0.3, 0.3, 0.32, 1], contype=0, conaffinity=0)
+    floor = textures.noise(np.random.default_rng(777), 256) if not config.support else textures.paper(rng, 128)
+    textures.add_textured_material(spec, "floor", floor, asset_dir, texrepeat=(1.0, 1.0), texuniform=True,
+                                   specular=0.05, shininess=0.1)
+    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[4, 4, 0.05], pos=[0, 0, -0.78],
+                            material="floor", contype=0, conaffinity=0)
+    sky1 = [0.85, 0.88, 0.92] if config.support else list(rng.uniform(0.3, 0.8, 3))
+    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                     rgb1=sky1, rgb2=[0.1, 0.1, 0.12], width=128, height=128)
+
+
+def _add_lights(spec: mujoco.MjSpec, rng: np.random.Generator, config: SceneConfig, centre: np.ndarray) -> None:
+    """Support: one soft warm light from above and bright ambient. Queries: a random coloured key light with
+    shadows plus a random fill light and a dim headlight."""
+    hl = spec.visual.headlight
+    if config.support:
+        hl.ambient, hl.diffuse, hl.specular = [0.45, 0.43, 0.4], [0.25, 0.25, 0.25], [0.05, 0.05, 0.05]
+        pos = centre + np.array([0.15, -0.25, 1.4])
+        spec.worldbody.add_light(name="key", pos=pos, dir=(centre - pos) / np.linalg.norm(centre - pos),
+                                 diffuse=[0.55, 0.5, 0.42], specular=[0.1, 0.1, 0.1], castshadow=True, cutoff=60)
+        return
+    if not config.randomize_appearance:
+        rng = np.random.default_rng(4242)
+    hl.ambient = list(rng.uniform(0.2, 0.35) * np.ones(3))
+    hl.diffuse = list(rng.uniform(0.15, 0.3) * np.ones(3))
+    hl.specular = [0.05, 0.05, 0.05]
+    for name, shadow, strength in (("key", True, (0.6, 0.9)), ("fill", False, (0.2, 0.45))):
+        az, el = rng.uniform(0, 2 * np.pi), math.radians(rng.uniform(35, 80))
+        dist = rng.uniform(1.0, 2.0)
+        pos = centre + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        tint = rng.uniform(0.75, 1.0, 3)
+        tint /= tint.max()
+        spec.worldbody.add_light(name=name, pos=pos, dir=(centre - pos) / np.linalg.norm(centre - pos),
+                                 diffuse=list(rng.uniform(*strength) * tint), specular=[0.15, 0.15, 0.15],
+                                 castshadow=shadow, cutoff=70)
+
+
+def _add_planes(spec: mujoco.MjSpec, planes: list[TexturedPlane], asset_dir: Path) -> None:
+    """Textured boards, drawn as thin visual boxes whose top face carries the image (see TexturedPlane)."""
+    for p in planes:
+        img = np.asarray(p.image)
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=2)
+        w, h = float(p.size[0]), float(p.size[1])
+        # MuJoCo maps a 2D texture on a plane with texture row 0 at +y, column 0 at -x.
+        textures.add_textured_material(spec, f"plane_{p.name}", img, asset_dir, texrepeat=(1, 1), texuniform=False,
+                                       specular=0.0, shininess=0.0)
+        T = np.asarray(p.pose, float)
+        spec.worldbody.add_geom(name=f"plane_{p.name}", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[w / 2, h / 2, 0.01],
+                                pos=T[:3, 3], quat=_quat_wxyz(T[:3, :3]), material=f"plane_{p.name}",
+                                contype=0, conaffinity=0)
+
+
+def _place(rng: np.random.Generator, radii: list[float], yaw_fn, T_world_base: np.ndarray,
+           fixed_xy: np.ndarray | None = None) -> list[np.ndarray]:
+    """Non-overlapping table poses (world) for objects of the given footprint radii, packed around a random
+    centre of the workspace (the disc grows when crowded); raises when they cannot fit."""
+    lo = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]])
+    hi = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]])
+    if fixed_xy is not None:
+        centre = fixed_xy
+    else:
+        centre = lo + (hi - lo) * (0.3 + 0.4 * rng.random(2))
+    placed: list[tuple[np.ndarray, float]] = []
+    for r in radii:
+        spread = 0.05
+        for attempt in range(600):
+            if not placed and fixed_xy is not None:
+                xy = fixed_xy.copy()
+            else:
+                ang = rng.uniform(0, 2 * np.pi)
+                xy = centre + math.sqrt(rng.random()) * spread * np.array([math.cos(ang), math.sin(ang)])
+            if np.all(xy >= lo) and np.all(xy <= hi) and all(np.linalg.norm(xy - q) >= r + rq + 0.01 for q, rq in placed):
+                break
+            if attempt % 40 == 39:
+                spread += 0.04
+        else:
+            raise AnyOKPError(f"cannot place {len(radii)} objects without overlap in the workspace: use fewer "
+                              f"instances or distractors")
+        placed.append((xy, r))
+    poses = []
+    for (xy, _), yaw in zip(placed, [yaw_fn() for _ in placed]):
+        T_base_obj = make_pose(rot_z(yaw), [xy[0], xy[1], 0.0])
+        T = T_world_base @ T_base_obj
+        T[2, 3] = 0.002  # just above the table: settling drops it into rest
+        poses.append(T)
+    return poses
+
+
+def reference_yaw(obj_model: Any, centre_world: np.ndarray) -> float:
+    """World yaw at which the object faces a camera near the robot like it faces the support camera."""
+    az_support = math.radians(support_view(obj_model)[0])
+    az_robot = math.atan2(-centre_world[1], -centre_world[0])
+    return az_robot - az_support
+
+
+_SUPPORT_VIEWS: dict[tuple, tuple[float, float]] = {}
+
+
+def support_view(obj_model: Any) -> tuple[float, float]:
+    """Canonical support viewpoint (azimuth in the object frame, elevation; degrees): among 45-60 deg elevations,
+    the view that shows the most keypoints, best spread apart (found by rendering, once per object and process)."""
+    obj = _resolve_object(obj_model)
+    key = (obj.name, np.asarray(obj.keypoints_3d, float).tobytes(), np.asarray(obj.size, float).tobytes())
+    if key not in _SUPPORT_VIEWS:
+        _SUPPORT_VIEWS[key] = _search_support_view(obj)
+    return _SUPPORT_VIEWS[key]
+
+
+def _search_support_view(obj: Any) -> tuple[float, float]:
+    from .render import Renderer, project_keypoints
+
+    scene = build_scene(SceneConfig(object=obj, n_instances=1, support=True, with_robot=False))
+    yaw = _yaw_of(scene.instance_pose(0))
+    best, best_score = (0.0, 50.0), (-1, -1.0)
+    w, h = CAMERA_WIDTH // 2, CAMERA_HEIGHT // 2
+    r = Renderer(scene, w, h)
+    try:
+        for el in (50.0, 60.0, 45.0):
+            for az in np.arange(0.0, 360.0, 30.0):
+                scene.set_survey_camera(_support_pose(scene, float(az), el))
+                kps = project_keypoints(scene, "survey", w, h, renderer=r)[0]
+                uv = kps["uv"][kps["visible"]]
+                spread = 0.0
+                if len(uv) > 1:
+                    dd = np.linalg.norm(uv[:, None] - uv[None], axis=2)
+                    spread = float(dd[np.triu_indices(len(uv), 1)].min())
+                score = (int(kps["visible"].sum()), spread)
+                if score > best_score:
+                    best, best_score = (float(az), el), score
+    finally:
+        r.close()
+    return best
+
+
+def _yaw_of(T: np.ndarray) -> float:
+    return math.atan2(T[1, 0], T[0, 0])
+
+
+def _support_pose(scene: "Scene", az_obj_deg: float, el_deg: float) -> np.ndarray:
+    obj = scene.object_model
+    T_obj = scene.instance_pose(0)
+    centre = T_obj[:3, 3] + np.array([0.0, 0.0, 0.5 * float(np.asarray(obj.size, float)[2])])
+    az_world = az_obj_deg + math.degrees(_yaw_of(T_obj))
+    return orbit_pose(centre, az_world, el_deg, support_distance(obj))
+
+
+def support_camera_pose(scene: "Scene") -> np.ndarray:
+    """OpenCV camera pose (world) of the canonical support view of instance 0 (see `support_view`)."""
+    az, el = support_view(scene.object_model)
+    return _support_pose(scene, az, el)
+
+
+def support_distance(obj_model: Any) -> float:
+    """Camera distance at which the object spans about 60 % of the wrist camera's image height."""
+    size = np.asarray(obj_model.size, float)
+    radius = 0.5 * float(np.linalg.norm(size))
+    return max(0.25, radius / math.tan(math.radians(WRIST_FOVY_DEG) / 2) / 0.6)
+
+
+def build_scene(config: SceneConfig) -> Scene:
+    """Build and compile a scene from its config; objects are dropped just above the table (call `settle`)."""
+    if not 1 <= config.n_instances <= 8:
+        raise AnyOKPError(f"n_instances = {config.n_instances}: use 1 to 8 instances")
+    if config.distractors < 0:
+        raise AnyOKPError("distractors must be 0 or more")
+    obj = _resolve_object(config.object)
+    rng = np.random.default_rng(config.seed)
+    asset_dir = Path(config.asset_dir) if config.asset_dir is not None else textures.default_asset_dir()
+    asset_dir.mkdir(parents=True, exist_ok=True)
+
+    spec = _robot_spec() if config.with_robot else mujoco.MjSpec()
+    spec.modelname = f"anyokp_{obj.name}"
+    spec.compiler.discardvisual = False
+    spec.option.timestep = 0.002
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.visual.quality.offsamples = 0
+    spec.visual.quality.shadowsize = 1024
+    spec.visual.global_.offwidth = max(CAMERA_WIDTH, 1280)
+    spec.visual.global_.offheight = max(CAMERA_HEIGHT, 960)
+    spec.visual.map.znear = 0.005
+    spec.stat.extent = 2.0
+    spec.stat.center = [-0.35, 0.0, 0.0]
+
+    T_world_base = make_pose(rot_z(math.pi), [0.0, 0.0, 0.0])
+    centre_ws = T_world_base @ np.array([SUPPORT_POSITION_BASE[0], SUPPORT_POSITION_BASE[1], 0.0, 1.0])
+    _add_table(spec, rng, config, asset_dir)
+    _add_lights(spec, rng, config, centre_ws[:3])
+    _add_planes(spec, config.planes, asset_dir)
+    spec.worldbody.add_camera(name="overview", pos=[-1.45, 0.85, 0.95],
+                              quat=list(_quat_wxyz(look_at([-1.45, 0.85, 0.95], [-0.45, 0.0, 0.05])[:3, :3] @ _CV_FROM_MJ)),
+                              fovy=WRIST_FOVY_DEG)
+    spec.worldbody.add_camera(name="survey", pos=[-0.47, 0.0, 0.6],
+                              quat=list(_quat_wxyz(look_at([-0.47, 0.0, 0.6], [-0.47, 0.001, 0.0])[:3, :3] @ _CV_FROM_MJ)),
+                              fovy=WRIST_FOVY_DEG)
+
+    instances: list[tuple[str, str, bool]] = []
+    if config.support:
+        if config.n_instances != 1 or config.distractors:
+            raise AnyOKPError("a support scene holds exactly one instance and no distractors")
+        T = T_world_base @ make_pose(np.eye(3), [SUPPORT_POSITION_BASE[0], SUPPORT_POSITION_BASE[1], 0.0])
+        T[2, 3] = 0.002
+        obj.add_to(spec, spec.worldbody, f"{obj.name}_0", asset_dir, T, None)
+        instances.append((f"{obj.name}_0", obj.name, True))
+    else:
+        distractor_models = _pick_distractors(obj.name, config.distractors, rng)
+        radii = [float(obj.footprint_radius)] * config.n_instances + [float(d.footprint_radius) for d in distractor_models]
+        yaw0 = reference_yaw(obj, centre_ws[:3]) - math.pi  # _place takes yaw in the base frame
+        yr = math.radians(config.yaw_range_deg)
+        n_t = config.n_instances
+        counter = iter(range(len(radii)))
+
+        def yaw_fn() -> float:
+            k = next(counter)
+            return yaw0 + rng.uniform(-yr, yr) if k < n_t else rng.uniform(-math.pi, math.pi)
+
+        poses = _place(rng, radii, yaw_fn, T_world_base)
+        for k in range(n_t):
+            obj.add_to(spec, spec.worldbody, f"{obj.name}_{k}", asset_dir, poses[k], None)
+            instances.append((f"{obj.name}_{k}", obj.name, True))
+        for j, dm in enumerate(distractor_models):
+            name = f"distractor_{j}_{dm.name}"
+            dm.add_to(spec, spec.worldbody, name, asset_dir, poses[n_t + j], rng if config.randomize_appearance else None)
+            instances.append((name, dm.name, False))
+    return Scene(config, spec, instances, obj, T_world_base)
+
+
+def _pick_distractors(target: str, n: int, rng: np.random.Generator) -> list[Any]:
+    """n object models of categories other than the target (cycling through them when n exceeds their number)."""
+    if n == 0:
+        return []
+    from .objects import OBJECTS
+
+    others = sorted(k for k in OBJECTS if k != target)
+    if not others:
+        raise AnyOKPError("no other object categories are available for distractors: use distractors=0")
+    order = list(rng.permutation(len(others)))
+    return [OBJECTS[others[order[i % len(others)]]] for i in range(n)]
