@@ -1,0 +1,158 @@
+"""A small MJPEG HTTP server so a person can watch annotated frames in a browser (standard library only).
+
+Routes: `/` a plain page showing the stream, `/stream.mjpg` multipart/x-mixed-replace JPEG frames,
+`/latest.json` the latest detection JSON. Binds to 127.0.0.1 unless told otherwise.
+"""
+from __future__ import annotations
+
+import json
+import threading
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import cv2
+import numpy as np
+
+from .errors import AnyOKPError
+
+BOUNDARY = "anyokpframe"
+_PAGE = """<!doctype html>
+<html><head><meta charset="utf-8"><title>AnyOKP stream</title>
+<style>body{{background:#222;color:#ddd;font-family:sans-serif;margin:1em}}img{{max-width:100%}}</style></head>
+<body><h3>AnyOKP stream: {title}</h3><img src="/stream.mjpg" alt="stream">
+<p><a href="/latest.json" style="color:#9cf">latest detection JSON</a></p></body></html>
+"""
+
+
+class FrameBoard:
+    """The latest JPEG frame and JSON, shared between the producer and every HTTP client thread."""
+
+    def __init__(self, quality: int = 80) -> None:
+        self.quality = int(quality)
+        self._cond = threading.Condition()
+        self._jpeg: bytes | None = None
+        self._json: bytes = b"{}"
+        self._seq = 0
+        self.closed = False
+
+    def publish(self, rgb: np.ndarray | None, latest: dict | None = None) -> None:
+        """Encode and post a new frame (RGB uint8) and/or the latest JSON; wakes waiting clients."""
+        jpeg = None
+        if rgb is not None:
+            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+            if not ok:
+                raise AnyOKPError("cannot JPEG-encode the frame for the MJPEG stream")
+            jpeg = buf.tobytes()
+        data = json.dumps(latest).encode() if latest is not None else None
+        with self._cond:
+            if jpeg is not None:
+                self._jpeg = jpeg
+                self._seq += 1
+            if data is not None:
+                self._json = data
+            self._cond.notify_all()
+
+    def wait_frame(self, after: int, timeout: float) -> tuple[int, bytes | None]:
+        """The newest frame with sequence number > `after` (waiting up to `timeout` s), or (after, None)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self.closed or (self._seq > after and self._jpeg is not None), timeout)
+            if self.closed or self._seq <= after or self._jpeg is None:
+                return after, None
+            return self._seq, self._jpeg
+
+    def latest_json(self) -> bytes:
+        with self._cond:
+            return self._json
+
+    def close(self) -> None:
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+
+
+def _handler(board: FrameBoard, title: str) -> type[BaseHTTPRequestHandler]:
+    class Handler(BaseHTTPRequestHandler):
+        def log_message(self, fmt, *args):  # keep stderr for the stream's own status lines
+            pass
+
+        def _send(self, body: bytes, ctype: str, status: int = HTTPStatus.OK) -> None:
+            self.send_response(status)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "no-store")
+            self.end_headers()
+            self.wfile.write(body)
+
+        def do_GET(self):
+            path = self.path.split("?", 1)[0]
+            if path in ("/", "/index.html"):
+                self._send(_PAGE.format(title=title).encode(), "text/html; charset=utf-8")
+            elif path == "/latest.json":
+                self._send(board.latest_json(), "application/json")
+            elif path == "/stream.mjpg":
+                self._stream()
+            else:
+                self._send(b"not found: try /, /stream.mjpg or /latest.json\n", "text/plain", HTTPStatus.NOT_FOUND)
+
+        def _stream(self) -> None:
+            self.send_response(HTTPStatus.OK)
+            self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
+            self.send_header("Cache-Control", "no-store")
+            self.send_header("Connection", "close")
+            self.end_headers()
+            seq = 0
+            try:
+                while not board.closed:
+                    seq, jpeg = board.wait_frame(seq, timeout=0.5)
+                    if jpeg is None:
+                        continue
+                    head = f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n".encode()
+                    self.wfile.write(head + jpeg + b"\r\n")
+                    self.wfile.flush()
+            except (BrokenPipeError, ConnectionResetError, TimeoutError):
+                pass  # the browser went away
+
+    return Handler
+
+
+class MJPEGServer:
+    """Serve a `FrameBoard` over HTTP in a background thread; `publish` new frames, `close` when done."""
+
+    def __init__(self, port: int = 0, host: str = "127.0.0.1", title: str = "", quality: int = 80) -> None:
+        self.board = FrameBoard(quality)
+        try:
+            self._httpd = ThreadingHTTPServer((host, int(port)), _handler(self.board, title))
+        except OSError as e:
+            raise AnyOKPError(f"cannot serve on {host}:{port} ({e.strerror or e}): choose another --serve port or --host") from None
+        self._httpd.daemon_threads = True
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True)
+        self._thread.start()
+
+    @property
+    def host(self) -> str:
+        return str(self._httpd.server_address[0])
+
+    @property
+    def port(self) -> int:
+        return int(self._httpd.server_address[1])
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
+
+    def publish(self, rgb: np.ndarray | None, latest: dict | None = None) -> None:
+        """Post the newest annotated frame (RGB uint8) and/or detection JSON to every viewer."""
+        self.board.publish(rgb, latest)
+
+    def close(self) -> None:
+        """Stop serving: open streams end, the port is released."""
+        self.board.close()
+        self._httpd.shutdown()
+        self._httpd.server_close()
+        self._thread.join(timeout=2.0)
+
+    def __enter__(self) -> "MJPEGServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
