@@ -341,7 +341,7 @@ class DryRunBackend(RobotBackend):
         self.printer = printer
         self.limits = limits
         self.commands: list[DryRunCommand] = []
-        self._q = np.array([0.0, -1.2, 1.6, -1.97, -1.57, 0.0]) if q0 is None else np.asarray(q0, float).copy()
+        self._q = np.array([np.pi, -1.2, 1.6, -1.97, -1.57, 0.0]) if q0 is None else np.asarray(q0, float).copy()
         self._T: np.ndarray | None = None
         self._grasped = False
         self._clock = 0.0
