@@ -288,6 +288,9 @@ class ViewCollector:
         self.detector = BoardDetector(spec)
         self.views: list[BoardView] = []
         self.skipped: list[str] = []
+        self.dry_run = False
+        self.planned: list[np.ndarray] = []
+        self.q_plan: np.ndarray | None = None
 
     def observe(self, keep_image: bool = False) -> BoardView | None:
         """Detect the board in the current frame; a view with too few corners or a poor PnP fit gives None."""
@@ -312,12 +315,23 @@ class ViewCollector:
 
     def _visit(self, T_board_camera: np.ndarray, T_base_board: np.ndarray, keep_images: bool) -> bool:
         T_tool = T_base_board @ T_board_camera @ np.linalg.inv(self.X)
-        q = self.ik(self.backend.joint_positions(), T_tool)
+        q = self.ik(self.q_plan if self.dry_run else self.backend.joint_positions(), T_tool)
         if q is None:
             self.skipped.append("view pose unreachable")
             self.log(f"  view {len(self.views) + len(self.skipped)}: skipped (unreachable)")
             return False
-        self.backend.move_joints(q, self.config.speed, self.config.accel)
+        from robot.errors import SafetyError
+
+        try:
+            self.backend.move_joints(q, self.config.speed, self.config.accel)
+        except SafetyError as e:  # refused before anything moved: try the next view
+            self.skipped.append(f"refused by the safety limits ({e})")
+            self.log(f"  view {len(self.views) + len(self.skipped)}: skipped ({self.skipped[-1]})")
+            return False
+        if self.dry_run:
+            self.q_plan = q
+            self.planned.append(q)
+            return True
         v = self.observe(keep_images)
         if v is None:
             self.log(f"  view {len(self.views) + len(self.skipped)}: skipped ({self.skipped[-1]})")
@@ -327,10 +341,26 @@ class ViewCollector:
                  f"reprojection {v.reproj_px:.2f} px")
         return True
 
-    def run(self, keep_images: bool = False) -> list[BoardView]:
-        """Collect the views (the robot ends back at its start joints unless config says otherwise)."""
+    def _first_estimate(self) -> None:
+        try:
+            first = solve_hand_eye(self.views, self.spec.object_points())[0]
+        except AnyOKPError as e:
+            self.log(f"first estimate failed ({e}); aiming with the initial guess")
+            return
+        self.X = first.T_flange_camera
+        self.log(f"first estimate from {len(self.views)} views ({first.method}): "
+                 f"board spread {first.board_spread_mm:.2f} mm")
+
+    def run(self, keep_images: bool = False, dry_run: bool = False) -> list[BoardView]:
+        """Collect the views (the robot ends back at its start joints unless config says otherwise).
+
+        With `dry_run` only the start view is taken; every planned move (aimed with the initial guess of X) is
+        sent to the backend, which is expected to print rather than move (robot.safety.DryRunBackend), and the
+        joint targets are kept in `planned`.
+        """
         cfg = self.config
         q_start = self.backend.joint_positions()
+        self.dry_run, self.q_plan = dry_run, q_start.copy()
         v0 = self.observe(keep_images)
         if v0 is None:
             raise AnyOKPError(f"the camera does not see the board at the start pose ({self.skipped[-1]}): "
@@ -348,18 +378,201 @@ class ViewCollector:
             T_base_board = self._board_in_base()
             for R in tilts:
                 self._visit(_about_point(R, center) @ T_board_cam0, T_base_board, keep_images)
-            try:
-                first = solve_hand_eye(self.views, self.spec.object_points())[0]
-                self.X = first.T_flange_camera
-                self.log(f"first estimate from {len(self.views)} views ({first.method}): "
-                         f"board spread {first.board_spread_mm:.2f} mm")
-            except AnyOKPError as e:
-                self.log(f"first estimate failed ({e}); aiming with the initial guess")
+            if not dry_run:
+                self._first_estimate()
             T_base_board = self._board_in_base()
-            for T_bc in plan_camera_views(center, max(3, cfg.n_views - len(self.views)), distance,
+            n_left = cfg.n_views - len(self.views) - (len(self.planned) if dry_run else 0)
+            for T_bc in plan_camera_views(center, max(3, n_left), distance,
                                           cfg.cap_deg, cfg.roll_deg, down=T_board_cam0[:3, 1]):
                 self._visit(T_bc, T_base_board, keep_images)
         finally:
             if cfg.return_to_start:
                 self.backend.move_joints(q_start, cfg.speed, cfg.accel)
         return self.views
+
+
+def save_views(folder: str | os.PathLike, views: Sequence[BoardView], board: str) -> Path:
+    """Write each view's image (view_000.png ...) and `views.yaml` (board spec, flange pose per image) into a folder
+    that must be new or empty; `calib.intrinsics --images` reads the images, `--views-dir` redoes the hand-eye."""
+    from anyokp.fileio import atomic_write_image
+
+    d = Path(folder)
+    if d.exists() and (not d.is_dir() or any(d.iterdir())):
+        raise AnyOKPError(f"'{d}' exists and is not an empty folder: choose a new --save-images folder")
+    if not d.parent.is_dir():
+        raise AnyOKPError(f"folder '{d.parent}' does not exist: create it first")
+    if any(v.image is None for v in views):
+        raise AnyOKPError("views were collected without their images: collect with keep_images=True")
+    d.mkdir(exist_ok=True)
+    entries = []
+    for i, v in enumerate(views):
+        name = f"view_{i:03d}.png"
+        atomic_write_image(d / name, v.image)
+        entries.append({"image": name, "T_base_tool": quat_pose(v.T_base_tool)})
+    return atomic_write_yaml(d / "views.yaml", {"board": board, "views": entries})
+
+
+def load_views(folder: str | os.PathLike, spec: BoardSpec, K: np.ndarray, dist: np.ndarray,
+               min_corners: int = 12, log: Callable[[str], None] = print) -> list[BoardView]:
+    """Views saved by `save_views`, re-detected and posed with the given intrinsics (views without a board skipped)."""
+    import yaml
+
+    from anyokp.imageio import load_rgb
+
+    d = Path(folder)
+    index = d / "views.yaml"
+    if not index.is_file():
+        raise AnyOKPError(f"'{index}' not found: --views-dir takes a folder written by --save-images")
+    doc = yaml.safe_load(index.read_text()) or {}
+    entries = doc.get("views") if isinstance(doc, dict) else None
+    if not isinstance(entries, list) or not entries:
+        raise AnyOKPError(f"'{index}' lists no views")
+    detector, views = BoardDetector(spec), []
+    for e in entries:
+        try:
+            T = np.asarray(e["T_base_tool"]["matrix"], float)
+            name = str(e["image"])
+        except (KeyError, TypeError):
+            raise AnyOKPError(f"'{index}': each view needs 'image' and 'T_base_tool.matrix'") from None
+        if T.shape != (4, 4):
+            raise AnyOKPError(f"'{index}': T_base_tool of {name} is not 4x4")
+        rgb = load_rgb(d / name)
+        det = detector.detect(rgb)
+        if det is None or len(det.ids) < min_corners:
+            log(f"  {name}: skipped ({0 if det is None else len(det.ids)} corners)")
+            continue
+        C, err = board_pose(det, K, dist)
+        views.append(BoardView(T, C, err, len(det.ids), rgb, det.image_points, det.object_points))
+    return views
+
+
+def _sim_backend(spec: BoardSpec, seed: int, ik: IKFunction, distance: float):
+    """The sim robot with the board on its table, at a start pose whose tool axis points at the board centre."""
+    from robot.backends.sim import SimBackend
+
+    from .sim_views import build_board_scene
+
+    scene, T_world_board = build_board_scene(spec, seed=seed)
+    backend = SimBackend(scene)
+    T_base_board = np.linalg.inv(scene.T_world_base) @ T_world_board
+    c = (T_base_board @ np.r_[spec.center, 1.0])[:3]
+    q = ik(np.array([np.pi, -1.57, 1.57, -1.57, -1.57, 0.0]),
+           look_at(c + [0.0, 0.0, distance], c, T_base_board[:3, 1]))
+    if q is None:
+        raise AnyOKPError("no reachable start pose above the sim board")
+    backend.reset_arm(q)  # scene setup: the arm starts above the board, as a user would jog it on hardware
+    return backend
+
+
+def _rtde_backend(args, limits):
+    from robot.backends.rtde import RTDEConfig, open_rtde_backend
+    from robot.camera import load_camera_file, open_camera
+
+    if not args.robot_ip:
+        raise AnyOKPError("--backend rtde needs --robot-ip")
+    if args.camera is None:
+        raise AnyOKPError("--backend rtde needs --camera SOURCE (the wrist camera: index, file or URL)")
+    info = load_camera_file(args.camera_file)
+    return open_rtde_backend(RTDEConfig(args.robot_ip), limits=limits, dry_run=args.dry_run,
+                             camera=open_camera(args.camera), camera_info=info)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry: collect board views with the robot (or read saved ones), solve and write the hand-eye file."""
+    from robot.errors import RobotError
+
+    from .sim_views import DEFAULT_SIM_BOARD
+
+    ap = argparse.ArgumentParser(prog="python -m calib.handeye", description=__doc__.splitlines()[0])
+    ap.add_argument("--backend", choices=["sim", "rtde"], help="robot to move (omit with --views-dir)")
+    ap.add_argument("--robot-ip")
+    ap.add_argument("--camera", help="rtde: wrist camera source (index, video file or URL)")
+    ap.add_argument("--board", help=f"board spec (sim default {DEFAULT_SIM_BOARD})")
+    ap.add_argument("--camera-file", help="intrinsics (calib.intrinsics output); sim default: the renderer's")
+    ap.add_argument("--out", help="hand-eye YAML to write")
+    ap.add_argument("--views", type=int, default=16, help="number of views to take")
+    ap.add_argument("--distance", type=float, default=0.4, help="m, camera to board (sim start and the views)")
+    ap.add_argument("--cap-deg", type=float, default=28.0, help="half-angle of the cone of view directions")
+    ap.add_argument("--nominal-handeye", help="a hand-eye file with a rough T_flange_camera to aim the first views")
+    ap.add_argument("--safety-file", help="rtde: SafetyLimits YAML (default robot.safety's UR5 limits)")
+    ap.add_argument("--dry-run", action="store_true", help="plan and print the moves, send none, write nothing")
+    ap.add_argument("--save-images", help="new folder for the view images + flange poses (for calib.intrinsics)")
+    ap.add_argument("--views-dir", help="solve from a --save-images folder instead of moving a robot")
+    ap.add_argument("--seed", type=int, default=0, help="sim scene seed")
+    args = ap.parse_args(argv)
+    backend = None
+    try:
+        if (args.backend is None) == (args.views_dir is None):
+            raise AnyOKPError("give either --backend sim|rtde or --views-dir DIR")
+        if args.board is None and args.backend != "sim":
+            raise AnyOKPError("--board is required (e.g. charuco:7x5:0.03:0.022:DICT_5X5_100)")
+        spec = parse_board_spec(args.board or DEFAULT_SIM_BOARD)
+        if spec.kind != "charuco":
+            raise AnyOKPError("hand-eye needs a ChArUco board: a chessboard's corner order flips under rotation")
+        if not args.dry_run:
+            if not args.out:
+                raise AnyOKPError("--out is required (the hand-eye YAML to write)")
+            check_output_path(args.out)
+        if args.save_images and Path(args.save_images).exists() and any(Path(args.save_images).iterdir()):
+            raise AnyOKPError(f"'{args.save_images}' is not empty: choose a new --save-images folder")
+        if args.camera_file is None and args.backend != "sim":
+            raise AnyOKPError("--camera-file is required (write one with python -m calib.intrinsics)")
+        X_guess = None
+        if args.nominal_handeye:
+            from robot.objects import load_handeye_file
+
+            X_guess = load_handeye_file(args.nominal_handeye)
+
+        if args.views_dir:
+            from robot.camera import load_camera_file
+
+            info = load_camera_file(args.camera_file)
+            views = load_views(args.views_dir, spec, info.K, info.dist)
+        else:
+            ik = pink_ik()
+            if args.backend == "sim":
+                backend = _sim_backend(spec, args.seed, ik, args.distance)
+                if args.dry_run:
+                    from robot.safety import DryRunBackend
+
+                    backend = DryRunBackend(backend)
+            else:
+                from robot.safety import SafetyLimits
+
+                limits = SafetyLimits.from_yaml(args.safety_file) if args.safety_file else None
+                backend = _rtde_backend(args, limits)
+            if args.camera_file:
+                from robot.camera import load_camera_file
+
+                info = load_camera_file(args.camera_file)
+            else:
+                info = backend.camera_info()
+            from robot.safety import install_signal_handlers
+
+            config = CollectConfig(n_views=args.views, distance=args.distance, cap_deg=args.cap_deg)
+            collector = ViewCollector(backend, spec, info.K, info.dist, ik, X_guess, config)
+            with install_signal_handlers(backend):
+                views = collector.run(keep_images=bool(args.save_images), dry_run=args.dry_run)
+            if args.dry_run:
+                print(f"dry run: {len(collector.planned)} view moves planned (+ the return), none sent; "
+                      "nothing written")
+                return 0
+            if args.save_images:
+                save_views(args.save_images, views, str(spec))
+                print(f"wrote {len(views)} views to {args.save_images}")
+        print(f"{len(views)} views")
+        sols = calibrate_hand_eye(views, info.K, info.dist, spec.object_points())
+        print(format_solutions(sols))
+        write_handeye_file(args.out, sols, len(views), str(spec), args.camera_file)
+        print(f"wrote {args.out}")
+    except (AnyOKPError, RobotError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        if backend is not None:
+            backend.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
