@@ -186,6 +186,15 @@ def test_servo_with_a_longer_dt_is_paced_to_a_drift_free_deadline():
     assert "waitPeriod" not in robot.names()
 
 
+def test_protective_stop_during_servo_raises_and_stops_the_script():
+    be, robot, _ = make()
+    be.servo_joints(Q0, 0.002)
+    robot.inject("protective_stop")
+    with pytest.raises(RobotError, match="protective-stopped"):
+        be.servo_joints(Q0 + 0.001, 0.002)
+    assert robot.names().count("servoJ") == 1 and robot.names()[-2:] == ["servoStop", "stopScript"]
+
+
 def test_move_after_servo_leaves_servo_mode_first():
     be, robot, _ = make()
     be.servo_joints(Q0, 0.002)
@@ -298,6 +307,18 @@ def test_config_validation_and_from_dict():
     c = RTDEConfig.from_dict({"gripper": {"output": 2, "vacuum_input": 4},
                               "tcp_offset": {"position": [0, 0, 0.1], "quaternion": [0, 0, 0, 1]}}, robot_ip="10.0.0.2")
     assert c.gripper.output == 2 and c.T_tool0_tcp[2, 3] == 0.1 and c.robot_ip == "10.0.0.2"
+    with pytest.raises(RobotError, match="tcp_offset must be"):
+        RTDEConfig.from_dict({"robot_ip": "x", "tcp_offset": {"position": [0, 0]}})
+
+
+def test_config_yaml_file(tmp_path):
+    (tmp_path / "robot.yaml").write_text("robot_ip: 10.0.0.5\nfrequency: 125\n"
+                                         "gripper: {output: 1, vacuum_input: 3, vacuum_active_high: false}\n")
+    c = RTDEConfig.from_yaml(tmp_path / "robot.yaml")
+    assert c.robot_ip == "10.0.0.5" and c.frequency == 125 and c.gripper.vacuum_input == 3
+    assert RTDEConfig.from_yaml(tmp_path / "robot.yaml", robot_ip="10.0.0.9").robot_ip == "10.0.0.9"
+    with pytest.raises(RobotError, match="not found"):
+        RTDEConfig.from_yaml(tmp_path / "none.yaml")
 
 
 def test_safe_rtde_refuses_outside_the_box_and_sends_nothing():

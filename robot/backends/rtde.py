@@ -130,14 +130,36 @@ class RTDEConfig:
             d["gripper"] = SuctionIO(**g)
         if d.get("tcp_offset") is not None:
             t = d.pop("tcp_offset")
-            T = np.eye(4)
-            T[:3, :3] = Rotation.from_quat(t["quaternion"]).as_matrix()
-            T[:3, 3] = t["position"]
+            try:
+                T = np.eye(4)
+                T[:3, :3] = Rotation.from_quat(np.asarray(t["quaternion"], float)).as_matrix()
+                T[:3, 3] = np.asarray(t["position"], float)
+            except (KeyError, TypeError, ValueError):
+                raise RobotError("robot config: tcp_offset must be {position: [x, y, z], quaternion: [x, y, z, w]} "
+                                 "(metres, tool0 frame)") from None
             d["T_tool0_tcp"] = T
         d.pop("tcp_offset", None)
         if "robot_ip" not in d:
             raise RobotError("robot config: robot_ip missing: pass --robot-ip")
         return cls(**d)
+
+    @classmethod
+    def from_yaml(cls, path, robot_ip: str | None = None) -> "RTDEConfig":
+        """Load a robot config YAML (keys as `from_dict`); `robot_ip` (e.g. from --robot-ip) overrides the file's."""
+        from pathlib import Path
+
+        import yaml
+
+        p = Path(path)
+        if not p.is_file():
+            raise RobotError(f"robot config '{p}' not found: see docs/real_robot.md for an example")
+        try:
+            d = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise RobotError(f"robot config '{p}' is not valid YAML: {str(e).splitlines()[0]}") from None
+        if not isinstance(d, dict):
+            raise RobotError(f"robot config '{p}' must be a mapping of settings")
+        return cls.from_dict(d, robot_ip)
 
 
 @dataclass
@@ -356,17 +378,18 @@ class RTDEBackend(RobotBackend):
             raise RobotError(f"servoJ: target must be 6 finite joint angles, got shape {q.shape}")
         if not dt > 0:
             raise RobotError(f"servoJ: dt must be positive, got {dt}")
-        self._ready("servoJ", moving=self._servoing)
-        c = self.rtde_c
-        t_start = c.initPeriod()
         try:
+            self._ready("servoJ", moving=self._servoing)
+            c = self.rtde_c
+            t_start = c.initPeriod()
             ok = c.servoJ([float(v) for v in q], 0.0, 0.0, float(dt), self.config.servo_lookahead_time,
                           self.config.servo_gain)
             self._servoing = True
             if not ok:
                 raise RobotError("servoJ: the robot refused the servo target")
         except BaseException:
-            self.stop()
+            if self._servoing:
+                self.stop()
             raise
         if abs(dt - 1.0 / self.config.frequency) < 1e-6:
             c.waitPeriod(t_start)
