@@ -166,3 +166,75 @@ def test_collector_refuses_when_the_board_is_not_in_view(ik):
     with pytest.raises(AnyOKPError, match="does not see the board"):
         ViewCollector(arm, SPEC, K, np.zeros(5), ik, log=lambda s: None).run()
     assert arm.moves == []
+
+
+# --- the CLI -------------------------------------------------------------------------------------------------
+
+from calib.handeye import main as handeye_main  # noqa: E402
+
+
+@pytest.mark.parametrize("args", [
+    ["--backend", "sim", "--board", "chessboard:9x6:0.025"],
+    ["--backend", "sim", "--board", "charuco:9x7:0.025:0.018:DICT_BAD"],
+    ["--backend", "rtde", "--board", "charuco:7x5:0.03:0.022:DICT_5X5_100", "--camera-file", "x.yaml"],
+    ["--backend", "rtde", "--robot-ip", "10.0.0.2", "--board", "charuco:7x5:0.03:0.022:DICT_5X5_100"],
+    ["--views-dir", "{tmp}", "--board", "charuco:7x5:0.03:0.022:DICT_5X5_100", "--camera-file", "{tmp}/c.yaml"],
+    ["--backend", "sim", "--views-dir", "{tmp}"],
+    ["--views-dir", "{tmp}", "--camera-file", "{tmp}/c.yaml"],
+])
+def test_cli_bad_input_exits_2_and_writes_nothing(args, tmp_path, capsys):
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump({"width": 640, "height": 480, "K": K.tolist(), "dist": [0] * 5}))
+    out = tmp_path / "he.yaml"
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in args] + ["--out", str(out)]
+    assert handeye_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err
+    assert not out.exists()
+
+
+# --- the sim (offscreen MuJoCo) --------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_sim_dry_run_plans_without_moving(ik):
+    from calib.handeye import _sim_backend
+    from calib.sim_views import DEFAULT_SIM_BOARD
+    from robot.safety import DryRunBackend
+
+    spec = parse_board_spec(DEFAULT_SIM_BOARD)
+    sim = _sim_backend(spec, 0, ik, 0.4)
+    try:
+        q0 = sim.joint_positions()
+        dry = DryRunBackend(sim, printer=None)
+        col = ViewCollector(dry, spec, sim.camera_info().K, np.zeros(5), ik, config=CollectConfig(n_views=12),
+                            log=lambda s: None)
+        assert col.run(dry_run=True) == [col.views[0]]
+        assert len(col.planned) >= 10
+        assert [c.kind for c in dry.commands].count("move_joints") == len(col.planned) + 1
+        assert np.allclose(sim.joint_positions(), q0, atol=1e-6)
+    finally:
+        sim.close()
+
+
+@pytest.mark.slow
+def test_sim_chain_intrinsics_then_hand_eye(tmp_path, capsys):
+    """Render board views with the moving sim robot, calibrate intrinsics from them, then the hand-eye with the
+    calibrated camera file; both against the scene's truth (renderer K, T_tool0_camera)."""
+    from calib.intrinsics import main as intrinsics_main
+    from calib.sim_views import DEFAULT_SIM_BOARD, build_board_scene
+    from robot.camera import load_camera_file
+
+    views, cam, he = tmp_path / "views", tmp_path / "camera.yaml", tmp_path / "handeye.yaml"
+    assert handeye_main(["--backend", "sim", "--views", "16", "--save-images", str(views),
+                         "--out", str(tmp_path / "he_exact_K.yaml")]) == 0
+    assert len(list(views.glob("view_*.png"))) >= 14
+    assert intrinsics_main(["--images", str(views), "--board", DEFAULT_SIM_BOARD, "--out", str(cam)]) == 0
+    assert handeye_main(["--views-dir", str(views), "--board", DEFAULT_SIM_BOARD, "--camera-file", str(cam),
+                         "--out", str(he)]) == 0
+    scene, _ = build_board_scene(parse_board_spec(DEFAULT_SIM_BOARD))
+    K_gt, X_gt = scene.camera_K("wrist", 640, 480), scene.T_tool0_camera
+    info = load_camera_file(cam)
+    assert abs(info.K[0, 0] / K_gt[0, 0] - 1) < 0.005 and abs(info.K[1, 1] / K_gt[1, 1] - 1) < 0.005
+    assert np.abs(info.K[:2, 2] - K_gt[:2, 2]).max() < 2.0
+    dt, dr = _err(load_handeye_file(he), X_gt)
+    assert dt < 2.0 and dr < 0.5
+    print(f"fx {info.K[0, 0]:.2f} (true {K_gt[0, 0]:.2f}); hand-eye error {dt:.3f} mm {dr:.3f} deg")
