@@ -109,3 +109,12 @@ def test_cli_bad_input_exit_2_and_writes_nothing(views, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert err.startswith("error:") and "\n" not in err
         assert not out.exists()
+
+
+def test_calib_entry_dispatches_and_refuses_unknown_commands(tmp_path, capsys):
+    from calib.__main__ import main as calib_main
+
+    assert calib_main(["nope"]) == 2
+    assert calib_main(["intrinsics", "--images", str(tmp_path / "none"), "--board", SPEC,
+                       "--out", str(tmp_path / "c.yaml")]) == 2
+    assert "not found" in capsys.readouterr().err
