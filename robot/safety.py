@@ -464,3 +464,33 @@ def install_signal_handlers(backend: RobotBackend) -> Iterator[RobotBackend]:
     finally:
         for sig, old in installed.items():
             signal.signal(sig, old)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m robot.safety template limits.yaml` writes the default limits to edit; `check limits.yaml` prints them."""
+    import argparse
+
+    from anyokp.errors import AnyOKPError
+    from anyokp.fileio import atomic_write_yaml
+
+    ap = argparse.ArgumentParser(prog="python -m robot.safety", description="Write or check a safety limits file.")
+    ap.add_argument("action", choices=["template", "check"])
+    ap.add_argument("path")
+    args = ap.parse_args(argv)
+    try:
+        if args.action == "template":
+            atomic_write_yaml(args.path, SafetyLimits.default_ur5().to_dict(), overwrite=False)
+            print(f"wrote {args.path}: edit workspace_min/max to your cell before using it on a robot")
+        else:
+            lim = SafetyLimits.from_yaml(args.path)
+            lo, hi = lim.box
+            print(f"{args.path}: usable TCP box {np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m; "
+                  f"TCP <= {lim.max_tcp_speed} m/s, joints <= {lim.max_joint_speed} rad/s")
+    except (RobotError, AnyOKPError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

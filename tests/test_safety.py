@@ -250,3 +250,15 @@ def test_sigterm_exits_and_exceptions_stop_too():
         with install_signal_handlers(inner):
             raise ValueError("boom")
     assert inner.calls == [("stop",)]
+
+
+def test_cli_template_then_check(tmp_path, capsys):
+    from robot.safety import main
+
+    p = tmp_path / "limits.yaml"
+    assert main(["template", str(p)]) == 0
+    assert main(["check", str(p)]) == 0
+    assert "usable TCP box [-0.84, -0.84, 0.01]" in capsys.readouterr().out
+    assert main(["template", str(p)]) == 2  # never overwrites
+    assert "already exists" in capsys.readouterr().err
+    assert SafetyLimits.from_yaml(p).max_tcp_speed == SafetyLimits.default_ur5().max_tcp_speed

@@ -9,7 +9,6 @@ Robotiq grippers are not in ur-rtde 1.6.5's Python package: grasping is a digita
 """
 from __future__ import annotations
 
-import datetime
 import logging
 import time as _time
 from collections.abc import Callable
