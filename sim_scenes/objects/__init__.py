@@ -8,11 +8,11 @@ if not os.environ.get("DISPLAY"):
 
 from anyokp.errors import AnyOKPError
 
-from . import paper_box
+from . import drill, extinguisher, hammer, paper_box, screwdriver, watering_can
 from .card import card_dict, write_card
 from .model import Material, ObjectModel, Part
 
-OBJECTS: dict[str, ObjectModel] = {m.build().name: m.build() for m in (paper_box,)}
+OBJECTS: dict[str, ObjectModel] = {o.name: o for o in (m.build() for m in (drill, watering_can, paper_box, screwdriver, extinguisher, hammer))}
 
 
 def get_object(name: str) -> ObjectModel:

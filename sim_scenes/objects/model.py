@@ -32,6 +32,15 @@ def rot(axis: str, deg: float) -> np.ndarray:
     return R
 
 
+def z_to(direction) -> np.ndarray:
+    """A rotation taking the local z axis onto `direction` (the axis of a cylinder or capsule)."""
+    z = np.asarray(direction, float) / np.linalg.norm(direction)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
 @dataclass(frozen=True)
 class Part:
     """One geom of an object: MuJoCo half-sizes, centre and orientation in the object frame, mass, material name."""
@@ -43,6 +52,17 @@ class Part:
     mass: float
     material: str
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    @classmethod
+    def segment(cls, name: str, kind: str, radius: float, p0, p1, mass: float, material: str) -> "Part":
+        """A cylinder or capsule whose axis runs from p0 to p1 (object frame)."""
+        p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+        return cls(name, kind, (radius, float(np.linalg.norm(p1 - p0)) / 2), tuple(((p0 + p1) / 2).tolist()), mass,
+                   material, z_to(p1 - p0))
+
+    def world(self, p_local) -> np.ndarray:
+        """A point of this part's frame in the object frame."""
+        return self.R @ np.asarray(p_local, float) + np.asarray(self.pos, float)
 
     def local(self, p: np.ndarray) -> np.ndarray:
         """A point of the object frame in this part's frame."""
