@@ -162,12 +162,16 @@ def test_lost_link_that_stays_lost_raises_after_the_attempts():
     assert robot.names().count("reconnect") == 3 * 3 and robot.motion_calls() == []
 
 
-def test_servo_uses_the_configured_lookahead_gain_and_rtde_period():
-    be, robot, clock = make(servo_lookahead_time=0.05, servo_gain=600, frequency=500)
+@pytest.mark.parametrize("frequency,step_time,dt", [(None, 0.002, 0.002), (None, 0.008, 0.008), (125, 0.002, 0.008)])
+def test_servo_uses_the_configured_lookahead_gain_and_rtde_period(frequency, step_time, dt):
+    robot = FakeUR(q0=Q0, fk=KIN.fk)
+    robot.step_time = step_time
+    be, robot, clock = make(robot, servo_lookahead_time=0.05, servo_gain=600, frequency=frequency)
+    assert robot.calls[1][2][1] == (-1.0 if frequency is None else frequency)  # control interface's frequency
     for k in range(5):
-        be.servo_joints(Q0 + 0.001 * k, 0.002)
+        be.servo_joints(Q0 + 0.001 * k, dt)
     servo = robot.args_of("servoJ")
-    assert len(servo) == 5 and all(a[1:] == (0.0, 0.0, 0.002, 0.05, 600) for a in servo)
+    assert len(servo) == 5 and all(a[1:] == (0.0, 0.0, dt, 0.05, 600) for a in servo)
     names = [n for n in robot.names() if n in ("initPeriod", "servoJ", "waitPeriod")]
     assert names == ["initPeriod", "servoJ", "waitPeriod"] * 5
     be.servo_stop()

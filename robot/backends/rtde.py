@@ -79,7 +79,7 @@ class RTDEConfig:
     """How to talk to the robot; see docs/real_robot.md."""
 
     robot_ip: str
-    frequency: float = 500.0              # RTDE rate: 500 Hz on e-Series, 125 Hz on CB3
+    frequency: float | None = None        # RTDE rate; None: the robot's own (500 Hz e-Series, 125 Hz CB3)
     servo_lookahead_time: float = 0.1     # servoJ lookahead, s, ur-rtde range [0.03, 0.2]
     servo_gain: float = 300.0             # servoJ proportional gain, range [100, 2000]
     T_tool0_tcp: np.ndarray = field(default_factory=lambda: np.eye(4))
@@ -102,7 +102,7 @@ class RTDEConfig:
             raise RobotError(f"servo_lookahead_time {self.servo_lookahead_time} outside ur-rtde's range [0.03, 0.2] s")
         if not 100 <= self.servo_gain <= 2000:
             raise RobotError(f"servo_gain {self.servo_gain} outside ur-rtde's range [100, 2000]")
-        if not 1 <= self.frequency <= 500:
+        if self.frequency is not None and not 1 <= self.frequency <= 500:
             raise RobotError(f"frequency {self.frequency} Hz outside 1..500 (500 on e-Series, 125 on CB3)")
         T = np.asarray(self.T_tool0_tcp, dtype=float)
         if T.shape != (4, 4):
@@ -202,6 +202,7 @@ class RTDEBackend(RobotBackend):
         self._script_stopped = False
         self._closed = False
         self._servo_next: float | None = None
+        self._period: float | None = None   # the RTDE control period, which waitPeriod paces to
         self._connect()
 
     # -- connection and status -------------------------------------------------------------------------------
@@ -210,10 +211,12 @@ class RTDEBackend(RobotBackend):
         hint = ("check the cable/IP (ping it), that the robot is powered on, brakes released, and in Remote Control "
                 "mode (e-Series)")
         try:
-            self.rtde_r = self._ifs.receive(ip, self.config.frequency)
+            freq = -1.0 if self.config.frequency is None else float(self.config.frequency)
+            self.rtde_r = self._ifs.receive(ip, freq)
             self._check_safety("connect")
             if not self.read_only:
-                self.rtde_c = self._ifs.control(ip, self.config.frequency)
+                self.rtde_c = self._ifs.control(ip, freq)
+                self._period = 1.0 / freq if freq > 0 else (float(self.rtde_c.getStepTime()) or None)
                 self.rtde_io = self._ifs.io(ip)
                 if not self.rtde_c.setTcp(pose_to_ur(self.config.T_tool0_tcp)):
                     raise RobotError("the robot refused setTcp: check the TCP offset in the robot config")
@@ -371,7 +374,7 @@ class RTDEBackend(RobotBackend):
 
     def servo_joints(self, q: np.ndarray, dt: float) -> None:
         """One servoJ step (configured lookahead and gain), then wait out the period: waitPeriod when dt is the
-        RTDE period, else sleep to a deadline carried across calls so the loop does not drift."""
+        RTDE period (getStepTime), else sleep to a deadline carried across calls so the loop does not drift."""
         q = np.asarray(q, dtype=float).ravel()
         if q.shape != (6,) or not np.isfinite(q).all():
             raise RobotError(f"servoJ: target must be 6 finite joint angles, got shape {q.shape}")
@@ -390,7 +393,7 @@ class RTDEBackend(RobotBackend):
             if self._servoing:
                 self.stop()
             raise
-        if abs(dt - 1.0 / self.config.frequency) < 1e-6:
+        if self._period is not None and abs(dt - self._period) < 1e-6:
             c.waitPeriod(t_start)
             return
         now = self._clock()

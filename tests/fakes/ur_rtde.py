@@ -54,6 +54,7 @@ class FakeUR:
         self.outputs: dict[tuple[str, int], bool] = {}
         self.vacuum_follows: tuple[tuple[str, int], int] | None = None  # (output, input): vacuum when the output is on
         self.move_polls = move_polls
+        self.step_time = 0.002             # e-Series; a CB3 reports 0.008
         self.fault_at_poll: tuple[int, str] | None = None
         self.calls: list[tuple[str, str, tuple]] = []
         self._motion = None
@@ -152,6 +153,9 @@ class FakeControl(_Iface):
         self._rec("setTcp", list(tcp_offset))
         self.robot.tcp_offset = list(tcp_offset)
         return True
+
+    def getStepTime(self) -> float:
+        return self.robot.step_time
 
     def getTCPOffset(self) -> list:
         return list(self.robot.tcp_offset)
