@@ -473,8 +473,15 @@ def _rtde_backend(args, limits):
     if args.camera is None:
         raise AnyOKPError("--backend rtde needs --camera SOURCE (the wrist camera: index, file or URL)")
     info = load_camera_file(args.camera_file)
-    return open_rtde_backend(RTDEConfig(args.robot_ip), limits=limits, dry_run=args.dry_run,
-                             camera=open_camera(args.camera), camera_info=info)
+    config = (RTDEConfig.from_yaml(args.robot_config, robot_ip=args.robot_ip) if args.robot_config
+              else RTDEConfig(args.robot_ip))
+    camera = open_camera(args.camera)
+    try:
+        backend = open_rtde_backend(config, limits=limits, dry_run=args.dry_run, camera=camera, camera_info=info)
+    except BaseException:
+        camera.close()
+        raise
+    return backend, camera
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -486,6 +493,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m calib.handeye", description=__doc__.splitlines()[0])
     ap.add_argument("--backend", choices=["sim", "rtde"], help="robot to move (omit with --views-dir)")
     ap.add_argument("--robot-ip")
+    ap.add_argument("--robot-config", help="rtde: YAML of RTDEConfig fields (frequency, tcp offset, gripper I/O)")
     ap.add_argument("--camera", help="rtde: wrist camera source (index, video file or URL)")
     ap.add_argument("--board", help=f"board spec (sim default {DEFAULT_SIM_BOARD})")
     ap.add_argument("--camera-file", help="intrinsics (calib.intrinsics output); sim default: the renderer's")
@@ -500,7 +508,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--views-dir", help="solve from a --save-images folder instead of moving a robot")
     ap.add_argument("--seed", type=int, default=0, help="sim scene seed")
     args = ap.parse_args(argv)
-    backend = None
+    backend = camera = None
     try:
         if (args.backend is None) == (args.views_dir is None):
             raise AnyOKPError("give either --backend sim|rtde or --views-dir DIR")
@@ -540,7 +548,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 from robot.safety import SafetyLimits
 
                 limits = SafetyLimits.from_yaml(args.safety_file) if args.safety_file else None
-                backend = _rtde_backend(args, limits)
+                backend, camera = _rtde_backend(args, limits)
             if args.camera_file:
                 from robot.camera import load_camera_file
 
@@ -571,6 +579,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if backend is not None:
             backend.close()
+        if camera is not None:
+            camera.close()
     return 0
 
 

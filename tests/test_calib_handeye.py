@@ -238,3 +238,38 @@ def test_sim_chain_intrinsics_then_hand_eye(tmp_path, capsys):
     dt, dr = _err(load_handeye_file(he), X_gt)
     assert dt < 2.0 and dr < 0.5
     print(f"fx {info.K[0, 0]:.2f} (true {K_gt[0, 0]:.2f}); hand-eye error {dt:.3f} mm {dr:.3f} deg")
+
+
+def test_rtde_cli_on_the_recording_fake(monkeypatch, tmp_path, ik, capsys):
+    """--backend rtde through robot.safety: the dry run sends no motion at all; the real run moves with moveJ
+    only, comes back to its start, and recovers the mount."""
+    import robot.camera
+    from fakes.ur_rtde import FakeUR
+    from robot.backends.rtde import RTDEInterfaces
+
+    kin = UR5Kinematics()
+    ur = FakeUR(q0=_start_q(ik), fk=kin.fk, move_polls=1)
+    img = board_image(SPEC, 100)
+
+    class BoardCamera:
+        def read(self):
+            return warp_board_view(img, K, np.linalg.inv(ur.T_tool0() @ X_TRUE) @ B_TRUE, 640, 480)
+
+        def close(self): ...
+
+    monkeypatch.setattr(RTDEInterfaces, "ur_rtde", classmethod(lambda cls: ur.interfaces()))
+    monkeypatch.setattr(robot.camera, "open_camera", lambda source, **kw: BoardCamera())
+    cam = tmp_path / "camera.yaml"
+    cam.write_text(yaml.safe_dump({"width": 640, "height": 480, "K": K.tolist(), "dist": [0.0] * 5}))
+    he = tmp_path / "handeye.yaml"
+    base = ["--backend", "rtde", "--robot-ip", "10.0.0.2", "--camera", "0", "--board", str(SPEC),
+            "--camera-file", str(cam), "--views", "12"]
+    assert handeye_main(base + ["--dry-run"]) == 0
+    assert ur.motion_calls() == [] and not he.exists()
+    assert "DRY RUN move_joints" in capsys.readouterr().out
+    q0 = ur.q.copy()
+    assert handeye_main(base + ["--out", str(he)]) == 0
+    assert set(ur.motion_calls()) == {"moveJ"} and len(ur.motion_calls()) >= 10
+    assert np.allclose(ur.q, q0)
+    dt, dr = _err(load_handeye_file(he), X_TRUE)
+    assert dt < 2.0 and dr < 0.5
