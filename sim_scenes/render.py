@@ -79,10 +79,13 @@ def project_points(points_world: np.ndarray, T_world_camera: np.ndarray, K: np.n
     return uv, z
 
 
-def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: float = 0.012, window: int = 1,
+def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray | None = None,
+               instance: int | None = None, tol: float = 0.012, self_tol: float = 0.03, window: int = 1,
                znear: float = 0.01) -> np.ndarray:
-    """(N,) bool: in the image, in front of the camera, and not hidden (some pixel within `window` of the point
-    sees no surface nearer than the point's depth minus `tol`)."""
+    """(N,) bool: in the image, in front of the camera and not hidden. Not hidden means some pixel within
+    `window` of the point sees no surface nearer than the point's depth minus `tol`, or (given the instance
+    segmentation) sees the point's own instance at most `self_tol` nearer: keypoints that sit just inside the
+    object's own surface (a trigger, a handle's centre line) stay visible, ones behind other bodies do not."""
     h, w = depth.shape
     inside = (z > znear) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
     ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
@@ -90,12 +93,16 @@ def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: float = 0.
     offs = np.arange(-window, window + 1)
     uu = np.clip(ui[:, None, None] + offs[None, None, :], 0, w - 1)
     vv = np.clip(vi[:, None, None] + offs[None, :, None], 0, h - 1)
-    seen = depth[vv, uu].reshape(len(z), -1).max(axis=1)
-    return inside & (seen >= z - tol)
+    d = depth[vv, uu].reshape(len(z), -1)
+    clear = (d >= (z - tol)[:, None]).any(axis=1)
+    if seg is not None and instance is not None:
+        own = seg[vv, uu].reshape(len(z), -1) == instance
+        clear |= (own & (d >= (z - self_tol)[:, None])).any(axis=1)
+    return inside & clear
 
 
 def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int = 480,
-                      renderer: Renderer | None = None, tol: float = 0.012) -> list[dict]:
+                      renderer: Renderer | None = None, tol: float = 0.012, self_tol: float = 0.03) -> list[dict]:
     """Ground-truth keypoints of every target instance seen from a camera:
     [{"instance": i, "uv": (K, 2), "visible": (K,) bool, "depth": (K,)}, ...]."""
     own = renderer is None
@@ -104,6 +111,7 @@ def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int =
         raise AnyOKPError(f"renderer is {r.width}x{r.height} but keypoints were asked for {width}x{height}: use one size")
     try:
         depth = r.depth(camera)
+        seg = r.segmentation(camera)
     finally:
         if own:
             r.close()
@@ -112,5 +120,5 @@ def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int =
     out = []
     for i in scene.target_indices():
         uv, z = project_points(scene.keypoints_world(i), T, K)
-        out.append({"instance": i, "uv": uv, "visible": visibility(uv, z, depth, tol), "depth": z})
+        out.append({"instance": i, "uv": uv, "visible": visibility(uv, z, depth, seg, i, tol, self_tol), "depth": z})
     return out

@@ -483,37 +483,31 @@ def _add_planes(spec: mujoco.MjSpec, planes: list[TexturedPlane], asset_dir: Pat
                                 contype=0, conaffinity=0)
 
 
-def _place(rng: np.random.Generator, radii: list[float], yaw_fn, T_world_base: np.ndarray,
-           fixed_xy: np.ndarray | None = None) -> list[np.ndarray]:
+def _place(rng: np.random.Generator, radii: list[float], n_targets: int, yaw_fn, T_world_base: np.ndarray) -> list[np.ndarray]:
     """Non-overlapping table poses (world) for objects of the given footprint radii, packed around a random
-    centre of the workspace (the disc grows when crowded); raises when they cannot fit."""
+    centre: targets inside the workspace, distractors also in a 10 cm band around it; raises when they cannot fit."""
     lo = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]])
     hi = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]])
-    if fixed_xy is not None:
-        centre = fixed_xy
-    else:
-        centre = lo + (hi - lo) * (0.3 + 0.4 * rng.random(2))
+    centre = lo + (hi - lo) * (0.3 + 0.4 * rng.random(2))
     placed: list[tuple[np.ndarray, float]] = []
-    for r in radii:
+    for k, r in enumerate(radii):
+        band = 0.0 if k < n_targets else 0.10
         spread = 0.05
-        for attempt in range(600):
-            if not placed and fixed_xy is not None:
-                xy = fixed_xy.copy()
-            else:
-                ang = rng.uniform(0, 2 * np.pi)
-                xy = centre + math.sqrt(rng.random()) * spread * np.array([math.cos(ang), math.sin(ang)])
-            if np.all(xy >= lo) and np.all(xy <= hi) and all(np.linalg.norm(xy - q) >= r + rq + 0.01 for q, rq in placed):
+        for attempt in range(3000):
+            ang = rng.uniform(0, 2 * np.pi)
+            xy = centre + math.sqrt(rng.random()) * spread * np.array([math.cos(ang), math.sin(ang)])
+            if (np.all(xy >= lo - band) and np.all(xy <= hi + band)
+                    and all(np.linalg.norm(xy - q) >= r + rq + 0.01 for q, rq in placed)):
                 break
-            if attempt % 40 == 39:
-                spread += 0.04
+            if attempt % 50 == 49:
+                spread += 0.03
         else:
-            raise AnyOKPError(f"cannot place {len(radii)} objects without overlap in the workspace: use fewer "
-                              f"instances or distractors")
+            raise AnyOKPError(f"cannot place {n_targets} instances and {len(radii) - n_targets} distractors without "
+                              f"overlap in the workspace: use fewer instances or distractors")
         placed.append((xy, r))
     poses = []
-    for (xy, _), yaw in zip(placed, [yaw_fn() for _ in placed]):
-        T_base_obj = make_pose(rot_z(yaw), [xy[0], xy[1], 0.0])
-        T = T_world_base @ T_base_obj
+    for xy, _ in placed:
+        T = T_world_base @ make_pose(rot_z(yaw_fn()), [xy[0], xy[1], 0.0])
         T[2, 3] = 0.002  # just above the table: settling drops it into rest
         poses.append(T)
     return poses
@@ -584,10 +578,10 @@ def support_camera_pose(scene: "Scene") -> np.ndarray:
 
 
 def support_distance(obj_model: Any) -> float:
-    """Camera distance at which the object spans about 60 % of the wrist camera's image height."""
+    """Camera distance at which the object's bounding sphere spans about 75 % of the wrist camera's image height."""
     size = np.asarray(obj_model.size, float)
     radius = 0.5 * float(np.linalg.norm(size))
-    return max(0.25, radius / math.tan(math.radians(WRIST_FOVY_DEG) / 2) / 0.6)
+    return max(0.2, radius / math.tan(math.radians(WRIST_FOVY_DEG) / 2) / 0.75)
 
 
 def build_scene(config: SceneConfig) -> Scene:
@@ -646,7 +640,7 @@ def build_scene(config: SceneConfig) -> Scene:
             k = next(counter)
             return yaw0 + rng.uniform(-yr, yr) if k < n_t else rng.uniform(-math.pi, math.pi)
 
-        poses = _place(rng, radii, yaw_fn, T_world_base)
+        poses = _place(rng, radii, n_t, yaw_fn, T_world_base)
         for k in range(n_t):
             obj.add_to(spec, spec.worldbody, f"{obj.name}_{k}", asset_dir, poses[k], None)
             instances.append((f"{obj.name}_{k}", obj.name, True))

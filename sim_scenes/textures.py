@@ -115,7 +115,7 @@ def noise(rng: np.random.Generator, size: int = 512, speckle: float | None = Non
 
 def paper(rng: np.random.Generator, size: int = 256, tint: tuple[float, float, float] | None = None) -> np.ndarray:
     """A clean, nearly uniform light surface with faint fibres (the support image's plain background)."""
-    tint = np.array(tint if tint is not None else rng.uniform(200, 245, 3))
+    tint = np.array(tint if tint is not None else rng.uniform(205, 240) + rng.uniform(-8, 8, 3))
     t = fractal_noise(rng, (size, size), octaves=5, base_cells=8)
     img = tint[None, None, :] * (0.94 + 0.06 * t[..., None])
     return np.clip(img, 0, 255).astype(np.uint8)
