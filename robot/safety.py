@@ -326,22 +326,29 @@ class DryRunCommand:
 class DryRunBackend(RobotBackend):
     """Plans without moving: records and prints every motion and gripper command, sends none of them.
 
-    With `inner` (e.g. a read-only RTDE connection) the state and camera are the real ones; without it the state is
-    simulated: joint moves and servo steps jump to their targets, the TCP pose follows from `fk` (default: the
-    UR5 model) or the last linear target, and the gripper reports a grasp after a close.
+    With `inner` (e.g. a read-only RTDE connection) the state and camera are the real ones; without it, or with
+    `simulate_motion` (starting from the inner backend's joints), the state is simulated: joint moves and servo steps
+    jump to their targets, the TCP pose follows from `fk` (default: the UR5 model) or the last linear target, and
+    the clock advances by each move's nominal duration. The gripper always reports a grasp after a close.
     """
 
     def __init__(self, inner: RobotBackend | None = None, fk: Fk | None = None, q0: np.ndarray | None = None,
                  camera=None, camera_info: CameraInfo | None = None, printer: Callable[[str], None] | None = print,
-                 limits: SafetyLimits | None = None) -> None:
+                 limits: SafetyLimits | None = None, simulate_motion: bool = False) -> None:
         self.inner = inner
+        self._sim = inner is None or simulate_motion
         self.fk = fk
         self.camera = camera
         self._camera_info = camera_info
         self.printer = printer
         self.limits = limits
         self.commands: list[DryRunCommand] = []
-        self._q = np.array([np.pi, -1.2, 1.6, -1.97, -1.57, 0.0]) if q0 is None else np.asarray(q0, float).copy()
+        if q0 is not None:
+            self._q = np.asarray(q0, float).copy()
+        elif inner is not None:
+            self._q = inner.joint_positions()
+        else:
+            self._q = np.array([np.pi, -1.2, 1.6, -1.97, -1.57, 0.0])
         self._T: np.ndarray | None = None
         self._grasped = False
         self._clock = 0.0
@@ -360,24 +367,24 @@ class DryRunBackend(RobotBackend):
         return self.fk(q)
 
     def joint_positions(self) -> np.ndarray:
-        return self.inner.joint_positions() if self.inner is not None else self._q.copy()
+        return self._q.copy() if self._sim else self.inner.joint_positions()
 
     def tcp_pose(self) -> np.ndarray:
-        if self.inner is not None:
+        if not self._sim:
             return self.inner.tcp_pose()
         return self._T.copy() if self._T is not None else self._fk(self._q)
 
     def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
         q = np.asarray(q, float).copy()
         self._record(DryRunCommand("move_joints", q, float(speed), float(accel)))
-        if self.inner is None:
+        if self._sim:
             self._clock += float(np.abs(q - self._q).max()) / max(float(speed), 1e-9)
             self._q, self._T = q, None
 
     def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
         T = np.asarray(T_base_tool, float).copy()
         self._record(DryRunCommand("move_linear", T, float(speed), float(accel)))
-        if self.inner is None:
+        if self._sim:
             self._clock += float(np.linalg.norm(T[:3, 3] - self.tcp_pose()[:3, 3])) / max(float(speed), 1e-9)
             self._T = T
 
@@ -386,7 +393,7 @@ class DryRunBackend(RobotBackend):
         self._record(DryRunCommand("servo_joints", q, dt=float(dt)), show=self._servo_steps == 0)
         self._servo_steps += 1
         self._servo_last = q
-        if self.inner is None:
+        if self._sim:
             self._clock += float(dt)
             self._q, self._T = q, None
 
@@ -422,7 +429,7 @@ class DryRunBackend(RobotBackend):
         raise RobotError("dry run has no camera intrinsics: pass --camera-file camera.yaml")
 
     def time(self) -> float:
-        return self.inner.time() if self.inner is not None else self._clock
+        return self._clock if self._sim else self.inner.time()
 
     def stop(self) -> None:
         if self.inner is not None:

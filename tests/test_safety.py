@@ -225,6 +225,16 @@ def test_dry_run_over_a_real_backend_reads_its_state_and_never_moves_it():
     assert inner.calls == [("stop",)]
 
 
+def test_dry_run_can_follow_its_commands_from_the_real_start_state():
+    inner = Recorder()
+    be = DryRunBackend(inner, fk=KIN.fk, printer=None, simulate_motion=True)
+    assert np.allclose(be.joint_positions(), Q0)
+    be.move_joints(Q0 + 0.1, speed=0.5)
+    assert np.allclose(be.joint_positions(), Q0 + 0.1) and np.allclose(be.tcp_pose(), KIN.fk(Q0 + 0.1))
+    assert be.time() == pytest.approx(0.2) and inner.calls == [] and np.allclose(inner.q, Q0)
+    assert be.camera_frame().shape == (48, 64, 3)
+
+
 def test_sigint_stops_the_robot_then_interrupts_and_restores_the_handler():
     inner = Recorder()
     before = signal.getsignal(signal.SIGINT)
