@@ -1,10 +1,12 @@
 """Eye-in-hand calibration: move the robot around a board, take its pose per view, solve AX = XB for T_flange_camera.
 
-`python -m calib.handeye --backend sim|rtde [--robot-ip IP] --board SPEC --camera-file camera.yaml --out handeye.yaml`
-Residual (how methods are ranked): with X solved, each view gives the board in the base frame,
-T_base_board_i = T_base_tool_i X T_camera_board_i; the board is fixed, so these should agree. We report the spread of
-the board corners over views (RMS distance to their mean, mm; the ranking number), of the board origin (mm) and of
-its orientation (RMS angle to the mean rotation, deg).
+`python -m calib.handeye --backend sim|rtde [--robot-ip IP] --board SPEC --camera-file camera.yaml --out handeye.yaml
+ [--dry-run] [--views N] [--save-images DIR]`, or `--views-dir DIR` to solve again from saved views (no robot).
+Methods: OpenCV's Tsai, Park and Daniilidis, plus `reprojection` (X and the board pose refined together on the
+corners' reprojection error, started from the best closed-form X). Residual (how they are ranked): with X solved,
+each view gives the board in the base frame, T_base_board_i = T_base_tool_i X T_camera_board_i; the board is fixed,
+so these should agree. We report the spread of the board corners over views (RMS distance to their mean, mm; the
+ranking number), of the board origin (mm) and of its orientation (RMS angle to the mean rotation, deg).
 """
 from __future__ import annotations
 
