@@ -38,7 +38,8 @@ def look_at(eye, target) -> tuple[np.ndarray, np.ndarray]:
     eye, target = np.asarray(eye, float), np.asarray(target, float)
     back = eye - target
     back /= np.linalg.norm(back)
-    right = np.cross([0.0, 0.0, 1.0], back)
+    up_hint = [0.0, 0.0, 1.0] if abs(back[2]) < 0.999 else [0.0, 1.0, 0.0]  # looking straight down: +y is up
+    right = np.cross(up_hint, back)
     right /= np.linalg.norm(right)
     up = np.cross(back, right)
     R_mj = np.stack([right, up, back], axis=1)

@@ -25,8 +25,8 @@ def build() -> ObjectModel:
                  Material("steel", (0.6, 0.62, 0.65, 1), specular=0.7, shininess=0.7)]
     top = 2 * HH
     keypoints = [("tip", (HL + 0.131, 0, Z0)), ("ferrule_top", (HL + 0.007, 0, Z0 + 0.012)),
-                 ("logo", (0.012, -0.009, top)), ("thumb_mark", (-0.03, 0.011, top)),
-                 ("butt_end", (-HL - 0.009, 0.006, Z0 + 0.004))]
+                 ("logo", (0.018, -0.013, top)), ("thumb_mark", (-0.032, 0.014, top)),
+                 ("butt_end", (-HL - 0.009, -0.01, Z0 + 0.006))]
     return assemble("screwdriver", parts, materials, keypoints, "handle", paint)
 
 

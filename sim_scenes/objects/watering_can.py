@@ -36,7 +36,7 @@ def build() -> ObjectModel:
     keypoints = [("nozzle", rose_c + 0.006 * d), ("filler_cap", (0.032, 0, 2 * TH + 0.013)),
                  ("handle_top", (HX, 0, 0.105 + 0.0085)), ("flower_label", (-0.01, TW, 0.07)),
                  ("front_badge", (TL, -0.022, 0.095)), ("scale_top", (0.02, -TW, 0.1))]
-    return assemble("watering_can", parts, materials, keypoints, "tank", paint, grasp_xy=(-0.018, 0.0))
+    return assemble("watering_can", parts, materials, keypoints, "tank", paint, grasp_xy=(-0.004, 0.0))
 
 
 def paint(obj: ObjectModel) -> dict:
