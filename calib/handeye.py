@@ -540,16 +540,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             views = load_views(args.views_dir, spec, info.K, info.dist)
         else:
             ik = pink_ik()
+            from robot.safety import DryRunBackend, SafeBackend, SafetyLimits
+
+            limits = SafetyLimits.from_yaml(args.safety_file) if args.safety_file else None
             if args.backend == "sim":
-                backend = _sim_backend(spec, args.seed, ik, args.distance)
-                if args.dry_run:
-                    from robot.safety import DryRunBackend
-
-                    backend = DryRunBackend(backend)
+                sim = _sim_backend(spec, args.seed, ik, args.distance)
+                # the same wrappers as on hardware: limits on every move, nothing sent in a dry run
+                backend = SafeBackend(DryRunBackend(sim) if args.dry_run else sim, limits, fk=sim.kin.fk)
             else:
-                from robot.safety import SafetyLimits
-
-                limits = SafetyLimits.from_yaml(args.safety_file) if args.safety_file else None
                 backend, camera = _rtde_backend(args, limits)
             if args.camera_file:
                 from robot.camera import load_camera_file
