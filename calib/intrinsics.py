@@ -51,6 +51,7 @@ class IntrinsicsResult:
     rms: float
     board: str
     views: list[ViewReport] = field(default_factory=list)
+    std: np.ndarray = field(default_factory=lambda: np.zeros(4))  # 1-sigma of (fx, fy, cx, cy) from calibrateCameraExtended, px
 
     @property
     def n_views(self) -> int:
@@ -117,20 +118,20 @@ def calibrate_intrinsics(images: Iterable[tuple[str, np.ndarray]], spec: BoardSp
             raise AnyOKPError(f"only {len(used)} usable board views of {len(reports)} (need {min_views}); "
                               f"rejected: {why or 'none'}")
         flags = DIST_MODELS[dist_model] | cv2.CALIB_USE_LU
-        rms, K, dist, _, _, _, _, errs = cv2.calibrateCameraExtended(
+        rms, K, dist, _, _, std, _, errs = cv2.calibrateCameraExtended(
             [u[1] for u in used], [u[2] for u in used], size, None, None, flags=flags)
-        return rms, K, dist, errs.ravel()
+        return rms, K, dist, errs.ravel(), std.ravel()[:4]
 
-    rms, K, dist, errs = fit()
+    rms, K, dist, errs, std = fit()
     bad = [i for i, e in enumerate(errs) if e > max_view_error_px]
     if bad:
         for i in bad:
             used[i][0].rejected = f"reprojection error {errs[i]:.2f} px over {max_view_error_px} px"
         used = [u for i, u in enumerate(used) if i not in set(bad)]
-        rms, K, dist, errs = fit()
+        rms, K, dist, errs, std = fit()
     for (rep, _, _), e in zip(used, errs):
         rep.error_px = float(e)
-    return IntrinsicsResult(size[0], size[1], K, dist.ravel(), float(rms), str(spec), reports)
+    return IntrinsicsResult(size[0], size[1], K, dist.ravel(), float(rms), str(spec), reports, std)
 
 
 def write_camera_file(path: str | os.PathLike, result: IntrinsicsResult) -> Path:
@@ -151,7 +152,8 @@ def format_report(result: IntrinsicsResult) -> str:
     """Human-readable lines: K, dist, RMS and every view's error or rejection reason."""
     K = result.K
     lines = [f"board {result.board}: {result.n_views} of {len(result.views)} views used, RMS {result.rms:.3f} px",
-             f"fx {K[0, 0]:.2f}  fy {K[1, 1]:.2f}  cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f}  "
+             "  ".join(f"{n} {v:.2f} +- {e:.2f}" for n, v, e in
+                       zip(("fx", "fy", "cx", "cy"), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), result.std)),
              f"dist [{', '.join(f'{d:.4f}' for d in result.dist)}]"]
     for v in result.views:
         state = f"rejected: {v.rejected}" if v.rejected else f"error {v.error_px:.3f} px"
