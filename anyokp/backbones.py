@@ -431,7 +431,10 @@ def _device(device: str | torch.device | None) -> torch.device:
 
 
 def resolve_backbone_name(name: str = "auto") -> str:
-    """A registry name for name; "auto" is dino_vitb8 when its weights are on this machine, else effnet_lite0 (one warning)."""
+    """A registry name for name; "auto" is dino_vitb8 when its weights are on this machine, else effnet_lite0 (one warning).
+
+    An ANYOKP_WEIGHTS_* / ANYOKP_DINO_WEIGHTS variable naming a missing file is an error, not a silent fallback.
+    """
     if not isinstance(name, str) or name.strip().lower() not in BACKBONES + ("auto",):
         raise AnyOKPError(f"unknown backbone {name!r}: choose one of auto, {', '.join(BACKBONES)}")
     name = name.strip().lower()

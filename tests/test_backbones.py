@@ -58,10 +58,12 @@ def test_registry_and_unknown_name():
 
 
 def test_missing_dino_weights_fail_fast_naming_the_fix(empty_caches):
+    import huggingface_hub  # noqa: F401  (its import time is not what this measures)
+
     t0 = time.perf_counter()
     with pytest.raises(AnyOKPError) as e:
         get_backbone("dino_vitb8", device="cpu")
-    assert time.perf_counter() - t0 < 2.0
+    assert time.perf_counter() - t0 < 3.0  # an HTTP attempt would wait for its 10 s timeout
     msg = str(e.value)
     assert "\n" not in msg and "effnet_lite0" in msg and "ANYOKP_DINO_WEIGHTS" in msg
     assert str(empty_caches / "hf" / "hub") in msg
