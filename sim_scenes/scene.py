@@ -77,7 +77,8 @@ class TexturedPlane:
 
 @dataclass
 class SceneConfig:
-    """What to build. `object` is a name in `sim_scenes.objects.OBJECTS` (or an ObjectModel-like object)."""
+    """What to build. `object` is a name in `sim_scenes.objects.OBJECTS` (or an ObjectModel-like object).
+    Distractors that do not fit beside the targets are left out (`Scene.instances` lists what is there)."""
 
     object: Any = "drill"
     n_instances: int = 2
@@ -483,34 +484,88 @@ def _add_planes(spec: mujoco.MjSpec, planes: list[TexturedPlane], asset_dir: Pat
                                 contype=0, conaffinity=0)
 
 
-def _place(rng: np.random.Generator, radii: list[float], n_targets: int, yaw_fn, T_world_base: np.ndarray) -> list[np.ndarray]:
-    """Non-overlapping table poses (world) for objects of the given footprint radii, packed around a random
-    centre: targets inside the workspace, distractors also in a 10 cm band around it; raises when they cannot fit."""
+_FOOTPRINTS: dict[tuple, np.ndarray] = {}
+
+
+def footprint_rect(obj_model: Any) -> np.ndarray:
+    """(2, 2) [[xmin, ymin], [xmax, ymax]] of the object's table footprint in its own frame, measured from the
+    compiled geoms of one instance (cached per object)."""
+    key = (obj_model.name, np.asarray(obj_model.size, float).tobytes())
+    if key not in _FOOTPRINTS:
+        spec = mujoco.MjSpec()
+        spec.compiler.discardvisual = False
+        obj_model.add_to(spec, spec.worldbody, "probe", textures.default_asset_dir(), np.eye(4), None)
+        m = spec.compile()
+        d = mujoco.MjData(m)
+        mujoco.mj_kinematics(m, d)
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        pts = []
+        for g in range(m.ngeom):
+            c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+            local = c[None, :] + signs * h[None, :]
+            pts.append(local @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
+        pts = np.concatenate(pts)[:, :2]
+        _FOOTPRINTS[key] = np.stack([pts.min(axis=0), pts.max(axis=0)])
+    return _FOOTPRINTS[key]
+
+
+def _corners(rect: np.ndarray, xy: np.ndarray, yaw: float, margin: float) -> np.ndarray:
+    (x0, y0), (x1, y1) = rect[0] - margin, rect[1] + margin
+    c = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    return c @ rot_z(yaw)[:2, :2].T + xy
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Separating-axis test of two convex quadrilaterals (4x2 corners)."""
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1)
+        pa, pb = a @ normals.T, b @ normals.T
+        if np.any((pa.max(axis=0) < pb.min(axis=0)) | (pb.max(axis=0) < pa.min(axis=0))):
+            return False
+    return True
+
+
+def _place(rng: np.random.Generator, rects: list[np.ndarray], yaws: list[float], n_targets: int,
+           T_world_base: np.ndarray) -> list[np.ndarray | None]:
+    """Non-overlapping table poses (world) for objects with the given footprints and base-frame yaws, packed
+    around a random centre: targets inside the workspace, distractors also in a 10 cm band around it. Targets
+    that cannot fit raise; a distractor that cannot fit gets None (left out)."""
     lo = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]])
     hi = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]])
-    centre = lo + (hi - lo) * (0.3 + 0.4 * rng.random(2))
-    placed: list[tuple[np.ndarray, float]] = []
-    for k, r in enumerate(radii):
-        band = 0.0 if k < n_targets else 0.10
-        spread = 0.05
-        for attempt in range(3000):
-            ang = rng.uniform(0, 2 * np.pi)
-            xy = centre + math.sqrt(rng.random()) * spread * np.array([math.cos(ang), math.sin(ang)])
-            if (np.all(xy >= lo - band) and np.all(xy <= hi + band)
-                    and all(np.linalg.norm(xy - q) >= r + rq + 0.01 for q, rq in placed)):
+    for restart in range(20):
+        centre = lo + (hi - lo) * (0.3 + 0.4 * rng.random(2))
+        placed: list[np.ndarray] = []
+        xys: list[np.ndarray | None] = []
+        for k, (rect, yaw) in enumerate(zip(rects, yaws)):
+            band = 0.0 if k < n_targets else 0.10
+            spread, found = 0.05, None
+            for attempt in range(400):
+                ang = rng.uniform(0, 2 * np.pi)
+                xy = centre + math.sqrt(rng.random()) * spread * np.array([math.cos(ang), math.sin(ang)])
+                if np.all(xy >= lo - band) and np.all(xy <= hi + band):
+                    c = _corners(rect, xy, yaw, 0.006)
+                    if not any(_overlap(c, q) for q in placed):
+                        found = (xy, c)
+                        break
+                if attempt % 25 == 24:
+                    spread += 0.03
+            if found is None and k < n_targets:
                 break
-            if attempt % 50 == 49:
-                spread += 0.03
+            if found is not None:
+                placed.append(found[1])
+            xys.append(None if found is None else found[0])
         else:
-            raise AnyOKPError(f"cannot place {n_targets} instances and {len(radii) - n_targets} distractors without "
-                              f"overlap in the workspace: use fewer instances or distractors")
-        placed.append((xy, r))
-    poses = []
-    for xy, _ in placed:
-        T = T_world_base @ make_pose(rot_z(yaw_fn()), [xy[0], xy[1], 0.0])
-        T[2, 3] = 0.002  # just above the table: settling drops it into rest
-        poses.append(T)
-    return poses
+            poses: list[np.ndarray | None] = []
+            for xy, yaw in zip(xys, yaws):
+                if xy is None:
+                    poses.append(None)
+                    continue
+                T = T_world_base @ make_pose(rot_z(yaw), [xy[0], xy[1], 0.0])
+                T[2, 3] = 0.002  # just above the table: settling drops it into rest
+                poses.append(T)
+            return poses
+    raise AnyOKPError(f"cannot place {n_targets} instances without overlap in the workspace: use fewer instances")
 
 
 def reference_yaw(obj_model: Any, centre_world: np.ndarray) -> float:
@@ -630,23 +685,21 @@ def build_scene(config: SceneConfig) -> Scene:
         instances.append((f"{obj.name}_0", obj.name, True))
     else:
         distractor_models = _pick_distractors(obj.name, config.distractors, rng)
-        radii = [float(obj.footprint_radius)] * config.n_instances + [float(d.footprint_radius) for d in distractor_models]
         yaw0 = reference_yaw(obj, centre_ws[:3]) - math.pi  # _place takes yaw in the base frame
         yr = math.radians(config.yaw_range_deg)
         n_t = config.n_instances
-        counter = iter(range(len(radii)))
-
-        def yaw_fn() -> float:
-            k = next(counter)
-            return yaw0 + rng.uniform(-yr, yr) if k < n_t else rng.uniform(-math.pi, math.pi)
-
-        poses = _place(rng, radii, n_t, yaw_fn, T_world_base)
+        yaws = [yaw0 + rng.uniform(-yr, yr) for _ in range(n_t)]
+        yaws += [rng.uniform(-math.pi, math.pi) for _ in distractor_models]
+        rects = [footprint_rect(obj)] * n_t + [footprint_rect(d) for d in distractor_models]
+        poses = _place(rng, rects, yaws, n_t, T_world_base)
         for k in range(n_t):
             obj.add_to(spec, spec.worldbody, f"{obj.name}_{k}", asset_dir, poses[k], None)
             instances.append((f"{obj.name}_{k}", obj.name, True))
-        for j, dm in enumerate(distractor_models):
+        for j, (dm, pose) in enumerate(zip(distractor_models, poses[n_t:])):
+            if pose is None:
+                continue
             name = f"distractor_{j}_{dm.name}"
-            dm.add_to(spec, spec.worldbody, name, asset_dir, poses[n_t + j], rng if config.randomize_appearance else None)
+            dm.add_to(spec, spec.worldbody, name, asset_dir, pose, rng if config.randomize_appearance else None)
             instances.append((name, dm.name, False))
     return Scene(config, spec, instances, obj, T_world_base)
 

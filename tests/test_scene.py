@@ -79,11 +79,13 @@ def test_targets_placed_in_workspace_with_bounded_yaw():
         T = sc.instance_pose(i)
         dyaw = (math.atan2(T[1, 0], T[0, 0]) - ref + math.pi) % (2 * math.pi) - math.pi
         assert abs(math.degrees(dyaw)) <= 20.0 + 1e-6
-        xy.append(T[:2, 3])
-    r = sc.object_model.footprint_radius
-    for a in range(len(xy)):
-        for b in range(a + 1, len(xy)):
-            assert np.linalg.norm(xy[a] - xy[b]) >= 2 * r
+        xy.append((T[:2, 3], math.atan2(T[1, 0], T[0, 0])))
+    rect = S.footprint_rect(sc.object_model)
+    assert np.allclose(rect[1] - rect[0], sc.object_model.size[:2], atol=0.01)
+    quads = [S._corners(rect, p, yaw, 0.0) for p, yaw in xy]
+    for a in range(len(quads)):
+        for b in range(a + 1, len(quads)):
+            assert not S._overlap(quads[a], quads[b])
 
 
 def test_same_seed_same_image_bytes_and_other_seed_differs():
