@@ -251,3 +251,37 @@ def test_render_previews_show_textured_objects():
         atomic_write_image(PREVIEW_DIR / f"{name}.png", img)
         centre = img[img.shape[0] // 4: 3 * img.shape[0] // 4, img.shape[1] // 4: 3 * img.shape[1] // 4]
         assert centre.reshape(-1, 3).std(0).max() > 25, f"{name} renders as a flat blob"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", NAMES)
+def test_a_suction_pad_lifts_it_from_the_grasp_pose(name, assets):
+    """A 3x3 cm adhesion pad (as in the scene: gap 4 mm, 50 N) put on the grasp pose lifts the object 15 cm."""
+    obj = get_object(name)
+    spec = floor_spec(obj, assets)
+    g = obj.grasp_pose[:3, 3]
+    pad = spec.worldbody.add_body(name="pad", mocap=True, pos=[g[0], g[1], g[2] + 0.05])
+    pad.add_geom(name="pad", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.015, 0.015, 0.01], friction=[1, 0.005, 0.0001],
+                 margin=0.004, gap=0.004)
+    act = spec.add_actuator(name="suction", trntype=mujoco.mjtTrn.mjTRN_BODY, target="pad")
+    act.set_to_adhesion(50.0)
+    act.ctrlrange = [0.0, 1.0]
+    act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    bid = model.body("obj0").id
+
+    def move(z1, seconds, suction):
+        for z in np.linspace(data.mocap_pos[0, 2], z1, int(seconds / model.opt.timestep)):
+            data.mocap_pos[0, 2], data.ctrl[0] = z, suction
+            mujoco.mj_step(model, data)
+
+    touch = g[2] + 0.01           # pad centre when its face is on the grasp point
+    move(touch + 0.001, 0.5, 0.0)
+    move(touch - 0.001, 0.3, 1.0)
+    move(touch + 0.15, 1.0, 1.0)
+    move(touch + 0.15, 1.0, 1.0)
+    grasp_now = data.xmat[bid].reshape(3, 3) @ g + data.xpos[bid]
+    assert data.xpos[bid][2] > 0.14, f"{name} was not lifted"
+    assert np.linalg.norm(grasp_now[:2] - data.mocap_pos[0, :2]) < 0.02, f"{name} slid off the pad"
+    assert np.degrees(np.arccos(np.clip(data.xmat[bid][8], -1, 1))) < 5.0

@@ -7,7 +7,7 @@ from .model import Material, ObjectModel, Part, assemble, rot
 from .skins import circle, cube_face_images, noise, poly, rect, star, stripes, text
 
 STEEL, WOOD, BLACK, YELLOW = (70, 74, 82), (196, 150, 95), (30, 30, 32), (250, 200, 20)
-HX, HXH, HYH, HZH = 0.085, 0.0225, 0.06, 0.02   # head centre x and half-extents
+HX, HXH, HYH, HZH = 0.082, 0.028, 0.06, 0.02   # head centre x and half-extents
 CLAW_TILT = -25.0                                 # the claw curves up, away from the table
 
 
