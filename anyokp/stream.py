@@ -187,6 +187,15 @@ class LatestFrameSource:
         return False
 
     def _grab_loop(self) -> None:
+        try:
+            self._grab_frames()
+        finally:  # only this thread touches the capture, so a read in progress is never released under it
+            try:
+                self.cap.release()
+            except Exception:
+                pass
+
+    def _grab_frames(self) -> None:
         index, t0 = 0, None
         try:
             while not self._halt.is_set():
@@ -228,12 +237,9 @@ class LatestFrameSource:
             return f
 
     def close(self) -> None:
+        """Stop the grabber; it releases the capture when its current read returns."""
         self._halt.set()
         self._thread.join(timeout=5.0)
-        try:
-            self.cap.release()
-        except Exception:
-            pass
 
 
 def open_source(
@@ -485,7 +491,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The `stream` sub-command's options (shared by `python -m anyokp stream` and `python -m anyokp.stream`)."""
     parser.add_argument("--prototypes", required=True, help=".okp file made by `python -m anyokp learn`")
     parser.add_argument("--source", required=True, help="camera index (0), video file, or URL OpenCV opens")
-    parser.add_argument("--backbone", default="auto", help="feature extractor (must match the prototypes); default auto")
+    parser.add_argument("--backbone", default=None, help="feature extractor (default: the one the prototypes were learned with)")
+    parser.add_argument("--weights", default=None, help="local checkpoint for a DINO backbone (.safetensors or .pth)")
+    parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
+    parser.add_argument("--tau-e", type=float, default=None, help="edge similarity threshold (default per backbone)")
     parser.add_argument("--json-out", default="-", metavar="FILE|-", help="JSON lines, one per processed frame (default: stdout)")
     parser.add_argument("--video-out", metavar="FILE", help="write annotated frames to this video (.mp4/.avi)")
     parser.add_argument("--serve", type=int, metavar="PORT", help="serve annotated frames as MJPEG on this port (0: any free)")
@@ -506,10 +515,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load_detector(args: argparse.Namespace) -> tuple[Detector, Any]:
+    """The AnyOKP model with the backbone and enhancement settings the prototypes were learned with."""
     from . import AnyOKP, Prototypes
 
     protos = Prototypes.load(args.prototypes)
-    return AnyOKP(backbone=args.backbone), protos
+    enh = protos.settings.get("enhance", {})
+    kw = {k: enh[k] for k in ("objectness", "binning", "alpha", "n_seg") if k in enh}
+    if args.tau_e is not None:
+        kw["tau_e"] = args.tau_e
+    okp = AnyOKP(backbone=args.backbone or protos.backbone, device=args.device, weights=args.weights, **kw)
+    okp.check_compatible(protos)
+    return okp, protos
 
 
 def _install_stop_signals(stop: threading.Event, caught: list[str]) -> Callable[[], None]:

@@ -289,3 +289,56 @@ def test_url_source_lost_mid_stream_exits_1_keeping_lines(tmp_path, capsys):
     lines = read_lines(out)
     assert len(lines) > 10
     assert all(len(r["instances"]) in (2, 3) for r in lines)  # the feed's frames, through JPEG and FFmpeg
+
+
+def test_cli_wiring_reports_a_missing_prototypes_file(video, tmp_path, capsys):
+    from anyokp.__main__ import main as anyokp_main
+
+    rc = anyokp_main(["stream", "--prototypes", str(tmp_path / "none.okp"), "--source", str(video)])
+    assert rc == 2 and "none.okp" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_sim_video_through_anyokp(tmp_path, capsys):
+    """A lossless video rendered from the sim (2 drills, camera moving) streamed through AnyOKP + effnet_lite0."""
+    import timm  # noqa: F401  (timm pulls in triton; importing it after a MuJoCo EGL context exists segfaults)
+
+    from anyokp import AnyOKP, Prototypes
+
+    okp = AnyOKP(backbone="effnet_lite0")  # the model before any GL context, see above
+    from sim_scenes.render import Renderer, project_keypoints
+    from sim_scenes.scene import SceneConfig, build_scene, orbit_pose, support_camera_pose
+
+    w, h = 320, 240
+    sup = build_scene(SceneConfig(object="drill", n_instances=1, support=True, with_robot=False))
+    sup.settle()
+    sup.set_survey_camera(support_camera_pose(sup))
+    with Renderer(sup, w, h) as r:
+        srgb = r.rgb("survey")
+        kp = project_keypoints(sup, "survey", w, h, renderer=r)[0]
+    okp.learn(srgb, kp["uv"], names=list(sup.object_model.keypoint_names)).save(tmp_path / "drill.okp")
+    # instances face the robot (world +x of the workspace) like the support view faces its camera
+    scene = build_scene(SceneConfig(object="drill", n_instances=2, seed=3, yaw_range_deg=25, with_robot=False))
+    scene.settle()
+    centre = np.mean([scene.instance_pose(i)[:3, 3] for i in scene.target_indices()], axis=0)
+    video, frames = tmp_path / "sim.mkv", []
+    vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (w, h))  # lossless
+    with Renderer(scene, w, h) as r:
+        for az in (-20.0, -15.0, -10.0, -5.0):
+            scene.set_survey_camera(orbit_pose(centre, az, 55.0, 0.8))
+            frames.append(r.rgb("survey"))
+            vw.write(cv2.cvtColor(frames[-1], cv2.COLOR_RGB2BGR))
+    vw.release()
+    protos = Prototypes.load(tmp_path / "drill.okp")
+    out = tmp_path / "det.jsonl"
+    args = cli_args("--source", str(video), "--json-out", str(out), "--video-out", str(tmp_path / "ann.mp4"))
+    assert stream.run(args, okp, protos) == 0
+    lines = read_lines(out)
+    assert [r["frame"] for r in lines] == [0, 1, 2, 3]
+    assert all(r["backbone"] == "effnet_lite0" and r["latency_ms"] > 0 for r in lines)
+    # the stream reports exactly what the model finds on the frame
+    direct = okp.detect(frames[0], protos).to_json()["instances"]
+    assert lines[0]["instances"] == json.loads(json.dumps(direct))
+    counts = [len(r["instances"]) for r in lines]
+    assert 2 in counts and max(counts) <= 3, counts
+    assert "end of file: 4 frames processed, 0 dropped" in capsys.readouterr().err
