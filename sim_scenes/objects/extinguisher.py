@@ -26,17 +26,20 @@ def build() -> ObjectModel:
         Part("gauge", "cylinder", (0.009, 0.006), (-0.004, -0.02, HEAD_Z), 0.004, "gauge", rot("x", 90)),
         Part.segment("hose_a", "capsule", 0.006, (0.02, 0, HEAD_Z - 0.004), (HOSE_X, 0, BODY_TOP), 0.01, "black"),
         Part.segment("hose_b", "capsule", 0.006, (HOSE_X, 0, BODY_TOP), (HOSE_X, 0, 0.075), 0.015, "black"),
+        Part("clamp", "cylinder", (0.0078, 0.004), (HOSE_X, 0, BODY_TOP - 0.006), 0.002, "yellow"),
         Part("nozzle", "cylinder", (0.009, 0.014), (HOSE_X, 0, 0.062), 0.01, "nozzle"),
     ]
     materials = [Material("body", specular=0.6, shininess=0.6, texture="wrap"),
                  Material("red", (0.78, 0.1, 0.1, 1), specular=0.6, shininess=0.6),
                  Material("black", (0.1, 0.1, 0.1, 1), specular=0.2),
+                 Material("yellow", (0.98, 0.78, 0.08, 1), specular=0.4),
                  Material("brass", (0.75, 0.6, 0.25, 1), specular=0.8, shininess=0.7),
                  Material("head", specular=0.6, texture="cube"), Material("lever", specular=0.5, texture="cube"),
                  Material("gauge", specular=0.5, texture="wrap"), Material("nozzle", specular=0.3, texture="wrap")]
     a = np.deg2rad(200.0)
     keypoints = [("nozzle", (HOSE_X + 0.009, 0, 0.062)), ("gauge", (-0.004, -0.026, HEAD_Z)),
-                 ("lever_tip", (-0.034, 0.01, LEVER_Z + 0.003)), ("pictogram", (-R, 0, 0.105)),
+                 ("lever_tip", (-0.034, 0.01, LEVER_Z + 0.003)), ("lever_back", (0.02, -0.011, LEVER_Z + 0.003)),
+                 ("hose_bend", (HOSE_X, 0, BODY_TOP + 0.006)), ("pictogram", (-R, 0, 0.105)),
                  ("class_badge", (R * np.cos(a), R * np.sin(a), 0.045))]
     return assemble("extinguisher", parts, materials, keypoints, "lever", paint)
 
@@ -75,6 +78,9 @@ def paint(obj: ObjectModel) -> dict:
     r, d = rd(top, "lever", "lever_tip")
     circle(top, (r, d), 0.005, (250, 200, 20))
     text(top, "PULL", (r + 0.012, -d), 0.0045, (250, 200, 20), rotate=1)
+    r, d = rd(top, "lever", "lever_back")
+    rect(top, (r, d), (0.008, 0.008), (40, 110, 220))
+    rect(top, (r, d), (0.003, 0.003), WHITE)
 
     gauge = obj.part("gauge").wrap_canvas(WHITE)  # the outer disc shows the whole image, turned half a turn
     g = gauge.img
