@@ -17,6 +17,7 @@ def small_dataset(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_round_trip(small_dataset):
     ds = D.load_dataset(small_dataset)
     assert ds.seed == 7 and len(ds) == 1
@@ -51,6 +52,7 @@ def test_round_trip(small_dataset):
     assert "support_image: support.png" in card and "support_keypoints: support.json" in card
 
 
+@pytest.mark.slow
 def test_refuses_to_overwrite_then_overwrites(small_dataset):
     before = (small_dataset / "dataset.json").read_bytes()
     with pytest.raises(AnyOKPError, match="already exists"):

@@ -111,6 +111,7 @@ def test_survey_camera_takes_the_given_pose():
         sc.camera_pose("nope")
 
 
+@pytest.mark.slow
 def test_suction_pad_lifts_a_box():
     """Suction on over a paper box, then the arm rises: the box comes along (adhesion, no weld)."""
     sc = S.build_scene(S.SceneConfig(object="paper_box", n_instances=1, seed=0))
