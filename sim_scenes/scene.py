@@ -641,8 +641,8 @@ def support_distance(obj_model: Any) -> float:
 
 def build_scene(config: SceneConfig) -> Scene:
     """Build and compile a scene from its config; objects are dropped just above the table (call `settle`)."""
-    if not 1 <= config.n_instances <= 8:
-        raise AnyOKPError(f"n_instances = {config.n_instances}: use 1 to 8 instances")
+    if not 0 <= config.n_instances <= 8:
+        raise AnyOKPError(f"n_instances = {config.n_instances}: use 0 (an empty table, e.g. for calibration) to 8")
     if config.distractors < 0:
         raise AnyOKPError("distractors must be 0 or more")
     obj = _resolve_object(config.object)
@@ -685,7 +685,7 @@ def build_scene(config: SceneConfig) -> Scene:
         instances.append((f"{obj.name}_0", obj.name, True))
     else:
         distractor_models = _pick_distractors(obj.name, config.distractors, rng)
-        yaw0 = reference_yaw(obj, centre_ws[:3]) - math.pi  # _place takes yaw in the base frame
+        yaw0 = reference_yaw(obj, centre_ws[:3]) - math.pi if config.n_instances else 0.0  # base-frame yaw
         yr = math.radians(config.yaw_range_deg)
         n_t = config.n_instances
         yaws = [yaw0 + rng.uniform(-yr, yr) for _ in range(n_t)]

@@ -193,11 +193,17 @@ def test_textured_plane_image_mapping():
         assert pix.argmax() == colour and pix.max() > 80, (px, py, pix)
 
 
+def test_empty_table_scene():
+    sc = S.build_scene(S.SceneConfig(object="paper_box", n_instances=0))
+    sc.settle()
+    assert sc.instances == [] and sc.object_speeds() == (0.0, 0.0)
+
+
 def test_bad_config_raises_clear_errors():
     with pytest.raises(AnyOKPError, match="unknown object"):
         S.build_scene(S.SceneConfig(object="teapot_xyz"))
     with pytest.raises(AnyOKPError, match="n_instances"):
-        S.build_scene(S.SceneConfig(object="paper_box", n_instances=0))
+        S.build_scene(S.SceneConfig(object="paper_box", n_instances=-1))
     with pytest.raises(AnyOKPError, match="support"):
         S.build_scene(S.SceneConfig(object="paper_box", n_instances=2, support=True))
     sc = S.build_scene(S.SceneConfig(object="paper_box", n_instances=1, with_robot=False))
