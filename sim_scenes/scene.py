@@ -40,7 +40,7 @@ TCP_OFFSET = STEM_LENGTH + 2 * PAD_HALF[2]  # pad face along tool0 z
 SUCTION_GAP = 0.004
 SUCTION_GAIN = 50.0  # N, about 10x the weight of the heaviest (0.5 kg) object
 
-# Wrist camera: 640x480 with fx = fy = 500 px (65.2 deg horizontal field of view), on a bracket 8 cm to the
+# Wrist camera: 640x480 with fx = fy = 500 px (65.2 deg horizontal field of view), on a bracket 8.5 cm to the
 # side of the tool axis at the flange plane, tilted 17 deg toward the axis so that both the pad's lower edge
 # (bottom of the image) and the objects under the pad at pre-grasp height are in view.
 CAMERA_WIDTH, CAMERA_HEIGHT, CAMERA_FOCAL_PX = 640, 480, 500.0
