@@ -1,7 +1,7 @@
 """A ChArUco board on the sim table and the sim robot that looks at it: the calibration target for CI and demos.
 
-The board is a `TexturedPlane` lying face up on the table in front of the robot; the scene's one object instance
-is moved off the table (behind the robot) so it cannot hide the board. Views then come from the wrist camera of
+The board is a `TexturedPlane` lying face up on the table in front of the robot, on an otherwise empty table.
+Views then come from the wrist camera of
 `robot.backends.sim.SimBackend` as the arm moves, exactly as on hardware.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ DEFAULT_SIM_BOARD = "charuco:9x7:0.025:0.018:DICT_5X5_100"
 BOARD_XY_BASE = (0.47, 0.0)  # the workspace centre the scene's home pose looks at
 
 
-def board_plane_pose(spec: BoardSpec, T_world_base: np.ndarray, xy_base=BOARD_XY_BASE, yaw_deg: float = 0.0,
+def board_plane_pose(T_world_base: np.ndarray, xy_base=BOARD_XY_BASE, yaw_deg: float = 0.0,
                      height: float = 0.0005) -> np.ndarray:
     """World pose of the board's TexturedPlane: face up, centred at `xy_base` (base frame), yawed about z."""
     T_base_plane = np.eye(4)
@@ -48,25 +48,17 @@ def T_plane_board(spec: BoardSpec, px_per_square: int = 80, margin_squares: floa
 def build_board_scene(spec: BoardSpec, seed: int = 0, xy_base=BOARD_XY_BASE, yaw_deg: float = 0.0,
                       px_per_square: int = 80):
     """A sim scene with the board on the table and no object near it; returns (scene, T_world_board)."""
-    from sim_scenes.scene import SceneConfig, TexturedPlane, build_scene
-    import mujoco
+    from sim_scenes.scene import SceneConfig, TexturedPlane, build_scene, make_pose, rot_z
 
     if spec.kind != "charuco":
         raise AnyOKPError("the sim calibration board must be a ChArUco board (its pose is unambiguous)")
-    from sim_scenes.scene import make_pose, rot_z
 
     T_pb, img = T_plane_board(spec, px_per_square)
     # a provisional base frame: the scene's T_world_base is fixed (yaw pi about the origin)
     T_world_base = make_pose(rot_z(math.pi), [0.0, 0.0, 0.0])
-    T_world_plane = board_plane_pose(spec, T_world_base, xy_base, yaw_deg)
+    T_world_plane = board_plane_pose(T_world_base, xy_base, yaw_deg)
     plane = TexturedPlane("calib_board", img.rgb, img.size_m, T_world_plane)
-    scene = build_scene(SceneConfig(object="paper_box", n_instances=1, seed=seed, planes=[plane]))
+    scene = build_scene(SceneConfig(object="paper_box", n_instances=0, seed=seed, planes=[plane]))
     if not np.allclose(scene.T_world_base, T_world_base):
         raise AnyOKPError("the sim scene's base frame changed: update calib.sim_views")
-    # move the one object instance off the table, behind the robot, before anything settles
-    inst = scene.instances[0]
-    m, d = scene.model, scene.data
-    qadr = m.jnt_qposadr[m.body_jntadr[inst.body_id]]
-    d.qpos[qadr:qadr + 3] = [0.3, 0.65, 0.002]
-    mujoco.mj_forward(m, d)
     return scene, T_world_plane @ T_pb
