@@ -196,8 +196,8 @@ def assemble(name: str, parts: list[Part], materials: list[Material], keypoints:
              grasp_part: str, painter: Painter, grasp_xy: tuple[float, float] | None = None) -> ObjectModel:
     """Build an ObjectModel: shift everything so the origin is the bottom centre, derive size, mass, COM and grasp.
 
-    The grasp is the pad centre on the top face of box `grasp_part`, over the centre of mass (or at `grasp_xy`),
-    kept far enough inside the face that the whole 3x3 cm pad touches it.
+    The grasp is the pad centre on the top face of box `grasp_part`, over the centre of mass (or at `grasp_xy`, in
+    the same authoring frame as the parts), kept far enough inside the face that the whole 3x3 cm pad touches it.
     """
     if not 4 <= len(keypoints) <= 8:
         raise AnyOKPError(f"object '{name}' has {len(keypoints)} keypoints: give 4 to 8")

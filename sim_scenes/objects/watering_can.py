@@ -8,9 +8,9 @@ from .model import Material, ObjectModel, Part, assemble
 from .skins import circle, cube_face_images, line, noise, poly, rect, star, stripes, text
 
 GREEN, YELLOW, WHITE, INK = (40, 140, 70), (250, 205, 30), (245, 245, 240), (25, 40, 30)
-TL, TW, TH = 0.06, 0.045, 0.06       # tank half-extents
-SPOUT0, SPOUT1 = np.array([TL - 0.004, 0.0, 0.03]), np.array([0.122, 0.0, 0.108])
-HX = -0.083                          # x of the vertical handle grip
+TL, TW, TH = 0.05, 0.045, 0.065      # tank half-extents
+SPOUT0, SPOUT1 = np.array([TL - 0.004, 0.0, 0.03]), np.array([0.136, 0.0, 0.128])
+HX = -0.072                          # x of the vertical handle grip
 
 
 def build() -> ObjectModel:
@@ -20,12 +20,12 @@ def build() -> ObjectModel:
     spout = Part.segment("spout", "capsule", 0.0065, SPOUT0, SPOUT1, 0.02, "plastic")
     parts = [
         Part("tank", "box", (TL, TW, TH), (0, 0, TH), 0.21, "tank"),
-        Part("filler", "cylinder", (0.018, 0.007), (0.032, 0, 2 * TH + 0.006), 0.012, "cap"),
+        Part("filler", "cylinder", (0.018, 0.007), (0.031, 0, 2 * TH + 0.006), 0.012, "cap"),
         spout,
         Part("collar", "cylinder", (0.011, 0.006), tuple((SPOUT0 + 0.004 * d).tolist()), 0.005, "yellow", spout.R),
         Part.segment("rose", "cylinder", 0.016, rose_c - 0.006 * d, rose_c + 0.006 * d, 0.01, "rose"),
-        Part.segment("grip", "capsule", 0.0085, (HX, 0, 0.035), (HX, 0, 0.105), 0.02, "yellow"),
-        Part.segment("bar_top", "capsule", 0.0075, (-TL + 0.005, 0, 0.105), (HX, 0, 0.105), 0.01, "yellow"),
+        Part.segment("grip", "capsule", 0.0085, (HX, 0, 0.035), (HX, 0, 0.115), 0.02, "yellow"),
+        Part.segment("bar_top", "capsule", 0.0075, (-TL + 0.005, 0, 0.115), (HX, 0, 0.115), 0.01, "yellow"),
         Part.segment("bar_low", "capsule", 0.0075, (-TL + 0.005, 0, 0.035), (HX, 0, 0.035), 0.01, "yellow"),
     ]
     materials = [Material("tank", specular=0.3, shininess=0.4, texture="cube"),
@@ -33,9 +33,9 @@ def build() -> ObjectModel:
                  Material("plastic", (0.16, 0.55, 0.27, 1), specular=0.3),
                  Material("yellow", (0.98, 0.8, 0.12, 1), specular=0.3),
                  Material("rose", specular=0.4, texture="wrap")]
-    keypoints = [("nozzle", rose_c + 0.006 * d), ("filler_cap", (0.032, 0, 2 * TH + 0.013)),
-                 ("handle_top", (HX, 0, 0.105 + 0.0085)), ("flower_label", (-0.01, TW, 0.07)),
-                 ("front_badge", (TL, -0.022, 0.095)), ("scale_top", (0.02, -TW, 0.1))]
+    keypoints = [("nozzle", rose_c + 0.006 * d), ("filler_cap", (0.031, 0, 2 * TH + 0.013)),
+                 ("handle_top", (HX, 0, 0.115 + 0.0085)), ("flower_label", (-0.008, TW, 0.075)),
+                 ("front_badge", (TL, -0.022, 0.1)), ("scale_top", (0.015, -TW, 0.11))]
     return assemble("watering_can", parts, materials, keypoints, "tank", paint, grasp_xy=(-0.004, 0.0))
 
 
