@@ -449,7 +449,8 @@ def load_views(folder: str | os.PathLike, spec: BoardSpec, K: np.ndarray, dist: 
 
 
 def _sim_backend(spec: BoardSpec, seed: int, ik: IKFunction, distance: float):
-    """The sim robot with the board on its table, at a start pose whose tool axis points at the board centre."""
+    """The sim robot with the board on its table, at a start pose whose tool axis points at the board centre;
+    returns (backend, T_base_board) — the board pose is ground truth for tests only."""
     from robot.backends.sim import SimBackend
 
     from .sim_views import build_board_scene
@@ -463,7 +464,7 @@ def _sim_backend(spec: BoardSpec, seed: int, ik: IKFunction, distance: float):
     if q is None:
         raise AnyOKPError("no reachable start pose above the sim board")
     backend.reset_arm(q)  # scene setup: the arm starts above the board, as a user would jog it on hardware
-    return backend
+    return backend, T_base_board
 
 
 def _rtde_backend(args, limits):
@@ -544,7 +545,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             limits = SafetyLimits.from_yaml(args.safety_file) if args.safety_file else None
             if args.backend == "sim":
-                sim = _sim_backend(spec, args.seed, ik, args.distance)
+                sim, _ = _sim_backend(spec, args.seed, ik, args.distance)
                 # the same wrappers as on hardware: limits on every move, nothing sent in a dry run
                 backend = SafeBackend(DryRunBackend(sim) if args.dry_run else sim, limits, fk=sim.kin.fk)
             else:

@@ -195,15 +195,19 @@ def test_cli_bad_input_exits_2_and_writes_nothing(args, tmp_path, capsys):
 # --- the sim (offscreen MuJoCo) --------------------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_sim_dry_run_plans_without_moving(ik):
+def test_sim_board_view_and_dry_run_without_moving(ik):
     from calib.handeye import _sim_backend
     from calib.sim_views import DEFAULT_SIM_BOARD
     from robot.safety import DryRunBackend
 
     spec = parse_board_spec(DEFAULT_SIM_BOARD)
-    sim = _sim_backend(spec, 0, ik, 0.4)
+    sim, T_base_board = _sim_backend(spec, 0, ik, 0.4)
     try:
         q0 = sim.joint_positions()
+        # the rendered board is where the scene put it (TexturedPlane image mapping and board frame agree)
+        start = ViewCollector(sim, spec, sim.camera_info().K, np.zeros(5), ik).observe()
+        dt, dr = _err(start.T_camera_board, np.linalg.inv(sim.tcp_pose() @ sim.scene.T_tool0_camera) @ T_base_board)
+        assert start.n_corners == 48 and dt < 1.0 and dr < 0.5
         dry = DryRunBackend(sim, printer=None)
         col = ViewCollector(dry, spec, sim.camera_info().K, np.zeros(5), ik, config=CollectConfig(n_views=12),
                             log=lambda s: None)
