@@ -35,6 +35,8 @@ class SourceError(AnyOKPError):
 
 
 class Detector(Protocol):
+    """What the stream needs of a model: `AnyOKP`, or anything with the same `detect`."""
+
     def detect(self, rgb: np.ndarray, protos: Any) -> Detection: ...
 
 
@@ -119,6 +121,7 @@ class SequentialSource:
         return f
 
     def close(self) -> None:
+        """Release the file."""
         self.cap.release()
 
 
@@ -302,11 +305,13 @@ class JsonLines:
         self._f, self._own = open(p, "w", encoding="utf-8"), True
 
     def write(self, obj: dict) -> None:
+        """Append one line and flush it."""
         if self._f is not None:
             self._f.write(json.dumps(obj) + "\n")
             self._f.flush()
 
     def close(self) -> None:
+        """Flush to disk and close (stdout is left open)."""
         if self._f is not None and self._own:
             self._f.flush()
             os.fsync(self._f.fileno())
@@ -321,11 +326,16 @@ class VideoOut:
 
     FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
 
-    def __init__(self, path: str, fps: float, overwrite: bool = False) -> None:
-        self.path = check_output_path(path, overwrite)
-        ext = self.path.suffix.lower()
-        if ext not in self.FOURCC:
+    @classmethod
+    def check_path(cls, path: str, overwrite: bool = False) -> Path:
+        """Refuse a missing folder, an existing file (unless `overwrite`) or an extension OpenCV cannot write."""
+        p = check_output_path(path, overwrite)
+        if p.suffix.lower() not in cls.FOURCC:
             raise AnyOKPError(f"--video-out '{path}': use a .mp4, .avi, .mkv, .mov or .m4v file name")
+        return p
+
+    def __init__(self, path: str, fps: float, overwrite: bool = False) -> None:
+        self.path = self.check_path(path, overwrite)
         self.tmp = self.path.with_name(f".{self.path.stem}.partial{self.path.suffix}")
         self.fps = float(fps)
         self.frames = 0
@@ -333,6 +343,7 @@ class VideoOut:
         self._last: tuple[int, np.ndarray] | None = None
 
     def write(self, rgb: np.ndarray, index: int) -> None:
+        """Append the annotated frame of source frame `index` (RGB), holding the previous one over any gap."""
         bgr = np.ascontiguousarray(rgb[..., ::-1])
         if self._w is None:
             h, w = bgr.shape[:2]
@@ -351,6 +362,7 @@ class VideoOut:
         self._last = (index, bgr)
 
     def close(self) -> None:
+        """Release the writer and move the finished file to its name."""
         if self._w is None:
             return
         self._w.release()
@@ -566,7 +578,11 @@ def run(args: argparse.Namespace, detector: Detector | None = None, protos: Any 
         if args.json_out not in (None, "-"):
             check_output_path(args.json_out, args.overwrite)
         if args.video_out:
-            check_output_path(args.video_out, args.overwrite)
+            VideoOut.check_path(args.video_out, args.overwrite)
+        if args.max_fps is not None and not args.max_fps > 0:
+            raise AnyOKPError(f"--max-fps {args.max_fps}: give a positive number of frames per second")
+        if args.reconnects < 0 or args.reconnect_delay < 0:
+            raise AnyOKPError("--reconnects and --reconnect-delay must be 0 or more")
         if detector is None:
             detector, protos = _load_detector(args)
         source = open_source(args.source, args.realtime, args.reconnects, args.reconnect_delay, log=log)

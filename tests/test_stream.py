@@ -130,6 +130,20 @@ def test_realtime_slow_detector_drops_frames_latency_bounded(video, tmp_path, ca
     assert "dropped" in capsys.readouterr().err
 
 
+def test_max_fps_throttles_and_bad_options_are_refused(video, tmp_path, capsys):
+    out = tmp_path / "det.jsonl"
+    t0 = time.perf_counter()
+    rc = stream.run(cli_args("--source", str(video), "--json-out", str(out), "--max-fps", "60"), MarkerDetector(), None)
+    assert rc == 0 and time.perf_counter() - t0 >= 29 / 60  # every frame, at most 60 per second
+    assert len(read_lines(out)) == 30
+    for bad, msg in ((["--video-out", str(tmp_path / "a.gif")], "use a .mp4"), (["--max-fps", "0"], "positive"),
+                     (["--video-out", str(tmp_path / "no" / "a.mp4")], "does not exist")):
+        capsys.readouterr()
+        rc = stream.run(cli_args("--source", str(video), "--json-out", str(tmp_path / "x.jsonl"), *bad), MarkerDetector(), None)
+        assert rc == 2 and msg in capsys.readouterr().err
+    assert not (tmp_path / "x.jsonl").exists()
+
+
 class FakeCamera:
     """A capture that yields frames at `fps` and fails after `n` frames (a camera unplugged mid-stream)."""
 
