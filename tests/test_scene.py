@@ -1,7 +1,6 @@
 """The MuJoCo world: FK agrees with Pinocchio, camera mounts, seeded placement, settling, determinism, planes."""
 import math
 
-import mujoco
 import numpy as np
 import pytest
 
