@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from . import backbones as _bb
-from .enhance import binned_sq_norms, objectness_attention
+from .enhance import binned_sq_norms, objectness_attention, objectness_map
 from .errors import AnyOKPError
 from .grouping import edge_descriptors, edge_similarity, group_candidates
 from .imageio import to_rgb_uint8
@@ -93,18 +93,22 @@ class AnyOKP:
                     f"{k}={mine[part].get(k)!r}: use --backbone {protos.backbone} with the same settings, or learn them again")
 
     # -- features ------------------------------------------------------------------------------------------
-    def features(self, rgb: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, Letterbox]:
+    def features(self, rgb: np.ndarray, timings: dict | None = None) -> tuple[torch.Tensor, torch.Tensor, Letterbox]:
         """Backbone + objectness attention: (Z_A (D, 64, 64), objectness O (64, 64) in [-1, 1], letterbox)."""
+        t0 = time.perf_counter()
         rgb = to_rgb_uint8(rgb)
         lb = Letterbox(rgb.shape[1], rgb.shape[0], self.backbone.input_size, self.backbone.grid)
         x = torch.from_numpy(lb.image(rgb)).to(self.device).permute(2, 0, 1)[None].float().div_(255.0)
         with torch.inference_mode():
             z = self.backbone.extract(x)[0].float()
+            t1 = _sync_time(self.device)
             if self.objectness:
                 z, o = objectness_attention(z, self.alpha)
             else:
-                from .enhance import objectness_map
                 o = objectness_map(z)
+        if timings is not None:
+            timings["backbone"] = t1 - t0
+            timings["objectness"] = _sync_time(self.device) - t1
         return z, o, lb
 
     # -- learning -----------------------------------------------------------------------------------------
@@ -156,22 +160,19 @@ class AnyOKP:
         H, W = rgb.shape[:2]
         protos = protos if protos.support_features.device == self.device else protos.to(self.device)
         timings: dict[str, float] = {}
-        z, o, lb = self.features(rgb)
-        if self.device.type == "cuda":
-            torch.cuda.synchronize()
-        t1 = time.perf_counter()
-        timings["backbone"] = t1 - t0
+        z, o, lb = self.features(rgb, timings)
+        t1 = _sync_time(self.device)
         with torch.inference_mode():
             if self.fast:
                 idx, sim = best_prototypes(protos.support_features, z, self.binning, protos.support_sq_norms)
             else:
                 idx, sim = best_prototypes_reference(protos.support_features, z, self.binning)
-            cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp, self.nms_radius)
-            t2 = time.perf_counter()
+            t2 = _sync_time(self.device)
             timings["bpp"] = t2 - t1
+            cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp, self.nms_radius)
+            t3 = _sync_time(self.device)
+            timings["nms"] = t3 - t2
             pairs, phi = self._candidate_edges(z, cands, protos)
-            t3 = time.perf_counter()
-            timings["edges"] = t3 - t2
         cands_np = cands.cpu().numpy().astype(np.float64)
         ident = cands_np[:, 0].astype(int)
         mk = self.min_keypoints if self.min_keypoints is not None else default_min_keypoints(protos.n_kp)
@@ -210,6 +211,13 @@ class AnyOKP:
         desc = edge_descriptors(z, xy[a], xy[b], self.n_seg)
         phi = edge_similarity(desc, protos.edge_prototypes[e])
         return torch.stack([a, b], 1).cpu().numpy(), phi.cpu().numpy().astype(np.float64)
+
+
+def _sync_time(device: torch.device) -> float:
+    """perf_counter after the device's queued work is done (CUDA runs asynchronously)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter()
 
 
 def _check_keypoints(keypoints, width: int, height: int) -> np.ndarray:

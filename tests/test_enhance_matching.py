@@ -100,3 +100,22 @@ def test_nms_keeps_one_peak_per_blob_and_refines_subcell():
     k, x, y, sc = c[0].tolist()
     assert sc == pytest.approx(0.9)
     assert 5.5 < x < 6.5 and 5.5 < y < 6.0  # pulled toward the strong right neighbour, less toward the weak lower one
+
+
+def test_fast_detect_never_builds_the_17d_map(monkeypatch):
+    """The fast path must not call the concatenating binning (issue: no 17 D-channel tensor allocated)."""
+    import anyokp.enhance as enhance
+    import anyokp.matching as matching
+    from anyokp import AnyOKP
+
+    def forbidden(*a, **k):
+        raise AssertionError("17 D binned map built on the fast path")
+
+    monkeypatch.setattr(enhance, "bin_features", forbidden)
+    monkeypatch.setattr(matching, "bin_features", forbidden)
+    okp = AnyOKP(backbone="effnet_lite0", device="cpu")
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (200, 240, 3), dtype=np.uint8)
+    protos = okp.learn(img, np.array([[50.0, 60.0], [150.0, 90.0], [100.0, 150.0]]))
+    det = okp.detect(img, protos)
+    assert det.timings["bpp"] > 0
