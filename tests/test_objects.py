@@ -164,7 +164,7 @@ def test_textures_are_deterministic_and_written_once(tmp_path):
     assert all(model.material(i).name.startswith(("box_a_", "box_b_")) for i in range(model.nmat))
     assert all(model.texture(i).name.startswith(("box_a_", "box_b_")) for i in range(model.ntex))
     a, b = model.material("box_a_carton").rgba, model.material("box_b_carton").rgba
-    assert not np.array_equal(a, b) and np.allclose(a, b, atol=0.05)   # a slight tint, same texture files
+    assert not np.array_equal(a, b) and np.allclose(a, b, atol=0.061)   # a slight tint, same texture files
     with pytest.raises(AnyOKPError, match="prefix"):
         obj.add_to(spec, spec.worldbody, "bad name", tmp_path, np.eye(4))
 

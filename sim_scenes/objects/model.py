@@ -11,6 +11,7 @@ import numpy as np
 
 from anyokp.errors import AnyOKPError
 
+from ..textures import save_texture
 from .skins import CUBE_FACES, FaceCanvas, WrapCanvas
 
 KINDS = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -155,10 +156,8 @@ class ObjectModel:
                pose: np.ndarray, rng: np.random.Generator | None = None) -> mujoco.MjsBody:
         """Add one free-floating instance named `prefix` at `pose` (4x4, parent frame); textures go to asset_dir once.
 
-        With an rng the instance gets a slight colour tint (at most 4 % per channel); the printed patterns stay.
+        With an rng the instance gets a slight colour tint (at most 6 % darker per channel); the printed patterns stay.
         """
-        from sim_scenes.textures import save_texture
-
         if not prefix or not prefix.replace("_", "").isalnum():
             raise AnyOKPError(f"instance prefix '{prefix}' must be a non-empty name of letters, digits and '_'")
         T = np.asarray(pose, float)
@@ -168,7 +167,7 @@ class ObjectModel:
         mujoco.mju_mat2Quat(quat, np.ascontiguousarray(T[:3, :3]).ravel())
         body = parent.add_body(name=prefix, pos=T[:3, 3].tolist(), quat=quat.tolist())
         body.add_freejoint(name=f"{prefix}_free")
-        tint = np.ones(3) if rng is None else 1.0 + rng.uniform(-0.04, 0.04, 3)
+        tint = np.ones(3) if rng is None else 1.0 - rng.uniform(0.0, 0.06, 3)
         images = self.texture_images()
         for m in self.materials:
             rgba = [*np.clip(np.asarray(m.rgba[:3]) * tint, 0, 1).tolist(), m.rgba[3]]
