@@ -41,13 +41,19 @@ def box_pass(src: torch.Tensor, dst: torch.Tensor, axes: tuple[int, ...], step: 
     """dst (+)= sum over t in {-step, 0, step} of src shifted by t along all `axes` together, zero outside.
 
     axes (0, 2) or (1, 3) is a joint shift of query and support (binning); a single axis is a plain box filter.
+    Without `accumulate`, the copy is fused into the first shifted add (one pass less over memory).
     """
     lo, hi = _slices(axes, src.shape[axes[0]], step)
     if accumulate:
         dst += src
+        dst[hi] += src[lo]
     else:
-        dst.copy_(src)
-    dst[hi] += src[lo]
+        torch.add(src[hi], src[lo], out=dst[hi])
+        n = src.shape[axes[0]]
+        for ax in axes:  # the slabs the shifted add did not write: their sources are outside, plain copy
+            edge = [slice(None)] * 4
+            edge[ax] = slice(0, step)
+            dst[tuple(edge)] = src[tuple(edge)]
     dst[lo] += src[hi]
     return dst
 
