@@ -181,16 +181,21 @@ def test_live_camera_lost_reconnects_then_gives_up(tmp_path):
 
     src = stream.open_source("0", reconnects=2, reconnect_delay=0.05, opener=opener, log=open(os.devnull, "w"))
     out = tmp_path / "det.jsonl"
-    sink = stream.JsonLines(str(out))
-    summ = stream.run_stream(src, MarkerDetector(0.04), None, json_out=sink, status_every=0)
+    sink, vid = stream.JsonLines(str(out)), stream.VideoOut(str(tmp_path / "ann.avi"), 100.0)
+    summ = stream.run_stream(src, MarkerDetector(0.04), None, json_out=sink, video_out=vid, status_every=0)
     src.close()
     sink.close()
+    vid.close()
     assert opened == ["camera"] * 4  # first open, one successful reconnect, two failed attempts
     assert src.reconnected == 1
     assert summ.error and "camera 0 disconnected and 2 reconnect attempts failed" in summ.error
     lines = read_lines(out)
     assert len(lines) == summ.processed > 5
     assert summ.dropped > 0 and max(summ.latencies_ms) < 300  # no drops would mean ~1.8 s by the end
+    # the annotated video is complete up to the loss: dropped frames hold the previous drawing
+    cap = cv2.VideoCapture(str(tmp_path / "ann.avi"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == lines[-1]["frame"] - lines[0]["frame"] + 1
+    cap.release()
 
 
 def test_bad_sources_exit_1_with_message(tmp_path, capsys):
