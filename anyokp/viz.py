@@ -66,7 +66,7 @@ def _pt(u: float, v: float) -> tuple[int, int]:
 def _text(img: np.ndarray, text: str, org: tuple[int, int], st: dict, color=(255, 255, 255)) -> None:
     """Anti-aliased text with a dark outline (a dilated copy of its own mask) so it reads on any background."""
     (tw, th), base = cv2.getTextSize(text, _FONT, st["font"], st["text"])
-    m = 2  # outline width
+    m = st["text"] + 1  # outline width
     x0, y0 = org[0] - m, org[1] - th - m
     mask = np.zeros((th + base + 2 * m, tw + 2 * m), np.uint8)
     cv2.putText(mask, text, (m, th + m), _FONT, st["font"], 255, st["text"], cv2.LINE_AA)
