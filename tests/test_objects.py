@@ -285,3 +285,17 @@ def test_a_suction_pad_lifts_it_from_the_grasp_pose(name, assets):
     assert data.xpos[bid][2] > 0.14, f"{name} was not lifted"
     assert np.linalg.norm(grasp_now[:2] - data.mocap_pos[0, :2]) < 0.02, f"{name} slid off the pad"
     assert np.degrees(np.arccos(np.clip(data.xmat[bid][8], -1, 1))) < 5.0
+
+
+def test_cli_lists_objects_and_writes_cards(tmp_path, capsys):
+    from sim_scenes.objects.__main__ import main
+
+    assert main(["list"]) == 0
+    assert all(n in capsys.readouterr().out for n in NAMES)
+    assert main(["card", "hammer", "--out", str(tmp_path / "hammer.yaml")]) == 0
+    card = yaml.safe_load((tmp_path / "hammer.yaml").read_text())
+    assert card["prototypes"] == "hammer.okp" and card["support_keypoints"] == "hammer_support.json"
+    assert main(["card", "toaster", "--out", str(tmp_path / "t.yaml")]) == 2
+    assert main(["card", "hammer", "--out", str(tmp_path / "missing" / "h.yaml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "unknown object 'toaster'" in err[0] and "does not exist" in err[1]

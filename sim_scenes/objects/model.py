@@ -208,8 +208,9 @@ def assemble(name: str, parts: list[Part], materials: list[Material], keypoints:
     ext = np.array([p.half_extents() for p in parts])
     lo, hi = (centres - ext).min(0), (centres + ext).max(0)
     shift = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
-    parts = [replace(p, pos=tuple((np.asarray(p.pos) + shift).tolist())) for p in parts]
-    centres = centres + shift
+    parts = [replace(p, pos=tuple(np.round(np.asarray(p.pos) + shift, 6).tolist())) for p in parts]  # micrometres
+    centres = np.array([p.pos for p in parts])
+    lo, hi = lo + shift, hi + shift
     masses = np.array([p.mass for p in parts])
     com = masses @ centres / masses.sum()
     footprint = float(max(np.linalg.norm(c[:2]) + np.linalg.norm(e[:2]) for c, e in zip(centres, ext)))
@@ -222,9 +223,9 @@ def assemble(name: str, parts: list[Part], materials: list[Material], keypoints:
     xy = np.clip(target, np.asarray(gp.pos[:2]) - half_xy + PAD_HALF, np.asarray(gp.pos[:2]) + half_xy - PAD_HALF)
     grasp = np.eye(4)
     grasp[:3, :3] = GRASP_R
-    grasp[:3, 3] = [xy[0], xy[1], gp.pos[2] + gp.size[2]]
+    grasp[:3, 3] = np.round([xy[0], xy[1], gp.pos[2] + gp.size[2]], 6)
     return ObjectModel(name=name, keypoint_names=[k for k, _ in keypoints],
-                       keypoints_3d=np.array([np.asarray(v, float) + shift for _, v in keypoints]),
-                       grasp_pose=grasp, approach_axis=grasp[:3, 2].copy(), size=hi - lo,
-                       footprint_radius=footprint, mass=float(masses.sum()), parts=tuple(parts),
+                       keypoints_3d=np.round([np.asarray(v, float) + shift for _, v in keypoints], 6),
+                       grasp_pose=grasp, approach_axis=grasp[:3, 2].copy(), size=np.round(hi - lo, 6),
+                       footprint_radius=footprint, mass=round(float(masses.sum()), 6), parts=tuple(parts),
                        materials=tuple(materials), painter=painter, com=com)
