@@ -291,7 +291,8 @@ def test_cli_lists_objects_and_writes_cards(tmp_path, capsys):
     from sim_scenes.objects.__main__ import main
 
     assert main(["list"]) == 0
-    assert all(n in capsys.readouterr().out for n in NAMES)
+    listing = capsys.readouterr().out
+    assert all(n in listing for n in NAMES)
     assert main(["card", "hammer", "--out", str(tmp_path / "hammer.yaml")]) == 0
     card = yaml.safe_load((tmp_path / "hammer.yaml").read_text())
     assert card["prototypes"] == "hammer.okp" and card["support_keypoints"] == "hammer_support.json"
