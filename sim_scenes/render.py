@@ -102,7 +102,8 @@ def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray
 
 
 def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int = 480,
-                      renderer: Renderer | None = None, tol: float = 0.012, self_tol: float = 0.03) -> list[dict]:
+                      renderer: Renderer | None = None, tol: float = 0.012, self_tol: float = 0.03,
+                      window: int = 1) -> list[dict]:
     """Ground-truth keypoints of every target instance seen from a camera:
     [{"instance": i, "uv": (K, 2), "visible": (K,) bool, "depth": (K,)}, ...]."""
     own = renderer is None
@@ -120,5 +121,5 @@ def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int =
     out = []
     for i in scene.target_indices():
         uv, z = project_points(scene.keypoints_world(i), T, K)
-        out.append({"instance": i, "uv": uv, "visible": visibility(uv, z, depth, seg, i, tol, self_tol), "depth": z})
+        out.append({"instance": i, "uv": uv, "visible": visibility(uv, z, depth, seg, i, tol, self_tol, window), "depth": z})
     return out

@@ -580,7 +580,8 @@ _SUPPORT_VIEWS: dict[tuple, tuple[float, float]] = {}
 
 def support_view(obj_model: Any) -> tuple[float, float]:
     """Canonical support viewpoint (azimuth in the object frame, elevation; degrees): among 45-60 deg elevations,
-    the view that shows the most keypoints, best spread apart (found by rendering, once per object and process)."""
+    the view that shows the most keypoints, best spread apart (found by rendering, once per object and process:
+    a 30 deg azimuth grid, then a 10 deg one if some keypoint is still hidden)."""
     obj = _resolve_object(obj_model)
     key = (obj.name, np.asarray(obj.keypoints_3d, float).tobytes(), np.asarray(obj.size, float).tobytes())
     if key not in _SUPPORT_VIEWS:
@@ -592,26 +593,34 @@ def _search_support_view(obj: Any) -> tuple[float, float]:
     from .render import Renderer, project_keypoints
 
     scene = build_scene(SceneConfig(object=obj, n_instances=1, support=True, with_robot=False))
-    yaw = _yaw_of(scene.instance_pose(0))
-    best, best_score = (0.0, 50.0), (-1, -1.0)
+    # half resolution with a single-pixel depth test is at least as strict as the full-size image's 3x3 test
     w, h = CAMERA_WIDTH // 2, CAMERA_HEIGHT // 2
-    r = Renderer(scene, w, h)
-    try:
-        for el in (50.0, 60.0, 45.0):
-            for az in np.arange(0.0, 360.0, 30.0):
-                scene.set_survey_camera(_support_pose(scene, float(az), el))
-                kps = project_keypoints(scene, "survey", w, h, renderer=r)[0]
+    n_kp = len(obj.keypoints_3d)
+    els = (50.0, 45.0, 55.0, 60.0)
+    scores: dict[tuple[float, float], tuple[int, float]] = {}
+    with Renderer(scene, w, h) as r:
+        def evaluate(views) -> None:
+            for az, el in views:
+                az = float(az) % 360.0
+                if (az, el) in scores:
+                    continue
+                scene.set_survey_camera(_support_pose(scene, az, el))
+                kps = project_keypoints(scene, "survey", w, h, renderer=r, window=0)[0]
                 uv = kps["uv"][kps["visible"]]
                 spread = 0.0
                 if len(uv) > 1:
                     dd = np.linalg.norm(uv[:, None] - uv[None], axis=2)
                     spread = float(dd[np.triu_indices(len(uv), 1)].min())
-                score = (int(kps["visible"].sum()), spread)
-                if score > best_score:
-                    best, best_score = (float(az), el), score
-    finally:
-        r.close()
-    return best
+                scores[(az, el)] = (int(kps["visible"].sum()), spread)
+
+        evaluate([(az, el) for el in els for az in np.arange(0.0, 360.0, 30.0)])
+        if max(scores.values())[0] < n_kp:  # refine around the three best coarse azimuths
+            per_az: dict[float, tuple[int, float]] = {}
+            for (az, _), sc in scores.items():
+                per_az[az] = max(per_az.get(az, sc), sc)
+            top = sorted(per_az, key=per_az.get, reverse=True)[:3]
+            evaluate([(a + d, el) for a in top for d in (-20.0, -10.0, 10.0, 20.0) for el in els])
+    return max(scores, key=lambda k: scores[k])
 
 
 def _yaw_of(T: np.ndarray) -> float:
