@@ -448,25 +448,6 @@ def load_views(folder: str | os.PathLike, spec: BoardSpec, K: np.ndarray, dist: 
     return views
 
 
-def _sim_backend(spec: BoardSpec, seed: int, ik: IKFunction, distance: float):
-    """The sim robot with the board on its table, at a start pose whose tool axis points at the board centre;
-    returns (backend, T_base_board) — the board pose is ground truth for tests only."""
-    from robot.backends.sim import SimBackend
-
-    from .sim_views import build_board_scene
-
-    scene, T_world_board = build_board_scene(spec, seed=seed)
-    backend = SimBackend(scene)
-    T_base_board = np.linalg.inv(scene.T_world_base) @ T_world_board
-    c = (T_base_board @ np.r_[spec.center, 1.0])[:3]
-    q = ik(np.array([np.pi, -1.57, 1.57, -1.57, -1.57, 0.0]),
-           look_at(c + [0.0, 0.0, distance], c, T_base_board[:3, 1]))
-    if q is None:
-        raise AnyOKPError("no reachable start pose above the sim board")
-    backend.reset_arm(q)  # scene setup: the arm starts above the board, as a user would jog it on hardware
-    return backend, T_base_board
-
-
 def _rtde_backend(args, limits):
     from robot.backends.rtde import RTDEConfig, open_rtde_backend
     from robot.camera import load_camera_file, open_camera
@@ -545,7 +526,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             limits = SafetyLimits.from_yaml(args.safety_file) if args.safety_file else None
             if args.backend == "sim":
-                sim, _ = _sim_backend(spec, args.seed, ik, args.distance)
+                from .sim_views import start_sim_robot
+
+                sim, _ = start_sim_robot(spec, args.seed, args.distance, ik)
                 # the same wrappers as on hardware: limits on every move, nothing sent in a dry run
                 backend = SafeBackend(DryRunBackend(sim) if args.dry_run else sim, limits, fk=sim.kin.fk)
             else:

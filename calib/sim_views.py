@@ -62,3 +62,23 @@ def build_board_scene(spec: BoardSpec, seed: int = 0, xy_base=BOARD_XY_BASE, yaw
     if not np.allclose(scene.T_world_base, T_world_base):
         raise AnyOKPError("the sim scene's base frame changed: update calib.sim_views")
     return scene, T_world_plane @ T_pb
+
+
+def start_sim_robot(spec: BoardSpec, seed: int = 0, distance: float = 0.4, ik=None):
+    """The sim robot (`SimBackend`) with the board on its table, at a start pose whose tool axis points at the
+    board centre from `distance`; returns (backend, T_base_board) — the board pose is ground truth for tests."""
+    from robot.backends.sim import SimBackend
+
+    from .handeye import look_at, pink_ik
+
+    ik = ik or pink_ik()
+    scene, T_world_board = build_board_scene(spec, seed=seed)
+    backend = SimBackend(scene)
+    T_base_board = np.linalg.inv(scene.T_world_base) @ T_world_board
+    c = (T_base_board @ np.r_[spec.center, 1.0])[:3]
+    q = ik(np.array([np.pi, -1.57, 1.57, -1.57, -1.57, 0.0]), look_at(c + [0.0, 0.0, distance], c, T_base_board[:3, 1]))
+    if q is None:
+        backend.close()
+        raise AnyOKPError(f"no reachable start pose {distance} m above the sim board: use a --distance near 0.4")
+    backend.reset_arm(q)  # scene setup: the arm starts above the board, as a user would jog it on hardware
+    return backend, T_base_board

@@ -196,12 +196,11 @@ def test_cli_bad_input_exits_2_and_writes_nothing(args, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_sim_board_view_and_dry_run_without_moving(ik):
-    from calib.handeye import _sim_backend
-    from calib.sim_views import DEFAULT_SIM_BOARD
+    from calib.sim_views import DEFAULT_SIM_BOARD, start_sim_robot
     from robot.safety import DryRunBackend
 
     spec = parse_board_spec(DEFAULT_SIM_BOARD)
-    sim, T_base_board = _sim_backend(spec, 0, ik, 0.4)
+    sim, T_base_board = start_sim_robot(spec, 0, 0.4, ik)
     try:
         q0 = sim.joint_positions()
         # the rendered board is where the scene put it (TexturedPlane image mapping and board frame agree)
