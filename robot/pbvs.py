@@ -34,6 +34,13 @@ class PBVSConfig:
     lift_m: float = 0.15
     hold_s: float = 1.0
     free_yaw: bool = True  # suction: any rotation about the approach axis grasps equally
+    T_object_view: np.ndarray | None = None  # camera pose in the object frame to servo to (the support view)
+    # Views tried in order until one is reachable: (elevation in deg or None for the support view's, distance as a
+    # multiple of the support view's, azimuth offset from the support view in deg). Detection is best at the
+    # support view and degrades with the change of elevation and, faster, of azimuth.
+    view_candidates: tuple = ((None, 1.0, 0), (60, 1.0, 0), (None, 1.0, 20), (None, 1.0, -20), (60, 1.0, 20),
+                              (60, 1.0, -20), (70, 1.0, 0), (60, 1.0, 40), (60, 1.0, -40), (70, 1.0, 30),
+                              (70, 1.0, -30), (80, 1.0, 0), (70, 1.3, 0), (80, 1.3, 0))
     joint_speed: float = 1.0
     joint_accel: float = 2.0
     linear_speed: float = 0.15
@@ -60,6 +67,28 @@ class PickOutcome:
     T_base_object: np.ndarray | None
     steps: list[ServoStep] = field(default_factory=list)
     lifted_m: float = 0.0
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+    """Camera pose (OpenCV axes) at `eye` looking at `target`, image up as close to `up` as possible."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, float))
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]))
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = eye
+    return T
+
+
+def rot_z(angle: float) -> np.ndarray:
+    """4x4 rotation about z."""
+    c, s = np.cos(angle), np.sin(angle)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
 
 
 def look_down_pose(point: np.ndarray, distance: float, x_hint: np.ndarray) -> np.ndarray:
@@ -93,11 +122,26 @@ class PBVSPicker:
         d = float(np.max(self.card.size)) * f / (self.cfg.fill * short_px) + 0.5 * float(self.card.size[2])
         return float(np.clip(d, self.cfg.min_view_m, self.cfg.max_view_m))
 
-    def view_pose(self, T_base_object: np.ndarray) -> np.ndarray:
-        """Camera pose (base frame) straight above the object's centre looking down, x kept near the current x."""
+    def view_poses(self, T_base_object: np.ndarray) -> list[np.ndarray]:
+        """Camera poses (base frame) to view the target from, best first: the support view relative to the object,
+        then steeper and swung variants (see `PBVSConfig.view_candidates`), or straight above the object when no
+        support view is known."""
         centre = T_base_object[:3, :3] @ np.array([0.0, 0.0, 0.5 * self.card.size[2]]) + T_base_object[:3, 3]
-        x_now = self.kin.fk(self.backend.joint_positions(), "camera")[:3, 0]
-        return look_down_pose(centre, self.view_distance(), x_now)
+        if self.cfg.T_object_view is None:
+            x_now = self.kin.fk(self.backend.joint_positions(), "camera")[:3, 0]
+            return [look_down_pose(centre, self.view_distance(), x_now)]
+        p = self.cfg.T_object_view[:3, 3] - np.array([0.0, 0.0, 0.5 * self.card.size[2]])
+        d0 = float(np.linalg.norm(p))
+        el0 = float(np.arctan2(p[2], np.linalg.norm(p[:2])))
+        a = T_base_object[:3, :3] @ np.array([p[0], p[1], 0.0])
+        az0 = float(np.arctan2(a[1], a[0]))
+        out = []
+        for el, zoom, daz in self.cfg.view_candidates:
+            e = el0 if el is None else max(el0, np.radians(el))
+            az = az0 + np.radians(daz)
+            eye = centre + zoom * d0 * np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)])
+            out.append(look_at(eye, centre))
+        return out
 
     def grasp_tcp_pose(self, T_base_object: np.ndarray) -> np.ndarray:
         """TCP pose at grasp in the base frame; with free_yaw, rotated about the approach axis to the current yaw."""
@@ -112,14 +156,21 @@ class PBVSPicker:
         return T
 
     # --- motions -----------------------------------------------------------------------------------------------
-    def move_frame(self, T_base_frame: np.ndarray, frame: str, what: str) -> None:
-        """Joint-space move that puts `frame` at the pose (IK from the current joints); RobotError if unreachable."""
+    def move_frame(self, T_base_frame: np.ndarray | list[np.ndarray], frame: str, what: str) -> np.ndarray:
+        """Joint-space move putting `frame` at the first reachable pose (IK from the current joints); returns it.
+
+        RobotError when none is reachable."""
         q0 = self.backend.joint_positions()
-        res = self.ctrl.solve_ik(q0, T_base_frame, frame, max_steps=600)
-        if not res.converged:
-            raise RobotError(f"{what} is unreachable ({1000 * res.pos_err:.0f} mm, {np.degrees(res.rot_err):.0f} deg "
-                             "from the closest reachable pose): move the object closer to the robot")
-        self.backend.move_joints(res.q, self.cfg.joint_speed, self.cfg.joint_accel)
+        poses = T_base_frame if isinstance(T_base_frame, list) else [T_base_frame]
+        best = None
+        for T in poses:
+            res = self.ctrl.solve_ik(q0, T, frame, max_steps=600)
+            if res.converged:
+                self.backend.move_joints(res.q, self.cfg.joint_speed, self.cfg.joint_accel)
+                return T
+            best = res if best is None or res.pos_err < best.pos_err else best
+        raise RobotError(f"{what} is unreachable ({1000 * best.pos_err:.0f} mm, {np.degrees(best.rot_err):.0f} deg "
+                         "from the closest reachable pose): move the object closer to the robot")
 
     def move_tcp_linear(self, T_base_tcp: np.ndarray, speed: float) -> None:
         """Straight-line move of the TCP (the backend moves tool0)."""
@@ -147,7 +198,7 @@ class PBVSPicker:
         steps: list[ServoStep] = []
         T_est = T_base_object
         for it in range(1, self.cfg.max_iters + 1):
-            self.move_frame(self.view_pose(T_est), "camera", "the view pose above the target")
+            self.move_frame(self.view_poses(T_est), "camera", "the view pose of the target")
             T_new = self._match(perceive(), T_est)
             if T_new is None:
                 raise RobotError("the target was lost from view while servoing: nothing picked")

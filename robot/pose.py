@@ -71,14 +71,57 @@ def _solve_refine(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndar
     return rvec, tvec
 
 
+def _upright_T(p: np.ndarray) -> np.ndarray:
+    """Object pose in the support frame from (x, y, z, yaw): upright, rotated about the support's z only."""
+    c, s = np.cos(p[3]), np.sin(p[3])
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = p[:3]
+    return T
+
+
+def fit_upright(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray, T_support_camera: np.ndarray,
+                T_camera_init: np.ndarray, yaw_starts: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """4-DoF PnP (x, y, z, yaw) for an object standing upright on a horizontal support whose frame is
+    T_support_camera's parent (e.g. the robot base, z up); returns (T_camera_object, per-point errors in px).
+
+    Several yaw starts avoid the mirror-flip minima that plague full 6-DoF PnP on few, noisy, near-planar points.
+    """
+    from scipy.optimize import least_squares
+
+    T_cs = np.linalg.inv(T_support_camera)
+    T0 = T_support_camera @ T_camera_init
+    yaw0 = float(np.arctan2(T0[1, 0], T0[0, 0]))
+    # Undistort once so the residual is a plain pinhole projection (numpy, no OpenCV call per evaluation).
+    uv = cv2.undistortPoints(img.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+    f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
+
+    def residual(p):
+        cy, sy = np.cos(p[3]), np.sin(p[3])
+        Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+        X = (obj @ Rz.T + p[:3]) @ T_cs[:3, :3].T + T_cs[:3, 3]
+        z = np.where(np.abs(X[:, 2]) < 1e-6, 1e-6, X[:, 2])
+        return (X[:, :2] / z[:, None] * f + c - uv).ravel()
+
+    best = None
+    for yaw in yaw0 + np.linspace(0, 2 * np.pi, yaw_starts, endpoint=False):
+        sol = least_squares(residual, np.r_[T0[:3, 3], yaw], method="lm", x_scale=[0.05, 0.05, 0.05, 0.5])
+        if best is None or sol.cost < best.cost:
+            best = sol
+    T = T_cs @ _upright_T(best.x)
+    return T, np.linalg.norm(best.fun.reshape(-1, 2), axis=1)
+
+
 def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np.ndarray, K: np.ndarray,
                   dist: np.ndarray | None = None, max_reproj_px: float = 4.0, ransac_px: float = 6.0,
-                  max_depth_m: float = 5.0) -> PoseEstimate:
+                  max_depth_m: float = 5.0, T_support_camera: np.ndarray | None = None) -> PoseEstimate:
     """Pose of the object in the camera frame from keypoint id -> (u, v) and the (N, 3) model keypoints.
 
     Uses SQPNP (or EPnP inside RANSAC for 6+ points), rejects outliers, refines with solvePnPRefineLM and refuses
     the result when fewer than 4 inliers remain, the set is degenerate, the object would be behind the camera or
-    beyond max_depth_m, or the RMS reprojection error exceeds max_reproj_px.
+    beyond max_depth_m, or the RMS reprojection error exceeds max_reproj_px. With T_support_camera (the camera
+    in a frame whose z is up, e.g. the robot base) the object is taken to stand upright on a horizontal surface
+    and the pose is refit with 4 DoF (`fit_upright`), which is far steadier with few noisy keypoints.
     """
     P = np.asarray(keypoints_3d, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
@@ -123,10 +166,19 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
     if best is None:
         return PoseEstimate(None, float("inf"), [], "PnP found no solution")
     rms, subset, (rvec, tvec) = best
-    inliers = [ids[i] for i in subset]
-    if len(subset) < MIN_POINTS:
-        return PoseEstimate(None, rms, inliers, f"only {len(subset)} inliers (need {MIN_POINTS})")
     T = _rvec_tvec_to_T(rvec, tvec)
+    if T_support_camera is not None:
+        T_full = T
+        best_up = None
+        for sub in _subsets(np.arange(len(ids))):
+            T_up, err = fit_upright(obj[sub], img[sub], K, dist, np.asarray(T_support_camera, float), T_full)
+            r = float(np.sqrt(np.mean(err ** 2)))
+            if best_up is None or r < best_up[0]:
+                best_up = (r, sub, T_up)
+            if r <= max_reproj_px:
+                break
+        rms, subset, T = best_up
+    inliers = [ids[i] for i in subset]
     depths = (T[:3, :3] @ obj[subset].T).T[:, 2] + T[2, 3]
     if (depths <= 0).any():
         return PoseEstimate(None, rms, inliers, "the pose puts keypoints behind the camera")

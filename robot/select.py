@@ -23,11 +23,17 @@ class Candidate:
     instance: Instance
     pose: PoseEstimate
     T_base_object: np.ndarray | None = None
+    order_u: float | None = None  # image column used for left-to-right order (default: the keypoint centroid's)
 
     @property
     def centroid_uv(self) -> np.ndarray:
         """Mean image position of the instance's keypoints."""
         return np.mean(np.array(list(self.instance.keypoints.values()), float).reshape(-1, 2), axis=0)
+
+    @property
+    def u(self) -> float:
+        """The column this instance is ordered by."""
+        return float(self.centroid_uv[0]) if self.order_u is None else float(self.order_u)
 
 
 def parse_policy(text: str | int) -> str | int:
@@ -51,7 +57,7 @@ def parse_policy(text: str | int) -> str | int:
 def left_to_right(candidates: list[Candidate]) -> list[int]:
     """Indices of the candidates with a valid pose, ordered by the image u of their keypoint centroid."""
     valid = [i for i, c in enumerate(candidates) if c.pose.ok and c.instance.keypoints]
-    return sorted(valid, key=lambda i: float(candidates[i].centroid_uv[0]))
+    return sorted(valid, key=lambda i: candidates[i].u)
 
 
 def select_instance(candidates: list[Candidate], policy: str | int) -> int:

@@ -104,3 +104,28 @@ def test_inconsistent_points_refused_not_wild():
 def test_bad_keypoint_id_raises():
     with pytest.raises(RobotError, match="outside"):
         estimate_pose({0: (1, 2), 1: (3, 4), 2: (5, 6), 9: (7, 8)}, P, K)
+
+
+def test_upright_fit_steadier_than_full_pnp_on_four_noisy_points():
+    """4 keypoints, 4 px noise: the 4-DoF upright fit stays within 1.5 cm and 3 deg where 6-DoF PnP can flip."""
+    P4 = np.array([[0.08, 0.05, 0.08], [-0.08, 0.05, 0.08], [-0.08, -0.05, 0.08], [0.02, -0.055, 0.04]])
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = cv2.Rodrigues(np.array([-np.radians(180 - 45), 0, 0]))[0]  # looking down at 45 deg
+    T_base_cam[:3, 3] = (0.0, -0.25, 0.30)
+    rng = np.random.default_rng(5)
+    worst_up = 0.0
+    for _ in range(10):
+        T_base_obj = np.eye(4)
+        yaw = rng.uniform(-1, 1)
+        T_base_obj[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T_base_obj[:2, 3] = rng.uniform(-0.05, 0.05, 2)
+        T_cam_obj = np.linalg.inv(T_base_cam) @ T_base_obj
+        uv = _project(T_cam_obj, P4) + rng.normal(0, 4.0, (4, 2))
+        est = estimate_pose({k: tuple(uv[k]) for k in range(4)}, P4, K, max_reproj_px=12,
+                            T_support_camera=T_base_cam)
+        assert est.ok, est.reason
+        T_est = T_base_cam @ est.T_camera_object
+        assert np.allclose(T_est[:3, 2], [0, 0, 1], atol=1e-9)  # upright by construction
+        worst_up = max(worst_up, np.linalg.norm(T_est[:3, 3] - T_base_obj[:3, 3]))
+        assert _errors(T_est, T_base_obj)[1] < 3.0
+    assert worst_up < 0.015

@@ -1,0 +1,66 @@
+"""One look through the wrist camera: detect instances (AnyOKP), estimate each pose (PnP), express it in the base frame."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from anyokp.types import Detection
+
+from .backends.base import CameraInfo, RobotBackend
+from .errors import RobotError
+from .objects import ObjectCard
+from .pose import estimate_pose
+from .select import Candidate
+
+
+@dataclass
+class Observation:
+    """The frame, what AnyOKP found in it, and every instance with its pose estimate."""
+
+    rgb: np.ndarray
+    detection: Detection
+    candidates: list[Candidate]
+    T_base_camera: np.ndarray
+
+    def valid_poses(self) -> list[np.ndarray]:
+        """Base-frame poses of the instances whose PnP succeeded."""
+        return [c.T_base_object for c in self.candidates if c.T_base_object is not None]
+
+
+class Perception:
+    """Detector + prototypes + object card + camera model + hand-eye: frames in, base-frame instance poses out.
+
+    The reprojection limit defaults to 10 px: AnyOKP's 64x64 grid puts keypoints to about one cell of a 640 px image.
+    With `upright` (table-top picking) poses are fit with 4 DoF: objects stand on a surface parallel to the base's
+    x-y plane.
+    """
+
+    def __init__(self, okp, protos, card: ObjectCard, camera: CameraInfo, T_tool0_camera: np.ndarray,
+                 max_reproj_px: float = 10.0, upright: bool = True) -> None:
+        if len(protos.names) != len(card.keypoint_names):
+            raise RobotError(f"the prototypes have {len(protos.names)} keypoints but the card '{card.name}' has "
+                             f"{len(card.keypoint_names)}: learn them from this object's support keypoints")
+        self.okp, self.protos, self.card = okp, protos, card
+        self.camera = camera
+        self.T_tool0_camera = np.asarray(T_tool0_camera, float)
+        self.max_reproj_px = max_reproj_px
+        self.upright = upright
+
+    def observe(self, backend: RobotBackend) -> Observation:
+        """Grab a frame, detect, and estimate the pose of every detected instance."""
+        T_base_camera = backend.tcp_pose() @ self.T_tool0_camera
+        rgb = backend.camera_frame()
+        h, w = rgb.shape[:2]
+        if (w, h) != (self.camera.width, self.camera.height):
+            raise RobotError(f"camera frames are {w}x{h} but the camera file is for {self.camera.width}x"
+                             f"{self.camera.height}: calibrate at the streaming resolution")
+        det = self.okp.detect(rgb, self.protos)
+        cands = []
+        for inst in det.instances:
+            est = estimate_pose(inst.keypoints, self.card.keypoints_3d, self.camera.K, self.camera.dist,
+                                max_reproj_px=self.max_reproj_px, ransac_px=1.5 * self.max_reproj_px,
+                                T_support_camera=T_base_camera if self.upright else None)
+            T = T_base_camera @ est.T_camera_object if est.ok else None
+            cands.append(Candidate(inst, est, T))
+        return Observation(rgb, det, cands, T_base_camera)

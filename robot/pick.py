@@ -1,0 +1,341 @@
+"""`python -m robot.pick --object drill`: perceive -> choose an instance -> servo -> grasp -> lift -> verify.
+
+The sim (default) builds the support scene, learns (and caches) the prototypes, builds a query scene by seed and
+picks in it; `--backend rtde` drives a real UR5 through the same steps. Exit 0 only on a verified pick, 1 when the
+pick fails (the robot is left at a safe pose), 2 on bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .backends.base import CameraInfo, RobotBackend
+from .controller import Controller, pose_error
+from .errors import RobotError
+from .kinematics import UR5Kinematics
+from .objects import ObjectCard, load_camera_file, load_card, load_handeye_file
+from .pbvs import PBVSConfig, PBVSPicker
+from .perceive import Observation, Perception
+from .pose import PoseEstimate
+from .select import Candidate, left_to_right, parse_policy, select_instance
+
+Truth = Callable[[], list[tuple[np.ndarray, bool]]]
+
+
+@dataclass
+class Setup:
+    """What the pick needs, whatever the backend: robot, object, perception, frames and the start pose."""
+
+    backend: RobotBackend
+    card: ObjectCard
+    perception: Perception
+    T_tool0_tcp: np.ndarray
+    observe_joints: list[np.ndarray]  # survey views; the first is the reference view and the safe pose
+    truth: Truth | None = None  # ground truth for the summary only (sim)
+    T_object_view: np.ndarray | None = None  # camera pose in the object frame to servo to (the support view)
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m robot.pick", description=__doc__.splitlines()[0])
+    p.add_argument("--object", required=True, help="sim object name (drill, paper_box, ...) or, with rtde, a label")
+    p.add_argument("--instance", default="nearest", help="nearest | leftmost | highest-score | INDEX (0 = leftmost)")
+    p.add_argument("--backend", choices=("sim", "rtde"), default="sim")
+    p.add_argument("--robot-ip", help="rtde: the robot's address")
+    p.add_argument("--robot-config", help="rtde: YAML of RTDEConfig fields (gripper I/O, tcp_offset, ...)")
+    p.add_argument("--card", help="object card YAML (required for rtde; sim uses its own object's card)")
+    p.add_argument("--camera", help="rtde: camera source (index, video file or URL)")
+    p.add_argument("--camera-file", help="camera intrinsics YAML/JSON {width, height, K, dist} (overrides the sim's)")
+    p.add_argument("--handeye-file", help="hand-eye YAML with T_flange_camera (overrides the sim's exact mount)")
+    p.add_argument("--seed", type=int, default=0, help="sim: scene seed")
+    p.add_argument("--instances", type=int, default=3, help="sim: number of instances of the object")
+    p.add_argument("--distractors", type=int, default=0, help="sim: number of other objects")
+    p.add_argument("--scene-object", help="sim: fill the query scene with this object instead (a scene without "
+                                          "the target)")
+    p.add_argument("--backbone", default="effnet_lite0", help="AnyOKP backbone (default effnet_lite0)")
+    p.add_argument("--max-servo", type=int, default=3, help="most re-detections while servoing")
+    p.add_argument("--video", help="write the wrist-camera episode with detections to this .mp4")
+    p.add_argument("--dry-run", action="store_true", help="plan and print every command, move nothing")
+    return p
+
+
+def _override_frames(args, camera: CameraInfo, T_tool0_camera: np.ndarray) -> tuple[CameraInfo, np.ndarray]:
+    if args.camera_file:
+        camera = load_camera_file(args.camera_file)
+    if args.handeye_file:
+        T_tool0_camera = load_handeye_file(args.handeye_file)
+    return camera, T_tool0_camera
+
+
+def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
+    """Support scene -> cached prototypes; query scene by seed; sim backend parked at the observation pose."""
+    from .sim_world import SimWorld, _object_model, card_from_model, learn_cached
+
+    card = card_from_model(_object_model(args.object))
+    protos, support = learn_cached(okp, args.object, log)
+    scene_object = args.scene_object or args.object
+    _object_model(scene_object)
+    world = SimWorld(scene_object, args.instances, args.seed, args.distractors, frame_hook=frame_hook)
+    q_obs = world.observation_joints(float(card.size[2]))
+    world.backend.reset_arm(q_obs[0])  # scene setup: the episode starts at the observation pose
+    scene = world.scene
+    camera, T_tool0_camera = _override_frames(args, world.backend.camera_info(), scene.T_tool0_camera)
+    backend: RobotBackend = world.backend
+    if args.dry_run:
+        from .safety import DryRunBackend
+
+        backend = DryRunBackend(inner=world.backend, fk=world.backend.kin.fk, printer=log)
+    log(f"sim: {len(scene.instances)} instance(s) of '{scene_object}' (seed {args.seed}), looking for "
+        f"'{args.object}'")
+    return Setup(backend, card, Perception(okp, protos, card, camera, T_tool0_camera), scene.T_tool0_tcp.copy(),
+                 q_obs, world.truth, support.T_object_camera, [world.backend.close])
+
+
+def setup_rtde(args, okp, log: Callable[[str], None]) -> Setup:
+    """A real UR5: card, camera and hand-eye files, ur-rtde connection behind the safety wrapper."""
+    from anyokp import Prototypes
+    from anyokp.errors import AnyOKPError
+
+    from .backends.rtde import RTDEBackend, RTDEConfig
+    from .camera import open_camera
+    from .safety import DryRunBackend, SafeBackend
+
+    missing = [o for o, v in (("--card", args.card), ("--camera-file", args.camera_file),
+                              ("--handeye-file", args.handeye_file), ("--robot-ip", args.robot_ip),
+                              ("--camera", args.camera)) if not v]
+    if missing:
+        raise RobotError(f"--backend rtde needs {', '.join(missing)}")
+    card = load_card(args.card, need_prototypes=True)
+    try:
+        protos = Prototypes.load(card.prototypes)
+        okp.check_compatible(protos)
+    except AnyOKPError as e:
+        raise RobotError(str(e)) from None
+    camera = load_camera_file(args.camera_file)
+    T_tool0_camera = load_handeye_file(args.handeye_file)
+    cfg_dict = {}
+    if args.robot_config:
+        from .objects import _read_mapping
+        from pathlib import Path
+
+        cfg_dict = _read_mapping(Path(args.robot_config), "robot config")
+    config = RTDEConfig.from_dict(cfg_dict, robot_ip=args.robot_ip)
+    kin = UR5Kinematics(T_tool0_tcp=config.T_tool0_tcp)
+    cam = open_camera(args.camera)
+    inner = RTDEBackend(config, camera=cam, camera_info=camera, read_only=args.dry_run, fk=kin.fk)
+    backend: RobotBackend = (DryRunBackend(inner=inner, fk=kin.fk, printer=log) if args.dry_run
+                             else SafeBackend(inner, fk=kin.fk))
+    return Setup(backend, card, Perception(okp, protos, card, camera, T_tool0_camera), config.T_tool0_tcp,
+                 [inner.joint_positions()], None, None, [backend.close, cam.close])
+
+
+def _fmt_pose(T: np.ndarray) -> str:
+    yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+    return f"xyz=({T[0, 3]:.3f}, {T[1, 3]:.3f}, {T[2, 3]:.3f}) m yaw={yaw:.1f} deg"
+
+
+def _pose_json(T: np.ndarray | None):
+    if T is None:
+        return None
+    from scipy.spatial.transform import Rotation
+
+    return {"position": np.round(T[:3, 3], 5).tolist(),
+            "quaternion": np.round(Rotation.from_matrix(T[:3, :3]).as_quat(), 6).tolist()}
+
+
+class PickRun:
+    """One episode on a prepared Setup; returns the JSON summary."""
+
+    def __init__(self, setup: Setup, policy: str | int, max_servo: int = 3, log: Callable[[str], None] = print,
+                 video=None, dry_run: bool = False) -> None:
+        self.s = setup
+        self.policy = parse_policy(policy)
+        self.log = log
+        self.video = video
+        self.dry_run = dry_run
+        self.kin = UR5Kinematics(T_tool0_tcp=setup.T_tool0_tcp, T_tool0_camera=setup.perception.T_tool0_camera)
+        self.ctrl = Controller(self.kin)
+        self.cfg = PBVSConfig(max_iters=max_servo, T_object_view=setup.T_object_view)
+        self.n_detect = 0
+        self.merge_radius_m = 0.05
+
+    def observe(self) -> Observation:
+        obs = self.s.perception.observe(self.s.backend)
+        self.n_detect += 1
+        for c in obs.candidates:
+            inst = c.instance
+            pose = _fmt_pose(c.T_base_object) if c.T_base_object is not None else f"no pose ({c.pose.reason})"
+            self.log(f"  instance {inst.id}: score {inst.score:.2f}, {len(inst.keypoints)} keypoints, "
+                     f"reproj {c.pose.reproj_error_px:.1f} px, {pose}")
+        if self.video is not None:
+            from anyokp.viz import draw_detection
+
+            self.video.add(draw_detection(obs.rgb, obs.detection), repeat=5)
+        return obs
+
+    def survey(self) -> tuple[list[Candidate], int]:
+        """Look from every survey view; merge instances seen twice (same place in the base frame) and order them as
+        seen from the reference (first) view. Returns (candidates with a pose, number of detections)."""
+        merged: list[Candidate] = []
+        T_ref = None
+        n_det = 0
+        for k, q in enumerate(self.s.observe_joints):
+            self.s.backend.move_joints(q, 0.5, 1.0)
+            self.log(f"observing from survey view {k + 1}/{len(self.s.observe_joints)}")
+            obs = self.observe()
+            T_ref = obs.T_base_camera if T_ref is None else T_ref
+            n_det += len(obs.candidates)
+            for c in obs.candidates:
+                if c.T_base_object is None:
+                    continue
+                same = [i for i, m in enumerate(merged)
+                        if np.linalg.norm(m.T_base_object[:3, 3] - c.T_base_object[:3, 3]) < self.merge_radius_m]
+                if not same:
+                    merged.append(c)
+                elif c.instance.score > merged[same[0]].instance.score:
+                    merged[same[0]] = c
+        K = self.s.perception.camera.K
+        out = []
+        for c in merged:
+            T_rc = np.linalg.inv(T_ref) @ c.T_base_object
+            u = float(K[0, 0] * T_rc[0, 3] / max(T_rc[2, 3], 1e-6) + K[0, 2])
+            out.append(Candidate(c.instance, PoseEstimate(T_rc, c.pose.reproj_error_px, c.pose.inliers),
+                                 c.T_base_object, order_u=u))
+        return out, n_det
+
+    def _safe_retreat(self) -> None:
+        b = self.s.backend
+        try:
+            b.servo_stop()
+            T = b.tcp_pose()
+            if T[2, 3] < self.kin.fk(self.s.observe_joints[0])[2, 3] - 0.05:
+                T_up = T.copy()
+                T_up[2, 3] += 0.10
+                b.move_linear(T_up, 0.05, 0.5)
+            b.move_joints(self.s.observe_joints[0], 0.5, 1.0)
+        except RobotError as e:
+            self.log(f"retreat to the observation pose failed ({e}); stopping")
+            b.stop()
+
+    def run(self) -> dict:
+        t_wall, t_sim0 = time.perf_counter(), self.s.backend.time()
+        truth0 = self.s.truth() if self.s.truth else None
+        summary: dict = {"success": False, "object": self.s.card.name, "policy": self.policy,
+                         "dry_run": self.dry_run}
+        outcome = None
+        chosen_T = None
+        try:
+            self.s.backend.gripper_open()
+            cands, n_det = self.survey()
+            order = left_to_right(cands)
+            summary["detected"] = n_det
+            summary["with_pose"] = len(order)
+            if not n_det:
+                raise RobotError(f"no instance of '{self.s.card.name}' found: nothing to pick")
+            idx = select_instance(cands, self.policy)
+            chosen = cands[idx]
+            chosen_T = chosen.T_base_object
+            summary["chosen"] = {"detection_id": chosen.instance.id, "left_to_right_index": order.index(idx),
+                                 "score": round(float(chosen.instance.score), 4), "pose_base": _pose_json(chosen_T)}
+            self.log(f"chosen: instance {chosen.instance.id} ({self.policy}), {_fmt_pose(chosen_T)}")
+            picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
+            outcome = picker.pick(chosen_T, lambda: self.observe().valid_poses())
+            summary["servo_iterations"] = len(outcome.steps)
+            summary["servo_updates_mm"] = [round(1000 * st.delta_m, 2) for st in outcome.steps]
+            summary["estimate_base"] = _pose_json(outcome.T_base_object)
+            summary["lifted_m"] = round(outcome.lifted_m, 4)
+            summary["success"] = outcome.success
+            if not outcome.success:
+                summary["reason"] = outcome.reason
+        except RobotError as e:
+            summary["reason"] = str(e)
+            self.log(f"pick failed: {e}")
+        if self.dry_run:
+            summary["planned"] = "reason" not in summary or outcome is not None
+            summary["success"] = False
+        if truth0 is not None:
+            self._ground_truth(summary, truth0, outcome.T_base_object if outcome is not None else chosen_T)
+        if not summary["success"] and not self.dry_run:
+            self._safe_retreat()
+        summary["detections"] = self.n_detect
+        summary["sim_time_s" if self.s.truth else "robot_time_s"] = round(self.s.backend.time() - t_sim0, 3)
+        summary["wall_time_s"] = round(time.perf_counter() - t_wall, 3)
+        return summary
+
+    def _ground_truth(self, summary: dict, truth0, T_est: np.ndarray | None) -> None:
+        """Sim only: pose error at grasp, lift of the chosen instance, motion of the others (never fed back)."""
+        truth1 = self.s.truth()
+        targets = [i for i, (_, is_t) in enumerate(truth0) if is_t]
+        gt = {"targets": len(targets), "instances": len(truth0)}
+        if T_est is not None and targets:
+            i = min(targets, key=lambda j: np.linalg.norm(truth0[j][0][:3, 3] - T_est[:3, 3]))
+            dm, dr = pose_error(truth0[i][0], T_est)
+            gt.update({"chosen_instance": i, "pose_error_mm": round(1000 * dm, 2),
+                       "pose_error_deg": round(float(np.degrees(dr)), 2),
+                       "chosen_lift_m": round(float(truth1[i][0][2, 3] - truth0[i][0][2, 3]), 4)})
+            others = [float(np.linalg.norm(truth1[j][0][:3, 3] - truth0[j][0][:3, 3]))
+                      for j in range(len(truth0)) if j != i]
+            if summary["success"] and gt["chosen_lift_m"] < 0.10:
+                summary["success"] = False
+                summary["reason"] = f"ground truth: the chosen instance rose only {100 * gt['chosen_lift_m']:.1f} cm"
+        else:
+            others = [float(np.linalg.norm(truth1[j][0][:3, 3] - truth0[j][0][:3, 3])) for j in range(len(truth0))]
+        gt["others_moved_max_m"] = round(max(others), 4) if others else 0.0
+        summary["ground_truth"] = gt
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    log = lambda s: print(s, flush=True)  # noqa: E731
+    from anyokp.errors import AnyOKPError
+
+    setup = video = None
+    try:
+        if args.instances < 1:
+            raise RobotError("--instances must be at least 1")
+        parse_policy(args.instance)
+        if args.video:
+            from .video import VideoRecorder
+
+            video = VideoRecorder(args.video)
+        from anyokp import AnyOKP
+
+        okp = AnyOKP(backbone=args.backbone)
+        if args.backend == "sim":
+            setup = setup_sim(args, okp, log, frame_hook=video.add if video is not None else None)
+        else:
+            setup = setup_rtde(args, okp, log)
+        summary = PickRun(setup, args.instance, args.max_servo, log, video, args.dry_run).run()
+    except (RobotError, AnyOKPError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        if video is not None:
+            video.close(keep=False)
+        for close in (setup.closers if setup else []):
+            close()
+        return 2
+    except KeyboardInterrupt:
+        if setup is not None:
+            setup.backend.stop()
+        print("error: interrupted: the robot was stopped", file=sys.stderr)
+        return 130
+    if video is not None:
+        path = video.close()
+        summary["video"] = str(path) if path else None
+    for close in setup.closers:
+        close()
+    print(json.dumps(summary))
+    ok = summary.get("planned", False) if args.dry_run else summary["success"]
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""Everything the sim pick needs besides the robot: support image + keypoints, cached prototypes, the object card,
+the query scene and its ground truth (for the summary and tests, never for the pick's decisions).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .backends.sim import FrameHook, SimBackend
+from .errors import RobotError
+from .objects import ObjectCard
+from .pbvs import look_at
+
+CACHE_ENV = "ANYOKP_SERVO_CACHE"
+OBSERVE_POINT_BASE = np.array([0.475, 0.0, 0.0])  # centre of the scene's workspace rectangle
+OBSERVE_SEED_Q = np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0])  # arm over the workspace, elbow up
+
+
+def cache_dir() -> Path:
+    """Folder for learned prototypes and cards: $ANYOKP_SERVO_CACHE or ~/.cache/anyokp-servo."""
+    d = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "anyokp-servo")
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RobotError(f"cannot create the cache folder '{d}' ({e.strerror}): set {CACHE_ENV} to a writable "
+                         "folder") from None
+    return d
+
+
+def _object_model(name: str):
+    from anyokp.errors import AnyOKPError
+    from sim_scenes.objects import get_object
+
+    try:
+        return get_object(name)
+    except AnyOKPError as e:
+        raise RobotError(str(e)) from None
+
+
+def card_from_model(model) -> ObjectCard:
+    """The robot's card for a sim object model (same fields as the YAML card)."""
+    return ObjectCard(model.name, list(model.keypoint_names), np.asarray(model.keypoints_3d, float),
+                      np.asarray(model.grasp_pose, float), np.asarray(model.approach_axis, float),
+                      np.asarray(model.size, float), float(model.mass))
+
+
+@dataclass
+class Support:
+    """The support image of one object and its keypoints in it."""
+
+    rgb: np.ndarray
+    keypoints: np.ndarray  # (K, 2) pixels
+    visible: np.ndarray  # (K,) bool
+    names: list[str]
+    T_object_camera: np.ndarray  # the support camera in the object frame (the view the robot servos to)
+
+
+def render_support(name: str, width: int = 640, height: int = 480) -> Support:
+    """Render the canonical support view of an object (clean background) and its ground-truth keypoints."""
+    from sim_scenes.render import Renderer, project_keypoints
+    from sim_scenes.scene import SceneConfig, build_scene, support_camera_pose
+
+    scene = build_scene(SceneConfig(object=name, n_instances=1, support=True, with_robot=False))
+    scene.settle()
+    scene.set_survey_camera(support_camera_pose(scene))
+    with Renderer(scene, width, height) as r:
+        rgb = r.rgb("survey")
+        kp = project_keypoints(scene, "survey", width, height, renderer=r)[0]
+    T_object_camera = np.linalg.inv(scene.instance_pose(0)) @ scene.camera_pose("survey")
+    return Support(rgb, np.asarray(kp["uv"], float), np.asarray(kp["visible"], bool),
+                   list(scene.object_model.keypoint_names), T_object_camera)
+
+
+def learn_cached(okp, name: str, log=print):
+    """(Prototypes, Support) of a sim object for this model's backbone; prototypes learned once and cached, keyed by
+    the support image, keypoints and model settings."""
+    from anyokp import Prototypes
+    from anyokp.fileio import atomic_write_image, atomic_write_json
+    from sim_scenes.objects import write_card
+
+    sup = render_support(name)
+    key = hashlib.sha1(sup.rgb.tobytes() + sup.keypoints.tobytes() + repr(okp.settings()).encode()).hexdigest()[:10]
+    stem = f"{name}_{okp.backbone.name}_{key}"
+    d = cache_dir()
+    path = d / f"{stem}.okp"
+    if path.is_file():
+        try:
+            protos = Prototypes.load(path)
+            okp.check_compatible(protos)
+            log(f"prototypes: cached {path}")
+            return protos, sup
+        except Exception as e:  # a damaged cache entry is rebuilt
+            log(f"prototypes: cache entry unusable ({e}); learning again")
+    protos = okp.learn(sup.rgb, sup.keypoints, names=sup.names)
+    protos.save(path)
+    atomic_write_image(d / f"{stem}_support.png", sup.rgb)
+    atomic_write_json(d / f"{stem}_support.json", {"names": sup.names, "keypoints": sup.keypoints.tolist()})
+    write_card(_object_model(name), d / f"{name}.yaml", prototypes=path.name, support_image=f"{stem}_support.png",
+               support_keypoints=f"{stem}_support.json")
+    log(f"prototypes: learned from the support view ({int(sup.visible.sum())}/{len(sup.visible)} keypoints "
+        f"visible) -> {path}")
+    return protos, sup
+
+
+class SimWorld:
+    """The query scene with N instances (plus distractors) by seed, and a SimBackend on it."""
+
+    def __init__(self, scene_object: str, n_instances: int = 3, seed: int = 0, distractors: int = 0,
+                 frame_hook: FrameHook | None = None) -> None:
+        from anyokp.errors import AnyOKPError
+        from sim_scenes.scene import SceneConfig, build_scene
+
+        try:
+            self.scene = build_scene(SceneConfig(object=scene_object, n_instances=n_instances, seed=seed,
+                                                 distractors=distractors))
+        except AnyOKPError as e:
+            raise RobotError(str(e)) from None
+        self.scene.settle()
+        self.backend = SimBackend(self.scene, frame_hook=frame_hook)
+        self.backend.reset_arm(OBSERVE_SEED_Q)
+
+    def observation_joints(self, size_z: float, elevation_deg: float = 60.0, distance: float = 0.45,
+                           targets_base: tuple = ((0.5, 0.0), (0.5, -0.15), (0.5, 0.15))) -> list[np.ndarray]:
+        """Joints of the survey views: the wrist camera looks from the robot's side at points of the workspace (at
+        half the object's height), `elevation_deg` above the table and `distance` away; unreachable ones are
+        skipped. The first is the reference view and the safe pose."""
+        el = np.radians(elevation_deg)
+        out, q_seed = [], OBSERVE_SEED_Q
+        for x, y in targets_base:
+            target = np.array([x, y, 0.5 * size_z])
+            toward_robot = -target[:2] / np.linalg.norm(target[:2])
+            eye = target + distance * np.array([np.cos(el) * toward_robot[0], np.cos(el) * toward_robot[1],
+                                                np.sin(el)])
+            res = self.backend.ctrl.solve_ik(q_seed, look_at(eye, target), "camera", max_steps=800)
+            if res.converged:
+                out.append(res.q)
+                q_seed = res.q
+        if not out:
+            raise RobotError("no survey view is reachable in this scene")
+        return out
+
+    def truth(self) -> list[tuple[np.ndarray, bool]]:
+        """Ground truth: (pose in base, is_target) of every instance."""
+        return [(T, inst.is_target) for T, inst in zip(self.backend.gt_instance_poses(), self.scene.instances)]
