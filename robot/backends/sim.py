@@ -28,6 +28,9 @@ class SimBackend(RobotBackend):
 
         self.scene = scene
         self.model, self.data = scene.model, scene.data
+        self._tool0 = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "tool0")
+        if self._tool0 < 0 or not getattr(scene, "has_robot", True):
+            raise RobotError("the sim scene has no robot: build it with SceneConfig(with_robot=True)")
         self.width, self.height, self.camera = int(width), int(height), camera
         self.renderer = Renderer(scene, width=self.width, height=self.height)
         self.kin = UR5Kinematics(T_tool0_tcp=scene.T_tool0_tcp, T_tool0_camera=scene.T_tool0_camera)
@@ -39,27 +42,15 @@ class SimBackend(RobotBackend):
         self.video_dt = video_dt
         self._next_frame_t = 0.0
         self._suction = False
-        self._pad_bodies = self._find_pad_bodies()
 
     # --- state ---------------------------------------------------------------------------------------------------
-    def _find_pad_bodies(self) -> set[int]:
-        tool0 = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "tool0")
-        if tool0 < 0:
-            raise RobotError("the sim scene has no 'tool0' body: build it with sim_scenes.scene.build_scene")
-        kids = {tool0}
-        for b in range(self.model.nbody):  # bodies are ordered parents first
-            if self.model.body_parentid[b] in kids and b != 0:
-                kids.add(b)
-        return kids
-
     def joint_positions(self) -> np.ndarray:
         """Measured arm joints from the MuJoCo state."""
         return np.asarray(self.scene.arm_qpos(), float).copy()
 
     def tcp_pose(self) -> np.ndarray:
         """tool0 in the base frame, from MuJoCo's body pose."""
-        tool0 = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "tool0")
-        return self.T_base_world @ self.scene.body_pose(tool0)
+        return self.T_base_world @ self.scene.body_pose(self._tool0)
 
     def time(self) -> float:
         """Simulated seconds."""
@@ -142,17 +133,8 @@ class SimBackend(RobotBackend):
         self._settle_gripper(0.5)
 
     def held_instances(self) -> set[int]:
-        """Indices of the scene instances in contact with the pad (or tool) bodies now."""
-        held = set()
-        body_to_inst = {inst.body_id: i for i, inst in enumerate(self.scene.instances)}
-        for c in self.data.contact[: self.data.ncon]:
-            b1 = int(self.model.geom_bodyid[c.geom1])
-            b2 = int(self.model.geom_bodyid[c.geom2])
-            for a, b in ((b1, b2), (b2, b1)):
-                root = int(self.model.body_rootid[b])
-                if a in self._pad_bodies and root in body_to_inst:
-                    held.add(body_to_inst[root])
-        return held
+        """Indices of the scene instances touching the suction pad (within the adhesion gap) now."""
+        return set(self.scene.pad_contacts())
 
     def gripper_grasped(self) -> bool:
         """Suction on and an object touching the pad (a vacuum sensor's answer)."""
