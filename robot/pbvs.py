@@ -15,6 +15,10 @@ from .controller import Controller, pose_error
 from .errors import RobotError
 from .objects import ObjectCard
 
+class TargetLost(RobotError):
+    """The target was not re-detected near its estimate (likely a false detection in the first look)."""
+
+
 Perceive = Callable[[], list[np.ndarray]]  # T_base_object (4x4) of every instance with a valid pose in view now
 
 
@@ -29,6 +33,7 @@ class PBVSConfig:
     pose_tol_deg: float = 2.0
     max_iters: int = 4
     match_radius_m: float = 0.08
+    max_view_tries: int = 3
     pregrasp_m: float = 0.10
     push_m: float = 0.004
     lift_m: float = 0.15
@@ -193,15 +198,35 @@ class PBVSPicker:
         i = int(np.argmin(d))
         return seen[i] if d[i] <= self.cfg.match_radius_m else None
 
+    def _look(self, T_est: np.ndarray, perceive: Perceive) -> np.ndarray:
+        """Move to the best reachable view of the estimate and re-detect it there; when it is not seen, try the next
+        views (up to `max_view_tries`). TargetLost if never seen, RobotError if no view is reachable."""
+        q0 = self.backend.joint_positions()
+        tried, best = 0, None
+        for T_view in self.view_poses(T_est):
+            res = self.ctrl.solve_ik(q0, T_view, "camera", max_steps=600)
+            if not res.converged:
+                best = res if best is None or res.pos_err < best.pos_err else best
+                continue
+            self.backend.move_joints(res.q, self.cfg.joint_speed, self.cfg.joint_accel)
+            T_new = self._match(perceive(), T_est)
+            if T_new is not None:
+                return T_new
+            tried += 1
+            if tried >= self.cfg.max_view_tries:
+                break
+            q0 = self.backend.joint_positions()
+        if tried == 0:
+            raise RobotError(f"no view of the target is reachable ({1000 * best.pos_err:.0f} mm from the closest): "
+                             "move the object closer to the robot")
+        raise TargetLost(f"the target was not seen again from {tried} view(s) while servoing: nothing picked")
+
     def refine(self, T_base_object: np.ndarray, perceive: Perceive) -> tuple[np.ndarray, list[ServoStep]]:
-        """Move the camera over the estimate, re-detect, correct; stop once the update is below tolerance."""
+        """Move the camera to a view of the estimate, re-detect, correct; stop once the update is below tolerance."""
         steps: list[ServoStep] = []
         T_est = T_base_object
         for it in range(1, self.cfg.max_iters + 1):
-            self.move_frame(self.view_poses(T_est), "camera", "the view pose of the target")
-            T_new = self._match(perceive(), T_est)
-            if T_new is None:
-                raise RobotError("the target was lost from view while servoing: nothing picked")
+            T_new = self._look(T_est, perceive)
             dm, dr = pose_error(T_est, T_new)
             steps.append(ServoStep(it, dm, float(np.degrees(dr)), T_new))
             self.log(f"servo step {it}: pose update {1000 * dm:.1f} mm, {np.degrees(dr):.1f} deg")

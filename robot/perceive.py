@@ -10,7 +10,7 @@ from anyokp.types import Detection
 from .backends.base import CameraInfo, RobotBackend
 from .errors import RobotError
 from .objects import ObjectCard
-from .pose import estimate_pose
+from .pose import PoseEstimate, estimate_pose
 from .select import Candidate
 
 
@@ -31,13 +31,15 @@ class Observation:
 class Perception:
     """Detector + prototypes + object card + camera model + hand-eye: frames in, base-frame instance poses out.
 
-    The reprojection limit defaults to 10 px: AnyOKP's 64x64 grid puts keypoints to about one cell of a 640 px image.
+    The reprojection limit defaults to 14 px: AnyOKP's 64x64 grid puts keypoints to about one cell (10 px) of a 640 px
+    image.
     With `upright` (table-top picking) poses are fit with 4 DoF: objects stand on a surface parallel to the base's
-    x-y plane.
+    x-y plane; with `table_z` (that surface's height in the base frame, when known) poses off it are refused.
     """
 
     def __init__(self, okp, protos, card: ObjectCard, camera: CameraInfo, T_tool0_camera: np.ndarray,
-                 max_reproj_px: float = 10.0, upright: bool = True) -> None:
+                 max_reproj_px: float = 14.0, upright: bool = True, table_z: float | None = None,
+                 table_tol_m: float = 0.03) -> None:
         if len(protos.names) != len(card.keypoint_names):
             raise RobotError(f"the prototypes have {len(protos.names)} keypoints but the card '{card.name}' has "
                              f"{len(card.keypoint_names)}: learn them from this object's support keypoints")
@@ -46,9 +48,12 @@ class Perception:
         self.T_tool0_camera = np.asarray(T_tool0_camera, float)
         self.max_reproj_px = max_reproj_px
         self.upright = upright
+        self.table_z, self.table_tol_m = table_z, table_tol_m
 
-    def observe(self, backend: RobotBackend) -> Observation:
-        """Grab a frame, detect, and estimate the pose of every detected instance."""
+    def observe(self, backend: RobotBackend, max_reproj_px: float | None = None) -> Observation:
+        """Grab a frame, detect, and estimate the pose of every detected instance (reprojection limit overridable:
+        a coarse survey can accept more than the close look that guides the grasp)."""
+        limit = self.max_reproj_px if max_reproj_px is None else float(max_reproj_px)
         T_base_camera = backend.tcp_pose() @ self.T_tool0_camera
         rgb = backend.camera_frame()
         h, w = rgb.shape[:2]
@@ -59,8 +64,12 @@ class Perception:
         cands = []
         for inst in det.instances:
             est = estimate_pose(inst.keypoints, self.card.keypoints_3d, self.camera.K, self.camera.dist,
-                                max_reproj_px=self.max_reproj_px, ransac_px=1.5 * self.max_reproj_px,
+                                max_reproj_px=limit, ransac_px=1.5 * limit,
                                 T_support_camera=T_base_camera if self.upright else None)
             T = T_base_camera @ est.T_camera_object if est.ok else None
+            if T is not None and self.table_z is not None and abs(T[2, 3] - self.table_z) > self.table_tol_m:
+                est = PoseEstimate(None, est.reproj_error_px, est.inliers,
+                                   f"the pose is {100 * (T[2, 3] - self.table_z):+.0f} cm off the table plane")
+                T = None
             cands.append(Candidate(inst, est, T))
         return Observation(rgb, det, cands, T_base_camera)

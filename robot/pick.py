@@ -21,7 +21,7 @@ from .controller import Controller, pose_error
 from .errors import RobotError
 from .kinematics import UR5Kinematics
 from .objects import ObjectCard, load_camera_file, load_card, load_handeye_file
-from .pbvs import PBVSConfig, PBVSPicker
+from .pbvs import PBVSConfig, PBVSPicker, TargetLost
 from .perceive import Observation, Perception
 from .pose import PoseEstimate
 from .select import Candidate, left_to_right, parse_policy, select_instance
@@ -40,6 +40,7 @@ class Setup:
     observe_joints: list[np.ndarray]  # survey views; the first is the reference view and the safe pose
     truth: Truth | None = None  # ground truth for the summary only (sim)
     T_object_view: np.ndarray | None = None  # camera pose in the object frame to servo to (the support view)
+    extra_observe_joints: list[np.ndarray] = field(default_factory=list)  # looked from when the survey found none
     closers: list[Callable[[], None]] = field(default_factory=list)
 
 
@@ -84,6 +85,11 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
     _object_model(scene_object)
     world = SimWorld(scene_object, args.instances, args.seed, args.distractors, frame_hook=frame_hook)
     q_obs = world.observation_joints(float(card.size[2]))
+    try:
+        q_extra = world.observation_joints(float(card.size[2]), 70.0, 0.45,
+                                           ((0.38, 0.0), (0.38, -0.2), (0.38, 0.2), (0.62, -0.15), (0.62, 0.15)))
+    except RobotError:
+        q_extra = []
     world.backend.reset_arm(q_obs[0])  # scene setup: the episode starts at the observation pose
     scene = world.scene
     camera, T_tool0_camera = _override_frames(args, world.backend.camera_info(), scene.T_tool0_camera)
@@ -94,8 +100,10 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
         backend = DryRunBackend(inner=world.backend, fk=world.backend.kin.fk, printer=log)
     log(f"sim: {len(scene.instances)} instance(s) of '{scene_object}' (seed {args.seed}), looking for "
         f"'{args.object}'")
-    return Setup(backend, card, Perception(okp, protos, card, camera, T_tool0_camera), scene.T_tool0_tcp.copy(),
-                 q_obs, world.truth, support.T_object_camera, [world.backend.close])
+    table_z = float((np.linalg.inv(scene.T_world_base) @ np.array([0.0, 0.0, 0.0, 1.0]))[2])  # table top: world z = 0
+    perception = Perception(okp, protos, card, camera, T_tool0_camera, table_z=table_z)
+    return Setup(backend, card, perception, scene.T_tool0_tcp.copy(),
+                 q_obs, world.truth, support.T_object_camera, q_extra, [world.backend.close])
 
 
 def setup_rtde(args, okp, log: Callable[[str], None]) -> Setup:
@@ -133,7 +141,7 @@ def setup_rtde(args, okp, log: Callable[[str], None]) -> Setup:
     backend: RobotBackend = (DryRunBackend(inner=inner, fk=kin.fk, printer=log) if args.dry_run
                              else SafeBackend(inner, fk=kin.fk))
     return Setup(backend, card, Perception(okp, protos, card, camera, T_tool0_camera), config.T_tool0_tcp,
-                 [inner.joint_positions()], None, None, [backend.close, cam.close])
+                 [inner.joint_positions()], None, None, [], [backend.close, cam.close])
 
 
 def _fmt_pose(T: np.ndarray) -> str:
@@ -165,9 +173,10 @@ class PickRun:
         self.cfg = PBVSConfig(max_iters=max_servo, T_object_view=setup.T_object_view)
         self.n_detect = 0
         self.merge_radius_m = 0.05
+        self.survey_reproj_px = 20.0  # the survey only locates instances; the servo's close looks refine them
 
-    def observe(self) -> Observation:
-        obs = self.s.perception.observe(self.s.backend)
+    def observe(self, max_reproj_px: float | None = None) -> Observation:
+        obs = self.s.perception.observe(self.s.backend, max_reproj_px)
         self.n_detect += 1
         for c in obs.candidates:
             inst = c.instance
@@ -186,10 +195,14 @@ class PickRun:
         merged: list[Candidate] = []
         T_ref = None
         n_det = 0
-        for k, q in enumerate(self.s.observe_joints):
+        views = list(self.s.observe_joints)
+        k = 0
+        while k < len(views):
+            q = views[k]
+            k += 1
             self.s.backend.move_joints(q, 0.5, 1.0)
-            self.log(f"observing from survey view {k + 1}/{len(self.s.observe_joints)}")
-            obs = self.observe()
+            self.log(f"observing from survey view {k}/{len(views)}")
+            obs = self.observe(self.survey_reproj_px)
             T_ref = obs.T_base_camera if T_ref is None else T_ref
             n_det += len(obs.candidates)
             for c in obs.candidates:
@@ -201,6 +214,8 @@ class PickRun:
                     merged.append(c)
                 elif c.instance.score > merged[same[0]].instance.score:
                     merged[same[0]] = c
+            if k == len(views) and not merged and len(views) == len(self.s.observe_joints):
+                views += self.s.extra_observe_joints
         K = self.s.perception.camera.K
         out = []
         for c in merged:
@@ -239,14 +254,24 @@ class PickRun:
             summary["with_pose"] = len(order)
             if not n_det:
                 raise RobotError(f"no instance of '{self.s.card.name}' found: nothing to pick")
-            idx = select_instance(cands, self.policy)
-            chosen = cands[idx]
-            chosen_T = chosen.T_base_object
-            summary["chosen"] = {"detection_id": chosen.instance.id, "left_to_right_index": order.index(idx),
-                                 "score": round(float(chosen.instance.score), 4), "pose_base": _pose_json(chosen_T)}
-            self.log(f"chosen: instance {chosen.instance.id} ({self.policy}), {_fmt_pose(chosen_T)}")
             picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
-            outcome = picker.pick(chosen_T, lambda: self.observe().valid_poses())
+            remaining = list(cands)
+            while True:
+                idx = select_instance(remaining, self.policy)
+                chosen = remaining[idx]
+                chosen_T = chosen.T_base_object
+                summary["chosen"] = {"detection_id": chosen.instance.id,
+                                     "left_to_right_index": left_to_right(remaining).index(idx),
+                                     "score": round(float(chosen.instance.score), 4), "pose_base": _pose_json(chosen_T)}
+                self.log(f"chosen: instance {chosen.instance.id} ({self.policy}), {_fmt_pose(chosen_T)}")
+                try:
+                    outcome = picker.pick(chosen_T, lambda: self.observe().valid_poses())
+                    break
+                except TargetLost as e:
+                    if isinstance(self.policy, int) or len(remaining) == 1:
+                        raise
+                    self.log(f"{e}; it was a false detection: choosing again among the other instances")
+                    remaining.pop(idx)
             summary["servo_iterations"] = len(outcome.steps)
             summary["servo_updates_mm"] = [round(1000 * st.delta_m, 2) for st in outcome.steps]
             summary["estimate_base"] = _pose_json(outcome.T_base_object)
