@@ -181,6 +181,7 @@ from calib.handeye import main as handeye_main  # noqa: E402
     ["--views-dir", "{tmp}", "--board", "charuco:7x5:0.03:0.022:DICT_5X5_100", "--camera-file", "{tmp}/c.yaml"],
     ["--backend", "sim", "--views-dir", "{tmp}"],
     ["--views-dir", "{tmp}", "--camera-file", "{tmp}/c.yaml"],
+    ["--backend", "sim", "--save-images", "{tmp}"],
 ])
 def test_cli_bad_input_exits_2_and_writes_nothing(args, tmp_path, capsys):
     (tmp_path / "c.yaml").write_text(yaml.safe_dump({"width": 640, "height": 480, "K": K.tolist(), "dist": [0] * 5}))
