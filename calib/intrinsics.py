@@ -76,6 +76,22 @@ def list_images(folder: str | os.PathLike) -> list[Path]:
     return files
 
 
+_REASON_KINDS = {"only": "too few corners", "reprojection": "reprojection error too large",
+                 "image size": "image size differs"}
+
+
+def _rejections(reports: Sequence[ViewReport], examples: int = 3) -> str:
+    """Rejection reasons grouped, with counts and a few example image names."""
+    groups: dict[str, list[str]] = {}
+    for r in reports:
+        if r.rejected:
+            key = next((v for k, v in _REASON_KINDS.items() if r.rejected.startswith(k)), r.rejected)
+            groups.setdefault(key, []).append(r.name)
+    parts = [f"{len(names)} x {why} ({', '.join(names[:examples])}{', ...' if len(names) > examples else ''})"
+             for why, names in groups.items()]
+    return "; ".join(parts) or "none"
+
+
 def calibrate_intrinsics(images: Iterable[tuple[str, np.ndarray]], spec: BoardSpec, min_views: int = 6,
                          min_corners: int = 8, max_view_error_px: float = 2.0,
                          dist_model: str = "k1k2p1p2k3") -> IntrinsicsResult:
@@ -114,9 +130,8 @@ def calibrate_intrinsics(images: Iterable[tuple[str, np.ndarray]], spec: BoardSp
 
     def fit():
         if len(used) < min_views:
-            why = "; ".join(f"{r.name}: {r.rejected}" for r in reports if r.rejected)
             raise AnyOKPError(f"only {len(used)} usable board views of {len(reports)} (need {min_views}); "
-                              f"rejected: {why or 'none'}")
+                              f"rejected: {_rejections(reports)}; check that --board matches the board shown")
         flags = DIST_MODELS[dist_model] | cv2.CALIB_USE_LU
         rms, K, dist, _, _, std, _, errs = cv2.calibrateCameraExtended(
             [u[1] for u in used], [u[2] for u in used], size, None, None, flags=flags)
