@@ -34,7 +34,9 @@ class PBVSConfig:
     max_iters: int = 4
     match_radius_m: float = 0.08
     max_view_tries: int = 3
-    pregrasp_m: float = 0.10
+    canonical_q: tuple = (np.pi, -1.6, 1.6, -1.57, -1.57, 0.0)  # elbow up, tool down, over base +x (pan added)
+    elbow_min_z: float = 0.30
+    pregrasp_m: float = 0.12
     push_m: float = 0.004
     lift_m: float = 0.15
     hold_s: float = 1.0
@@ -161,21 +163,44 @@ class PBVSPicker:
         return T
 
     # --- motions -----------------------------------------------------------------------------------------------
+    def canonical_q(self, point: np.ndarray) -> np.ndarray:
+        """An elbow-up configuration with the arm turned toward a base-frame point: IK seed and posture target."""
+        q = np.asarray(self.cfg.canonical_q, float).copy()
+        q[0] += float(np.arctan2(point[1], point[0]))
+        return q
+
+    def arm_clear(self, q: np.ndarray) -> bool:
+        """Whether the elbow stays high above the table (elbow-down solutions sweep the upper arm over objects)."""
+        return bool(self.kin.fk(q, "forearm_link")[2, 3] >= self.cfg.elbow_min_z)
+
+    def ik(self, T: np.ndarray, frame: str):
+        """IK of `frame` to T from the current joints, then from the canonical configuration, both pulled toward
+        the canonical posture; the first converged solution that keeps the arm clear, else the closest failure."""
+        q_can = self.canonical_q(T[:3, 3])
+        best = None
+        for q0 in (self.backend.joint_positions(), q_can):
+            res = self.ctrl.solve_ik(q0, T, frame, q_posture=q_can, max_steps=600)
+            if res.converged and self.arm_clear(res.q):
+                return res
+            if not res.converged and (best is None or res.pos_err < best.pos_err):
+                best = res
+        return best if best is not None else res
+
     def move_frame(self, T_base_frame: np.ndarray | list[np.ndarray], frame: str, what: str) -> np.ndarray:
-        """Joint-space move putting `frame` at the first reachable pose (IK from the current joints); returns it.
+        """Joint-space move putting `frame` at the first reachable pose (see `ik`); returns it.
 
         RobotError when none is reachable."""
-        q0 = self.backend.joint_positions()
         poses = T_base_frame if isinstance(T_base_frame, list) else [T_base_frame]
         best = None
         for T in poses:
-            res = self.ctrl.solve_ik(q0, T, frame, max_steps=600)
-            if res.converged:
+            res = self.ik(T, frame)
+            if res.converged and self.arm_clear(res.q):
                 self.backend.move_joints(res.q, self.cfg.joint_speed, self.cfg.joint_accel)
                 return T
             best = res if best is None or res.pos_err < best.pos_err else best
         raise RobotError(f"{what} is unreachable ({1000 * best.pos_err:.0f} mm, {np.degrees(best.rot_err):.0f} deg "
-                         "from the closest reachable pose): move the object closer to the robot")
+                         "from the closest reachable pose, or only with the elbow down): move the object closer to "
+                         "the robot")
 
     def move_tcp_linear(self, T_base_tcp: np.ndarray, speed: float) -> None:
         """Straight-line move of the TCP (the backend moves tool0)."""
@@ -201,11 +226,10 @@ class PBVSPicker:
     def _look(self, T_est: np.ndarray, perceive: Perceive) -> np.ndarray:
         """Move to the best reachable view of the estimate and re-detect it there; when it is not seen, try the next
         views (up to `max_view_tries`). TargetLost if never seen, RobotError if no view is reachable."""
-        q0 = self.backend.joint_positions()
         tried, best = 0, None
         for T_view in self.view_poses(T_est):
-            res = self.ctrl.solve_ik(q0, T_view, "camera", max_steps=600)
-            if not res.converged:
+            res = self.ik(T_view, "camera")
+            if not (res.converged and self.arm_clear(res.q)):
                 best = res if best is None or res.pos_err < best.pos_err else best
                 continue
             self.backend.move_joints(res.q, self.cfg.joint_speed, self.cfg.joint_accel)
@@ -215,7 +239,6 @@ class PBVSPicker:
             tried += 1
             if tried >= self.cfg.max_view_tries:
                 break
-            q0 = self.backend.joint_positions()
         if tried == 0:
             raise RobotError(f"no view of the target is reachable ({1000 * best.pos_err:.0f} mm from the closest): "
                              "move the object closer to the robot")

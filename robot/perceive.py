@@ -10,7 +10,7 @@ from anyokp.types import Detection
 from .backends.base import CameraInfo, RobotBackend
 from .errors import RobotError
 from .objects import ObjectCard
-from .pose import PoseEstimate, estimate_pose
+from .pose import estimate_pose
 from .select import Candidate
 
 
@@ -34,7 +34,8 @@ class Perception:
     The reprojection limit defaults to 14 px: AnyOKP's 64x64 grid puts keypoints to about one cell (10 px) of a 640 px
     image.
     With `upright` (table-top picking) poses are fit with 4 DoF: objects stand on a surface parallel to the base's
-    x-y plane; with `table_z` (that surface's height in the base frame, when known) poses off it are refused.
+    x-y plane; with `table_z` (that surface's height in the base frame, when known) poses off it are refused and
+    the others are refit with their height on it.
     """
 
     def __init__(self, okp, protos, card: ObjectCard, camera: CameraInfo, T_tool0_camera: np.ndarray,
@@ -65,11 +66,8 @@ class Perception:
         for inst in det.instances:
             est = estimate_pose(inst.keypoints, self.card.keypoints_3d, self.camera.K, self.camera.dist,
                                 max_reproj_px=limit, ransac_px=1.5 * limit,
-                                T_support_camera=T_base_camera if self.upright else None)
+                                T_support_camera=T_base_camera if self.upright else None,
+                                support_z=self.table_z if self.upright else None, support_tol_m=self.table_tol_m)
             T = T_base_camera @ est.T_camera_object if est.ok else None
-            if T is not None and self.table_z is not None and abs(T[2, 3] - self.table_z) > self.table_tol_m:
-                est = PoseEstimate(None, est.reproj_error_px, est.inliers,
-                                   f"the pose is {100 * (T[2, 3] - self.table_z):+.0f} cm off the table plane")
-                T = None
             cands.append(Candidate(inst, est, T))
         return Observation(rgb, det, cands, T_base_camera)

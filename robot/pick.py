@@ -290,6 +290,8 @@ class PickRun:
         if not summary["success"] and not self.dry_run:
             self._safe_retreat()
         summary["detections"] = self.n_detect
+        q_end = self.s.backend.joint_positions()
+        summary["arm_at_observation"] = bool(np.abs(q_end - self.s.observe_joints[0]).max() < 0.01)
         summary["sim_time_s" if self.s.truth else "robot_time_s"] = round(self.s.backend.time() - t_sim0, 3)
         summary["wall_time_s"] = round(time.perf_counter() - t_wall, 3)
         return summary

@@ -81,9 +81,10 @@ def _upright_T(p: np.ndarray) -> np.ndarray:
 
 
 def fit_upright(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray, T_support_camera: np.ndarray,
-                T_camera_init: np.ndarray, yaw_starts: int = 8) -> tuple[np.ndarray, np.ndarray]:
+                T_camera_init: np.ndarray, yaw_starts: int = 8, z: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """4-DoF PnP (x, y, z, yaw) for an object standing upright on a horizontal support whose frame is
     T_support_camera's parent (e.g. the robot base, z up); returns (T_camera_object, per-point errors in px).
+    With `z` (the support's height) the fit has 3 DoF, which removes most of the error along the viewing ray.
 
     Several yaw starts avoid the mirror-flip minima that plague full 6-DoF PnP on few, noisy, near-planar points.
     """
@@ -97,31 +98,38 @@ def fit_upright(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarra
     f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
 
     def residual(p):
+        if z is not None:
+            p = np.r_[p[:2], z, p[2]]
         cy, sy = np.cos(p[3]), np.sin(p[3])
         Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
         X = (obj @ Rz.T + p[:3]) @ T_cs[:3, :3].T + T_cs[:3, 3]
-        z = np.where(np.abs(X[:, 2]) < 1e-6, 1e-6, X[:, 2])
-        return (X[:, :2] / z[:, None] * f + c - uv).ravel()
+        depth = np.where(np.abs(X[:, 2]) < 1e-6, 1e-6, X[:, 2])
+        return (X[:, :2] / depth[:, None] * f + c - uv).ravel()
 
     best = None
+    t0 = T0[:3, 3] if z is None else T0[:2, 3]
     for yaw in yaw0 + np.linspace(0, 2 * np.pi, yaw_starts, endpoint=False):
-        sol = least_squares(residual, np.r_[T0[:3, 3], yaw], method="lm", x_scale=[0.05, 0.05, 0.05, 0.5])
+        sol = least_squares(residual, np.r_[t0, yaw], method="lm", x_scale=[0.05] * len(t0) + [0.5])
         if best is None or sol.cost < best.cost:
             best = sol
-    T = T_cs @ _upright_T(best.x)
+    x = best.x if z is None else np.r_[best.x[:2], z, best.x[2]]
+    T = T_cs @ _upright_T(x)
     return T, np.linalg.norm(best.fun.reshape(-1, 2), axis=1)
 
 
 def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np.ndarray, K: np.ndarray,
                   dist: np.ndarray | None = None, max_reproj_px: float = 4.0, ransac_px: float = 6.0,
-                  max_depth_m: float = 5.0, T_support_camera: np.ndarray | None = None) -> PoseEstimate:
+                  max_depth_m: float = 5.0, T_support_camera: np.ndarray | None = None,
+                  support_z: float | None = None, support_tol_m: float = 0.03) -> PoseEstimate:
     """Pose of the object in the camera frame from keypoint id -> (u, v) and the (N, 3) model keypoints.
 
     Uses SQPNP (or EPnP inside RANSAC for 6+ points), rejects outliers, refines with solvePnPRefineLM and refuses
     the result when fewer than 4 inliers remain, the set is degenerate, the object would be behind the camera or
     beyond max_depth_m, or the RMS reprojection error exceeds max_reproj_px. With T_support_camera (the camera
     in a frame whose z is up, e.g. the robot base) the object is taken to stand upright on a horizontal surface
-    and the pose is refit with 4 DoF (`fit_upright`), which is far steadier with few noisy keypoints.
+    and the pose is refit with 4 DoF (`fit_upright`), which is far steadier with few noisy keypoints. With
+    `support_z` too (the surface's height in that frame) a 4-DoF pose more than support_tol_m off the surface is
+    refused, and an accepted one is refit with its height fixed to the surface (3 DoF).
     """
     P = np.asarray(keypoints_3d, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
@@ -178,6 +186,14 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
             if r <= max_reproj_px:
                 break
         rms, subset, T = best_up
+        if support_z is not None:
+            z_fit = float((T_support_camera @ T)[2, 3])
+            if abs(z_fit - support_z) > support_tol_m:
+                return PoseEstimate(None, rms, [ids[i] for i in subset],
+                                    f"the pose is {100 * (z_fit - support_z):+.0f} cm off the support surface")
+            T, err = fit_upright(obj[subset], img[subset], K, dist, np.asarray(T_support_camera, float), T,
+                                 yaw_starts=1, z=support_z)
+            rms = float(np.sqrt(np.mean(err ** 2)))
     inliers = [ids[i] for i in subset]
     depths = (T[:3, :3] @ obj[subset].T).T[:, 2] + T[2, 3]
     if (depths <= 0).any():

@@ -129,3 +129,27 @@ def test_upright_fit_steadier_than_full_pnp_on_four_noisy_points():
         worst_up = max(worst_up, np.linalg.norm(T_est[:3, 3] - T_base_obj[:3, 3]))
         assert _errors(T_est, T_base_obj)[1] < 3.0
     assert worst_up < 0.015
+
+
+def test_known_support_height_fixes_depth_and_refuses_floating_poses():
+    P6 = np.array([[0.1, 0.03, 0.15], [-0.1, 0.03, 0.16], [0, 0, 0.02], [0.05, -0.03, 0.1], [-0.06, -0.02, 0.03],
+                   [0.02, 0.035, 0.2]])
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = cv2.Rodrigues(np.array([-np.radians(135), 0, 0]))[0]
+    T_base_cam[:3, 3] = (0.0, -0.32, 0.42)
+    rng = np.random.default_rng(2)
+    e4, e3 = [], []
+    for _ in range(10):
+        T_base_obj = np.eye(4)
+        T_base_obj[:2, 3] = rng.uniform(-0.05, 0.05, 2)
+        uv = _project(np.linalg.inv(T_base_cam) @ T_base_obj, P6) + rng.normal(0, 4.0, (6, 2))
+        kp = {k: tuple(uv[k]) for k in range(6)}
+        a = estimate_pose(kp, P6, K, max_reproj_px=12, T_support_camera=T_base_cam)
+        b = estimate_pose(kp, P6, K, max_reproj_px=12, T_support_camera=T_base_cam, support_z=0.0)
+        e4.append(np.linalg.norm((T_base_cam @ a.T_camera_object)[:3, 3] - T_base_obj[:3, 3]))
+        Tb = T_base_cam @ b.T_camera_object
+        assert abs(Tb[2, 3]) < 1e-9
+        e3.append(np.linalg.norm(Tb[:3, 3] - T_base_obj[:3, 3]))
+    assert np.mean(e3) < 0.6 * np.mean(e4)
+    floating = estimate_pose(kp, P6, K, max_reproj_px=12, T_support_camera=T_base_cam, support_z=0.10)
+    assert not floating.ok and "off the support surface" in floating.reason

@@ -1,0 +1,77 @@
+"""End to end in sim (offscreen MuJoCo, effnet_lite0): learn from the support view, survey, choose, servo, grasp,
+lift. The chosen instance rises >= 10 cm and stays held, the others move < 2 cm; a scene without the target fails
+cleanly with the arm back at the observation pose."""
+import json
+import os
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import pytest
+
+from robot.pick import PickRun, setup_sim
+
+
+@pytest.fixture(scope="module")
+def okp(tmp_path_factory):
+    from anyokp import AnyOKP
+
+    old = os.environ.get("ANYOKP_SERVO_CACHE")
+    os.environ["ANYOKP_SERVO_CACHE"] = str(tmp_path_factory.mktemp("okp_cache"))
+    yield AnyOKP(backbone="effnet_lite0")
+    if old is None:
+        os.environ.pop("ANYOKP_SERVO_CACHE", None)
+    else:
+        os.environ["ANYOKP_SERVO_CACHE"] = old
+
+
+def _pick(okp, obj, instances, seed, policy, scene_object=None):
+    args = SimpleNamespace(object=obj, scene_object=scene_object, instances=instances, seed=seed, distractors=0,
+                           camera_file=None, handeye_file=None, dry_run=False)
+    lines = []
+    setup = setup_sim(args, okp, lines.append)
+    try:
+        return PickRun(setup, policy, 3, lines.append).run(), lines
+    finally:
+        for close in setup.closers:
+            close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("obj, instances, seed, policy", [
+    ("drill", 3, 1001, "nearest"),
+    ("paper_box", 2, 1000, "nearest"),
+    ("watering_can", 4, 1002, "1"),
+])
+def test_pick_lifts_the_chosen_instance(okp, obj, instances, seed, policy):
+    s, lines = _pick(okp, obj, instances, seed, policy)
+    assert s["success"], f"{s.get('reason')}\n" + "\n".join(lines)
+    gt = s["ground_truth"]
+    assert gt["chosen_lift_m"] >= 0.10
+    assert gt["others_moved_max_m"] < 0.02
+    assert gt["pose_error_mm"] < 25.0
+    if policy.isdigit():
+        assert s["chosen"]["left_to_right_index"] == int(policy)
+    assert any(line.startswith("servo step 1") for line in lines)
+
+
+@pytest.mark.slow
+def test_scene_without_target_fails_cleanly():
+    """CLI: only paper boxes in the scene, a drill wanted -> exit 1, JSON summary, nothing moved, arm at home."""
+    env = dict(os.environ, MUJOCO_GL="egl")
+    p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "drill", "--scene-object", "paper_box",
+                        "--instances", "3", "--seed", "7"], capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 1, p.stderr[-2000:]
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert not s["success"] and "chosen" not in s
+    assert s["ground_truth"]["others_moved_max_m"] < 0.002
+    assert s["arm_at_observation"]
+    assert "Traceback" not in p.stderr
+
+
+def test_bad_policy_exits_2():
+    p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "drill", "--instance", "biggest"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert p.stderr.strip().startswith("error: unknown instance policy") and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
