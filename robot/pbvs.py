@@ -271,7 +271,7 @@ class PBVSPicker:
         self.move_tcp_linear(T_press, self.cfg.approach_speed)
         self.backend.gripper_close()
         z0 = self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3]
-        T_up = self.kin.fk(self.backend.joint_positions(), "tcp")
+        T_up = T_press.copy()  # straight up from the commanded press pose (also meaningful in a dry run)
         T_up[2, 3] += self.cfg.lift_m
         self.move_tcp_linear(T_up, self.cfg.linear_speed)
         self.hold(self.cfg.hold_s)
