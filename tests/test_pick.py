@@ -56,9 +56,9 @@ def test_pick_lifts_the_chosen_instance(okp, obj, instances, seed, policy):
 
 
 @pytest.mark.slow
-def test_scene_without_target_fails_cleanly():
+def test_scene_without_target_fails_cleanly(tmp_path):
     """CLI: only paper boxes in the scene, a drill wanted -> exit 1, JSON summary, nothing moved, arm at home."""
-    env = dict(os.environ, MUJOCO_GL="egl")
+    env = dict(os.environ, MUJOCO_GL="egl", ANYOKP_SERVO_CACHE=str(tmp_path))
     p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "drill", "--scene-object", "paper_box",
                         "--instances", "3", "--seed", "7"], capture_output=True, text=True, env=env, timeout=600)
     assert p.returncode == 1, p.stderr[-2000:]
