@@ -106,6 +106,15 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
                  q_obs, world.truth, support.T_object_camera, q_extra, [world.backend.close])
 
 
+def check_rtde_args(args) -> None:
+    """The files and addresses a real robot needs (the sim makes its own)."""
+    missing = [o for o, v in (("--card", args.card), ("--camera-file", args.camera_file),
+                              ("--handeye-file", args.handeye_file), ("--robot-ip", args.robot_ip),
+                              ("--camera", args.camera)) if not v]
+    if missing:
+        raise RobotError(f"--backend rtde needs {', '.join(missing)}")
+
+
 def setup_rtde(args, okp, log: Callable[[str], None]) -> Setup:
     """A real UR5: card, camera and hand-eye files, ur-rtde connection behind the safety wrapper."""
     from anyokp import Prototypes
@@ -115,11 +124,7 @@ def setup_rtde(args, okp, log: Callable[[str], None]) -> Setup:
     from .camera import open_camera
     from .safety import DryRunBackend, SafeBackend
 
-    missing = [o for o, v in (("--card", args.card), ("--camera-file", args.camera_file),
-                              ("--handeye-file", args.handeye_file), ("--robot-ip", args.robot_ip),
-                              ("--camera", args.camera)) if not v]
-    if missing:
-        raise RobotError(f"--backend rtde needs {', '.join(missing)}")
+    check_rtde_args(args)
     card = load_card(args.card, need_prototypes=True)
     try:
         protos = Prototypes.load(card.prototypes)
@@ -330,6 +335,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.instances < 1:
             raise RobotError("--instances must be at least 1")
         parse_policy(args.instance)
+        if args.backend == "rtde":
+            check_rtde_args(args)
         if args.video:
             from .video import VideoRecorder
 

@@ -75,3 +75,42 @@ def test_bad_policy_exits_2():
     assert p.returncode == 2
     assert p.stderr.strip().startswith("error: unknown instance policy") and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_rtde_without_files_exits_2():
+    p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "drill", "--backend", "rtde"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "--backend rtde needs --card, --camera-file" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+@pytest.mark.slow
+def test_calibration_files_override_the_sim(okp, tmp_path):
+    """A camera file and a hand-eye file (here: the sim's own values, the hand-eye in position + quaternion form,
+    with a 1 mm error) replace the exact ones and the pick still succeeds."""
+    import numpy as np
+    import yaml
+    from scipy.spatial.transform import Rotation
+
+    from sim_scenes.scene import SceneConfig, build_scene
+
+    scene = build_scene(SceneConfig(object="paper_box", n_instances=1))
+    K = scene.camera_K("wrist", 640, 480)
+    T = scene.T_tool0_camera.copy()
+    T[0, 3] += 0.001
+    (tmp_path / "camera.yaml").write_text(yaml.safe_dump({"width": 640, "height": 480, "K": K.tolist(),
+                                                          "dist": [0.0] * 5}))
+    (tmp_path / "handeye.yaml").write_text(yaml.safe_dump({"T_flange_camera": {
+        "position": T[:3, 3].tolist(), "quaternion": Rotation.from_matrix(T[:3, :3]).as_quat().tolist()}}))
+    args = SimpleNamespace(object="paper_box", scene_object=None, instances=2, seed=1003, distractors=0,
+                           camera_file=str(tmp_path / "camera.yaml"), handeye_file=str(tmp_path / "handeye.yaml"),
+                           dry_run=False)
+    setup = setup_sim(args, okp, lambda s: None)
+    try:
+        assert np.allclose(setup.perception.T_tool0_camera, T, atol=1e-9)
+        s = PickRun(setup, "nearest", 3, lambda s: None).run()
+    finally:
+        for close in setup.closers:
+            close()
+    assert s["success"], s.get("reason")
+    assert s["ground_truth"]["chosen_lift_m"] >= 0.10 and s["ground_truth"]["others_moved_max_m"] < 0.02
