@@ -208,10 +208,9 @@ class PBVSPicker:
         self.backend.move_linear(T_tool0, speed, self.cfg.linear_accel)
 
     def hold(self, seconds: float, dt: float = 0.02) -> None:
-        """Keep the current joints for a while (servo in place), on the backend's clock."""
+        """Keep the current joints for a while (servo in place for seconds / dt steps of dt each)."""
         q = self.backend.joint_positions()
-        t_end = self.backend.time() + seconds
-        while self.backend.time() < t_end:
+        for _ in range(max(1, int(round(seconds / dt)))):
             self.backend.servo_joints(q, dt)
         self.backend.servo_stop()
 

@@ -290,6 +290,8 @@ class PickRun:
         if self.dry_run:
             summary["planned"] = "reason" not in summary or outcome is not None
             summary["success"] = False
+            if summary["planned"]:
+                summary["reason"] = "dry run: the whole pick was planned and printed, nothing moved"
         if truth0 is not None:
             self._ground_truth(summary, truth0, outcome.T_base_object if outcome is not None else chosen_T)
         if not summary["success"] and not self.dry_run:

@@ -114,3 +114,15 @@ def test_calibration_files_override_the_sim(okp, tmp_path):
             close()
     assert s["success"], s.get("reason")
     assert s["ground_truth"]["chosen_lift_m"] >= 0.10 and s["ground_truth"]["others_moved_max_m"] < 0.02
+
+
+@pytest.mark.slow
+def test_dry_run_plans_without_moving(tmp_path):
+    env = dict(os.environ, MUJOCO_GL="egl", ANYOKP_SERVO_CACHE=str(tmp_path))
+    p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "paper_box", "--seed", "3", "--instances", "2",
+                        "--dry-run"], capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["planned"] and s["dry_run"] and not s["success"]
+    assert s["sim_time_s"] == 0.0 and s["ground_truth"]["others_moved_max_m"] < 1e-4
+    assert "DRY RUN move_linear" in p.stdout and "DRY RUN gripper_close" in p.stdout
