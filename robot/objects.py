@@ -36,7 +36,8 @@ class ObjectCard:
     path: Path | None = None
 
 
-def _read_mapping(path: Path, what: str) -> dict:
+def read_mapping(path: Path, what: str) -> dict:
+    """A YAML (or .json) file's top-level mapping; a missing or malformed file is a one-line RobotError."""
     import yaml
 
     if not path.is_file():
@@ -126,7 +127,7 @@ def card_from_dict(data: dict, folder: Path, where: str = "object card") -> Obje
 def load_card(path: str | os.PathLike, need_prototypes: bool = False) -> ObjectCard:
     """Load and validate an object card YAML; with need_prototypes, its .okp file must exist."""
     p = Path(path)
-    card = card_from_dict(_read_mapping(p, "object card"), p.parent, f"object card '{p}'")
+    card = card_from_dict(read_mapping(p, "object card"), p.parent, f"object card '{p}'")
     card.path = p
     if need_prototypes:
         if card.prototypes is None:
@@ -141,7 +142,7 @@ def load_camera_file(path: str | os.PathLike) -> CameraInfo:
     """Camera file YAML/JSON `{width, height, K: 3x3, dist: [...]}` -> CameraInfo."""
     p = Path(path)
     where = f"camera file '{p}'"
-    d = _read_mapping(p, "camera file")
+    d = read_mapping(p, "camera file")
     missing = [k for k in ("width", "height", "K") if k not in d]
     if missing:
         raise RobotError(f"{where}: missing field(s) {', '.join(missing)} (expected width, height, K, dist)")
@@ -160,7 +161,7 @@ def load_camera_file(path: str | os.PathLike) -> CameraInfo:
 def load_handeye_file(path: str | os.PathLike) -> np.ndarray:
     """Hand-eye YAML/JSON with `T_flange_camera` (4x4 list, {position, quaternion} or {matrix}) -> 4x4."""
     p = Path(path)
-    d = _read_mapping(p, "hand-eye file")
+    d = read_mapping(p, "hand-eye file")
     if "T_flange_camera" not in d:
         raise RobotError(f"hand-eye file '{p}': missing field 'T_flange_camera' (4x4, or position + quaternion)")
     return pose_from_dict(d["T_flange_camera"], "T_flange_camera", f"hand-eye file '{p}'")

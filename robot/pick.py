@@ -12,6 +12,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -20,7 +21,7 @@ from .backends.base import CameraInfo, RobotBackend
 from .controller import Controller, pose_error
 from .errors import RobotError
 from .kinematics import UR5Kinematics
-from .objects import ObjectCard, load_camera_file, load_card, load_handeye_file
+from .objects import ObjectCard, load_camera_file, load_card, load_handeye_file, read_mapping
 from .pbvs import PBVSConfig, PBVSPicker, TargetLost
 from .perceive import Observation, Perception
 from .pose import PoseEstimate
@@ -77,12 +78,12 @@ def _override_frames(args, camera: CameraInfo, T_tool0_camera: np.ndarray) -> tu
 
 def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
     """Support scene -> cached prototypes; query scene by seed; sim backend parked at the observation pose."""
-    from .sim_world import SimWorld, _object_model, card_from_model, learn_cached
+    from .sim_world import SimWorld, object_model, card_from_model, learn_cached
 
-    card = card_from_model(_object_model(args.object))
+    card = card_from_model(object_model(args.object))
     protos, support = learn_cached(okp, args.object, log)
     scene_object = args.scene_object or args.object
-    _object_model(scene_object)
+    object_model(scene_object)
     world = SimWorld(scene_object, args.instances, args.seed, args.distractors, frame_hook=frame_hook)
     q_obs = world.observation_joints(float(card.size[2]))
     try:
@@ -135,10 +136,7 @@ def setup_rtde(args, okp, log: Callable[[str], None]) -> Setup:
     T_tool0_camera = load_handeye_file(args.handeye_file)
     cfg_dict = {}
     if args.robot_config:
-        from .objects import _read_mapping
-        from pathlib import Path
-
-        cfg_dict = _read_mapping(Path(args.robot_config), "robot config")
+        cfg_dict = read_mapping(Path(args.robot_config), "robot config")
     config = RTDEConfig.from_dict(cfg_dict, robot_ip=args.robot_ip)
     kin = UR5Kinematics(T_tool0_tcp=config.T_tool0_tcp)
     cam = open_camera(args.camera)

@@ -31,7 +31,8 @@ def cache_dir() -> Path:
     return d
 
 
-def _object_model(name: str):
+def object_model(name: str):
+    """The sim object model called `name` (RobotError listing the known names otherwise)."""
     from anyokp.errors import AnyOKPError
     from sim_scenes.objects import get_object
 
@@ -99,7 +100,7 @@ def learn_cached(okp, name: str, log=print):
     protos.save(path)
     atomic_write_image(d / f"{stem}_support.png", sup.rgb)
     atomic_write_json(d / f"{stem}_support.json", {"names": sup.names, "keypoints": sup.keypoints.tolist()})
-    write_card(_object_model(name), d / f"{name}.yaml", prototypes=path.name, support_image=f"{stem}_support.png",
+    write_card(object_model(name), d / f"{name}.yaml", prototypes=path.name, support_image=f"{stem}_support.png",
                support_keypoints=f"{stem}_support.json")
     log(f"prototypes: learned from the support view ({int(sup.visible.sum())}/{len(sup.visible)} keypoints "
         f"visible) -> {path}")
