@@ -33,7 +33,7 @@ class PBVSConfig:
     pose_tol_deg: float = 2.0
     max_iters: int = 4
     match_radius_m: float = 0.08
-    max_view_tries: int = 3
+    max_view_tries: int = 4
     canonical_q: tuple = (np.pi, -1.6, 1.6, -1.57, -1.57, 0.0)  # elbow up, tool down, over base +x (pan added)
     elbow_min_z: float = 0.30
     pregrasp_m: float = 0.12
@@ -244,11 +244,18 @@ class PBVSPicker:
         raise TargetLost(f"the target was not seen again from {tried} view(s) while servoing: nothing picked")
 
     def refine(self, T_base_object: np.ndarray, perceive: Perceive) -> tuple[np.ndarray, list[ServoStep]]:
-        """Move the camera to a view of the estimate, re-detect, correct; stop once the update is below tolerance."""
+        """Move the camera to a view of the estimate, re-detect, correct; stop once the update is below tolerance
+        (or when the target, already confirmed from close, is not seen again: the last estimate then stands)."""
         steps: list[ServoStep] = []
         T_est = T_base_object
         for it in range(1, self.cfg.max_iters + 1):
-            T_new = self._look(T_est, perceive)
+            try:
+                T_new = self._look(T_est, perceive)
+            except TargetLost:
+                if not steps:
+                    raise
+                self.log(f"servo step {it}: target not seen again; grasping with the estimate of step {it - 1}")
+                break
             dm, dr = pose_error(T_est, T_new)
             steps.append(ServoStep(it, dm, float(np.degrees(dr)), T_new))
             self.log(f"servo step {it}: pose update {1000 * dm:.1f} mm, {np.degrees(dr):.1f} deg")
