@@ -2,7 +2,7 @@
 
 python bench/sim_accuracy.py --backbone effnet_lite0 [--data DIR] [--frames N] [--objects a,b] [--seed S]
                              [--no-baseline] [--json-out FILE] [--tau-e X] [--nms-radius R] [--tau-kp X]
-                             [--objectness on|off] [--viz-dir DIR]
+                             [--objectness on|off] [--support-scale S] [--viz-dir DIR]
 
 Without --data the dataset of --seed (50 frames per category, or --frames if more) is generated once into a
 cache folder and reused. Support keypoints hidden in the support image are not clicked, so they are left out
@@ -96,6 +96,28 @@ def load_support(cat) -> Support:
                    [cat.keypoint_names[i] for i in kept], mask, kept)
 
 
+def rescale_support(sup: Support, scale: float) -> Support:
+    """The support image shrunk (or grown) by `scale` about its centre, same size (edges replicated), with its
+    keypoints and mask: learns prototypes at another object scale than the one rendered."""
+    import cv2
+
+    if not 0.1 <= scale <= 4.0:
+        raise AnyOKPError(f"--support-scale {scale}: give a factor between 0.1 and 4")
+    if scale == 1.0:
+        return sup
+    H, W = sup.rgb.shape[:2]
+    A = np.array([[scale, 0.0, (1 - scale) * (W - 1) / 2], [0.0, scale, (1 - scale) * (H - 1) / 2]])
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    rgb = cv2.warpAffine(sup.rgb, A, (W, H), flags=interp, borderMode=cv2.BORDER_REPLICATE)
+    mask = None if sup.mask is None else cv2.warpAffine(sup.mask.astype(np.uint8), A, (W, H), flags=cv2.INTER_NEAREST) > 0
+    kps = sup.keypoints @ A[:, :2].T + A[:, 2]
+    inside = (kps[:, 0] >= 0) & (kps[:, 0] <= W - 1) & (kps[:, 1] >= 0) & (kps[:, 1] <= H - 1)
+    if not inside.all():
+        raise AnyOKPError(f"--support-scale {scale} pushes support keypoint '{sup.names[int(np.argmin(inside))]}' "
+                          "out of the image: use a factor nearer 1")
+    return Support(rgb, kps, sup.names, mask, sup.kept)
+
+
 def remap_gt(instances: list[dict[int, tuple[float, float]]], kept: np.ndarray) -> list[dict[int, tuple[float, float]]]:
     """GT instances restricted to the learned keypoints, renumbered to their identities."""
     new = {int(old): k for k, old in enumerate(kept)}
@@ -136,7 +158,8 @@ def build_models(backbone: str, device: str | None, params: dict) -> tuple[AnyOK
 
 def run_benchmark(data: str | os.PathLike, backbone: str = "effnet_lite0", frames: int | None = None,
                   objects: list[str] | None = None, baseline: bool = True, device: str | None = None,
-                  params: dict | None = None, viz_dir: str | os.PathLike | None = None, progress: bool = True) -> dict:
+                  params: dict | None = None, viz_dir: str | os.PathLike | None = None, progress: bool = True,
+                  support_scale: float = 1.0) -> dict:
     """Run AnyOKP (and the SIFT baseline) over every sequence of a dataset folder; returns the numbers as a dict."""
     from sim_scenes.dataset import load_dataset
 
@@ -167,7 +190,7 @@ def run_benchmark(data: str | os.PathLike, backbone: str = "effnet_lite0", frame
         bar = tqdm(total=total, desc=f"anyokp {backbone}", unit="frame", file=sys.stderr)
     try:
         for name in names:
-            cats[name] = _run_category(ds.categories[name], frames, on, off, sift, viz, bar)
+            cats[name] = _run_category(ds.categories[name], frames, on, off, sift, viz, bar, support_scale)
     finally:
         if bar is not None:
             bar.close()
@@ -175,7 +198,7 @@ def run_benchmark(data: str | os.PathLike, backbone: str = "effnet_lite0", frame
         "backbone": on.backbone.name, "dataset": str(Path(data)), "seed": ds.seed, "frames_per_category":
         {n: cats[n]["frames"] for n in names},
         "settings": {"objectness": on.objectness, "binning": True, "tau_e": on.tau_e, "tau_kp": on.tau_kp,
-                     "nms_radius": on.nms_radius, "alpha": on.alpha, "n_seg": on.n_seg},
+                     "nms_radius": on.nms_radius, "alpha": on.alpha, "n_seg": on.n_seg, "support_scale": support_scale},
         "categories": cats,
         "table1": {v: _mean_of(cats, "table1", v) for v in ("binning", "no_binning")},
         "table2": {m: _mean_of(cats, "table2", m) for m in (["anyokp", "sift"] if sift else ["anyokp"])},
@@ -190,9 +213,10 @@ def _mean_of(cats: dict, table: str, key: str) -> dict:
     return {k: v for k, v in mean_metrics([c[table][key] for c in cats.values()]).items() if k in SCORES}
 
 
-def _run_category(cat, frames: int | None, on: AnyOKP, off: AnyOKP, sift, viz: Path | None, bar) -> dict:
+def _run_category(cat, frames: int | None, on: AnyOKP, off: AnyOKP, sift, viz: Path | None, bar,
+                  support_scale: float = 1.0) -> dict:
     """Per-frame scores of one sequence, averaged over its frames."""
-    sup = load_support(cat)
+    sup = rescale_support(load_support(cat), support_scale)
     p_on = on.learn(sup.rgb, sup.keypoints, sup.names, sup.mask)
     p_off = off.learn(sup.rgb, sup.keypoints, sup.names, sup.mask)
     if sift is not None:
@@ -269,7 +293,8 @@ def format_tables(res: dict) -> str:
              f"{sum(res['frames_per_category'].values())} frames over {len(cats)} categories",
              "",
              f"settings: objectness {'on' if s['objectness'] else 'off'}, tau_E {s['tau_e']:g}, tau_KP {s['tau_kp']:g}, "
-             f"NMS radius {s['nms_radius']} cells, TP radius 5 % of the image width",
+             f"NMS radius {s['nms_radius']} cells, TP radius 5 % of the image width"
+             + (f", support image rescaled x{s['support_scale']:g}" if s.get("support_scale", 1.0) != 1.0 else ""),
              "", "### Table I: candidate keypoints after BPP + NMS, before grouping", "",
              "| Feature extractor | Feature enhance | Mean R_KP | Mean P_KP |", "|---|---|---:|---:|"]
     oa = "+OA" if s["objectness"] else ""
@@ -323,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--tau-kp", type=float, default=None, help="candidate threshold tau_KP (default 0.0)")
     ap.add_argument("--nms-radius", type=int, default=None, help="NMS radius in 64x64 grid cells (default 3)")
     ap.add_argument("--objectness", choices=("on", "off"), default=None, help="objectness attention (default: the backbone's)")
+    ap.add_argument("--support-scale", type=float, default=1.0,
+                    help="shrink (<1) or grow the support image before learning, to study object scale (default 1)")
     ap.add_argument("--viz-dir", default=None, help="write a candidates | instances + GT picture of every imperfect frame here")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
@@ -355,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
                   "objectness": None if args.objectness is None else args.objectness == "on"}
         t0 = time.perf_counter()
         res = run_benchmark(data, args.backbone, args.frames, objects, not args.no_baseline, args.device, params,
-                            args.viz_dir, progress=not args.quiet)
+                            args.viz_dir, progress=not args.quiet, support_scale=args.support_scale)
         res["wall_seconds"] = time.perf_counter() - t0
         print(format_tables(res))
         if args.json_out:

@@ -90,6 +90,25 @@ def test_remap_gt_keeps_learned_keypoints_only():
     assert B.remap_gt(gt, np.array([0, 1, 3])) == [{0: (1.0, 2.0), 2: (5.0, 6.0)}, {}]
 
 
+def test_rescale_support_moves_pixels_keypoints_and_mask_together():
+    rgb = np.zeros((101, 201, 3), np.uint8)
+    rgb[10, 20] = 255  # one bright pixel, also a keypoint
+    mask = np.zeros((101, 201), bool)
+    mask[40:61, 90:111] = True
+    sup = B.Support(rgb, np.array([[20.0, 10.0], [100.0, 50.0]]), ["a", "b"], mask, np.array([0, 2]))
+    assert B.rescale_support(sup, 1.0) is sup
+    half = B.rescale_support(sup, 0.5)
+    np.testing.assert_allclose(half.keypoints, [[60.0, 30.0], [100.0, 50.0]])  # about the centre (100, 50)
+    v, u = np.unravel_index(np.argmax(half.rgb[..., 0]), half.rgb.shape[:2])
+    assert abs(u - 60) <= 1 and abs(v - 30) <= 1
+    assert half.mask[50, 100] and half.mask.sum() == pytest.approx(0.25 * mask.sum(), rel=0.25)
+    assert half.names == sup.names and list(half.kept) == [0, 2]
+    with pytest.raises(ValueError, match="out of the image"):
+        B.rescale_support(sup, 2.5)
+    with pytest.raises(ValueError, match="between 0.1 and 4"):
+        B.rescale_support(sup, 0.0)
+
+
 def test_format_tables_from_numbers():
     t = {"R_KP": 0.9, "P_KP": 1.0, "R_INS": 1.0, "P_INS": math.nan}
     cat = {"n_kp": 5, "n_ins": 3, "table1": {}, "table2": {"anyokp": t, "sift": t},
