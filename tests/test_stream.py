@@ -328,7 +328,7 @@ def test_sim_video_through_anyokp(tmp_path, capsys):
     from sim_scenes.render import Renderer, project_keypoints
     from sim_scenes.scene import SceneConfig, build_scene, orbit_pose, support_camera_pose
 
-    w, h = 320, 240
+    w, h = 640, 480
     sup = build_scene(SceneConfig(object="drill", n_instances=1, support=True, with_robot=False))
     sup.settle()
     sup.set_survey_camera(support_camera_pose(sup))
@@ -344,7 +344,7 @@ def test_sim_video_through_anyokp(tmp_path, capsys):
     vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (w, h))  # lossless
     with Renderer(scene, w, h) as r:
         for az in (-20.0, -15.0, -10.0, -5.0):
-            scene.set_survey_camera(orbit_pose(centre, az, 55.0, 0.8))
+            scene.set_survey_camera(orbit_pose(centre, az, 55.0, 0.6))
             frames.append(r.rgb("survey"))
             vw.write(cv2.cvtColor(frames[-1], cv2.COLOR_RGB2BGR))
     vw.release()
@@ -359,5 +359,6 @@ def test_sim_video_through_anyokp(tmp_path, capsys):
     direct = okp.detect(frames[0], protos).to_json()["instances"]
     assert lines[0]["instances"] == json.loads(json.dumps(direct))
     counts = [len(r["instances"]) for r in lines]
-    assert 2 in counts and max(counts) <= 3, counts
+    assert counts == [len(okp.detect(f, protos).instances) for f in frames]
+    assert counts.count(2) >= 3 and max(counts) <= 3, counts
     assert "end of file: 4 frames processed, 0 dropped" in capsys.readouterr().err
