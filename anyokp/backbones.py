@@ -147,7 +147,7 @@ class _EffNetHypercolumn(Backbone):
 
     def _features(self, x: torch.Tensor) -> torch.Tensor:
         m = self._model
-        x = m.bn1(m.conv_stem(x))
+        x = m.bn1(m.conv_stem(x.contiguous(memory_format=torch.channels_last)))
         maps = []
         for i, block in enumerate(m.blocks[: self._stage_blocks[-1] + 1]):
             x = block(x)
@@ -404,6 +404,7 @@ def _build_effnet(path: Path | None, device: torch.device) -> Backbone:
         "stages": [{"stride": r, "channels": c, "weight": w} for (r, w), c in zip(_EFFNET_STAGES, channels)],
         "stage_norm": "l2 per pixel after bilinear resize to 64x64",
     }
+    model = model.to(memory_format=torch.channels_last)  # ~20 % faster convolutions on CPU (oneDNN)
     return _EffNetHypercolumn(
         "effnet_lite0", model, _EFFNET_INPUT, sum(channels), False, weights_id,
         str(path) if path is not None else "random", device, _EFFNET_MEAN, _EFFNET_STD, layout,
