@@ -58,11 +58,11 @@ def scene(size: int = 512):
 
 
 def stage_medians(okp, protos, q, repeats: int) -> tuple[dict[str, float], float]:
-    """Median seconds per stage over `repeats` detect() calls (after one warm-up) and the peak-RSS increase."""
-    okp.detect(q, protos)
-    runs = []
+    """Median seconds per stage over `repeats` detect() calls (after one warm-up), and the peak-RSS increase over all of them."""
     base = rss_mb()
     peak_rss_reset()
+    okp.detect(q, protos)  # warm-up, counted in the peak: it allocates the reused Gram workspace
+    runs = []
     for _ in range(repeats):
         runs.append(okp.detect(q, protos).timings)
     peak = peak_rss_mb() - base
