@@ -5,6 +5,8 @@ two D-channel Gram matrices, computed as 3-tap passes along the joint (support, 
 """
 from __future__ import annotations
 
+import threading
+
 import torch
 import torch.nn.functional as F
 
@@ -26,7 +28,14 @@ class Workspace:
         return self._bufs[key]
 
 
-_WORKSPACE = Workspace()
+_LOCAL = threading.local()
+
+
+def _workspace() -> Workspace:
+    """This thread's workspace: detections running in parallel threads never share buffers."""
+    if not hasattr(_LOCAL, "ws"):
+        _LOCAL.ws = Workspace()
+    return _LOCAL.ws
 
 
 def _slices(axes: tuple[int, ...], n: int, step: int) -> tuple[tuple, tuple]:
@@ -68,7 +77,7 @@ def binned_numerator(zq: torch.Tensor, zs: torch.Tensor, pooled_by_matmul: bool 
     """
     D, H, W = zq.shape
     shape = (H, W, H, W)
-    g, gp, t, num = (workspace or _WORKSPACE).get(shape, zq.device)
+    g, gp, t, num = (workspace or _workspace()).get(shape, zq.device)
     torch.mm(zq.reshape(D, -1).T, zs.reshape(D, -1), out=g.view(H * W, H * W))
     if pooled_by_matmul is None:
         pooled_by_matmul = D <= 384
