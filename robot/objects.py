@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .backends.base import CameraInfo
+from .camera import load_camera_file  # noqa: F401  (re-exported: object, camera and hand-eye files in one place)
 from .errors import RobotError
 
 REQUIRED = ("name", "keypoint_names", "keypoints_3d", "grasp", "approach_axis", "size")
@@ -136,26 +136,6 @@ def load_card(path: str | os.PathLike, need_prototypes: bool = False) -> ObjectC
             raise RobotError(f"prototypes file '{card.prototypes}' named by '{p}' not found: learn them first "
                              "(python -m anyokp learn) or fix the path")
     return card
-
-
-def load_camera_file(path: str | os.PathLike) -> CameraInfo:
-    """Camera file YAML/JSON `{width, height, K: 3x3, dist: [...]}` -> CameraInfo."""
-    p = Path(path)
-    where = f"camera file '{p}'"
-    d = read_mapping(p, "camera file")
-    missing = [k for k in ("width", "height", "K") if k not in d]
-    if missing:
-        raise RobotError(f"{where}: missing field(s) {', '.join(missing)} (expected width, height, K, dist)")
-    K = _array(d["K"], (3, 3), "K", where)
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-        raise RobotError(f"{where}: 'K' must have positive focal lengths and last row [0, 0, 1]")
-    dist = np.asarray(d.get("dist") or [0.0] * 5, dtype=np.float64).ravel()
-    if dist.size not in (4, 5, 8, 12, 14):
-        raise RobotError(f"{where}: 'dist' has {dist.size} coefficients; OpenCV takes 4, 5, 8, 12 or 14")
-    w, h = d["width"], d["height"]
-    if not isinstance(w, int) or not isinstance(h, int) or w <= 0 or h <= 0:
-        raise RobotError(f"{where}: 'width' and 'height' must be positive integers (pixels)")
-    return CameraInfo(w, h, K, dist)
 
 
 def load_handeye_file(path: str | os.PathLike) -> np.ndarray:
