@@ -14,6 +14,7 @@ import time
 from types import SimpleNamespace
 
 import numpy as np
+import timm  # noqa: F401  (must load before any MuJoCo EGL context: triton's LLVM clashes with Mesa's otherwise)
 
 if not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")

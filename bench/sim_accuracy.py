@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import timm  # noqa: F401  (must load before any MuJoCo EGL context: triton's LLVM clashes with Mesa's otherwise)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -53,16 +54,16 @@ def cached_dataset(seed: int, frames: int, objects: list[str] | None, root: Path
 
     An all-objects cache serves any --objects subset; otherwise a cache of just those objects is made.
     """
-    from sim_scenes.dataset import write_dataset
+    from sim_scenes.dataset import FORMAT_VERSION, write_dataset
     from sim_scenes.objects import OBJECTS
 
     root = root or cache_root()
     n = max(int(frames), DEFAULT_FRAMES)
-    full = root / f"seed{seed}_frames{n}"
+    full = root / f"v{FORMAT_VERSION}_seed{seed}_frames{n}"
     if (full / "dataset.json").is_file():
         return full
     names = sorted(objects) if objects else sorted(OBJECTS)
-    path = full if names == sorted(OBJECTS) else root / f"seed{seed}_frames{n}_{'-'.join(names)}"
+    path = full if names == sorted(OBJECTS) else root / f"v{FORMAT_VERSION}_seed{seed}_frames{n}_{'-'.join(names)}"
     if not (path / "dataset.json").is_file():
         root.mkdir(parents=True, exist_ok=True)
         print(f"generating the seed {seed} dataset ({len(names)} categories x {n} frames) into {path}", file=sys.stderr)

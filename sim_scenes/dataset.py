@@ -31,7 +31,7 @@ from anyokp.fileio import atomic_write_image, atomic_write_json
 from . import scene as S
 from .render import Renderer, project_keypoints
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: support rendered at SUPPORT_FILL (the query scale) instead of 75 % of the image
 MIN_DISTANCE, MAX_DISTANCE = 0.35, 0.6
 
 
@@ -98,13 +98,18 @@ def _frame_json(scene: S.Scene, camera: str, kps: list[dict], image: str, width:
             "distractors": [inst.object for inst in scene.instances if not inst.is_target]}
 
 
-def write_support(obj, folder: Path, seed: int, width: int = 640, height: int = 480) -> dict:
+#: Support object size as a fraction of the image height. The query views (0.35-0.6 m, several instances) show
+#: objects at about half the size of a 75 % support; a support at the query scale is what a user would take.
+SUPPORT_FILL = 0.5
+
+
+def write_support(obj, folder: Path, seed: int, width: int = 640, height: int = 480, fill: float = SUPPORT_FILL) -> dict:
     """Render the clean support scene of one object: support.png, support.json, support_mask.png, the card."""
     from .objects import write_card
 
     sc = S.build_scene(S.SceneConfig(object=obj, n_instances=1, seed=seed, support=True, with_robot=False))
     sc.settle()
-    sc.set_survey_camera(S.support_camera_pose(sc))
+    sc.set_survey_camera(S.support_camera_pose(sc, fill))
     with Renderer(sc, width, height) as r:
         rgb = r.rgb("survey")
         mask = (r.segmentation("survey") == 0).astype(np.uint8) * 255
@@ -196,7 +201,7 @@ def write_dataset(out: str | os.PathLike, seed: int = 0, objects: list[str] | No
         bar = tqdm(total=len(models) * frames, desc="rendering", unit="frame")
     try:
         meta = {"format": FORMAT_VERSION, "seed": int(seed), "objects": names, "width": width, "height": height,
-                "camera": "survey (wrist-camera intrinsics, arm parked)", "categories": {}}
+                "camera": "survey (wrist-camera intrinsics, arm parked)", "support_fill": SUPPORT_FILL, "categories": {}}
         for obj in models:
             cseed = category_seed(seed, obj.name)
             n_inst = int(np.random.default_rng(cseed).integers(lo, hi + 1))

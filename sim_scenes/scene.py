@@ -627,25 +627,30 @@ def _yaw_of(T: np.ndarray) -> float:
     return math.atan2(T[1, 0], T[0, 0])
 
 
-def _support_pose(scene: "Scene", az_obj_deg: float, el_deg: float) -> np.ndarray:
+def _support_pose(scene: "Scene", az_obj_deg: float, el_deg: float, fill: float = 0.75) -> np.ndarray:
     obj = scene.object_model
     T_obj = scene.instance_pose(0)
     centre = T_obj[:3, 3] + np.array([0.0, 0.0, 0.5 * float(np.asarray(obj.size, float)[2])])
     az_world = az_obj_deg + math.degrees(_yaw_of(T_obj))
-    return orbit_pose(centre, az_world, el_deg, support_distance(obj))
+    return orbit_pose(centre, az_world, el_deg, support_distance(obj, fill))
 
 
-def support_camera_pose(scene: "Scene") -> np.ndarray:
-    """OpenCV camera pose (world) of the canonical support view of instance 0 (see `support_view`)."""
+def support_camera_pose(scene: "Scene", fill: float = 0.75) -> np.ndarray:
+    """OpenCV camera pose (world) of the canonical support view of instance 0 (see `support_view`).
+
+    `fill`: the fraction of the image height the object's bounding sphere spans (the view's direction is the same).
+    """
     az, el = support_view(scene.object_model)
-    return _support_pose(scene, az, el)
+    return _support_pose(scene, az, el, fill)
 
 
-def support_distance(obj_model: Any) -> float:
-    """Camera distance at which the object's bounding sphere spans about 75 % of the wrist camera's image height."""
+def support_distance(obj_model: Any, fill: float = 0.75) -> float:
+    """Camera distance at which the object's bounding sphere spans `fill` of the wrist camera's image height."""
+    if not 0.05 <= fill <= 1.0:
+        raise AnyOKPError(f"support fill {fill}: use a fraction of the image height in [0.05, 1]")
     size = np.asarray(obj_model.size, float)
     radius = 0.5 * float(np.linalg.norm(size))
-    return max(0.2, radius / math.tan(math.radians(WRIST_FOVY_DEG) / 2) / 0.75)
+    return max(0.2, radius / math.tan(math.radians(WRIST_FOVY_DEG) / 2) / fill)
 
 
 def build_scene(config: SceneConfig) -> Scene:
