@@ -52,9 +52,15 @@ def cmd_learn(args) -> int:
     if mask_path:
         mask = load_rgb(mask_path)[..., 0] > 127
     okp = _model(args, args.backbone or "auto")
+    if args.rotations:
+        from .views import parse_rotations
+
+        okp.rotations = parse_rotations(args.rotations)
     protos = okp.learn(img, ann.keypoints, ann.names, mask)
     protos.save(args.out)
-    print(f"learned {protos.n_kp} keypoints ({', '.join(protos.names)}) and {len(protos.edges)} edges with {okp.backbone.name} -> {args.out}")
+    views = f", {protos.n_views} support views" if protos.n_views > 1 else ""
+    print(f"learned {protos.n_kp} keypoints ({', '.join(protos.names)}) and {len(protos.edges)} edges with "
+          f"{okp.backbone.name}{views} -> {args.out}")
     return 0
 
 
@@ -126,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keypoints", required=True, help='JSON {"names": [...], "keypoints": [[u, v], ...]} or a COCO keypoint file')
     p.add_argument("--mask", default=None, help="optional foreground mask PNG (white = object)")
     p.add_argument("--out", required=True, help="the .okp file to write")
+    p.add_argument("--rotations", default=None,
+                   help="also learn the support turned by these angles (degrees), e.g. 0,-45,45: finds objects "
+                        "rotated in the image at one best-prototype search per view and frame (default: 0 only)")
     _add_model_args(p)
     p.set_defaults(func=cmd_learn)
     p = sub.add_parser("detect", help="detect instances and their keypoints in an image")

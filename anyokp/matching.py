@@ -101,9 +101,12 @@ def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
                     support_sq_norms: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 6-7, fast path: for every query pixel, the index of its most similar support pixel and that cosine.
 
+    zs is one support map (D, H, W) or a stack of views (V, D, H, W), searched together (index v*H*W + pixel).
     Returns (best_index (Hq*Wq,) long, best_similarity (Hq*Wq,) float). `support_sq_norms` (the binned norms
-    of the support, precomputed at learn time) saves recomputing them.
+    of the support, precomputed at learn time, (H, W) or (V, H, W)) saves recomputing them.
     """
+    if zs.dim() == 4:
+        return _over_views(best_prototypes, zs, zq, binning, support_sq_norms)
     D, H, W = zs.shape
     if binning:
         num = binned_numerator(zq, zs)
@@ -120,6 +123,8 @@ def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
 
 def best_prototypes_reference(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """The paper's way, kept as the reference: concatenate 17 D channels, normalise, one big matmul, argmax."""
+    if zs.dim() == 4:
+        return _over_views(lambda s, q, b, _: best_prototypes_reference(s, q, b), zs, zq, binning, None)
     bs = bin_features(zs) if binning else zs
     bq = bin_features(zq) if binning else zq
     bs = F.normalize(bs.reshape(bs.shape[0], -1), dim=0)
@@ -128,11 +133,24 @@ def best_prototypes_reference(zs: torch.Tensor, zq: torch.Tensor, binning: bool 
     return idx, best
 
 
+def _over_views(search, zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: torch.Tensor | None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Run a one-view search on each support view and keep, per query pixel, the best view's match."""
+    n = zs.shape[-2] * zs.shape[-1]
+    best_i, best_s = search(zs[0], zq, binning, None if sq is None else sq[0])
+    for v in range(1, zs.shape[0]):
+        i, s = search(zs[v], zq, binning, None if sq is None else sq[v])
+        better = s > best_s
+        best_i = torch.where(better, i + v * n, best_i)
+        best_s = torch.where(better, s, best_s)
+    return best_i, best_s
+
+
 def candidate_keypoints(best_idx: torch.Tensor, best_sim: torch.Tensor, proto_identity: torch.Tensor,
                         n_kp: int, grid: int = 64, tau_kp: float = 0.0, nms_radius: int = 3) -> torch.Tensor:
     """BPP -> candidates: query pixels whose best prototype is a keypoint (or one of its 4 neighbours), NMS'd.
 
-    proto_identity: (Hs*Ws,) long, the keypoint identity of each support pixel or -1. Returns (M, 4) float rows
+    proto_identity: (V*Hs*Ws,) long, the keypoint identity of each support pixel (of each view) or -1. Returns (M, 4) float rows
     (k, x, y, score) with x, y in grid cells (cell centres at integer + 0.5), refined to sub-cell by the
     score-weighted mean of the same-identity 3x3 neighbourhood.
     """

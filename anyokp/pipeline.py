@@ -17,6 +17,7 @@ from .matching import best_prototypes, best_prototypes_reference, candidate_keyp
 from .metrics import min_keypoints as default_min_keypoints
 from .prototypes import Prototypes, binned_vectors, foreground_edges, prototype_indices
 from .types import Detection, Instance
+from .views import normalise_rotations, rotate_support
 
 #: Edge-similarity threshold tau_E per backbone family (the paper tuned 0.3 for DINO; DESIGN.md: ~0.4 for effnet).
 TAU_E_DEFAULT = {"effnet_lite0": 0.4}
@@ -63,7 +64,7 @@ class AnyOKP:
     def __init__(self, backbone: str = "auto", device: str | torch.device | None = None, weights: str | None = None, *,
                  objectness: bool | None = None, alpha: float = 5.0, binning: bool = True, tau_kp: float = 0.0,
                  tau_e: float | None = None, nms_radius: int = 3, n_seg: int = 8, min_keypoints: int | None = None,
-                 fast: bool = True):
+                 fast: bool = True, rotations: Sequence[float] | None = None):
         self.backbone = _bb.get_backbone(backbone, device=device, weights=weights)
         self.device = self.backbone.device
         self.objectness = self.backbone.objectness_default if objectness is None else bool(objectness)
@@ -71,6 +72,8 @@ class AnyOKP:
         self.tau_kp, self.nms_radius, self.fast = float(tau_kp), int(nms_radius), bool(fast)
         self.tau_e = TAU_E_DEFAULT.get(self.backbone.name, 0.3) if tau_e is None else float(tau_e)
         self.min_keypoints = min_keypoints
+        #: In-plane rotations (degrees) of the support learned as extra views; view 0 is the support as clicked.
+        self.rotations = normalise_rotations(rotations)
 
     # -- settings that prototypes must share with the running model --------------------------------------
     def enhance_settings(self) -> dict:
@@ -114,7 +117,8 @@ class AnyOKP:
     # -- learning -----------------------------------------------------------------------------------------
     def learn(self, support_rgb: np.ndarray, keypoints: np.ndarray | Sequence, names: Sequence[str] | None = None,
               mask: np.ndarray | None = None) -> Prototypes:
-        """Keypoint prototypes (each keypoint and its 4 neighbours) and edge prototypes from one support image."""
+        """Keypoint prototypes (each keypoint and its 4 neighbours) and edge prototypes from one support image,
+        in each support view (the image as given and its in-plane rotations `self.rotations`)."""
         rgb = to_rgb_uint8(support_rgb, "support image")
         H, W = rgb.shape[:2]
         kps = _check_keypoints(keypoints, W, H)
@@ -125,31 +129,45 @@ class AnyOKP:
                 raise AnyOKPError(f"mask is {mask.shape[1]}x{mask.shape[0]} but the support image is {W}x{H}: use a mask of the image's size")
             mask = mask[..., 0] if mask.ndim == 3 else mask
             mask = mask > 0
+        views = [self._learn_view(*rotate_support(rgb, kps, mask, a)) for a in self.rotations]
+        edges = foreground_edges(views[0]["gxy"], views[0]["fg"])  # the support as clicked decides the graph
+        e = torch.as_tensor(edges, dtype=torch.long).reshape(-1, 2)
+        with torch.inference_mode():
+            eprot = []
+            for v in views:
+                g = torch.as_tensor(v["gxy"], dtype=torch.float32, device=self.device)
+                d = edge_descriptors(v["z"], g[e[:, 0]], g[e[:, 1]], self.n_seg)
+                ok = torch.as_tensor(v["inside"], device=self.device)
+                eprot.append(d * (ok[e[:, 0]] & ok[e[:, 1]]).to(d.dtype)[:, None, None])  # a lost end: no prototype
+        def stack(key: str) -> torch.Tensor:
+            return torch.stack([v[key] for v in views]).contiguous()
+
+        return Prototypes(
+            names=names, keypoints=kps, support_size=(W, H), settings=self.settings(),
+            support_features=stack("z"), support_sq_norms=stack("sq"), prototype_index=stack("pidx"),
+            keypoint_prototypes=stack("vecs"), edges=e.to(self.device), edge_prototypes=torch.stack(eprot).contiguous(),
+            meta={"mask": mask is not None, "rotations": list(self.rotations)})
+
+    def _learn_view(self, rgb: np.ndarray, kps: np.ndarray, mask: np.ndarray | None, inside: np.ndarray) -> dict:
+        """Features, prototype indices and vectors of one support view (keypoints outside it get none)."""
         z, o, lb = self.features(rgb)
         G = z.shape[-1]
         gxy = lb.to_grid(kps)
-        pidx = prototype_indices(gxy, G).to(self.device)
+        pidx = prototype_indices(gxy, G, inside).to(self.device)
         flat = pidx.clamp_min(0).reshape(-1)
         ys, xs = flat // G, flat % G
         with torch.inference_mode():
             vecs = binned_vectors(z, ys, xs) if self.binning else z[:, ys, xs].T
             vecs = vecs * (pidx.reshape(-1, 1) >= 0)
             sq = binned_sq_norms(z) if self.binning else (z * z).sum(0)
-            if mask is not None:
-                fg = lb.mask(mask)
-            elif self.objectness:
-                fg = (o > 0).cpu().numpy()
-            else:
-                fg = None
-            edges = foreground_edges(gxy, fg)
-            e = torch.as_tensor(edges, dtype=torch.long).reshape(-1, 2)
-            g = torch.as_tensor(gxy, dtype=torch.float32, device=self.device)
-            eprot = edge_descriptors(z, g[e[:, 0]], g[e[:, 1]], self.n_seg)
-        return Prototypes(
-            names=names, keypoints=kps, support_size=(W, H), settings=self.settings(),
-            support_features=z.contiguous(), support_sq_norms=sq, prototype_index=pidx,
-            keypoint_prototypes=vecs.reshape(len(kps), pidx.shape[1], -1), edges=e.to(self.device),
-            edge_prototypes=eprot, meta={"mask": mask is not None})
+        if mask is not None:
+            fg = lb.mask(mask)
+        elif self.objectness:
+            fg = (o > 0).cpu().numpy()
+        else:
+            fg = None
+        return {"z": z.contiguous(), "sq": sq, "pidx": pidx, "vecs": vecs.reshape(len(kps), pidx.shape[1], -1),
+                "gxy": gxy, "fg": fg, "inside": inside}
 
     # -- detection ----------------------------------------------------------------------------------------
     def detect(self, query_rgb: np.ndarray, protos: Prototypes) -> Detection:
@@ -209,7 +227,8 @@ class AnyOKP:
         a, b, e = torch.cat(pa), torch.cat(pb), torch.cat(pe)
         xy = cands[:, 1:3]
         desc = edge_descriptors(z, xy[a], xy[b], self.n_seg)
-        phi = edge_similarity(desc, protos.edge_prototypes[e])
+        # the best support view per pair: an instance turned like one view matches that view's edges
+        phi = torch.stack([edge_similarity(desc, ep[e]) for ep in protos.edge_prototypes]).amax(dim=0)
         return torch.stack([a, b], 1).cpu().numpy(), phi.cpu().numpy().astype(np.float64)
 
 

@@ -17,7 +17,7 @@ from .enhance import ADJACENT, SPACING, pool3
 from .errors import AnyOKPError
 from .fileio import atomic_write_bytes
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: a leading view axis (support rotations); version 1 files load as one view
 #: The keypoint pixel and its 4 adjacent pixels: the prototypes of one identity.
 PROTOTYPE_OFFSETS: tuple[tuple[int, int], ...] = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))
 
@@ -35,18 +35,21 @@ def binned_vectors(z_a: torch.Tensor, ys: torch.Tensor, xs: torch.Tensor) -> tor
 
 @dataclass
 class Prototypes:
-    """Everything detection needs from the support image: features (precomputed support side), prototypes, edges."""
+    """Everything detection needs from the support image: features (precomputed support side), prototypes, edges.
+
+    V views: the support as clicked (view 0) and its in-plane rotations `meta["rotations"]` (anyokp.views).
+    """
 
     names: list[str]
     keypoints: np.ndarray  # (K, 2) support-image pixels (u, v)
     support_size: tuple[int, int]  # (width, height) of the support image
     settings: dict  # {"backbone": {...backbone.settings()}, "enhance": {...}}
-    support_features: torch.Tensor  # (D, G, G) enhanced map Z_A of the support image
-    support_sq_norms: torch.Tensor  # (G, G) squared norms of the support's binned (or plain) vectors
-    prototype_index: torch.Tensor  # (K, 5) long, flat grid index of each keypoint's prototype pixels
-    keypoint_prototypes: torch.Tensor  # (K, 5, D_B) the prototype vectors themselves
+    support_features: torch.Tensor  # (V, D, G, G) enhanced maps Z_A of the support views
+    support_sq_norms: torch.Tensor  # (V, G, G) squared norms of the support's binned (or plain) vectors
+    prototype_index: torch.Tensor  # (V, K, 5) long, flat grid index of each keypoint's prototype pixels, -1 none
+    keypoint_prototypes: torch.Tensor  # (V, K, 5, D_B) the prototype vectors themselves
     edges: torch.Tensor  # (E, 2) long identity pairs (k < l) kept as edge prototypes
-    edge_prototypes: torch.Tensor  # (E, N_SEG, D) segment descriptors
+    edge_prototypes: torch.Tensor  # (V, E, N_SEG, D) segment descriptors (zero where a view lost an end)
     meta: dict = field(default_factory=dict)
 
     @property
@@ -59,18 +62,31 @@ class Prototypes:
         """Registry name of the backbone the prototypes were learned with."""
         return self.settings["backbone"]["name"]
 
-    def proto_identity(self) -> torch.Tensor:
-        """(G*G,) long: the identity each support pixel is a prototype of, -1 for the others.
+    @property
+    def n_views(self) -> int:
+        """Number of support views (1 + the number of extra rotations)."""
+        return int(self.support_features.shape[0])
 
-        Where the 4-neighbourhoods of two keypoints overlap, a keypoint's own pixel wins over a neighbour.
+    @property
+    def rotations(self) -> list[float]:
+        """The in-plane rotation (degrees) of each view; view 0 is the support as clicked."""
+        return [float(a) for a in self.meta.get("rotations", [0.0] * self.n_views)]
+
+    def proto_identity(self) -> torch.Tensor:
+        """(V*G*G,) long: the identity each support pixel of each view is a prototype of, -1 for the others.
+
+        Index v*G*G + y*G + x is pixel (y, x) of view v. Where the 4-neighbourhoods of two keypoints overlap, a
+        keypoint's own pixel wins over a neighbour.
         """
-        G = self.support_features.shape[-1]
-        ident = torch.full((G * G,), -1, dtype=torch.long, device=self.prototype_index.device)
-        for col in range(self.prototype_index.shape[1] - 1, -1, -1):
-            idx = self.prototype_index[:, col]
-            ok = idx >= 0
-            ident[idx[ok]] = torch.arange(self.n_kp, device=idx.device)[ok]
-        return ident
+        V, G = self.n_views, self.support_features.shape[-1]
+        ident = torch.full((V, G * G), -1, dtype=torch.long, device=self.prototype_index.device)
+        ks = torch.arange(self.n_kp, device=ident.device)
+        for v in range(V):
+            for col in range(self.prototype_index.shape[2] - 1, -1, -1):
+                idx = self.prototype_index[v, :, col]
+                ok = idx >= 0
+                ident[v, idx[ok]] = ks[ok]
+        return ident.reshape(-1)
 
     def to(self, device: torch.device | str) -> "Prototypes":
         """A copy with the tensors on `device`."""
@@ -101,27 +117,33 @@ class Prototypes:
                 tensors = {k: f.get_tensor(k) for k in f.keys()}
         except Exception as e:  # safetensors raises several types for damaged files
             raise AnyOKPError(f"prototype file '{p}' is corrupt or truncated ({type(e).__name__}): learn it again") from None
-        if header.get("format") != "anyokp" or header.get("version") != FORMAT_VERSION:
+        if header.get("format") != "anyokp" or header.get("version") not in (1, FORMAT_VERSION):
             raise AnyOKPError(f"'{p}' is not an AnyOKP v{FORMAT_VERSION} prototype file: learn it again with this version")
         missing = [k for k in (*_TENSORS, "keypoints") if k not in tensors]
         if missing:
             raise AnyOKPError(f"prototype file '{p}' lacks {', '.join(missing)}: learn it again")
+        if header["version"] == 1:  # one view, no view axis
+            for k in _VIEW_TENSORS:
+                tensors[k] = tensors[k][None]
         return cls(names=header["names"], keypoints=tensors.pop("keypoints").numpy(),
                    support_size=tuple(header["support_size"]), settings=header["settings"],
                    meta=header.get("meta", {}), **{k: tensors[k] for k in _TENSORS})
 
 
 _TENSORS = ("support_features", "support_sq_norms", "prototype_index", "keypoint_prototypes", "edges", "edge_prototypes")
+_VIEW_TENSORS = ("support_features", "support_sq_norms", "prototype_index", "keypoint_prototypes", "edge_prototypes")
 
 
-def prototype_indices(grid_xy: np.ndarray, grid: int) -> torch.Tensor:
-    """(K, 5) flat indices of each keypoint's cell and its 4 adjacent cells (-1 where off the grid)."""
+def prototype_indices(grid_xy: np.ndarray, grid: int, keep: np.ndarray | None = None) -> torch.Tensor:
+    """(K, 5) flat indices of each keypoint's cell and its 4 adjacent cells (-1 where off the grid, or for
+    the keypoints `keep` marks False)."""
     cx = np.clip(np.floor(grid_xy[:, 0]).astype(int), 0, grid - 1)
     cy = np.clip(np.floor(grid_xy[:, 1]).astype(int), 0, grid - 1)
+    keep = np.ones(len(grid_xy), bool) if keep is None else np.asarray(keep, bool)
     cols = []
     for dy, dx in PROTOTYPE_OFFSETS:
         y, x = cy + dy, cx + dx
-        inside = (y >= 0) & (y < grid) & (x >= 0) & (x < grid)
+        inside = (y >= 0) & (y < grid) & (x >= 0) & (x < grid) & keep
         cols.append(np.where(inside, y * grid + x, -1))
     return torch.as_tensor(np.stack(cols, 1), dtype=torch.long)
 

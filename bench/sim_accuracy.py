@@ -2,7 +2,7 @@
 
 python bench/sim_accuracy.py --backbone effnet_lite0 [--data DIR] [--frames N] [--objects a,b] [--seed S]
                              [--no-baseline] [--json-out FILE] [--tau-e X] [--nms-radius R] [--tau-kp X]
-                             [--objectness on|off] [--support-scale S] [--viz-dir DIR]
+                             [--objectness on|off] [--rotations A,B,..] [--support-scale S] [--viz-dir DIR]
 
 Without --data the dataset of --seed (50 frames per category, or --frames if more) is generated once into a
 cache folder and reused. Support keypoints hidden in the support image are not clicked, so they are left out
@@ -199,6 +199,7 @@ def run_benchmark(data: str | os.PathLike, backbone: str = "effnet_lite0", frame
         "backbone": on.backbone.name, "dataset": str(Path(data)), "seed": ds.seed, "frames_per_category":
         {n: cats[n]["frames"] for n in names},
         "settings": {"objectness": on.objectness, "binning": True, "tau_e": on.tau_e, "tau_kp": on.tau_kp,
+                     "rotations": list(on.rotations),
                      "nms_radius": on.nms_radius, "alpha": on.alpha, "n_seg": on.n_seg, "support_scale": support_scale},
         "categories": cats,
         "table1": {v: _mean_of(cats, "table1", v) for v in ("binning", "no_binning")},
@@ -294,7 +295,8 @@ def format_tables(res: dict) -> str:
              f"{sum(res['frames_per_category'].values())} frames over {len(cats)} categories",
              "",
              f"settings: objectness {'on' if s['objectness'] else 'off'}, tau_E {s['tau_e']:g}, tau_KP {s['tau_kp']:g}, "
-             f"NMS radius {s['nms_radius']} cells, TP radius 5 % of the image width"
+             f"NMS radius {s['nms_radius']} cells, support views rotated by "
+             f"{', '.join(f'{a:g}' for a in s.get('rotations', [0.0]))} deg, TP radius 5 % of the image width"
              + (f", support image rescaled x{s['support_scale']:g}" if s.get("support_scale", 1.0) != 1.0 else ""),
              "", "### Table I: candidate keypoints after BPP + NMS, before grouping", "",
              "| Feature extractor | Feature enhance | Mean R_KP | Mean P_KP |", "|---|---|---:|---:|"]
@@ -349,6 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--tau-kp", type=float, default=None, help="candidate threshold tau_KP (default 0.0)")
     ap.add_argument("--nms-radius", type=int, default=None, help="NMS radius in 64x64 grid cells (default 3)")
     ap.add_argument("--objectness", choices=("on", "off"), default=None, help="objectness attention (default: the backbone's)")
+    ap.add_argument("--rotations", default=None,
+                    help="support rotations in degrees learned as extra views, e.g. 0 or 0,-45,45 (default: the backbone's)")
     ap.add_argument("--support-scale", type=float, default=1.0,
                     help="shrink (<1) or grow the support image before learning, to study object scale (default 1)")
     ap.add_argument("--viz-dir", default=None, help="write a candidates | instances + GT picture of every imperfect frame here")
@@ -379,8 +383,11 @@ def main(argv: list[str] | None = None) -> int:
                 if bad:
                     raise AnyOKPError(f"unknown object '{bad[0]}': choose from {', '.join(sorted(OBJECTS))}")
             data = cached_dataset(args.seed, args.frames or DEFAULT_FRAMES, objects, progress=not args.quiet)
+        from anyokp.views import parse_rotations
+
         params = {"tau_e": args.tau_e, "tau_kp": args.tau_kp, "nms_radius": args.nms_radius,
-                  "objectness": None if args.objectness is None else args.objectness == "on"}
+                  "objectness": None if args.objectness is None else args.objectness == "on",
+                  "rotations": None if args.rotations is None else parse_rotations(args.rotations)}
         t0 = time.perf_counter()
         res = run_benchmark(data, args.backbone, args.frames, objects, not args.no_baseline, args.device, params,
                             args.viz_dir, progress=not args.quiet, support_scale=args.support_scale)

@@ -79,8 +79,10 @@ def test_prototypes_round_trip(tmp_path, okp, protos):
     assert back.names == NAMES and np.allclose(back.keypoints, protos.keypoints)
     assert torch.equal(back.support_features, protos.support_features)
     assert torch.equal(back.edges, protos.edges) and back.settings == protos.settings
-    assert back.keypoint_prototypes.shape == (4, 5, 17 * okp.backbone.feature_dim)
-    assert back.edge_prototypes.shape == (len(back.edges), 8, okp.backbone.feature_dim)
+    V = len(okp.rotations)
+    assert back.n_views == V and back.rotations == list(okp.rotations) and back.rotations[0] == 0.0
+    assert back.keypoint_prototypes.shape == (V, 4, 5, 17 * okp.backbone.feature_dim)
+    assert back.edge_prototypes.shape == (V, len(back.edges), 8, okp.backbone.feature_dim)
 
 
 def test_corrupt_and_truncated_okp(tmp_path, protos):

@@ -1,0 +1,75 @@
+"""Support views: in-plane rotations of the one support image, learned as extra prototypes (learn-time only).
+
+CNN features are not rotation invariant, and the paper (Section V) names in-plane rotation as a failure mode;
+learning the same clicked keypoints from a few rotated copies of the support keeps the method one-shot and
+training-free while covering objects turned on the table or a camera rolled about its axis.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from .errors import AnyOKPError
+
+#: Extra views measured on the sim benchmark (bench/sim_accuracy.py --rotations): each one costs a best-prototype
+#: search per frame, so the default stays the paper's single view and these are opt-in (--rotations 0,-45,45).
+RECOMMENDED_ROTATIONS: tuple[float, ...] = (0.0, -45.0, 45.0)
+
+
+def normalise_rotations(rotations: Sequence[float] | None) -> tuple[float, ...]:
+    """Unique finite angles in (-180, 180], with 0 (the support as clicked) first; None or () means (0,)."""
+    if rotations is None:
+        return (0.0,)
+    try:
+        vals = [float(a) for a in rotations]
+    except (TypeError, ValueError):
+        raise AnyOKPError(f"support rotations {rotations!r}: give a list of angles in degrees, e.g. 0,-30,30") from None
+    if not all(np.isfinite(vals)):
+        raise AnyOKPError("support rotations must be finite angles in degrees")
+    out = [0.0]
+    for a in vals:
+        a = (a + 180.0) % 360.0 - 180.0 or 0.0
+        a = 180.0 if a == -180.0 else a
+        if all(abs(a - b) > 1e-6 for b in out):
+            out.append(a)
+    if len(out) > 16:
+        raise AnyOKPError(f"{len(out)} support rotations: use at most 16 (each one costs a best-prototype search per frame)")
+    return tuple(out)
+
+
+def parse_rotations(text: str) -> tuple[float, ...]:
+    """'0,-30,30' -> (0.0, -30.0, 30.0); a CLI helper with a one-line error."""
+    try:
+        return normalise_rotations([float(t) for t in text.split(",") if t.strip()])
+    except ValueError:
+        raise AnyOKPError(f"--rotations '{text}': give comma-separated angles in degrees, e.g. 0,-30,30") from None
+
+
+def rotation_centre(keypoints: np.ndarray, mask: np.ndarray | None) -> tuple[float, float]:
+    """The object's centre: the mask's centroid when there is a mask, else the keypoints' centroid."""
+    if mask is not None and mask.any():
+        ys, xs = np.nonzero(mask)
+        return float(xs.mean()), float(ys.mean())
+    c = np.asarray(keypoints, np.float64).mean(axis=0)
+    return float(c[0]), float(c[1])
+
+
+def rotate_support(rgb: np.ndarray, keypoints: np.ndarray, mask: np.ndarray | None, angle_deg: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """The support turned by angle_deg (counter-clockwise on screen) about the object's centre, same size.
+
+    Returns (rgb, keypoints, mask, inside): revealed corners repeat the border; `inside` marks the keypoints
+    that stay in the image (the others get no prototype in this view).
+    """
+    kps = np.asarray(keypoints, np.float64)
+    if angle_deg == 0.0:
+        return rgb, kps, mask, np.ones(len(kps), bool)
+    H, W = rgb.shape[:2]
+    A = cv2.getRotationMatrix2D(rotation_centre(kps, mask), float(angle_deg), 1.0)
+    out = cv2.warpAffine(rgb, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    m = None if mask is None else cv2.warpAffine(mask.astype(np.uint8), A, (W, H), flags=cv2.INTER_NEAREST) > 0
+    uv = kps @ A[:, :2].T + A[:, 2]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+    return out, np.clip(uv, 0, [W - 1, H - 1]), m, inside

@@ -1,0 +1,117 @@
+"""Support views (anyokp.views): rotated copies of the one support image learned as extra prototypes."""
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from anyokp import AnyOKP, AnyOKPError, Prototypes
+from anyokp.matching import best_prototypes, best_prototypes_reference
+from anyokp.metrics import image_metrics, mean_metrics
+from anyokp.views import normalise_rotations, parse_rotations, rotate_support
+
+sys.path.insert(0, str(Path(__file__).parent))
+from photo_scenes import KEYPOINTS, NAMES, _background, _paste, object_crop, support_scene  # noqa: E402
+
+
+def test_rotations_are_normalised_with_the_clicked_view_first():
+    assert normalise_rotations(None) == (0.0,)
+    assert normalise_rotations([45, -45, 0, 405, 180, -180]) == (0.0, 45.0, -45.0, 180.0)
+    assert parse_rotations("0,-30, 30") == (0.0, -30.0, 30.0)
+    with pytest.raises(AnyOKPError, match="comma-separated"):
+        parse_rotations("0,abc")
+    with pytest.raises(AnyOKPError, match="finite"):
+        normalise_rotations([float("nan")])
+    with pytest.raises(AnyOKPError, match="at most 16"):
+        normalise_rotations(range(0, 360, 10))
+
+
+def test_rotate_support_moves_image_and_keypoints_together():
+    rgb = np.zeros((120, 200, 3), np.uint8)
+    kps = np.array([[100.0, 30.0], [140.0, 60.0], [60.0, 60.0]])
+    for u, v in kps:
+        cv2.circle(rgb, (int(u), int(v)), 3, (255, 255, 255), -1)
+    mask = np.zeros((120, 200), bool)
+    mask[30:91, 60:141] = True  # centroid (100, 60)
+    out, uv, m, inside = rotate_support(rgb, kps, mask, 90.0)
+    # counter-clockwise on screen about (100, 60): (100, 30) -> (70, 60), (140, 60) -> (100, 20), (60, 60) -> (100, 100)
+    assert np.allclose(uv, [[70.0, 60.0], [100.0, 20.0], [100.0, 100.0]], atol=1e-6) and inside.all()
+    for u, v in uv:
+        assert out[int(round(v)), int(round(u))].min() > 200  # the dots went with their keypoints
+    assert m.sum() == pytest.approx(mask.sum(), rel=0.05)
+    # no mask: about the keypoints' centroid (52.5, 32.5); (100, 60) -> (80, -15) leaves the image: no prototype there
+    _, uv, _, inside = rotate_support(rgb, np.array([[5.0, 5.0], [100.0, 60.0]]), None, 90.0)
+    assert np.allclose(uv[0], [25.0, 80.0]) and inside.tolist() == [True, False]
+
+
+def test_view_stack_search_is_the_best_view_per_query_pixel():
+    g = torch.Generator().manual_seed(0)
+    zs = torch.randn(3, 16, 64, 64, generator=g)
+    zq = torch.randn(16, 64, 64, generator=g)
+    idx, sim = best_prototypes(zs, zq, True)
+    per = [best_prototypes(zs[v], zq, True) for v in range(3)]
+    sims = torch.stack([s for _, s in per])
+    best_v = sims.argmax(0)
+    assert torch.allclose(sim, sims.max(0).values)
+    assert torch.equal(idx // 4096, best_v) and torch.equal(idx % 4096, torch.stack([i for i, _ in per]).gather(0, best_v[None])[0])
+    ridx, _ = best_prototypes_reference(zs, zq, True)
+    assert (ridx == idx).float().mean() > 0.999
+
+
+def _rotated_query(seed: int, angle: float):
+    """Two copies of the support object turned by +angle and -angle, with their GT keypoints."""
+    rng = np.random.default_rng(seed)
+    canvas = _background("brick.png", (0.9, 0.7, 0.55), (640, 480))
+    gt = []
+    for (cx, cy), a in zip([(170, 240), (470, 240)], (angle, -angle)):
+        M = _paste(canvas, object_crop(), (cx, cy), a, 0.8, rng.uniform(0.8, 1.2), 1.0, (1, 1, 1))
+        uv = KEYPOINTS @ M[:, :2].T + M[:, 2]
+        gt.append({k: (float(u), float(v)) for k, (u, v) in enumerate(uv)})
+    return canvas, gt
+
+
+@pytest.mark.slow
+def test_rotated_views_find_objects_turned_70_degrees(tmp_path):
+    """Measured: one view R_KP 0.62 / R_INS 0.50 on these queries, views 0,+-45 1.0 / 1.0."""
+    s, kps = support_scene()
+    scores = {}
+    for rots in [(0.0,), (0.0, -45.0, 45.0)]:
+        okp = AnyOKP("effnet_lite0", device="cpu", rotations=rots)
+        protos = okp.learn(s, kps, NAMES)
+        if len(rots) > 1:  # the views survive the .okp round trip
+            protos = Prototypes.load(protos.save(tmp_path / "cat.okp"))
+            assert protos.n_views == 3 and protos.rotations == [0.0, -45.0, 45.0]
+        rows = []
+        for seed in range(3):
+            q, gt = _rotated_query(seed, 70.0)
+            det = okp.detect(q, protos)
+            rows.append(image_metrics([i.keypoints for i in det.instances], gt, 4, 640))
+        scores[len(rots)] = mean_metrics(rows)
+    assert scores[3]["R_KP"] >= 0.95 and scores[3]["R_INS"] >= 0.95 and scores[3]["P_INS"] >= 0.95
+    assert scores[3]["R_KP"] > scores[1]["R_KP"] + 0.2
+
+
+def test_version_1_files_load_as_one_view(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    okp = AnyOKP("effnet_lite0", device="cpu")
+    s, kps = support_scene()
+    protos = okp.learn(s, kps, NAMES)
+    path = protos.save(tmp_path / "v2.okp")
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        header = json.loads(f.metadata()["anyokp"])
+    tensors = load_file(str(path))
+    for k in ("support_features", "support_sq_norms", "prototype_index", "keypoint_prototypes", "edge_prototypes"):
+        tensors[k] = tensors[k][0].contiguous()
+    header["version"] = 1
+    del header["meta"]["rotations"]
+    save_file(tensors, str(tmp_path / "v1.okp"), metadata={"anyokp": json.dumps(header)})
+    old = Prototypes.load(tmp_path / "v1.okp")
+    assert old.n_views == 1 and old.rotations == [0.0]
+    a, b = okp.detect(s, old), okp.detect(s, protos)
+    assert np.array_equal(a.candidates, b.candidates)
