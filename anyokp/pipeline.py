@@ -21,6 +21,9 @@ from .views import normalise_rotations, rotate_support
 
 #: Edge-similarity threshold tau_E per backbone family (the paper tuned 0.3 for DINO; DESIGN.md: ~0.4 for effnet).
 TAU_E_DEFAULT = {"effnet_lite0": 0.4}
+#: Added to the default tau_E for prototypes with several support views: taking the best view per pair lifts the
+#: edge scores of wrong pairs too (sim tuning seed, effnet_lite0, views 0,+-45: 0.45 beat 0.4 on all four scores).
+TAU_E_MULTIVIEW_STEP = 0.05
 
 
 class Letterbox:
@@ -71,9 +74,14 @@ class AnyOKP:
         self.alpha, self.binning, self.n_seg = float(alpha), bool(binning), int(n_seg)
         self.tau_kp, self.nms_radius, self.fast = float(tau_kp), int(nms_radius), bool(fast)
         self.tau_e = TAU_E_DEFAULT.get(self.backbone.name, 0.3) if tau_e is None else float(tau_e)
+        self._tau_e_given = tau_e is not None
         self.min_keypoints = min_keypoints
         #: In-plane rotations (degrees) of the support learned as extra views; view 0 is the support as clicked.
         self.rotations = normalise_rotations(rotations)
+
+    def edge_threshold(self, n_views: int = 1) -> float:
+        """tau_E for prototypes with n_views support views: the given one, else the default (+ the multi-view step)."""
+        return self.tau_e if self._tau_e_given or n_views <= 1 else self.tau_e + TAU_E_MULTIVIEW_STEP
 
     # -- settings that prototypes must share with the running model --------------------------------------
     def enhance_settings(self) -> dict:
@@ -194,7 +202,7 @@ class AnyOKP:
         cands_np = cands.cpu().numpy().astype(np.float64)
         ident = cands_np[:, 0].astype(int)
         mk = self.min_keypoints if self.min_keypoints is not None else default_min_keypoints(protos.n_kp)
-        groups = group_candidates(ident, cands_np[:, 3], pairs, phi, self.tau_e, mk)
+        groups = group_candidates(ident, cands_np[:, 3], pairs, phi, self.edge_threshold(protos.n_views), mk)
         uv = lb.to_image(cands_np[:, 1:3]) if len(cands_np) else np.zeros((0, 2))
         instances = []
         for grp in groups:

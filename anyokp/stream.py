@@ -506,7 +506,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backbone", default=None, help="feature extractor (default: the one the prototypes were learned with)")
     parser.add_argument("--weights", default=None, help="local checkpoint for a DINO backbone (.safetensors or .pth)")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
-    parser.add_argument("--tau-e", type=float, default=None, help="edge similarity threshold (default per backbone)")
+    parser.add_argument("--tau-e", type=float, default=None, help="edge similarity threshold (default per backbone, +0.05 for prototypes with several support views)")
     parser.add_argument("--json-out", default="-", metavar="FILE|-", help="JSON lines, one per processed frame (default: stdout)")
     parser.add_argument("--video-out", metavar="FILE", help="write annotated frames to this video (.mp4/.avi)")
     parser.add_argument("--serve", type=int, metavar="PORT", help="serve annotated frames as MJPEG on this port (0: any free)")

@@ -2,7 +2,8 @@
 
 python bench/perception_speed.py [--backbone B] [--device cpu|cuda] [--repeats N]
 Prints Markdown tables: stage medians for both paths and their ratio (same run, same inputs), whole detect()
-per 512x512 frame for effnet_lite0 and dino_vitb8 (random weights: timing only), and peak memory.
+per 512x512 frame for effnet_lite0 (one support view and the recommended rotated views) and dino_vitb8 (random
+weights: timing only), and peak memory.
 """
 from __future__ import annotations
 
@@ -113,14 +114,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"peak RSS increase during detect(): reference {pr:.0f} MiB, fast {pf:.0f} MiB")
 
     print("\n### Whole detect() per 512x512 frame (median ms; peak RSS increase MiB)\n")
-    print("| backbone | weights | D | detect ms | peak MiB |")
-    print("|---|---|---:|---:|---:|")
-    for name in ("effnet_lite0", "dino_vitb8"):
+    from anyokp.views import RECOMMENDED_ROTATIONS
+
+    print("| backbone | weights | D | support views | detect ms | peak MiB |")
+    print("|---|---|---:|---|---:|---:|")
+    for name, rotations in (("effnet_lite0", (0.0,)), ("effnet_lite0", RECOMMENDED_ROTATIONS), ("dino_vitb8", (0.0,))):
         w = None if name == "effnet_lite0" else "random"
-        okp = fast if name == args.backbone else AnyOKP(backbone=name, device=dev, weights=w)
-        pr_ = protos if name == args.backbone else okp.learn(s, kps, names)
+        same = name == args.backbone and len(rotations) == 1
+        okp = fast if same else AnyOKP(backbone=name, device=dev, weights=w, rotations=rotations)
+        pr_ = protos if same else okp.learn(s, kps, names)
         t, peak = stage_medians(okp, pr_, q, args.repeats)
-        print(f"| {name} | {'ImageNet (packaged)' if w is None else 'random (timing only)'} | {okp.backbone.feature_dim} | {t['total'] * 1e3:.0f} | {peak:.0f} |")
+        views = ", ".join(f"{a:g}" for a in rotations) + " deg"
+        print(f"| {name} | {'ImageNet (packaged)' if w is None else 'random (timing only)'} | {okp.backbone.feature_dim} | "
+              f"{views} | {t['total'] * 1e3:.0f} | {peak:.0f} |")
     return 0
 
 

@@ -198,7 +198,8 @@ def run_benchmark(data: str | os.PathLike, backbone: str = "effnet_lite0", frame
     res = {
         "backbone": on.backbone.name, "dataset": str(Path(data)), "seed": ds.seed, "frames_per_category":
         {n: cats[n]["frames"] for n in names},
-        "settings": {"objectness": on.objectness, "binning": True, "tau_e": on.tau_e, "tau_kp": on.tau_kp,
+        "settings": {"objectness": on.objectness, "binning": True, "tau_e": on.edge_threshold(len(on.rotations)),
+                     "tau_kp": on.tau_kp,
                      "rotations": list(on.rotations),
                      "nms_radius": on.nms_radius, "alpha": on.alpha, "n_seg": on.n_seg, "support_scale": support_scale},
         "categories": cats,
@@ -347,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-baseline", action="store_true", help="skip the SIFT baseline")
     ap.add_argument("--json-out", default=None, help="write the numbers to this JSON file")
     ap.add_argument("--device", default=None, help="torch device (default: CUDA when available)")
-    ap.add_argument("--tau-e", type=float, default=None, help="edge threshold tau_E (default: the backbone's)")
+    ap.add_argument("--tau-e", type=float, default=None, help="edge threshold tau_E (default: the backbone's, +0.05 with several support views)")
     ap.add_argument("--tau-kp", type=float, default=None, help="candidate threshold tau_KP (default 0.0)")
     ap.add_argument("--nms-radius", type=int, default=None, help="NMS radius in 64x64 grid cells (default 3)")
     ap.add_argument("--objectness", choices=("on", "off"), default=None, help="objectness attention (default: the backbone's)")

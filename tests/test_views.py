@@ -115,3 +115,12 @@ def test_version_1_files_load_as_one_view(tmp_path):
     assert old.n_views == 1 and old.rotations == [0.0]
     a, b = okp.detect(s, old), okp.detect(s, protos)
     assert np.array_equal(a.candidates, b.candidates)
+
+
+def test_edge_threshold_steps_up_for_several_views_unless_given():
+    from anyokp.pipeline import TAU_E_DEFAULT, TAU_E_MULTIVIEW_STEP
+
+    okp = AnyOKP("effnet_lite0", device="cpu")
+    assert okp.edge_threshold(1) == TAU_E_DEFAULT["effnet_lite0"]
+    assert okp.edge_threshold(3) == pytest.approx(TAU_E_DEFAULT["effnet_lite0"] + TAU_E_MULTIVIEW_STEP)
+    assert AnyOKP("effnet_lite0", device="cpu", tau_e=0.3).edge_threshold(3) == 0.3
