@@ -32,6 +32,8 @@ def _model_for(args, protos):
     kw = {}
     if getattr(args, "tau_e", None) is not None:
         kw["tau_e"] = args.tau_e
+    if getattr(args, "tau_ins", None) is not None:
+        kw["tau_ins"] = args.tau_ins
     enh = protos.settings["enhance"]
     obj = enh["objectness"] if args.objectness is None else args.objectness == "on"
     return AnyOKP(backbone=args.backbone or protos.backbone, device=args.device, weights=args.weights,
@@ -143,12 +145,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the detection JSON here")
     p.add_argument("--viz", default=None, help="write a drawing (PNG/JPG) here")
     p.add_argument("--tau-e", type=float, default=None, help="edge similarity threshold (default per backbone, +0.05 for prototypes with several support views)")
+    p.add_argument("--tau-ins", type=float, default=None, help="instance score threshold: drop weaker sub-graphs (default 0 keeps all; 0.5 measured best for effnet_lite0 in sim)")
     _add_model_args(p)
     p.set_defaults(func=cmd_detect)
     p = sub.add_parser("eval", help="R_KP, P_KP, R_INS, P_INS over images with ground-truth JSON beside them")
     p.add_argument("--prototypes", required=True)
     p.add_argument("--images", required=True, help="glob of query images, each with <name>.json ground truth")
     p.add_argument("--tau-e", type=float, default=None, help="edge similarity threshold (default per backbone, +0.05 for prototypes with several support views)")
+    p.add_argument("--tau-ins", type=float, default=None, help="instance score threshold: drop weaker sub-graphs (default 0 keeps all; 0.5 measured best for effnet_lite0 in sim)")
     _add_model_args(p)
     p.set_defaults(func=cmd_eval)
     try:

@@ -67,7 +67,7 @@ class AnyOKP:
     def __init__(self, backbone: str = "auto", device: str | torch.device | None = None, weights: str | None = None, *,
                  objectness: bool | None = None, alpha: float = 5.0, binning: bool = True, tau_kp: float = 0.0,
                  tau_e: float | None = None, nms_radius: int = 3, n_seg: int = 8, min_keypoints: int | None = None,
-                 fast: bool = True, rotations: Sequence[float] | None = None):
+                 fast: bool = True, rotations: Sequence[float] | None = None, tau_ins: float = 0.0):
         self.backbone = _bb.get_backbone(backbone, device=device, weights=weights)
         self.device = self.backbone.device
         self.objectness = self.backbone.objectness_default if objectness is None else bool(objectness)
@@ -75,6 +75,9 @@ class AnyOKP:
         self.tau_kp, self.nms_radius, self.fast = float(tau_kp), int(nms_radius), bool(fast)
         self.tau_e = TAU_E_DEFAULT.get(self.backbone.name, 0.3) if tau_e is None else float(tau_e)
         self._tau_e_given = tau_e is not None
+        #: Instances scoring below tau_INS (mean keypoint + mean edge similarity, halved) are dropped; 0 keeps all
+        #: sub-graphs with enough keypoints, as the paper does.
+        self.tau_ins = float(tau_ins)
         self.min_keypoints = min_keypoints
         #: In-plane rotations (degrees) of the support learned as extra views; view 0 is the support as clicked.
         self.rotations = normalise_rotations(rotations)
@@ -210,7 +213,8 @@ class AnyOKP:
             ks = {int(ident[v]): float(cands_np[v, 3]) for v in grp.vertices}
             edge_ids = [tuple(sorted((int(ident[a]), int(ident[b])))) for a, b in grp.pairs]
             score = 0.5 * (np.mean(list(ks.values())) + (np.mean(grp.edge_scores) if grp.edge_scores else 0.0))
-            instances.append(Instance(keypoints=dict(sorted(kp.items())), score=float(score), keypoint_scores=ks, edges=edge_ids))
+            if score >= self.tau_ins:
+                instances.append(Instance(keypoints=dict(sorted(kp.items())), score=float(score), keypoint_scores=ks, edges=edge_ids))
         instances.sort(key=lambda i: -i.score)
         for n, inst in enumerate(instances):
             inst.id = n

@@ -507,6 +507,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=None, help="local checkpoint for a DINO backbone (.safetensors or .pth)")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
     parser.add_argument("--tau-e", type=float, default=None, help="edge similarity threshold (default per backbone, +0.05 for prototypes with several support views)")
+    parser.add_argument("--tau-ins", type=float, default=None, help="instance score threshold: drop weaker sub-graphs (default 0 keeps all; 0.5 measured best for effnet_lite0 in sim)")
     parser.add_argument("--json-out", default="-", metavar="FILE|-", help="JSON lines, one per processed frame (default: stdout)")
     parser.add_argument("--video-out", metavar="FILE", help="write annotated frames to this video (.mp4/.avi)")
     parser.add_argument("--serve", type=int, metavar="PORT", help="serve annotated frames as MJPEG on this port (0: any free)")
@@ -535,6 +536,8 @@ def _load_detector(args: argparse.Namespace) -> tuple[Detector, Any]:
     kw = {k: enh[k] for k in ("objectness", "binning", "alpha", "n_seg") if k in enh}
     if args.tau_e is not None:
         kw["tau_e"] = args.tau_e
+    if getattr(args, "tau_ins", None) is not None:
+        kw["tau_ins"] = args.tau_ins
     okp = AnyOKP(backbone=args.backbone or protos.backbone, device=args.device, weights=args.weights, **kw)
     okp.check_compatible(protos)
     return okp, protos

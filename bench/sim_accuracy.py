@@ -1,7 +1,7 @@
 """AnyOKP accuracy on sim query sequences, in the paper's Table I / Table II form, with a SIFT baseline.
 
 python bench/sim_accuracy.py --backbone effnet_lite0 [--data DIR] [--frames N] [--objects a,b] [--seed S]
-                             [--no-baseline] [--json-out FILE] [--tau-e X] [--nms-radius R] [--tau-kp X]
+                             [--no-baseline] [--json-out FILE] [--tau-e X] [--tau-ins X] [--nms-radius R] [--tau-kp X]
                              [--objectness on|off] [--rotations A,B,..] [--support-scale S] [--viz-dir DIR]
 
 Without --data the dataset of --seed (50 frames per category, or --frames if more) is generated once into a
@@ -199,7 +199,7 @@ def run_benchmark(data: str | os.PathLike, backbone: str = "effnet_lite0", frame
         "backbone": on.backbone.name, "dataset": str(Path(data)), "seed": ds.seed, "frames_per_category":
         {n: cats[n]["frames"] for n in names},
         "settings": {"objectness": on.objectness, "binning": True, "tau_e": on.edge_threshold(len(on.rotations)),
-                     "tau_kp": on.tau_kp,
+                     "tau_kp": on.tau_kp, "tau_ins": on.tau_ins,
                      "rotations": list(on.rotations),
                      "nms_radius": on.nms_radius, "alpha": on.alpha, "n_seg": on.n_seg, "support_scale": support_scale},
         "categories": cats,
@@ -296,6 +296,7 @@ def format_tables(res: dict) -> str:
              f"{sum(res['frames_per_category'].values())} frames over {len(cats)} categories",
              "",
              f"settings: objectness {'on' if s['objectness'] else 'off'}, tau_E {s['tau_e']:g}, tau_KP {s['tau_kp']:g}, "
+             f"tau_INS {s.get('tau_ins', 0.0):g}, "
              f"NMS radius {s['nms_radius']} cells, support views rotated by "
              f"{', '.join(f'{a:g}' for a in s.get('rotations', [0.0]))} deg, TP radius 5 % of the image width"
              + (f", support image rescaled x{s['support_scale']:g}" if s.get("support_scale", 1.0) != 1.0 else ""),
@@ -349,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--json-out", default=None, help="write the numbers to this JSON file")
     ap.add_argument("--device", default=None, help="torch device (default: CUDA when available)")
     ap.add_argument("--tau-e", type=float, default=None, help="edge threshold tau_E (default: the backbone's, +0.05 with several support views)")
+    ap.add_argument("--tau-ins", type=float, default=None, help="instance score threshold: drop weaker sub-graphs (default 0 keeps all; 0.5 measured best for effnet_lite0 in sim)")
     ap.add_argument("--tau-kp", type=float, default=None, help="candidate threshold tau_KP (default 0.0)")
     ap.add_argument("--nms-radius", type=int, default=None, help="NMS radius in 64x64 grid cells (default 3)")
     ap.add_argument("--objectness", choices=("on", "off"), default=None, help="objectness attention (default: the backbone's)")
@@ -386,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
             data = cached_dataset(args.seed, args.frames or DEFAULT_FRAMES, objects, progress=not args.quiet)
         from anyokp.views import parse_rotations
 
-        params = {"tau_e": args.tau_e, "tau_kp": args.tau_kp, "nms_radius": args.nms_radius,
+        params = {"tau_e": args.tau_e, "tau_ins": args.tau_ins, "tau_kp": args.tau_kp, "nms_radius": args.nms_radius,
                   "objectness": None if args.objectness is None else args.objectness == "on",
                   "rotations": None if args.rotations is None else parse_rotations(args.rotations)}
         t0 = time.perf_counter()

@@ -48,6 +48,21 @@ def test_eval_prints_the_four_metrics(files, capsys):
     assert out["R_KP"] > 0.8 and out["P_INS"] > 0.8
 
 
+def test_learn_with_rotated_views_then_detect_with_an_instance_threshold(files, tmp_path, capsys):
+    assert main(["learn", "--image", str(files / "support.png"), "--keypoints", str(files / "support.json"),
+                 "--out", str(tmp_path / "views.okp"), "--backbone", "effnet_lite0", "--rotations", "0,-45,45"]) == 0
+    assert "3 support views" in capsys.readouterr().out
+    assert main(["detect", "--prototypes", str(tmp_path / "views.okp"), "--image", str(files / "q.png"),
+                 "--json", str(tmp_path / "d.json")]) == 0
+    assert len(json.loads((tmp_path / "d.json").read_text())["instances"]) >= 2
+    assert main(["detect", "--prototypes", str(tmp_path / "views.okp"), "--image", str(files / "q.png"),
+                 "--tau-ins", "1.01"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].startswith("0 instance(s)")
+    _bad(["learn", "--image", str(files / "support.png"), "--keypoints", str(files / "support.json"),
+          "--out", str(tmp_path / "bad.okp"), "--backbone", "effnet_lite0", "--rotations", "0,x"], capsys,
+         "comma-separated", tmp_path / "bad.okp")
+
+
 def test_coco_support_file_is_accepted(files, tmp_path):
     s, kps = support_scene()
     coco = {"categories": [{"id": 1, "keypoints": NAMES}],

@@ -125,3 +125,16 @@ def test_gray_and_rgba_images_are_converted(okp, protos):
     assert okp.detect(gray, protos).width == 640
     d1, d2 = okp.detect(rgba, protos), okp.detect(q, protos)
     assert len(d1.instances) == len(d2.instances)
+
+
+def test_instance_threshold_keeps_exactly_the_instances_scoring_above_it(okp, protos):
+    q, _ = query_scene(1)
+    scores = sorted(i.score for i in okp.detect(q, protos).instances)
+    assert len(scores) >= 2
+    cut = 0.5 * (scores[0] + scores[1])
+    strict = AnyOKP(backbone="effnet_lite0", device="cpu", tau_ins=cut)
+    kept = strict.detect(q, protos)
+    assert sorted(i.score for i in kept.instances) == pytest.approx(scores[1:])
+    assert [i.id for i in kept.instances] == list(range(len(scores) - 1))
+    assert len(kept.candidates) == len(okp.detect(q, protos).candidates)  # candidates are untouched
+    assert AnyOKP(backbone="effnet_lite0", device="cpu", tau_ins=1.01).detect(q, protos).instances == []
