@@ -18,11 +18,12 @@ from bench.sift_baseline import SiftBaseline  # noqa: E402
 
 TEST_SEED = 7  # neither the reported seed nor the tuning seed
 TEST_OBJECTS = ["hammer", "screwdriver"]
-# Measured on this seed and these objects (6 frames each, effnet_lite0 defaults tau_E 0.4, NMS 3, objectness off):
-# R_KP 0.605, P_KP 0.930, R_INS 0.625, P_INS 0.819; Table I with binning R_KP 0.808, P_KP 0.607 (0.443 without).
-# The floors leave about 0.1 of margin.
-MIN_ANYOKP = {"R_KP": 0.5, "P_KP": 0.8, "R_INS": 0.5, "P_INS": 0.7}
-MIN_TABLE1_BINNING_R_KP = 0.7
+# Measured on this seed and these objects (6 frames each, dataset format 2, effnet_lite0 defaults tau_E 0.4, NMS 3,
+# objectness off): R_KP 0.752, P_KP 0.902, R_INS 0.778, P_INS 0.861; Table I with binning R_KP 0.922, P_KP 0.584
+# (0.409 without). With support views 0,+-45 (tau_E 0.45): 0.867, 0.971, 0.917, 0.972. The floors leave >= 0.1.
+MIN_ANYOKP = {"R_KP": 0.6, "P_KP": 0.8, "R_INS": 0.6, "P_INS": 0.75}
+MIN_TABLE1_BINNING_R_KP = 0.8
+MIN_VIEWS = {"R_KP": 0.76, "P_KP": 0.87, "R_INS": 0.8, "P_INS": 0.87}
 
 
 def _textured_patch(rng: np.random.Generator, size: int = 140) -> np.ndarray:
@@ -138,11 +139,17 @@ def _average(m: dict) -> float:
     return sum(m[k] or 0.0 for k in MIN_ANYOKP) / len(MIN_ANYOKP)
 
 
-@pytest.mark.slow
-def test_small_benchmark_scores_and_baseline(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
     from sim_scenes.dataset import write_dataset
 
-    data = write_dataset(tmp_path / "ds", seed=TEST_SEED, objects=TEST_OBJECTS, frames=6, progress=False)
+    return write_dataset(tmp_path_factory.mktemp("simacc") / "ds", seed=TEST_SEED, objects=TEST_OBJECTS, frames=6,
+                         progress=False)
+
+
+@pytest.mark.slow
+def test_small_benchmark_scores_and_baseline(small_dataset, tmp_path, capsys):
+    data = small_dataset
     out = tmp_path / "res.json"
     assert B.main(["--data", str(data), "--json-out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
@@ -160,3 +167,16 @@ def test_small_benchmark_scores_and_baseline(tmp_path, capsys):
     assert sift["R_KP"] <= mean["R_KP"] and sift["R_INS"] <= mean["R_INS"], (sift, mean)
     assert _average(sift) <= _average(mean), (sift, mean)
     assert {c["n_kp"] for c in res["categories"].values()} == {5} and res["seconds_per_frame"]["sift"] > 0
+
+
+@pytest.mark.slow
+def test_small_benchmark_with_rotated_support_views(small_dataset, tmp_path, capsys):
+    out = tmp_path / "views.json"
+    assert B.main(["--data", str(small_dataset), "--json-out", str(out), "--quiet", "--no-baseline",
+                   "--rotations", "0,-45,45"]) == 0
+    assert "support views rotated by 0, -45, 45 deg" in capsys.readouterr().out
+    res = json.loads(out.read_text())
+    assert res["settings"]["rotations"] == [0.0, -45.0, 45.0] and res["settings"]["tau_e"] == pytest.approx(0.45)
+    mean = res["table2"]["anyokp"]
+    for k, lo in MIN_VIEWS.items():
+        assert mean[k] >= lo, (k, mean)
