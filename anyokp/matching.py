@@ -5,7 +5,9 @@ two D-channel Gram matrices, computed as 3-tap passes along the joint (support, 
 """
 from __future__ import annotations
 
+import math
 import threading
+from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -17,15 +19,17 @@ class Workspace:
     """Reused 64 MB buffers for the (query, support) Gram passes: fresh allocations page-fault and cost more than the adds."""
 
     def __init__(self) -> None:
-        self._bufs: dict[tuple, list[torch.Tensor]] = {}
+        self._bufs: dict[str, list[torch.Tensor]] = {}
 
     def get(self, shape: tuple[int, ...], device: torch.device, n: int = 4) -> list[torch.Tensor]:
-        """n float32 tensors of `shape` on `device`, the same ones on every call."""
-        key = (tuple(shape), str(device))
-        if key not in self._bufs:
+        """n float32 tensors of `shape` on `device`: views of the same buffers on every call, grown when too small
+        (a full support view and the smaller cropped ones share them)."""
+        key, size = str(device), math.prod(shape)
+        bufs = self._bufs.get(key)
+        if bufs is None or len(bufs) < n or bufs[0].numel() < size:
             self._bufs.clear()
-            self._bufs[key] = [torch.empty(shape, device=device, dtype=torch.float32) for _ in range(n)]
-        return self._bufs[key]
+            bufs = self._bufs[key] = [torch.empty(size, device=device, dtype=torch.float32) for _ in range(n)]
+        return [b[:size].view(shape) for b in bufs[:n]]
 
 
 _LOCAL = threading.local()
@@ -38,11 +42,11 @@ def _workspace() -> Workspace:
     return _LOCAL.ws
 
 
-def _slices(axes: tuple[int, ...], n: int, step: int) -> tuple[tuple, tuple]:
+def _slices(axes: tuple[int, ...], shape: tuple[int, ...], step: int) -> tuple[tuple, tuple]:
     lo = [slice(None)] * 4
     hi = [slice(None)] * 4
     for ax in axes:
-        lo[ax], hi[ax] = slice(0, n - step), slice(step, n)
+        lo[ax], hi[ax] = slice(0, shape[ax] - step), slice(step, shape[ax])
     return tuple(lo), tuple(hi)
 
 
@@ -52,13 +56,12 @@ def box_pass(src: torch.Tensor, dst: torch.Tensor, axes: tuple[int, ...], step: 
     axes (0, 2) or (1, 3) is a joint shift of query and support (binning); a single axis is a plain box filter.
     Without `accumulate`, the copy is fused into the first shifted add (one pass less over memory).
     """
-    lo, hi = _slices(axes, src.shape[axes[0]], step)
+    lo, hi = _slices(axes, src.shape, step)
     if accumulate:
         dst += src
         dst[hi] += src[lo]
     else:
         torch.add(src[hi], src[lo], out=dst[hi])
-        n = src.shape[axes[0]]
         for ax in axes:  # the slabs the shifted add did not write: their sources are outside, plain copy
             edge = [slice(None)] * 4
             edge[ax] = slice(0, step)
@@ -68,21 +71,24 @@ def box_pass(src: torch.Tensor, dst: torch.Tensor, axes: tuple[int, ...], step: 
 
 
 def binned_numerator(zq: torch.Tensor, zs: torch.Tensor, pooled_by_matmul: bool | None = None,
-                     workspace: Workspace | None = None) -> torch.Tensor:
+                     workspace: Workspace | None = None, zs_pooled: torch.Tensor | None = None) -> torch.Tensor:
     """Dot products of the binned vectors of every query pixel with every support pixel, (Hq*Wq, Hs*Ws).
 
-    zq, zs: (D, H, W) enhanced maps Z_A. The pooled Gram comes from a second D-matmul on the pooled maps
-    (cheaper for small D) or from four box passes on the plain Gram (cheaper for large D); None picks by D.
-    The result lives in a reused workspace buffer: copy it to keep it past the next call.
+    zq (D, Hq, Wq), zs (D, Hs, Ws): enhanced maps Z_A (zs may be a crop of a support map, with `zs_pooled` the
+    same crop of its pooled map). The pooled Gram comes from a second D-matmul on the pooled maps (cheaper for
+    small D) or from four box passes on the plain Gram (cheaper for large D); None picks by D. The result lives
+    in a reused workspace buffer: copy it to keep it past the next call.
     """
-    D, H, W = zq.shape
-    shape = (H, W, H, W)
-    g, gp, t, num = (workspace or _workspace()).get(shape, zq.device)
-    torch.mm(zq.reshape(D, -1).T, zs.reshape(D, -1), out=g.view(H * W, H * W))
+    D, Hq, Wq = zq.shape
+    Hs, Ws = zs.shape[1:]
+    nq, ns = Hq * Wq, Hs * Ws
+    g, gp, t, num = (workspace or _workspace()).get((Hq, Wq, Hs, Ws), zq.device)
+    torch.mm(zq.reshape(D, -1).T, zs.reshape(D, -1), out=g.view(nq, ns))
     if pooled_by_matmul is None:
         pooled_by_matmul = D <= 384
     if pooled_by_matmul:
-        torch.mm(pool3(zq).reshape(D, -1).T, pool3(zs).reshape(D, -1), out=gp.view(H * W, H * W))
+        zp = pool3(zs) if zs_pooled is None else zs_pooled
+        torch.mm(pool3(zq).reshape(D, -1).T, zp.reshape(D, -1), out=gp.view(nq, ns))
     else:
         box_pass(g, t, (0,))
         box_pass(t, num, (1,))
@@ -94,52 +100,115 @@ def binned_numerator(zq: torch.Tensor, zs: torch.Tensor, pooled_by_matmul: bool 
     num -= gp
     box_pass(gp, t, (0, 2), SPACING)
     box_pass(t, num, (1, 3), SPACING, accumulate=True)
-    return num.view(H * W, H * W)
+    return num.view(nq, ns)
+
+
+#: Cells a cropped support view keeps around the pixels it searches: a binned vector reads up to SPACING + 1
+#: cells away (the pooled map's shifted samples), so inside this ring the crop computes it exactly.
+CROP_RING = SPACING + 1
+
+
+def crop_valid(box: Sequence[int], height: int, width: int, binning: bool = True) -> torch.Tensor:
+    """(h, w) bool over a support crop box (y0, y1, x0, x1): the pixels searched, i.e. all but the ring of
+    CROP_RING cells along the crop's inner sides (a side on the map border needs none: zero padding is the map's)."""
+    y0, y1, x0, x1 = (int(v) for v in box)
+    valid = torch.ones(y1 - y0, x1 - x0, dtype=torch.bool)
+    if binning:
+        r = CROP_RING
+        if y0 > 0:
+            valid[:r] = False
+        if y1 < height:
+            valid[max(0, y1 - y0 - r):] = False
+        if x0 > 0:
+            valid[:, :r] = False
+        if x1 < width:
+            valid[:, max(0, x1 - x0 - r):] = False
+    return valid
+
+
+def _box_of(boxes: torch.Tensor | None, v: int, height: int, width: int) -> tuple[int, int, int, int]:
+    return (0, height, 0, width) if boxes is None else tuple(int(b) for b in boxes[v].tolist())
+
+
+def _to_grid_index(i: torch.Tensor, box: tuple[int, int, int, int], width: int) -> torch.Tensor:
+    """Flat indices inside a crop box -> flat indices in the full support grid."""
+    y0, _, x0, x1 = box
+    w = x1 - x0
+    return (y0 + i // w) * width + (x0 + i % w)
 
 
 def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
-                    support_sq_norms: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                    support_sq_norms: torch.Tensor | None = None, boxes: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 6-7, fast path: for every query pixel, the index of its most similar support pixel and that cosine.
 
-    zs is one support map (D, H, W) or a stack of views (V, D, H, W), searched together (index v*H*W + pixel).
-    Returns (best_index (Hq*Wq,) long, best_similarity (Hq*Wq,) float). `support_sq_norms` (the binned norms
-    of the support, precomputed at learn time, (H, W) or (V, H, W)) saves recomputing them.
+    zs is one support map (D, H, W) or a stack of views (V, D, H, W), searched together (index v*H*W + pixel);
+    `boxes` (V, 4) rows (y0, y1, x0, x1) limit each view's search to that crop (less its inner ring, see
+    `crop_valid`). Returns (best_index (Hq*Wq,) long, best_similarity (Hq*Wq,) float). `support_sq_norms` (the
+    binned norms of the support, precomputed at learn time, (H, W) or (V, H, W)) saves recomputing them.
     """
-    if zs.dim() == 4:
-        return _over_views(best_prototypes, zs, zq, binning, support_sq_norms)
+    if zs.dim() == 3:
+        zs = zs[None]
+        support_sq_norms = None if support_sq_norms is None else support_sq_norms.reshape(1, *zs.shape[-2:])
+    return _over_views(_best_in_view, zs, zq, binning, support_sq_norms, boxes)
+
+
+def _best_in_view(zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: torch.Tensor | None,
+                  box: tuple[int, int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fast search in one support view, restricted to a crop box; indices in the full support grid."""
     D, H, W = zs.shape
+    if sq is None:
+        sq = binned_sq_norms(zs) if binning else (zs * zs).sum(0)
+    y0, y1, x0, x1 = box
+    full = box == (0, H, 0, W)
+    zc = zs if full else zs[:, y0:y1, x0:x1].contiguous()
     if binning:
-        num = binned_numerator(zq, zs)
-        ns = support_sq_norms if support_sq_norms is not None else binned_sq_norms(zs)
+        pooled = None if full else pool3(zs)[:, y0:y1, x0:x1].contiguous()
+        num = binned_numerator(zq, zc, zs_pooled=pooled)
         nq = binned_sq_norms(zq)
     else:
-        num = zq.reshape(D, -1).T @ zs.reshape(D, -1)
-        ns = support_sq_norms if support_sq_norms is not None else (zs * zs).sum(0)
+        num = zq.reshape(D, -1).T @ zc.reshape(D, -1)
         nq = (zq * zq).sum(0)
-    num *= ns.reshape(1, -1).clamp_min(1e-24).rsqrt()
+    inv = sq[y0:y1, x0:x1].reshape(-1).clamp_min(1e-24).rsqrt()
+    if not full:
+        inv = inv * crop_valid(box, H, W, binning).to(inv.device).reshape(-1)
+    num *= inv[None]
     best, idx = num.max(dim=1)
-    return idx, best * nq.reshape(-1).clamp_min(1e-24).rsqrt()
+    return (idx if full else _to_grid_index(idx, box, W)), best * nq.reshape(-1).clamp_min(1e-24).rsqrt()
 
 
-def best_prototypes_reference(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-    """The paper's way, kept as the reference: concatenate 17 D channels, normalise, one big matmul, argmax."""
-    if zs.dim() == 4:
-        return _over_views(lambda s, q, b, _: best_prototypes_reference(s, q, b), zs, zq, binning, None)
+def best_prototypes_reference(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
+                              boxes: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's way, kept as the reference: concatenate 17 D channels, normalise, one big matmul, argmax
+    (per support view, over the same pixels the fast path searches)."""
+    if zs.dim() == 3:
+        zs = zs[None]
+    return _over_views(_reference_in_view, zs, zq, binning, None, boxes)
+
+
+def _reference_in_view(zs: torch.Tensor, zq: torch.Tensor, binning: bool, _sq, box: tuple[int, int, int, int]
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    D, H, W = zs.shape
     bs = bin_features(zs) if binning else zs
     bq = bin_features(zq) if binning else zq
-    bs = F.normalize(bs.reshape(bs.shape[0], -1), dim=0)
+    y0, y1, x0, x1 = box
+    keep = torch.zeros(H, W, dtype=torch.bool)
+    keep[y0:y1, x0:x1] = crop_valid(box, H, W, binning)
+    cols = torch.nonzero(keep.reshape(-1)).flatten().to(zs.device)
+    bs = F.normalize(bs.reshape(bs.shape[0], -1)[:, cols], dim=0)
     bq = F.normalize(bq.reshape(bq.shape[0], -1), dim=0)
     best, idx = (bs.T @ bq).max(dim=0)
-    return idx, best
+    return cols[idx], best
 
 
-def _over_views(search, zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: torch.Tensor | None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Run a one-view search on each support view and keep, per query pixel, the best view's match."""
-    n = zs.shape[-2] * zs.shape[-1]
-    best_i, best_s = search(zs[0], zq, binning, None if sq is None else sq[0])
+def _over_views(search, zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: torch.Tensor | None,
+                boxes: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Run a one-view search on each support view (in its box) and keep, per query pixel, the best view's match."""
+    H, W = zs.shape[-2:]
+    n = H * W
+    best_i, best_s = search(zs[0], zq, binning, None if sq is None else sq[0], _box_of(boxes, 0, H, W))
     for v in range(1, zs.shape[0]):
-        i, s = search(zs[v], zq, binning, None if sq is None else sq[v])
+        i, s = search(zs[v], zq, binning, None if sq is None else sq[v], _box_of(boxes, v, H, W))
         better = s > best_s
         best_i = torch.where(better, i + v * n, best_i)
         best_s = torch.where(better, s, best_s)

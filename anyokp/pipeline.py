@@ -13,7 +13,7 @@ from .enhance import binned_sq_norms, objectness_attention, objectness_map
 from .errors import AnyOKPError
 from .grouping import edge_descriptors, edge_similarity, group_candidates
 from .imageio import to_rgb_uint8
-from .matching import best_prototypes, best_prototypes_reference, candidate_keypoints
+from .matching import CROP_RING, best_prototypes, best_prototypes_reference, candidate_keypoints
 from .metrics import min_keypoints as default_min_keypoints
 from .prototypes import Prototypes, binned_vectors, foreground_edges, prototype_indices
 from .types import Detection, Instance
@@ -140,7 +140,7 @@ class AnyOKP:
                 raise AnyOKPError(f"mask is {mask.shape[1]}x{mask.shape[0]} but the support image is {W}x{H}: use a mask of the image's size")
             mask = mask[..., 0] if mask.ndim == 3 else mask
             mask = mask > 0
-        views = [self._learn_view(*rotate_support(rgb, kps, mask, a)) for a in self.rotations]
+        views = [self._learn_view(*rotate_support(rgb, kps, mask, a), crop=i > 0) for i, a in enumerate(self.rotations)]
         edges = foreground_edges(views[0]["gxy"], views[0]["fg"])  # the support as clicked decides the graph
         e = torch.as_tensor(edges, dtype=torch.long).reshape(-1, 2)
         with torch.inference_mode():
@@ -157,10 +157,13 @@ class AnyOKP:
             names=names, keypoints=kps, support_size=(W, H), settings=self.settings(),
             support_features=stack("z"), support_sq_norms=stack("sq"), prototype_index=stack("pidx"),
             keypoint_prototypes=stack("vecs"), edges=e.to(self.device), edge_prototypes=torch.stack(eprot).contiguous(),
+            support_boxes=stack("box"),
             meta={"mask": mask is not None, "rotations": list(self.rotations)})
 
-    def _learn_view(self, rgb: np.ndarray, kps: np.ndarray, mask: np.ndarray | None, inside: np.ndarray) -> dict:
-        """Features, prototype indices and vectors of one support view (keypoints outside it get none)."""
+    def _learn_view(self, rgb: np.ndarray, kps: np.ndarray, mask: np.ndarray | None, inside: np.ndarray,
+                    crop: bool = False) -> dict:
+        """Features, prototype indices and vectors of one support view (keypoints outside it get none); a
+        cropped view is searched only around the object (its background repeats the first view's)."""
         z, o, lb = self.features(rgb)
         G = z.shape[-1]
         gxy = lb.to_grid(kps)
@@ -177,8 +180,9 @@ class AnyOKP:
             fg = (o > 0).cpu().numpy()
         else:
             fg = None
+        box = search_box(pidx, fg, G, self.binning) if crop else (0, G, 0, G)
         return {"z": z.contiguous(), "sq": sq, "pidx": pidx, "vecs": vecs.reshape(len(kps), pidx.shape[1], -1),
-                "gxy": gxy, "fg": fg, "inside": inside}
+                "gxy": gxy, "fg": fg, "inside": inside, "box": torch.tensor(box, dtype=torch.long, device=self.device)}
 
     # -- detection ----------------------------------------------------------------------------------------
     def detect(self, query_rgb: np.ndarray, protos: Prototypes) -> Detection:
@@ -193,9 +197,10 @@ class AnyOKP:
         t1 = _sync_time(self.device)
         with torch.inference_mode():
             if self.fast:
-                idx, sim = best_prototypes(protos.support_features, z, self.binning, protos.support_sq_norms)
+                idx, sim = best_prototypes(protos.support_features, z, self.binning, protos.support_sq_norms,
+                                           protos.support_boxes)
             else:
-                idx, sim = best_prototypes_reference(protos.support_features, z, self.binning)
+                idx, sim = best_prototypes_reference(protos.support_features, z, self.binning, protos.support_boxes)
             t2 = _sync_time(self.device)
             timings["bpp"] = t2 - t1
             cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp, self.nms_radius)
@@ -242,6 +247,23 @@ class AnyOKP:
         # the best support view per pair: an instance turned like one view matches that view's edges
         phi = torch.stack([edge_similarity(desc, ep[e]) for ep in protos.edge_prototypes]).amax(dim=0)
         return torch.stack([a, b], 1).cpu().numpy(), phi.cpu().numpy().astype(np.float64)
+
+
+def search_box(pidx: torch.Tensor, fg: np.ndarray | None, grid: int, binning: bool, margin: float = 0.25
+               ) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1) crop of a support view searched for best prototypes: the prototype pixels and the
+    foreground, grown by `margin` of their extent (at least 2 cells) and the binning ring, within the grid."""
+    idx = pidx[pidx >= 0].cpu().numpy()
+    ys, xs = idx // grid, idx % grid
+    if fg is not None and fg.any():
+        fy, fx = np.nonzero(fg)
+        ys, xs = np.concatenate([ys, fy]), np.concatenate([xs, fx])
+    if len(ys) == 0:
+        return 0, grid, 0, grid
+    grow_y = max(2, int(np.ceil(margin * (ys.max() - ys.min() + 1)))) + (CROP_RING if binning else 0)
+    grow_x = max(2, int(np.ceil(margin * (xs.max() - xs.min() + 1)))) + (CROP_RING if binning else 0)
+    return (max(0, int(ys.min()) - grow_y), min(grid, int(ys.max()) + 1 + grow_y),
+            max(0, int(xs.min()) - grow_x), min(grid, int(xs.max()) + 1 + grow_x))
 
 
 def _sync_time(device: torch.device) -> float:

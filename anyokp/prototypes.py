@@ -50,7 +50,13 @@ class Prototypes:
     keypoint_prototypes: torch.Tensor  # (V, K, 5, D_B) the prototype vectors themselves
     edges: torch.Tensor  # (E, 2) long identity pairs (k < l) kept as edge prototypes
     edge_prototypes: torch.Tensor  # (V, E, N_SEG, D) segment descriptors (zero where a view lost an end)
+    support_boxes: torch.Tensor | None = None  # (V, 4) long (y0, y1, x0, x1): the crop each view is searched in
     meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.support_boxes is None:  # every view searched whole
+            V, G = self.support_features.shape[0], self.support_features.shape[-1]
+            self.support_boxes = torch.tensor([[0, G, 0, G]] * V, dtype=torch.long, device=self.support_features.device)
 
     @property
     def n_kp(self) -> int:
@@ -90,14 +96,14 @@ class Prototypes:
 
     def to(self, device: torch.device | str) -> "Prototypes":
         """A copy with the tensors on `device`."""
-        t = {k: getattr(self, k).to(device) for k in _TENSORS}
+        t = {k: getattr(self, k).to(device) for k in (*_TENSORS, "support_boxes")}
         return Prototypes(self.names, self.keypoints, self.support_size, self.settings, meta=self.meta, **t)
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the `.okp` file atomically (temp file + rename)."""
         from safetensors.torch import save
 
-        tensors = {k: getattr(self, k).detach().cpu().contiguous() for k in _TENSORS}
+        tensors = {k: getattr(self, k).detach().cpu().contiguous() for k in (*_TENSORS, "support_boxes")}
         tensors["keypoints"] = torch.as_tensor(np.asarray(self.keypoints, np.float64))
         header = {"format": "anyokp", "version": FORMAT_VERSION, "names": list(self.names),
                   "support_size": list(self.support_size), "settings": self.settings, "meta": self.meta}
@@ -127,7 +133,8 @@ class Prototypes:
                 tensors[k] = tensors[k][None]
         return cls(names=header["names"], keypoints=tensors.pop("keypoints").numpy(),
                    support_size=tuple(header["support_size"]), settings=header["settings"],
-                   meta=header.get("meta", {}), **{k: tensors[k] for k in _TENSORS})
+                   meta=header.get("meta", {}), support_boxes=tensors.get("support_boxes"),
+                   **{k: tensors[k] for k in _TENSORS})
 
 
 _TENSORS = ("support_features", "support_sq_norms", "prototype_index", "keypoint_prototypes", "edges", "edge_prototypes")

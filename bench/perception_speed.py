@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a checkout without `pip install -e .`
 
 
 def peak_rss_reset() -> None:
@@ -99,8 +100,8 @@ def main(argv: list[str] | None = None) -> int:
 
     z, _, _ = fast.features(q)
     with torch.inference_mode():
-        i1, _ = best_prototypes(protos.support_features, z, True, protos.support_sq_norms)
-        i2, _ = best_prototypes_reference(protos.support_features, z, True)
+        i1, _ = best_prototypes(protos.support_features, z, True, protos.support_sq_norms, protos.support_boxes)
+        i2, _ = best_prototypes_reference(protos.support_features, z, True, protos.support_boxes)
     agree = (i1 == i2).float().mean().item()
 
     print(f"\n### Stages, {args.backbone} (D = {D}), 64x64 maps, 512x512 frame, median of {args.repeats} (ms)\n")

@@ -61,6 +61,31 @@ def test_view_stack_search_is_the_best_view_per_query_pixel():
     assert (ridx == idx).float().mean() > 0.999
 
 
+@pytest.mark.parametrize("pooled_by_matmul", [True, False])
+def test_cropped_views_search_exactly_their_box_interior(monkeypatch, pooled_by_matmul):
+    """The crop's binned cosines equal the full map's on the searched pixels (both Gram routes), and nothing
+    outside them is ever returned."""
+    import anyokp.matching as M
+
+    g = torch.Generator().manual_seed(1)
+    zs = torch.randn(3, 16, 64, 64, generator=g)
+    zq = torch.randn(16, 64, 64, generator=g)
+    boxes = torch.tensor([[0, 64, 0, 64], [10, 40, 20, 58], [30, 64, 0, 25]])
+    real = M.binned_numerator
+    monkeypatch.setattr(M, "binned_numerator", lambda *a, **k: real(*a, **k, pooled_by_matmul=pooled_by_matmul))
+    idx, sim = best_prototypes(zs, zq, True, None, boxes)
+    ridx, rsim = best_prototypes_reference(zs, zq, True, boxes)
+    assert (idx == ridx).float().mean() > 0.999 and torch.allclose(sim, rsim, atol=1e-5)
+    v, pix = idx // 4096, idx % 4096
+    y, x = pix // 64, pix % 64
+    for view, (y0, y1, x0, x1) in enumerate(boxes.tolist()):
+        sel = v == view
+        valid = torch.zeros(64, 64, dtype=torch.bool)
+        valid[y0:y1, x0:x1] = M.crop_valid((y0, y1, x0, x1), 64, 64)
+        assert valid[y[sel], x[sel]].all()
+    assert not M.crop_valid((10, 40, 20, 58), 64, 64)[:4].any() and M.crop_valid((10, 40, 20, 58), 64, 64)[4, 4:-4].all() and M.crop_valid((30, 64, 0, 25), 64, 64)[-1, 0]
+
+
 def _rotated_query(seed: int, angle: float):
     """Two copies of the support object turned by +angle and -angle, with their GT keypoints."""
     rng = np.random.default_rng(seed)
