@@ -19,15 +19,16 @@ class Workspace:
     """Reused 64 MB buffers for the (query, support) Gram passes: fresh allocations page-fault and cost more than the adds."""
 
     def __init__(self) -> None:
-        self._bufs: dict[str, list[torch.Tensor]] = {}
+        self._bufs: dict[tuple[str, bool], list[torch.Tensor]] = {}
 
     def get(self, shape: tuple[int, ...], device: torch.device, n: int = 4) -> list[torch.Tensor]:
         """n float32 tensors of `shape` on `device`: views of the same buffers on every call, grown when too small
         (a full support view and the smaller cropped ones share them)."""
-        key, size = str(device), math.prod(shape)
+        # tensors made under inference_mode cannot be written outside it: one set per mode
+        key, size = (str(device), torch.is_inference_mode_enabled()), math.prod(shape)
         bufs = self._bufs.get(key)
         if bufs is None or len(bufs) < n or bufs[0].numel() < size:
-            self._bufs.clear()
+            self._bufs.pop(key, None)
             bufs = self._bufs[key] = [torch.empty(size, device=device, dtype=torch.float32) for _ in range(n)]
         return [b[:size].view(shape) for b in bufs[:n]]
 

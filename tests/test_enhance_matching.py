@@ -119,3 +119,23 @@ def test_fast_detect_never_builds_the_17d_map(monkeypatch):
     protos = okp.learn(img, np.array([[50.0, 60.0], [150.0, 90.0], [100.0, 150.0]]))
     det = okp.detect(img, protos)
     assert det.timings["bpp"] > 0
+
+
+def test_workspace_serves_inference_and_plain_calls_of_any_size():
+    """Buffers made under inference_mode cannot be written outside it; a smaller call reuses a larger buffer."""
+    from anyokp.matching import Workspace
+
+    ws = Workspace()
+    with torch.inference_mode():
+        big = ws.get((8, 8, 8, 8), torch.device("cpu"))
+        big[0].fill_(1.0)
+    small = ws.get((4, 4, 4, 4), torch.device("cpu"))
+    small[0].fill_(2.0)  # would raise if it were a view of an inference tensor
+    with torch.inference_mode():
+        again = ws.get((4, 4, 8, 8), torch.device("cpu"))
+        assert again[0].data_ptr() == big[0].data_ptr()  # reused, not reallocated
+    zs, zq = torch.randn(6, 16, 16), torch.randn(6, 16, 16)
+    with torch.inference_mode():
+        binned_numerator(zq, torch.randn(6, 20, 20))
+    ref = bin_features(zq).reshape(102, -1).T @ bin_features(zs).reshape(102, -1)
+    assert torch.allclose(binned_numerator(zq, zs), ref, atol=1e-4)
