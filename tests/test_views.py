@@ -149,3 +149,18 @@ def test_edge_threshold_steps_up_for_several_views_unless_given():
     assert okp.edge_threshold(1) == TAU_E_DEFAULT["effnet_lite0"]
     assert okp.edge_threshold(3) == pytest.approx(TAU_E_DEFAULT["effnet_lite0"] + TAU_E_MULTIVIEW_STEP)
     assert AnyOKP("effnet_lite0", device="cpu", tau_e=0.3).edge_threshold(3) == 0.3
+
+
+def test_a_keypoint_turned_out_of_the_image_has_no_prototype_in_that_view():
+    s, kps = support_scene()
+    kps = np.vstack([kps, [[2.0, 2.0]]])  # a corner keypoint: turning about the object centre pushes it out
+    okp = AnyOKP("effnet_lite0", device="cpu", rotations=(0.0, 45.0))
+    protos = okp.learn(s, kps, NAMES + ["corner"])
+    assert (protos.prototype_index[0, 4] >= 0).any() and (protos.prototype_index[1, 4] < 0).all()
+    assert (protos.prototype_index[1, :4] >= 0).any(dim=1).all()
+    ident = protos.proto_identity().reshape(2, -1)
+    assert (ident[0] == 4).any() and not (ident[1] == 4).any()
+    lost = [e for e, (k, l) in enumerate(protos.edges.tolist()) if 4 in (k, l)]
+    assert lost and protos.edge_prototypes[1, lost].abs().max() == 0 and protos.edge_prototypes[0, lost].abs().max() > 0
+    y0, y1, x0, x1 = protos.support_boxes[1].tolist()
+    assert 0 <= y0 < y1 <= 64 and 0 <= x0 < x1 <= 64 and (y1 - y0) * (x1 - x0) < 64 * 64
