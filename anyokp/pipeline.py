@@ -150,6 +150,7 @@ class AnyOKP:
                 d = edge_descriptors(v["z"], g[e[:, 0]], g[e[:, 1]], self.n_seg)
                 ok = torch.as_tensor(v["inside"], device=self.device)
                 eprot.append(d * (ok[e[:, 0]] & ok[e[:, 1]]).to(d.dtype)[:, None, None])  # a lost end: no prototype
+
         def stack(key: str) -> torch.Tensor:
             return torch.stack([v[key] for v in views]).contiguous()
 
