@@ -29,15 +29,10 @@ def _model(args, backbone: str):
 def _model_for(args, protos):
     from .pipeline import AnyOKP
 
-    kw = {}
-    if getattr(args, "tau_e", None) is not None:
-        kw["tau_e"] = args.tau_e
-    if getattr(args, "tau_ins", None) is not None:
-        kw["tau_ins"] = args.tau_ins
-    enh = protos.settings["enhance"]
-    obj = enh["objectness"] if args.objectness is None else args.objectness == "on"
-    return AnyOKP(backbone=args.backbone or protos.backbone, device=args.device, weights=args.weights,
-                  objectness=obj, binning=enh["binning"] and not args.no_binning, alpha=enh["alpha"], n_seg=enh["n_seg"], **kw)
+    obj = None if args.objectness is None else args.objectness == "on"
+    return AnyOKP.for_prototypes(protos, args.backbone, args.device, args.weights, objectness=obj,
+                                 binning=False if args.no_binning else None, tau_e=getattr(args, "tau_e", None),
+                                 tau_ins=getattr(args, "tau_ins", None))
 
 
 def cmd_learn(args) -> int:

@@ -82,6 +82,16 @@ class AnyOKP:
         #: In-plane rotations (degrees) of the support learned as extra views; view 0 is the support as clicked.
         self.rotations = normalise_rotations(rotations)
 
+    @classmethod
+    def for_prototypes(cls, protos: Prototypes, backbone: str | None = None, device: str | torch.device | None = None,
+                       weights: str | None = None, **overrides) -> "AnyOKP":
+        """A model with the enhancement settings `protos` were learned with (their backbone unless `backbone`);
+        keyword overrides that are None are ignored."""
+        enh = protos.settings.get("enhance", {})
+        kw = {k: enh[k] for k in ("objectness", "binning", "alpha", "n_seg") if k in enh}
+        kw.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(backbone=backbone or protos.backbone, device=device, weights=weights, **kw)
+
     def edge_threshold(self, n_views: int = 1) -> float:
         """tau_E for prototypes with n_views support views: the given one, else the default (+ the multi-view step)."""
         return self.tau_e if self._tau_e_given or n_views <= 1 else self.tau_e + TAU_E_MULTIVIEW_STEP

@@ -532,13 +532,8 @@ def _load_detector(args: argparse.Namespace) -> tuple[Detector, Any]:
     from . import AnyOKP, Prototypes
 
     protos = Prototypes.load(args.prototypes)
-    enh = protos.settings.get("enhance", {})
-    kw = {k: enh[k] for k in ("objectness", "binning", "alpha", "n_seg") if k in enh}
-    if args.tau_e is not None:
-        kw["tau_e"] = args.tau_e
-    if getattr(args, "tau_ins", None) is not None:
-        kw["tau_ins"] = args.tau_ins
-    okp = AnyOKP(backbone=args.backbone or protos.backbone, device=args.device, weights=args.weights, **kw)
+    okp = AnyOKP.for_prototypes(protos, args.backbone, args.device, args.weights, tau_e=args.tau_e,
+                                tau_ins=getattr(args, "tau_ins", None))
     okp.check_compatible(protos)
     return okp, protos
 
