@@ -72,11 +72,12 @@ def box_pass(src: torch.Tensor, dst: torch.Tensor, axes: tuple[int, ...], step: 
 
 
 def binned_numerator(zq: torch.Tensor, zs: torch.Tensor, pooled_by_matmul: bool | None = None,
-                     workspace: Workspace | None = None, zs_pooled: torch.Tensor | None = None) -> torch.Tensor:
+                     workspace: Workspace | None = None, zs_pooled: torch.Tensor | None = None,
+                     zq_pooled: torch.Tensor | None = None) -> torch.Tensor:
     """Dot products of the binned vectors of every query pixel with every support pixel, (Hq*Wq, Hs*Ws).
 
     zq (D, Hq, Wq), zs (D, Hs, Ws): enhanced maps Z_A (zs may be a crop of a support map, with `zs_pooled` the
-    same crop of its pooled map). The pooled Gram comes from a second D-matmul on the pooled maps (cheaper for
+    same crop of its pooled map; `zq_pooled` the query's pooled map when already computed). The pooled Gram comes from a second D-matmul on the pooled maps (cheaper for
     small D) or from four box passes on the plain Gram (cheaper for large D); None picks by D. The result lives
     in a reused workspace buffer: copy it to keep it past the next call.
     """
@@ -89,7 +90,8 @@ def binned_numerator(zq: torch.Tensor, zs: torch.Tensor, pooled_by_matmul: bool 
         pooled_by_matmul = D <= 384
     if pooled_by_matmul:
         zp = pool3(zs) if zs_pooled is None else zs_pooled
-        torch.mm(pool3(zq).reshape(D, -1).T, zp.reshape(D, -1), out=gp.view(nq, ns))
+        zqp = pool3(zq) if zq_pooled is None else zq_pooled
+        torch.mm(zqp.reshape(D, -1).T, zp.reshape(D, -1), out=gp.view(nq, ns))
     else:
         box_pass(g, t, (0,))
         box_pass(t, num, (1,))
@@ -151,12 +153,23 @@ def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
     if zs.dim() == 3:
         zs = zs[None]
         support_sq_norms = None if support_sq_norms is None else support_sq_norms.reshape(1, *zs.shape[-2:])
-    return _over_views(_best_in_view, zs, zq, binning, support_sq_norms, boxes)
+    # The query side is shared by all views; its norm is a positive factor per query pixel, so the best view
+    # does not depend on it and it is applied once at the end.
+    zq_pooled = pool3(zq) if binning else None
+    nq = binned_sq_norms(zq) if binning else (zq * zq).sum(0)
+
+    def search(zv, q, b, sq, box):
+        return _best_in_view(zv, q, b, sq, box, zq_pooled)
+
+    idx, best = _over_views(search, zs, zq, binning, support_sq_norms, boxes)
+    return idx, best * nq.reshape(-1).clamp_min(1e-24).rsqrt()
 
 
 def _best_in_view(zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: torch.Tensor | None,
-                  box: tuple[int, int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """The fast search in one support view, restricted to a crop box; indices in the full support grid."""
+                  box: tuple[int, int, int, int], zq_pooled: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fast search in one support view, restricted to a crop box: indices in the full support grid and the
+    best binned dot product over the support norm (not yet divided by the query norm)."""
     D, H, W = zs.shape
     if sq is None:
         sq = binned_sq_norms(zs) if binning else (zs * zs).sum(0)
@@ -165,17 +178,15 @@ def _best_in_view(zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: torch.T
     zc = zs if full else zs[:, y0:y1, x0:x1].contiguous()
     if binning:
         pooled = None if full else pool3(zs)[:, y0:y1, x0:x1].contiguous()
-        num = binned_numerator(zq, zc, zs_pooled=pooled)
-        nq = binned_sq_norms(zq)
+        num = binned_numerator(zq, zc, zs_pooled=pooled, zq_pooled=zq_pooled)
     else:
         num = zq.reshape(D, -1).T @ zc.reshape(D, -1)
-        nq = (zq * zq).sum(0)
     inv = sq[y0:y1, x0:x1].reshape(-1).clamp_min(1e-24).rsqrt()
     if not full:
         inv = inv * crop_valid(box, H, W, binning).to(inv.device).reshape(-1)
     num *= inv[None]
     best, idx = num.max(dim=1)
-    return (idx if full else _to_grid_index(idx, box, W)), best * nq.reshape(-1).clamp_min(1e-24).rsqrt()
+    return (idx if full else _to_grid_index(idx, box, W)), best
 
 
 def best_prototypes_reference(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
