@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import AnyOKPError
 from .fileio import check_output_path
-from .types import Detection
+from .types import Detection, instance_json
 
 LOG_PREFIX = "stream:"
 
@@ -406,7 +406,8 @@ def frame_record(frame: Frame, det: Detection, latency_ms: float, detect_ms: flo
 
     With `tracked` (the frame's `anyokp.track.TrackFrame`) every instance also gets `track_id` (null while its
     track is not confirmed), `age` (frames since its track began) and `missed` (frames it went unseen just before
-    this one), and `lost` lists the confirmed tracks unseen now: track_id, age, missed, predicted keypoints."""
+    this one) and `recovered` (assembled by the tracker from candidates grouping left out, listed after the
+    detected ones), and `lost` lists the confirmed tracks unseen now: track_id, age, missed, predicted keypoints."""
     d = det.to_json()
     d.pop("image", None)
     rec = {"frame": frame.index, "timestamp": round(frame.timestamp, 6)}
@@ -416,9 +417,9 @@ def frame_record(frame: Frame, det: Detection, latency_ms: float, detect_ms: flo
     if track_ms is not None:
         rec["track_ms"] = round(track_ms, 3)
     rec.update(d)
-    if tracked is not None:
-        for js, t in zip(rec["instances"], tracked.instances):
-            js.update(track_id=t.track_id, age=t.age, missed=t.missed)
+    if tracked is not None:  # the tracker's instances: a mixed one split, the recovered ones after the detected
+        rec["instances"] = [dict(instance_json(t.instance, det.names), track_id=t.track_id, age=t.age, missed=t.missed,
+                                 recovered=t.recovered) for t in tracked.instances]
         rec["lost"] = [{"track_id": lt.track_id, "age": lt.age, "missed": lt.missed,
                         "keypoints": [{"k": k, "name": det.names[k] if k < len(det.names) else str(k),
                                        "u": round(u, 2), "v": round(v, 2)} for k, (u, v) in sorted(lt.keypoints.items())]}
@@ -510,7 +511,7 @@ def _loop(source, detector, protos, json_out, video_out, server, period, status_
                 img = viz.draw_detection(img, det, names=names)
             else:
                 keep = [i for i, t in enumerate(tracked.instances) if follow is None or t.track_id == follow]
-                shown = replace(det, instances=[det.instances[i] for i in keep])
+                shown = replace(det, instances=[tracked.instances[i].instance for i in keep])
                 img = viz.draw_detection(img, shown, names=names, track_ids=[tracked.instances[i].track_id for i in keep])
             if video_out is not None:
                 video_out.write(img, frame.index)

@@ -13,6 +13,18 @@ coasting on its velocity, and is re-found when an instance reappears near its pr
 duplicates crossing each other keep their IDs when their predictions are apart where they meet (the motion
 decides, never appearance).
 
+Track-guided recovery (on by default, `recover`): a confirmed track that no instance matched looks among the
+frame's candidate keypoints that no instance took (a detection's `candidates`: grouping drops an instance whose
+sub-graph came out too small or split, typically a duplicate partly hidden behind another). Per identity, the
+nearest such candidate within `recover_radius` x image width of the track's prediction; when at least
+`recover_min_keypoints` of them agree on one shift from the prediction, they are the track's instance this frame,
+reported with `recovered` set. Only candidates of this frame are used, never the prediction itself.
+
+Split of mixed instances (`split_radius`): where duplicates overlap in the image, grouping can join keypoints of
+two of them into one instance. Once an instance is assigned to a track, its keypoints that stray from the track's
+prediction by more than `split_radius` x width beyond the instance's median shift are taken off it (the rest, at
+least `recover_min_keypoints`, stay) and go back to the candidates, where the neighbour's track can recover them.
+
 `smooth` > 0 blends each reported keypoint with its prediction (exponential smoothing, weight `smooth` on the
 prediction): steadier drawings and poses, at the cost of lag behind fast motion. Off (0) by default: the
 reported keypoints are the detector's.
@@ -44,6 +56,10 @@ class TrackerConfig:
     velocity_alpha: float = 0.5  # weight of the newest measured motion in the velocity
     smooth: float = 0.0  # 0: report the detector's keypoints; in (0, 1): weight of the prediction in them
     constant_velocity: bool = True  # False: predict the last position (an ablation: crossings then swap)
+    recover: bool = True  # a confirmed, unmatched track takes the ungrouped candidates near its prediction
+    recover_radius: float = 0.03  # x image width, around each predicted keypoint
+    recover_min_keypoints: int = 3  # candidates (distinct identities, capped at the object's count) needed
+    split_radius: float = 0.04  # x image width: an assigned instance's keypoint this far off its track's motion is cut
 
     def check(self) -> "TrackerConfig":
         """Refuse settings that cannot work (one message naming the setting)."""
@@ -59,18 +75,26 @@ class TrackerConfig:
             raise AnyOKPError(f"tracker velocity_alpha {self.velocity_alpha}: give a weight in (0, 1]")
         if not 0 <= self.smooth < 1:
             raise AnyOKPError(f"tracker smooth {self.smooth}: give 0 (off) or a weight in (0, 1)")
+        if not 0 < self.recover_radius <= self.max_gate:
+            raise AnyOKPError(f"tracker recover_radius {self.recover_radius}: give 0 < radius <= max_gate ({self.max_gate}), x image width")
+        if not 0 < self.split_radius <= self.max_gate:
+            raise AnyOKPError(f"tracker split_radius {self.split_radius}: give 0 < radius <= max_gate ({self.max_gate}), x image width")
+        if self.recover_min_keypoints < 2:
+            raise AnyOKPError(f"tracker recover_min_keypoints {self.recover_min_keypoints}: give 2 or more")
         return self
 
 
 @dataclass
 class TrackedInstance:
     """One instance of this frame with its track: `track_id` None while the track is tentative; `age` frames since
-    the track began (1 on its first frame); `missed` frames it went unseen just before this one (> 0: re-found)."""
+    the track began (1 on its first frame); `missed` frames it went unseen just before this one (> 0: re-found);
+    `recovered` when grouping missed it and the track assembled it from the frame's ungrouped candidates."""
 
     instance: Instance
     track_id: int | None
     age: int
     missed: int
+    recovered: bool = False
 
     @property
     def confirmed(self) -> bool:
@@ -89,7 +113,8 @@ class LostTrack:
 
 @dataclass
 class TrackFrame:
-    """What `Tracker.update` returns: the frame's instances in input order, and the confirmed tracks coasting."""
+    """What `Tracker.update` returns: the frame's instances in input order (then the recovered ones), and the
+    confirmed tracks coasting."""
 
     frame: int
     instances: list[TrackedInstance]
@@ -148,6 +173,59 @@ def pair_costs(pred: np.ndarray, det: np.ndarray) -> np.ndarray:
     return nan_median(np.sqrt(e[..., 0] ** 2 + e[..., 1] ** 2))  # (T, N, K) distances, NaN where either is absent
 
 
+def ungrouped_candidates(candidates: np.ndarray, instances: Sequence[Instance], tol: float = 0.01) -> np.ndarray:
+    """The rows (k, u, v, score) of a detection's candidates that no instance holds (same identity, same pixel)."""
+    c = np.asarray(candidates, float).reshape(-1, 4)
+    held = np.array([(k, u, v) for i in instances for k, (u, v) in i.keypoints.items()], float).reshape(-1, 3)
+    if not len(c) or not len(held):
+        return c
+    same = (held[:, None, 0] == c[None, :, 0]) & (np.abs(held[:, None, 1:] - c[None, :, 1:3]).max(axis=-1) < tol)
+    return c[~same.any(axis=0)]
+
+
+def recover_instance(pred: np.ndarray, free: np.ndarray, radius: float, need: int) -> tuple[Instance, np.ndarray] | None:
+    """An instance from free candidates (F, 4) near a track's predicted keypoints (K, 2; NaN unknown): per identity
+    the nearest within `radius` px, kept when >= `need` of them agree on one shift (within radius / 2 of the median
+    shift). Returns (instance, indices of the candidates used) or None."""
+    if not len(free):
+        return None
+    k = free[:, 0].astype(int)
+    ok = (k >= 0) & (k < len(pred))
+    p = np.where(ok[:, None], pred[np.clip(k, 0, len(pred) - 1)], np.nan)
+    d = np.hypot(*(free[:, 1:3] - p).T)
+    d = np.where(np.isnan(d), np.inf, d)
+    picked = []
+    for ident in np.unique(k[d <= radius]):
+        rows = np.nonzero((k == ident) & (d <= radius))[0]
+        picked.append(rows[np.argmin(d[rows])])
+    if len(picked) < need:
+        return None
+    picked = np.array(picked)
+    off = free[picked, 1:3] - p[picked]
+    agree = np.hypot(*(off - np.median(off, axis=0)).T) <= radius / 2
+    picked = picked[agree]
+    if len(picked) < need:
+        return None
+    kps = {int(free[i, 0]): (float(free[i, 1]), float(free[i, 2])) for i in picked}
+    ks = {int(free[i, 0]): float(free[i, 3]) for i in picked}
+    return Instance(dict(sorted(kps.items())), float(np.mean(list(ks.values()))), ks), picked
+
+
+def strays(pred: np.ndarray, meas: np.ndarray, radius: float, keep_min: int) -> np.ndarray:
+    """(K,) bool: the measured keypoints (K, 2; NaN absent) that stray from the prediction (K, 2) by more than
+    `radius` px beyond their median shift; none when fewer than `keep_min` would be left."""
+    both = ~np.isnan(meas[:, 0]) & ~np.isnan(pred[:, 0])
+    out = np.zeros(len(meas), bool)
+    if both.sum() < keep_min:
+        return out
+    off = meas[both] - pred[both]
+    bad = np.hypot(*(off - np.median(off, axis=0)).T) > radius
+    if both.sum() - bad.sum() < keep_min:
+        return out
+    out[np.nonzero(both)[0][bad]] = True
+    return out
+
+
 class Tracker:
     """Track every instance of one object across a stream's frames (see the module docstring); call `update` per frame."""
 
@@ -200,9 +278,12 @@ class Tracker:
     def update(self, instances: Detection | Sequence[Instance], width: float | None = None) -> TrackFrame:
         """Assign this frame's instances to tracks, start tentative tracks for the rest, age the unseen ones.
 
-        `width` (pixels) scales the gates; it comes from the Detection when one is given."""
+        `width` (pixels) scales the gates; it comes from the Detection when one is given. With a Detection, its
+        ungrouped candidates also serve the track-guided recovery (see the module docstring)."""
+        candidates = None
         if isinstance(instances, Detection):
             width = instances.width if width is None else width
+            candidates = instances.candidates
             instances = instances.instances
         if width is None or not width > 0:
             raise AnyOKPError("the tracker needs the image width in pixels (pass a Detection or width=)")
@@ -229,6 +310,36 @@ class Tracker:
                 for r, j in self._assign(group, cost, free):
                     matched[j] = r
                 free = [j for j in free if j not in matched]
+        instances = list(instances)
+        n_input = len(instances)
+        need = min(c.recover_min_keypoints, self.n_kp)
+        cut: list[np.ndarray] = []  # (k, u, v, score) rows split off mixed instances
+        for j, r in matched.items():
+            if tracks[r].id is None:
+                continue
+            bad = strays(pred[r], det[j], c.split_radius * float(width), need)
+            if bad.any():
+                inst = instances[j]
+                cut += [np.array([k, *inst.keypoints[k], inst.keypoint_scores.get(k, inst.score)]) for k in np.nonzero(bad)[0]]
+                kept = {k: uv for k, uv in inst.keypoints.items() if not bad[k]}
+                instances[j] = replace(inst, keypoints=kept, keypoint_scores={k: v for k, v in inst.keypoint_scores.items() if k in kept},
+                                       edges=[e for e in inst.edges if e[0] in kept and e[1] in kept])
+                det[j][bad] = np.nan
+        if tracks and c.recover and candidates is not None and (len(candidates) or cut):
+            rows = [r for r in confirmed if r not in set(matched.values())]
+            rows.sort(key=lambda r: tracks[r].missed)  # the most recently seen first: their predictions are the best
+            pool = np.concatenate([ungrouped_candidates(candidates, instances), np.array(cut).reshape(-1, 4)])
+            for r in rows:
+                found = recover_instance(pred[r], pool, c.recover_radius * float(width) * (1 + c.gate_growth * missed[r]), need)
+                if found is None:
+                    continue
+                inst, used = found
+                inst.id = len(instances)
+                matched[len(instances)] = r
+                instances.append(inst)
+                det = np.concatenate([det, instance_array(inst, self.n_kp)[None]])
+                out.append(None)
+                pool = np.delete(pool, used, axis=0)
         if matched:
             js = list(matched)
             rs = [matched[j] for j in js]
@@ -244,7 +355,7 @@ class Tracker:
                 inst = instances[j]
                 if c.smooth > 0:
                     inst = replace(inst, keypoints={k: (float(report[i, k, 0]), float(report[i, k, 1])) for k in inst.keypoints})
-                out[j] = TrackedInstance(inst, t.id, self.frame - t.first + 1, gap)
+                out[j] = TrackedInstance(inst, t.id, self.frame - t.first + 1, gap, recovered=j >= n_input)
         seen = {id(tracks[r]) for r in matched.values()}
         keep: list[_Track] = []
         lost: list[LostTrack] = []

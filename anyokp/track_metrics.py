@@ -7,6 +7,11 @@ the rest are paired by the Hungarian method on that distance; MOTA = 1 - (FN + F
 being a GT matched to another track ID than the one it was last matched to. IDF1: one global one-to-one mapping
 of GT identities to track IDs maximising the frames where the two can match (IDTP), IDF1 = 2 IDTP / (GT + hyp
 instances), IDP = IDTP / hyp, IDR = IDTP / GT.
+
+Ignored GT (`ignore_frames`, optional): instances that exist but do not count, e.g. too few keypoints visible
+to be required of a detector. A tracked instance nearer one of them (within the radius) than any counted GT
+instance is left out of that frame's scoring, neither a hit nor a false positive (MOTChallenge's rule for its
+"don't care" boxes); without them a tracker that keeps a real, mostly hidden instance would be charged an FP.
 """
 from __future__ import annotations
 
@@ -75,11 +80,26 @@ class TrackingScores:
                               self.id_switches + other.id_switches, self.idtp + other.idtp)
 
 
+def drop_ignored(gt: Instances, hyp: Instances, ignored: Instances, r: float, min_shared: int = 2) -> dict:
+    """`hyp` less the tracked instances that are nearer an ignored GT instance (within r) than any counted one."""
+    if not ignored or not hyp:
+        return dict(hyp)
+    _, hi, d_ign = instance_distances(ignored, hyp, min_shared)
+    _, _, d_gt = instance_distances(gt, hyp, min_shared)
+    near_ign = d_ign.min(axis=0)
+    near_gt = d_gt.min(axis=0) if len(gt) else np.full(len(hi), np.inf)
+    return {h: hyp[h] for b, h in enumerate(hi) if not (near_ign[b] < r and near_ign[b] < near_gt[b])}
+
+
 def score_sequence(gt_frames: Sequence[Instances], hyp_frames: Sequence[Instances], width: float,
-                   radius_frac: float = 0.05, min_shared: int = 2) -> TrackingScores:
-    """MOTA counts and IDF1 of one sequence: per frame, GT instances and tracked instances keyed by their IDs."""
-    if len(gt_frames) != len(hyp_frames):
-        raise AnyOKPError(f"{len(gt_frames)} GT frames but {len(hyp_frames)} tracked frames: give one per frame")
+                   radius_frac: float = 0.05, min_shared: int = 2,
+                   ignore_frames: Sequence[Instances] | None = None) -> TrackingScores:
+    """MOTA counts and IDF1 of one sequence: per frame, GT instances and tracked instances keyed by their IDs
+    (and optionally the GT instances that do not count, see the module docstring)."""
+    if len(gt_frames) != len(hyp_frames) or (ignore_frames is not None and len(ignore_frames) != len(gt_frames)):
+        raise AnyOKPError(f"{len(gt_frames)} GT frames but {len(hyp_frames)} tracked frames"
+                          + ("" if ignore_frames is None else f" and {len(ignore_frames)} ignored-GT frames")
+                          + ": give one per frame")
     if not width > 0 or not radius_frac > 0:
         raise AnyOKPError("image width and radius_frac must be positive")
     r = radius_frac * float(width)
@@ -87,7 +107,9 @@ def score_sequence(gt_frames: Sequence[Instances], hyp_frames: Sequence[Instance
     last: dict[int, int] = {}  # GT id -> track id it was last matched to
     prev: dict[int, int] = {}  # last frame's pairs
     co: dict[tuple[int, int], int] = {}  # frames where (GT id, track id) can match
-    for gt, hyp in zip(gt_frames, hyp_frames):
+    for f, (gt, hyp) in enumerate(zip(gt_frames, hyp_frames)):
+        if ignore_frames is not None:
+            hyp = drop_ignored(gt, hyp, ignore_frames[f], r, min_shared)
         gi, hi, d = instance_distances(gt, hyp, min_shared)
         ok = d < r
         for a, b in zip(*np.nonzero(ok)):

@@ -37,21 +37,18 @@ class Detection:
             "width": int(self.width),
             "height": int(self.height),
             "backbone": self.backbone,
-            "instances": [
-                {
-                    "id": int(inst.id),
-                    "score": float(inst.score),
-                    "keypoints": [
-                        {
-                            "k": int(k),
-                            "name": self.names[k],
-                            "u": float(uv[0]),
-                            "v": float(uv[1]),
-                            "score": float(inst.keypoint_scores.get(k, inst.score)),
-                        }
-                        for k, uv in sorted(inst.keypoints.items())
-                    ],
-                }
-                for inst in self.instances
-            ],
+            "instances": [instance_json(inst, self.names) for inst in self.instances],
         }
+
+
+def instance_json(inst: Instance, names: list[str]) -> dict:
+    """One instance as the detection JSON of DESIGN.md writes it: id, score, keypoints with names and scores."""
+    return {
+        "id": int(inst.id),
+        "score": float(inst.score),
+        "keypoints": [
+            {"k": int(k), "name": names[k] if k < len(names) else str(k), "u": float(uv[0]), "v": float(uv[1]),
+             "score": float(inst.keypoint_scores.get(k, inst.score))}
+            for k, uv in sorted(inst.keypoints.items())
+        ],
+    }

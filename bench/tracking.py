@@ -34,7 +34,7 @@ from anyokp.fileio import atomic_write_json  # noqa: E402
 from anyokp.metrics import min_keypoints  # noqa: E402
 from anyokp.track import Tracker, TrackerConfig  # noqa: E402
 from anyokp.track_metrics import TrackingScores, score_sequence  # noqa: E402
-from anyokp.types import Instance  # noqa: E402
+from anyokp.types import Detection, Instance  # noqa: E402
 
 REPORTED_SEED = 2026
 DEFAULT_OBJECTS = ["drill", "extinguisher", "hammer", "screwdriver"]
@@ -57,26 +57,28 @@ def cached_sequences(seed: int, frames: int, objects: list[str], instances: tupl
     return path
 
 
-def gt_tracks(cat, kept: np.ndarray, n_kp: int) -> list[dict[int, dict[int, tuple[float, float]]]]:
-    """Per frame, GT identity -> visible learned keypoints, for instances with enough of them visible."""
+def gt_tracks(cat, kept: np.ndarray, n_kp: int, ignored: bool = False) -> list[dict[int, dict[int, tuple[float, float]]]]:
+    """Per frame, GT identity -> visible learned keypoints, for instances with enough of them visible (with
+    `ignored`: the others that still show 2 or more, which the scoring neither requires nor charges as FP)."""
     from bench.sim_accuracy import remap_gt
 
     need = min_keypoints(n_kp)
     out = []
     for fr in cat.frames:
         ids = [int(i["instance"]) for i in fr.raw["instances"]]
-        out.append({g: kp for g, kp in zip(ids, remap_gt(fr.instances, kept)) if len(kp) >= need})
+        out.append({g: kp for g, kp in zip(ids, remap_gt(fr.instances, kept))
+                    if (2 <= len(kp) < need if ignored else len(kp) >= need)})
     return out
 
 
-def track(frames: list[list[Instance]], n_kp: int, width: int, config: TrackerConfig | None, coast: int = 0):
+def track(frames: list[Detection], n_kp: int, config: TrackerConfig | None, coast: int = 0):
     """Tracked instances per frame ({track id: keypoints}, confirmed only; with `coast`, also the lost tracks unseen
     for at most that many frames, at their predictions) and per-update (wall, CPU) times in ms."""
     tr = Tracker(n_kp, config)
     hyp, ms = [], []
-    for insts in frames:
+    for det in frames:
         t0, c0 = time.perf_counter(), time.thread_time()
-        res = tr.update(insts, width)
+        res = tr.update(det)
         ms.append((1000 * (time.perf_counter() - t0), 1000 * (time.thread_time() - c0)))
         h = {t.track_id: t.instance.keypoints for t in res.instances if t.track_id is not None}
         h.update({lt.track_id: lt.keypoints for lt in res.lost if lt.missed <= coast})
@@ -92,6 +94,17 @@ def _inst_load(d: dict) -> Instance:
     return Instance({int(k): (float(u), float(v)) for k, u, v in d["keypoints"]}, float(d["score"]))
 
 
+def _det_json(det: Detection) -> dict:
+    """What the tracker reads of a detection: its instances and its candidates (for the track-guided recovery)."""
+    return {"instances": [_inst_json(i) for i in det.instances], "candidates": np.round(det.candidates, 3).tolist(),
+            "width": int(det.width), "height": int(det.height)}
+
+
+def _det_load(d: dict, names: list[str]) -> Detection:
+    c = np.asarray(d["candidates"], float).reshape(-1, 4)
+    return Detection([_inst_load(i) for i in d["instances"]], c, int(d["width"]), int(d["height"]), names, "cached")
+
+
 def run_object(cat, okp, bar=None, cache: dict | None = None) -> dict:
     """Detect every frame of one sequence (or take them from `cache`), then score each association method on them."""
     from anyokp.imageio import load_rgb
@@ -103,9 +116,10 @@ def run_object(cat, okp, bar=None, cache: dict | None = None) -> dict:
     n_kp = len(sup.names)
     width = int(cat.frames[0].raw["width"])
     gt = gt_tracks(cat, sup.kept, n_kp)
+    ign = gt_tracks(cat, sup.kept, n_kp, ignored=True)
     dets, det_s = [], []
     if cache is not None and cat.name in cache:
-        dets = [[_inst_load(i) for i in f] for f in cache[cat.name]["frames"]]
+        dets = [_det_load(f, sup.names) for f in cache[cat.name]["frames"]]
         det_s = cache[cat.name]["detect_s"]
         if bar is not None:
             bar.update(len(dets))
@@ -114,22 +128,24 @@ def run_object(cat, okp, bar=None, cache: dict | None = None) -> dict:
             t0 = time.perf_counter()
             d = okp.detect(load_rgb(fr.image), protos)
             det_s.append(time.perf_counter() - t0)
-            dets.append(d.instances)
+            dets.append(d)
             if bar is not None:
                 bar.update(1)
         if cache is not None:
-            cache[cat.name] = {"frames": [[_inst_json(i) for i in f] for f in dets], "detect_s": det_s}
-    gt_as_det = [[Instance(dict(kp), 1.0) for kp in f.values()] for f in gt]
+            cache[cat.name] = {"frames": [_det_json(d) for d in dets], "detect_s": det_s}
+    gt_as_det = [Detection([Instance(dict(kp), 1.0) for kp in f.values()], np.zeros((0, 4)), width, 0, sup.names, "gt")
+                 for f in gt]
     rows = {}
     for name, frames, cfg, coast in (
             ("tracker", dets, None, 0),
             ("tracker + lost tracks at their prediction for <= 3 frames", dets, None, 3),
             ("tracker, no velocity", dets, TrackerConfig(constant_velocity=False), 0),
+            ("tracker, no track-guided recovery", dets, TrackerConfig(recover=False), 0),
             ("tracker on GT keypoints", gt_as_det, None, 0)):
-        hyp, ms = track(frames, n_kp, width, cfg, coast)
-        rows[name] = (score_sequence(gt, hyp, width), ms)
-    per_frame = [{i: inst.keypoints for i, inst in enumerate(f)} for f in dets]
-    rows["no tracker (detection order)"] = (score_sequence(gt, per_frame, width), [])
+        hyp, ms = track(frames, n_kp, cfg, coast)
+        rows[name] = (score_sequence(gt, hyp, width, ignore_frames=ign), ms)
+    per_frame = [{i: inst.keypoints for i, inst in enumerate(d.instances)} for d in dets]
+    rows["no tracker (detection order)"] = (score_sequence(gt, per_frame, width, ignore_frames=ign), [])
     return {"frames": len(cat.frames), "n_kp": n_kp, "instances": len(cat.frames[0].raw["instances"]),
             "detect_s": float(np.median(det_s)), "rows": rows}
 

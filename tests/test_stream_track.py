@@ -167,3 +167,26 @@ def test_rendered_moving_sequence_keeps_track_ids(tmp_path):
     assert len(pairs) == 2, pairs
     assert all(len(v) >= 5 and len(set(v)) == 1 for v in pairs.values()), pairs  # found in most frames, one ID each
     assert len({v[0] for v in pairs.values()}) == 2
+
+
+def test_json_line_lists_recovered_and_split_instances_after_the_detected_ones():
+    """The line's instances are the tracker's: a track that recovered its instance from ungrouped candidates shows
+    it with recovered: true (after the detected ones), so a consumer sees every tracked instance of the frame."""
+    from anyokp.track import Tracker
+    from anyokp.types import Detection, Instance
+
+    names = ["a", "b", "c"]
+    tr = Tracker(3)
+    def pts(x, y):
+        return {0: (x, y), 1: (x + 20.0, y), 2: (x, y + 20.0)}
+    def det(both: bool, t: int) -> Detection:
+        a, b = Instance(pts(50.0 + t, 50.0), 0.9), Instance(pts(200.0 - t, 60.0), 0.8)
+        c = np.array([(k, u, v, 0.7) for i in (a, b) for k, (u, v) in i.keypoints.items()])
+        return Detection([a, b] if both else [a], c, 320, 240, names, "test")
+    for t in range(3):
+        tr.update(det(True, t))
+    d = det(False, 3)
+    rec = stream.frame_record(stream.Frame(3, np.zeros((240, 320, 3), np.uint8), 0.0, 0.0), d, 1.0, 1.0, 0, tr.update(d), 0.1)
+    assert [(i["track_id"], i["recovered"]) for i in rec["instances"]] == [(0, False), (1, True)]
+    assert rec["instances"][1]["keypoints"][0] == {"k": 0, "name": "a", "u": 197.0, "v": 60.0, "score": 0.7}
+    assert rec["lost"] == [] and len(d.instances) == 1  # the detection itself is left as it was

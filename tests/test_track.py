@@ -131,7 +131,8 @@ def test_pair_costs_are_median_over_shared_identities():
 
 def test_bad_settings_are_refused():
     for cfg in (TrackerConfig(gate=0), TrackerConfig(confirm_hits=4), TrackerConfig(smooth=1.0),
-                TrackerConfig(max_missed=-1)):
+                TrackerConfig(max_missed=-1), TrackerConfig(recover_radius=0), TrackerConfig(split_radius=0.5),
+                TrackerConfig(recover_min_keypoints=1)):
         with pytest.raises(AnyOKPError):
             Tracker(4, cfg)
     with pytest.raises(AnyOKPError, match="keypoint identity 7"):
@@ -162,3 +163,90 @@ def test_scores_perfect_swap_fp_and_miss():
     far = [{7: kps((100 + t + 40, 100))} for t in range(10)]  # 40 px > 5 % of 640 = 32 px: never a match
     s = score_sequence([{0: g[0]} for g in gt], far, W)
     assert s.matches == 0 and s.idf1 == 0.0
+
+
+def cands(*rows) -> np.ndarray:
+    """Candidate rows (k, u, v, score) of the given instances' keypoints (and any loose (k, u, v) triples)."""
+    out = []
+    for r in rows:
+        if isinstance(r, Instance):
+            out += [(k, u, v, 0.7) for k, (u, v) in r.keypoints.items()]
+        else:
+            out.append((*r, 0.6))
+    return np.array(out, float).reshape(-1, 4)
+
+
+def test_track_recovers_an_ungrouped_instance_from_the_candidates_near_its_prediction():
+    """Grouping drops B in frames 5-7 (its keypoints are candidates, in no instance): B's track takes them back."""
+    tr = Tracker(4)
+    for t in range(10):
+        a, b = inst((100 + 5 * t, 200)), inst((300 - 5 * t, 260))
+        shown = [a, b] if not 5 <= t <= 7 else [a]
+        f = tr.update(Detection(shown, cands(a, b), W, 480, list("abcd"), "test"))
+        if t >= 1:
+            assert sorted(f.ids()) == [0, 1], t
+        if 5 <= t <= 7:
+            rec = [x for x in f.instances if x.recovered]
+            assert len(rec) == 1 and rec[0].missed == 0 and not f.lost
+            assert rec[0].instance.keypoints == b.keypoints  # the candidates themselves, not the prediction
+            assert f.instances[0].instance is a and not f.instances[0].recovered
+    # off: B is lost for those frames
+    tr = Tracker(4, TrackerConfig(recover=False))
+    for t in range(7):
+        a, b = inst((100 + 5 * t, 200)), inst((300 - 5 * t, 260))
+        f = tr.update(Detection([a, b] if t < 5 else [a], cands(a, b), W, 480, list("abcd"), "test"))
+    assert f.ids() == [0] and [lt.track_id for lt in f.lost] == [1]
+
+
+def test_recovery_needs_enough_agreeing_candidates_near_the_prediction():
+    tr = Tracker(4)
+    for t in range(4):
+        tr.update(det(inst((100 + 5 * t, 200)), inst((300, 260))))
+    far = inst((300, 330))  # 70 px off B's prediction: outside the recovery radius (0.03 x 640 = 19 px)
+    two = inst((300, 260), drop=(0, 1))  # two keypoints only: fewer than recover_min_keypoints (3)
+    scattered = cands((0, 300, 262), (1, 345, 265), (2, 315, 285), (3, 274, 294))  # near, but 2 of 4 disagree
+    for loose in (cands(far), cands(two), scattered):
+        t2 = Tracker(4)
+        t2.tracks, t2.frame, t2._next_id = [_copy_track(x) for x in tr.tracks], tr.frame, tr._next_id
+        a = inst((120, 200))
+        f = t2.update(Detection([a], np.concatenate([cands(a), loose]), W, 480, list("abcd"), "test"))
+        assert f.ids() == [0] and [lt.track_id for lt in f.lost] == [1]
+
+
+def _copy_track(t):
+    import copy
+    return copy.deepcopy(t)
+
+
+def test_mixed_instance_is_split_and_the_neighbour_recovers_its_keypoints():
+    """A and B overlap; in frame 6 grouping joins A's keypoints 0-2 with B's 3 and B is not found: A's track keeps
+    its own three, B's 3 goes back to the candidates and B's track recovers all four of its keypoints."""
+    tr = Tracker(4)
+    for t in range(6):
+        tr.update(Detection([inst((200 + 2 * t, 200)), inst((200 + 2 * t, 250))], np.zeros((0, 4)), W, 480, list("abcd"), "test"))
+    a, b = inst((212, 200)), inst((212, 250))
+    mixed = Instance({0: a.keypoints[0], 1: a.keypoints[1], 2: a.keypoints[2], 3: b.keypoints[3]}, 0.8)
+    loose = cands(*[(k, *b.keypoints[k]) for k in (0, 1, 2)])  # B's other keypoints, ungrouped
+    f = tr.update(Detection([mixed], np.concatenate([cands(mixed), loose]), W, 480, list("abcd"), "test"))
+    got = {x.track_id: x for x in f.instances}
+    assert set(got) == {0, 1} and not f.lost
+    assert got[0].instance.keypoints == {k: a.keypoints[k] for k in (0, 1, 2)} and not got[0].recovered
+    assert got[1].recovered and got[1].instance.keypoints == b.keypoints
+    # the same with splitting effectively off (a radius as wide as the gate): the mixed instance stays whole
+    tr2 = Tracker(4, TrackerConfig(split_radius=0.2, recover=False))
+    for t in range(6):
+        tr2.update(Detection([inst((200 + 2 * t, 200)), inst((200 + 2 * t, 250))], np.zeros((0, 4)), W, 480, list("abcd"), "test"))
+    f2 = tr2.update(Detection([mixed], cands(mixed), W, 480, list("abcd"), "test"))
+    assert len(f2.instances) == 1 and f2.instances[0].instance.keypoints == mixed.keypoints
+
+
+def test_a_track_on_an_ignored_gt_instance_is_neither_hit_nor_false_positive():
+    gt = [{0: {0: (100.0, 100.0), 1: (120.0, 100.0)}}] * 3
+    ignored = [{1: {0: (300.0, 100.0), 1: (320.0, 100.0)}}] * 3
+    hyp = [{7: gt[0][0], 8: {0: (301.0, 100.0), 1: (321.0, 100.0)}}] * 3
+    plain = score_sequence(gt, hyp, W)
+    assert plain.fp == 3 and plain.idf1 == pytest.approx(2 * 3 / (3 + 6))
+    s = score_sequence(gt, hyp, W, ignore_frames=ignored)
+    assert s.fp == 0 and s.fn == 0 and s.idf1 == 1.0 and s.hyp == 3
+    with pytest.raises(AnyOKPError, match="ignored-GT frames"):
+        score_sequence(gt, hyp, W, ignore_frames=ignored[:2])
