@@ -59,6 +59,7 @@ class TrackerConfig:
     recover: bool = True  # a confirmed, unmatched track takes the ungrouped candidates near its prediction
     recover_radius: float = 0.03  # x image width, around each predicted keypoint
     recover_min_keypoints: int = 3  # candidates (distinct identities, capped at the object's count) needed
+    recover_tentative: bool = True  # a tentative track may recover too (an instance grouping finds only now and then)
     split_radius: float = 0.04  # x image width: an assigned instance's keypoint this far off its track's motion is cut
 
     def check(self) -> "TrackerConfig":
@@ -194,13 +195,13 @@ def recover_instance(pred: np.ndarray, free: np.ndarray, radius: float, need: in
     p = np.where(ok[:, None], pred[np.clip(k, 0, len(pred) - 1)], np.nan)
     d = np.hypot(*(free[:, 1:3] - p).T)
     d = np.where(np.isnan(d), np.inf, d)
-    picked = []
-    for ident in np.unique(k[d <= radius]):
-        rows = np.nonzero((k == ident) & (d <= radius))[0]
-        picked.append(rows[np.argmin(d[rows])])
+    near = np.nonzero(d <= radius)[0]
+    if len(near) < need:
+        return None
+    near = near[np.lexsort((d[near], k[near]))]  # by identity, nearest first
+    picked = near[np.unique(k[near], return_index=True)[1]]
     if len(picked) < need:
         return None
-    picked = np.array(picked)
     off = free[picked, 1:3] - p[picked]
     agree = np.hypot(*(off - np.median(off, axis=0)).T) <= radius / 2
     picked = picked[agree]
@@ -212,18 +213,15 @@ def recover_instance(pred: np.ndarray, free: np.ndarray, radius: float, need: in
 
 
 def strays(pred: np.ndarray, meas: np.ndarray, radius: float, keep_min: int) -> np.ndarray:
-    """(K,) bool: the measured keypoints (K, 2; NaN absent) that stray from the prediction (K, 2) by more than
-    `radius` px beyond their median shift; none when fewer than `keep_min` would be left."""
-    both = ~np.isnan(meas[:, 0]) & ~np.isnan(pred[:, 0])
-    out = np.zeros(len(meas), bool)
-    if both.sum() < keep_min:
-        return out
-    off = meas[both] - pred[both]
-    bad = np.hypot(*(off - np.median(off, axis=0)).T) > radius
-    if both.sum() - bad.sum() < keep_min:
-        return out
-    out[np.nonzero(both)[0][bad]] = True
-    return out
+    """(M, K) bool: per pair, the measured keypoints (M, K, 2; NaN absent) that stray from the prediction (M, K, 2)
+    by more than `radius` px beyond the pair's median shift; none in a pair that would keep fewer than `keep_min`."""
+    off = meas - pred  # NaN where either is absent
+    both = ~np.isnan(off[..., 0])
+    med = nan_median(off.transpose(0, 2, 1))  # (M, 2)
+    dist = np.hypot(*(off - med[:, None]).transpose(2, 0, 1))
+    bad = both & (dist > radius)
+    ok = both.sum(axis=1) - bad.sum(axis=1) >= keep_min
+    return bad & ok[:, None]
 
 
 class Tracker:
@@ -314,10 +312,10 @@ class Tracker:
         n_input = len(instances)
         need = min(c.recover_min_keypoints, self.n_kp)
         cut: list[np.ndarray] = []  # (k, u, v, score) rows split off mixed instances
-        for j, r in matched.items():
-            if tracks[r].id is None:
-                continue
-            bad = strays(pred[r], det[j], c.split_radius * float(width), need)
+        pairs = [(j, r) for j, r in matched.items() if tracks[r].id is not None]
+        cut_mask = (strays(pred[[r for _, r in pairs]], det[[j for j, _ in pairs]], c.split_radius * float(width), need)
+                    if pairs else np.zeros((0, self.n_kp), bool))
+        for (j, r), bad in zip(pairs, cut_mask):
             if bad.any():
                 inst = instances[j]
                 cut += [np.array([k, *inst.keypoints[k], inst.keypoint_scores.get(k, inst.score)]) for k in np.nonzero(bad)[0]]
@@ -326,8 +324,11 @@ class Tracker:
                                        edges=[e for e in inst.edges if e[0] in kept and e[1] in kept])
                 det[j][bad] = np.nan
         if tracks and c.recover and candidates is not None and (len(candidates) or cut):
-            rows = [r for r in confirmed if r not in set(matched.values())]
-            rows.sort(key=lambda r: tracks[r].missed)  # the most recently seen first: their predictions are the best
+            taken = set(matched.values())
+            # confirmed tracks first, the most recently seen first (their predictions are the best), then tentative
+            rows = sorted((r for r in confirmed if r not in taken), key=lambda r: tracks[r].missed)
+            if c.recover_tentative:
+                rows += [r for r in tentative if r not in taken]
             pool = np.concatenate([ungrouped_candidates(candidates, instances), np.array(cut).reshape(-1, 4)])
             for r in rows:
                 found = recover_instance(pred[r], pool, c.recover_radius * float(width) * (1 + c.gate_growth * missed[r]), need)
