@@ -1,13 +1,16 @@
 """The binned best-prototype search's element-wise part as compiled CPU passes (numba).
 
-After the Gram matmul, the binned cosine of a (query, support) pair is a sum of 17 shifted Gram entries (9 of
-the plain Gram, 8 of the pooled one at spacing 3) over the support's binned norm. Done with tensor ops that is
-~10 passes over a (query x support) buffer; here the pooled Gram is two box passes over the plain one (no second
-matmul) and the 17 terms are summed in registers keeping only the best support pixel per query pixel.
+After one Gram matmul of the query map with every searched support view's pixels and their 4-cell ring (all
+views side by side, `SearchLayout`), the binned cosine of a (query, support) pair is a sum of 17 shifted Gram
+entries (9 of the plain Gram, 8 of the pooled one at spacing 3) over the support's binned norm. Each view's block
+is stored row-major with its ring, so a shift of query and support together is a constant offset into the query
+pixel's Gram row: every pass below is a long contiguous loop over a block, summed in place, and the argmax over
+all views is kept per query pixel.
 """
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,6 +20,8 @@ except ImportError:  # the torch path in anyokp.matching does the same work
     numba = None
 
 _LOCK = threading.Lock()  # numba's default threading layer runs one parallel kernel at a time
+#: The ring of support cells kept around the searched pixels: the pooled samples read 3 cells away, each a 3x3 mean.
+RING = 4
 
 
 def available() -> bool:
@@ -24,126 +29,194 @@ def available() -> bool:
     return numba is not None
 
 
+@dataclass(frozen=True)
+class SearchLayout:
+    """Where each support view's searched pixels (and their ring) sit in the Gram's columns.
+
+    views: (V, 6) int64 rows (column offset, block rows RH, block columns RW, searched rows vh, searched columns vw,
+    flat index of the block's first searched pixel in the stacked support grid); the extended index j = sy * RW + sx
+    of a searched pixel (sy, sx) addresses its block. pool_mask (R,): 1/81 where the pooled Gram's support cell lies
+    in the map, 0 outside it and on the block's outer border. inv (R,): the searched pixels' inverse binned norms
+    at their extended index, 0 elsewhere; pen (R,): 0 there, -inf elsewhere (the extended index's ring columns).
+    grid_width: the support map's width, to turn (sy, sx) into a grid index.
+    """
+
+    views: np.ndarray
+    pool_mask: np.ndarray
+    inv: np.ndarray
+    pen: np.ndarray
+    grid_width: int
+
+    @property
+    def columns(self) -> int:
+        """R, the Gram's column count."""
+        return int(self.pool_mask.shape[0])
+
+
 if numba is not None:
-    @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
-    def _kernel(g, go, p, inv, best, arg):  # pragma: no cover - compiled
-        hq, wq = g.shape[0], g.shape[1]
-        vh, vw = inv.shape
-        for qy in numba.prange(hq):
-            row = np.empty(vw, np.float32)
-            for qx in range(wq):
-                b = -np.inf
-                bi = 0
-                for sy in range(vh):
-                    for sx in range(vw):
-                        row[sx] = 0.0
-                    for dy in range(3):  # centre and 8 adjacent: the plain Gram, query and support shifted together
-                        y = qy + dy - 1
-                        if y < 0 or y >= hq:
-                            continue
-                        for dx in range(3):
-                            x = qx + dx - 1
-                            if x < 0 or x >= wq:
-                                continue
-                            gs = g[y, x, sy + dy + go]
-                            for sx in range(vw):
-                                row[sx] += gs[sx + dx + go]
-                    for dy in range(3):  # 8 spaced by 3: the pooled Gram
-                        y = qy + 3 * dy - 3
-                        if y < 0 or y >= hq:
-                            continue
-                        for dx in range(3):
-                            x = qx + 3 * dx - 3
-                            if x < 0 or x >= wq or (dy == 1 and dx == 1):
-                                continue
-                            ps = p[y, x, sy + 3 * dy]
-                            for sx in range(vw):
-                                row[sx] += ps[sx + 3 * dx]
-                    for sx in range(vw):
-                        v = row[sx] * inv[sy, sx]
-                        if v > b:
-                            b = v
-                            bi = sy * vw + sx
-                best[qy * wq + qx] = b
-                arg[qy * wq + qx] = bi
+    @numba.njit(inline="always", boundscheck=False)
+    def _row(m, y, x, hq, wq, lo, n, zeros):  # pragma: no cover - compiled
+        """m[query pixel (y, x), lo:lo+n], or zeros where (y, x) lies outside the query map."""
+        if y < 0 or y >= hq or x < 0 or x >= wq:
+            return zeros[:n]
+        return m[y * wq + x, lo:lo + n]
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
-    def _support_box(g4, h):  # pragma: no cover - compiled
-        hq, wq, gh, gw = g4.shape
+    def _pooled(g, hq, wq, views, mask, p):  # pragma: no cover - compiled
+        """p = the pooled Gram: g box-filtered 3x3 over the query pixels (zero padded), then 3x3 over the support
+        cells of each block, times mask (1/81 inside the map)."""
+        n_col = g.shape[1]
+        zeros = np.zeros(n_col, np.float32)
         for qy in numba.prange(hq):
-            r = np.empty((gh, gw - 2), np.float32)
+            acc = np.empty(n_col, np.float32)
+            t = np.empty(n_col, np.float32)
             for qx in range(wq):
-                src = g4[qy, qx]
-                for i in range(gh):
-                    for j in range(gw - 2):
-                        r[i, j] = src[i, j] + src[i, j + 1] + src[i, j + 2]
-                dst = h[qy, qx]
-                for i in range(gh - 2):
-                    for j in range(gw - 2):
-                        dst[i, j] = r[i, j] + r[i + 1, j] + r[i + 2, j]
+                # the 9 query neighbours in one pass (slices: loop indices stay non-negative, loads contiguous)
+                a0 = _row(g, qy - 1, qx - 1, hq, wq, 0, n_col, zeros)
+                a1 = _row(g, qy - 1, qx, hq, wq, 0, n_col, zeros)
+                a2 = _row(g, qy - 1, qx + 1, hq, wq, 0, n_col, zeros)
+                a3 = _row(g, qy, qx - 1, hq, wq, 0, n_col, zeros)
+                a4 = _row(g, qy, qx, hq, wq, 0, n_col, zeros)
+                a5 = _row(g, qy, qx + 1, hq, wq, 0, n_col, zeros)
+                a6 = _row(g, qy + 1, qx - 1, hq, wq, 0, n_col, zeros)
+                a7 = _row(g, qy + 1, qx, hq, wq, 0, n_col, zeros)
+                a8 = _row(g, qy + 1, qx + 1, hq, wq, 0, n_col, zeros)
+                for j in range(n_col):
+                    acc[j] = a0[j] + a1[j] + a2[j] + a3[j] + a4[j] + a5[j] + a6[j] + a7[j] + a8[j]
+                for v in range(views.shape[0]):
+                    off, rh, rw = views[v, 0], views[v, 1], views[v, 2]
+                    n = rh * rw
+                    a_v = acc[off:off + n]
+                    t_v = t[off:off + n]
+                    m_v = mask[off:off + n]
+                    dst = p[qy * wq + qx, off:off + n]
+                    t_v[0] = 0.0
+                    t_v[n - 1] = 0.0
+                    left, mid, right = a_v[:n - 2], a_v[1:n - 1], a_v[2:]
+                    t_in = t_v[1:n - 1]
+                    for j in range(n - 2):
+                        t_in[j] = left[j] + mid[j] + right[j]
+                    up, cen, down = t_v[:n - 2 * rw], t_v[rw:n - rw], t_v[2 * rw:]
+                    m_in, d_in = m_v[rw:n - rw], dst[rw:n - rw]
+                    for j in range(n - 2 * rw):
+                        d_in[j] = (up[j] + cen[j] + down[j]) * m_in[j]
+                    for j in range(rw):
+                        dst[j] = 0.0
+                        dst[n - rw + j] = 0.0
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
-    def _query_box(h, rows_in, cols_in, p):  # pragma: no cover - compiled
-        hq, wq, ph, pw = h.shape
+    def _search(g, p, hq, wq, views, inv, pen, grid_w, best, arg):  # pragma: no cover - compiled
+        """Per query pixel, the 17 shifted terms summed over each block's extended index, times the support's
+        inverse norm; best / arg keep the first maximum over the blocks in order (strictly greater replaces)."""
+        n_v = views.shape[0]
+        longest = 1
+        for v in range(n_v):
+            longest = max(longest, (views[v, 3] - 1) * views[v, 2] + views[v, 4])
+        zeros = np.zeros(longest, np.float32)
+        r1, r3 = RING - 1, RING - 3
         for qy in numba.prange(hq):
+            acc = np.empty(longest, np.float32)
             for qx in range(wq):
-                dst = p[qy, qx]
-                for i in range(ph):
-                    for j in range(pw):
-                        dst[i, j] = 0.0
+                q = qy * wq + qx
+                b = best[q]
+                bi = arg[q]
+                for v in range(n_v):
+                    off, rw, vh, vw, base = views[v, 0], views[v, 2], views[v, 3], views[v, 4], views[v, 5]
+                    n = (vh - 1) * rw + vw
+                    # centre and 8 adjacent: the plain Gram, query and support shifted together (row-major, as
+                    # the 17 D concatenation orders them), then the 8 spaced by 3 of the pooled Gram
+                    t0 = _row(g, qy - 1, qx - 1, hq, wq, off + r1 * rw + r1, n, zeros)
+                    t1 = _row(g, qy - 1, qx, hq, wq, off + r1 * rw + r1 + 1, n, zeros)
+                    t2 = _row(g, qy - 1, qx + 1, hq, wq, off + r1 * rw + r1 + 2, n, zeros)
+                    t3 = _row(g, qy, qx - 1, hq, wq, off + (r1 + 1) * rw + r1, n, zeros)
+                    t4 = _row(g, qy, qx, hq, wq, off + (r1 + 1) * rw + r1 + 1, n, zeros)
+                    t5 = _row(g, qy, qx + 1, hq, wq, off + (r1 + 1) * rw + r1 + 2, n, zeros)
+                    t6 = _row(g, qy + 1, qx - 1, hq, wq, off + (r1 + 2) * rw + r1, n, zeros)
+                    t7 = _row(g, qy + 1, qx, hq, wq, off + (r1 + 2) * rw + r1 + 1, n, zeros)
+                    t8 = _row(g, qy + 1, qx + 1, hq, wq, off + (r1 + 2) * rw + r1 + 2, n, zeros)
+                    u0 = _row(p, qy - 3, qx - 3, hq, wq, off + r3 * rw + r3, n, zeros)
+                    u1 = _row(p, qy - 3, qx, hq, wq, off + r3 * rw + r3 + 3, n, zeros)
+                    u2 = _row(p, qy - 3, qx + 3, hq, wq, off + r3 * rw + r3 + 6, n, zeros)
+                    u3 = _row(p, qy, qx - 3, hq, wq, off + (r3 + 3) * rw + r3, n, zeros)
+                    u5 = _row(p, qy, qx + 3, hq, wq, off + (r3 + 3) * rw + r3 + 6, n, zeros)
+                    u6 = _row(p, qy + 3, qx - 3, hq, wq, off + (r3 + 6) * rw + r3, n, zeros)
+                    u7 = _row(p, qy + 3, qx, hq, wq, off + (r3 + 6) * rw + r3 + 3, n, zeros)
+                    u8 = _row(p, qy + 3, qx + 3, hq, wq, off + (r3 + 6) * rw + r3 + 6, n, zeros)
+                    for j in range(n):  # in three passes: few enough streams for the compiler to vectorise each
+                        acc[j] = t0[j] + t1[j] + t2[j] + t3[j] + t4[j] + t5[j]
+                    for j in range(n):
+                        acc[j] = acc[j] + t6[j] + t7[j] + t8[j] + u0[j] + u1[j] + u2[j]
+                    for j in range(n):
+                        acc[j] = acc[j] + u3[j] + u5[j] + u6[j] + u7[j] + u8[j]
+                    inv_v, pen_v = inv[off:off + n], pen[off:off + n]
+                    for j in range(n):
+                        val = acc[j] * inv_v[j] + pen_v[j]
+                        if val > b:
+                            b = val
+                            bi = base + (j // rw) * grid_w + j % rw
+                best[q] = b
+                arg[q] = bi
+
+    @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
+    def _query_norms(z, out):  # pragma: no cover - compiled
+        """out = squared norm of every pixel's binned vector of a (D, H, W) map (zero outside, `pool3` pooling)."""
+        d_n, h, w = z.shape
+        na = np.zeros((h, w), np.float32)
+        npl = np.zeros((h, w), np.float32)
+        for y in numba.prange(h):
+            row = np.empty(w + 2, np.float32)
+            for d in range(d_n):
+                for x in range(w):
+                    na[y, x] += z[d, y, x] * z[d, y, x]
+                for x in range(w + 2):
+                    row[x] = 0.0
                 for a in range(3):
-                    y = qy + a - 1
-                    if y < 0 or y >= hq:
+                    yy = y + a - 1
+                    if yy < 0 or yy >= h:
                         continue
-                    for b in range(3):
-                        x = qx + b - 1
-                        if x < 0 or x >= wq:
+                    for x in range(w):
+                        row[x + 1] += z[d, yy, x]
+                for x in range(w):
+                    m = (row[x] + row[x + 1] + row[x + 2]) / 9.0
+                    npl[y, x] += m * m
+        for y in numba.prange(h):
+            for x in range(w):
+                s = na[y, x]
+                for dy in range(-1, 2):
+                    for dx in range(-1, 2):
+                        if dy == 0 and dx == 0:
                             continue
-                        src = h[y, x]
-                        for i in range(ph):
-                            for j in range(pw):
-                                dst[i, j] += src[i, j]
-                for i in range(ph):
-                    f = rows_in[i] / 81.0
-                    for j in range(pw):
-                        dst[i, j] *= f * cols_in[j]
+                        yy, xx = y + dy, x + dx
+                        if 0 <= yy < h and 0 <= xx < w:
+                            s += na[yy, xx]
+                        yy, xx = y + 3 * dy, x + 3 * dx
+                        if 0 <= yy < h and 0 <= xx < w:
+                            s += npl[yy, xx]
+                out[y, x] = s
 
 
-def pooled_gram(g4: np.ndarray, rows_in: np.ndarray, cols_in: np.ndarray) -> np.ndarray:
-    """The pooled Gram from the plain one, no second matmul: pool(Zq)^T pool(Zs) is the plain Gram box-filtered
-    3x3 along the support axes and along the query axes, over 81 (zero padding counted, as `pool3` does).
+def search(g: np.ndarray, p: np.ndarray, hq: int, wq: int, layout: SearchLayout, best: np.ndarray,
+           arg: np.ndarray) -> None:
+    """Update best / arg ((hq*wq,) float32 / int64, in place) with the blocks of `layout`.
 
-    g4: (hq, wq, h+2, w+2) plain Gram with the support ring one wider than wanted; rows_in / cols_in: (h,) / (w,)
-    float32, 0 where a support row / column lies outside the map (the binned vector reads zeros there).
-    Returns (hq, wq, h, w) float32.
+    g: (hq*wq, R) plain Gram of the query pixels with the blocks' cells; p: a (hq*wq, R) float32 buffer, filled
+    with the pooled Gram. best holds the binned dot product over the support norm (not yet over the query norm);
+    arg the grid index of the support pixel; a query pixel keeps its entry unless a block beats it strictly.
     """
-    hq, wq, gh, gw = g4.shape
-    h = np.empty((hq, wq, gh - 2, gw - 2), np.float32)
-    p = np.empty_like(h)
     with _LOCK:
-        _support_box(g4, h)
-        _query_box(h, rows_in, cols_in, p)
-    return p
+        _pooled(g, hq, wq, layout.views, layout.pool_mask, p)
+        _search(g, p, hq, wq, layout.views, layout.inv, layout.pen, layout.grid_width, best, arg)
 
 
-def binned_best(g: np.ndarray, p: np.ndarray, inv: np.ndarray, ring: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Best support pixel per query pixel of the binned numerator over the support norm.
-
-    g: (hq, wq, vh+2r, vw+2r) plain Gram of the query with the support around the searched pixels (ring r >= 1);
-    p: (hq, wq, vh+6, vw+6) the pooled Gram (ring 3); inv: (vh, vw) inverse binned support norms of the searched
-    pixels. Query pixels outside the map count as zero. Returns (best value (hq*wq,) float32, index into the
-    (vh, vw) block (hq*wq,) int64).
-    """
-    n = g.shape[0] * g.shape[1]
-    best = np.empty(n, np.float32)
-    arg = np.empty(n, np.int64)
+def query_sq_norms(z: np.ndarray) -> np.ndarray:
+    """Squared norm of every pixel's binned vector of a (D, H, W) float32 map, (H, W) (as enhance.binned_sq_norms)."""
+    out = np.empty(z.shape[1:], np.float32)
     with _LOCK:
-        _kernel(g, ring - 1, p, inv, best, arg)
-    return best, arg
+        _query_norms(np.ascontiguousarray(z, np.float32), out)
+    return out
 
 
 def set_threads(n: int) -> None:
     """Use n threads for the kernel (numba's pool is sized once, at first use; n is capped by it)."""
     if numba is not None:
         numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
-

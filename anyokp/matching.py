@@ -9,6 +9,7 @@ import math
 import threading
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -154,18 +155,14 @@ def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
     if zs.dim() == 3:
         zs = zs[None]
         support_sq_norms = None if support_sq_norms is None else support_sq_norms.reshape(1, *zs.shape[-2:])
+    if binning and zq.device.type == "cpu" and bpp_cpu.available():
+        return _best_prototypes_fused(zs, zq, support_sq_norms, boxes)
     # The query side is shared by all views; its norm is a positive factor per query pixel, so the best view
     # does not depend on it and it is applied once at the end.
     zq_pooled = pool3(zq) if binning else None
     nq = binned_sq_norms(zq) if binning else (zq * zq).sum(0)
-    fused = binning and zq.device.type == "cpu" and bpp_cpu.available()
-    if fused:
-        q_plain = zq.reshape(zq.shape[0], -1).T
-        bpp_cpu.set_threads(torch.get_num_threads())
 
     def search(zv, q, b, sq, box):
-        if fused:
-            return _best_in_view_fused(zv, q_plain, q.shape[-2:], sq, box)
         return _best_in_view(zv, q, b, sq, box, zq_pooled)
 
     idx, best = _over_views(search, zs, zq, binning, support_sq_norms, boxes)
@@ -204,32 +201,70 @@ def searched_rect(box: tuple[int, int, int, int], height: int, width: int) -> tu
             x0 + (r if x0 > 0 else 0), x1 - (r if x1 < width else 0))
 
 
-def _best_in_view_fused(zs: torch.Tensor, q_plain: torch.Tensor, q_shape: tuple[int, int],
-                        sq: torch.Tensor | None, box: tuple[int, int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """`_best_in_view` with binning on the CPU: one Gram matmul over just the searched pixels and the 4-cell ring
-    their binned vectors read, the pooled Gram from it by box filters, then one compiled pass for the 17 shifted
-    terms, the support norm and the argmax (anyokp.bpp_cpu). q_plain: the query map as (pixels, D)."""
-    D, H, W = zs.shape
-    hq, wq = (int(v) for v in q_shape)
-    if sq is None:
-        sq = binned_sq_norms(zs)
-    vy0, vy1, vx0, vx1 = searched_rect(box, H, W)
-    if vy1 <= vy0 or vx1 <= vx0:  # a box too small to search anything: no match from this view
-        return (torch.zeros(hq * wq, dtype=torch.long, device=zs.device),
-                torch.full((hq * wq,), -float("inf"), device=zs.device))
-    vh, vw = vy1 - vy0, vx1 - vx0
-    r = CROP_RING
-    # the searched pixels and their ring; outside the map, the map's own zero padding
-    region = F.pad(zs[:, max(0, vy0 - r):vy1 + r, max(0, vx0 - r):vx1 + r],
-                   (max(0, r - vx0), max(0, vx1 + r - W), max(0, r - vy0), max(0, vy1 + r - H)))
-    g = torch.mm(q_plain, region.reshape(D, -1)).view(hq, wq, vh + 2 * r, vw + 2 * r).numpy()
-    rows = torch.arange(vy0 - SPACING, vy1 + SPACING)
-    cols = torch.arange(vx0 - SPACING, vx1 + SPACING)
-    p = bpp_cpu.pooled_gram(g, ((rows >= 0) & (rows < H)).float().numpy(), ((cols >= 0) & (cols < W)).float().numpy())
-    inv = sq[vy0:vy1, vx0:vx1].clamp_min(1e-24).rsqrt().contiguous()
-    best, arg = bpp_cpu.binned_best(g, p, inv.numpy(), ring=r)
-    arg = torch.from_numpy(arg)
-    return (vy0 + arg // vw) * W + vx0 + arg % vw, torch.from_numpy(best)
+#: Gram columns searched per matmul in the fused CPU search: views are taken together up to this many cells
+#: (one view larger than this alone), bounding the two (query pixels x columns) float32 buffers (~100 MB each).
+FUSED_COLUMNS = 6144
+
+
+def _support_blocks(zs: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None
+                    ) -> list[tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per searchable view: its searched pixels with their ring as a (D, RH*RW) block (zero outside the map), the
+    layout row (see bpp_cpu.SearchLayout, offset 0), pooled-Gram mask, inverse norms and penalties (RH*RW,)."""
+    V, D, H, W = zs.shape
+    r = bpp_cpu.RING
+    out = []
+    for v in range(V):
+        vy0, vy1, vx0, vx1 = searched_rect(_box_of(boxes, v, H, W), H, W)
+        if vy1 <= vy0 or vx1 <= vx0:  # a box too small to search anything: no match from this view
+            continue
+        vh, vw = vy1 - vy0, vx1 - vx0
+        rh, rw = vh + 2 * r, vw + 2 * r
+        block = F.pad(zs[v, :, max(0, vy0 - r):vy1 + r, max(0, vx0 - r):vx1 + r],
+                      (max(0, r - vx0), max(0, vx1 + r - W), max(0, r - vy0), max(0, vy1 + r - H)))
+        rows = np.arange(vy0 - r, vy1 + r)
+        cols = np.arange(vx0 - r, vx1 + r)
+        inside = ((rows >= 0) & (rows < H))[:, None] & ((cols >= 0) & (cols < W))[None]
+        inside[[0, -1]] = False
+        inside[:, [0, -1]] = False
+        mask = np.where(inside, np.float32(1.0 / 81.0), np.float32(0.0)).astype(np.float32)
+        s = binned_sq_norms(zs[v]) if sq is None else sq[v]
+        inv = np.zeros((rh, rw), np.float32)
+        inv[:vh, :vw] = s[vy0:vy1, vx0:vx1].clamp_min(1e-24).rsqrt().cpu().numpy()
+        pen = np.full((rh, rw), -np.inf, np.float32)
+        pen[:vh, :vw] = 0.0
+        row = np.array([0, rh, rw, vh, vw, v * H * W + vy0 * W + vx0], np.int64)
+        out.append((block.reshape(D, -1), row, mask.reshape(-1), inv.reshape(-1), pen.reshape(-1)))
+    return out
+
+
+def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """`best_prototypes` with binning on the CPU: one Gram matmul of the query with the searched pixels of all
+    views and their ring (`_support_blocks`, side by side up to FUSED_COLUMNS), then compiled passes for the pooled
+    Gram and the 17 shifted terms, the support norm and the argmax over views (anyokp.bpp_cpu)."""
+    D, hq, wq = zq.shape
+    nq = hq * wq
+    q = zq.reshape(D, -1).T
+    best = np.full(nq, -np.inf, np.float32)
+    arg = np.zeros(nq, np.int64)
+    bpp_cpu.set_threads(torch.get_num_threads())
+    blocks = _support_blocks(zs, sq, boxes)
+    ws = _workspace()
+    while blocks:
+        n, cols = 1, blocks[0][0].shape[1]
+        while n < len(blocks) and cols + blocks[n][0].shape[1] <= FUSED_COLUMNS:
+            cols += blocks[n][0].shape[1]
+            n += 1
+        chunk, blocks = blocks[:n], blocks[n:]
+        rows = np.stack([b[1] for b in chunk])
+        rows[:, 0] = np.cumsum([0] + [b[0].shape[1] for b in chunk[:-1]])
+        layout = bpp_cpu.SearchLayout(rows, *(np.concatenate([b[k] for b in chunk]) for k in (2, 3, 4)),
+                                      grid_width=zs.shape[-1])
+        g, p = ws.get((nq, cols), zq.device, n=2)
+        torch.mm(q, torch.cat([b[0] for b in chunk], dim=1) if n > 1 else chunk[0][0], out=g)
+        bpp_cpu.search(g.numpy(), p.numpy(), hq, wq, layout, best, arg)
+    norms = torch.from_numpy(bpp_cpu.query_sq_norms(zq.numpy()))
+    return torch.from_numpy(arg), torch.from_numpy(best) * norms.reshape(-1).clamp_min(1e-24).rsqrt()
 
 
 def best_prototypes_reference(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,

@@ -21,6 +21,7 @@ def test_numba_is_installed():
 
 
 def test_searched_rect_known_answers():
+    assert bpp_cpu.RING == matching.CROP_RING  # the fused blocks keep exactly the ring the crops keep
     assert searched_rect((0, 64, 0, 64), 64, 64) == (0, 64, 0, 64)
     assert searched_rect((10, 42, 14, 46), 64, 64) == (14, 38, 18, 42)  # CROP_RING = 4 on inner sides
     assert searched_rect((30, 64, 0, 30), 64, 64) == (34, 64, 0, 26)
@@ -54,9 +55,38 @@ def test_box_too_small_to_search_gives_no_match():
 
 def test_matching_module_uses_the_fused_kernel(monkeypatch):
     calls = []
-    orig = bpp_cpu.binned_best
-    monkeypatch.setattr(bpp_cpu, "binned_best", lambda *a, **k: calls.append(1) or orig(*a, **k))
+    orig = bpp_cpu.search
+    monkeypatch.setattr(bpp_cpu, "search", lambda *a, **k: calls.append(1) or orig(*a, **k))
     zq, zs, sq = maps(3, views=2)
     with torch.inference_mode():
-        matching.best_prototypes(zs, zq, True, sq, torch.tensor(BOXES[:2]))
-    assert len(calls) == 2
+        matching.best_prototypes(zs, zq, True, sq, torch.tensor(BOXES[1:3]))
+    assert len(calls) == 1  # both views' blocks in one matmul and one pass
+
+
+@pytest.mark.parametrize("columns", [1, 2000])
+def test_views_split_over_several_matmuls_give_the_same_answer(columns, monkeypatch):
+    zq, zs, sq = maps(4)
+    boxes = torch.tensor(BOXES)
+    with torch.inference_mode():
+        i_all, s_all = best_prototypes(zs, zq, True, sq, boxes)
+        monkeypatch.setattr(matching, "FUSED_COLUMNS", columns)  # 1: one view per matmul; 2000: a few per matmul
+        i_split, s_split = best_prototypes(zs, zq, True, sq, boxes)
+    assert (i_split == i_all).all() and torch.equal(s_split, s_all)
+
+
+def test_fused_on_maps_of_other_sizes_and_without_support_norms():
+    g = torch.Generator().manual_seed(5)
+    zq = torch.randn(8, 23, 31, generator=g)  # the query need not be square nor the support's size
+    zs = torch.randn(3, 8, 20, 26, generator=g)
+    boxes = torch.tensor([[0, 20, 0, 26], [2, 19, 9, 26], [0, 12, 0, 11]])
+    with torch.inference_mode():
+        i_ref, s_ref = best_prototypes_reference(zs, zq, True, boxes)
+        i_fused, s_fused = best_prototypes(zs, zq, True, None, boxes)
+    assert (i_fused == i_ref).all()
+    torch.testing.assert_close(s_fused, s_ref, atol=1e-5, rtol=0)
+
+
+def test_query_norms_match_the_binned_norms():
+    z = torch.randn(24, 37, 29, generator=torch.Generator().manual_seed(6))
+    torch.testing.assert_close(torch.from_numpy(bpp_cpu.query_sq_norms(z.numpy())), binned_sq_norms(z),
+                               rtol=1e-5, atol=1e-5)
