@@ -1,10 +1,11 @@
 """The UR models (robot.ur_models): kinematic agreement of every model, and sim picks per model on the same seeds.
 
-    python bench/robot_models.py [--trials 5] [--models ur5 ur5e] [--objects drill paper_box] [--no-picks]
+    python bench/robot_models.py [--trials 5] [--models ur3 ur5 ur10e] [--objects drill paper_box] [--no-picks]
 
 Table 1, per model, over random joints: the flange position from the DH table against the URDF Pinocchio loads
 (and against example-robot-data's own URDF for the CB-series), MuJoCo's arm against Pinocchio, how far the nearest
-other model's flange is (what the connect-time check tells models apart by), and whether the sim table fits it.
+other model's flange is (what the connect-time check tells models apart by), and the sim table's layout for it
+(sim_scenes.scene.sim_layout: workspace scaled with the reach, a pedestal under a shorter arm).
 Table 2: sim picks (the same episode as `python -m robot.pick`) per model and object on seeds seed0, seed0 + 1, ...
 """
 from __future__ import annotations
@@ -29,16 +30,14 @@ def kinematics_rows(n_q: int, seed: int) -> list[str]:
     import pinocchio as pin
 
     from robot import ur_models as U
-    from robot.errors import RobotError
     from robot.kinematics import URKinematics
-    from robot.sim_world import check_sim_reach
-    from sim_scenes.scene import SceneConfig, build_scene
+    from sim_scenes.scene import SceneConfig, build_scene, sim_layout
 
     rng = np.random.default_rng(seed)
     qs = rng.uniform(-math.pi, math.pi, (n_q, 6))
     rows = ["| model | source of the arm | DH vs its URDF, max mm | DH vs example-robot-data, max mm | MuJoCo vs "
-            "Pinocchio, max mm | nearest other model's flange, median mm (which) | sim table |",
-            "|---|---|---:|---:|---:|---:|---|"]
+            "Pinocchio, max mm | nearest other model's flange, median mm (which) | sim workspace x, m | pedestal, m |",
+            "|---|---|---:|---:|---:|---:|---|---:|"]
     flange = {n: np.array([U.dh_fk(n, q)[:3, 3] for q in qs]) for n in U.MODELS}
     for name, m in U.MODELS.items():
         k = URKinematics(model=name)
@@ -62,14 +61,11 @@ def kinematics_rows(n_q: int, seed: int) -> list[str]:
             e_mj = max(e_mj, float(np.linalg.norm((T_bw @ sc.body_pose(tool0))[:3, 3] - k.fk(q)[:3, 3])))
         others = {o: float(np.median(np.linalg.norm(flange[o] - flange[name], axis=1))) for o in U.MODELS if o != name}
         near = min(others, key=others.get)
-        try:
-            check_sim_reach(name)
-            fits = "fits"
-        except RobotError as e:
-            fits = "refused: " + ("too short" if "reaches" in str(e) else "too big")
+        lay = sim_layout(name)
         src = f"example-robot-data meshes ({m.meshes})" if m.meshes else "generated cylinders"
         rows.append(f"| {name} | {src} | {1000 * e_desc:.1e} | {e_erd} | {1000 * e_mj:.1e} | "
-                    f"{1000 * others[near]:.0f} ({near}) | {fits} |")
+                    f"{1000 * others[near]:.0f} ({near}) | {lay.workspace_x[0]:.2f}-{lay.workspace_x[1]:.2f} | "
+                    f"{lay.pedestal:.2f} |")
     return rows
 
 
@@ -116,18 +112,26 @@ def pick_rows(models: list[str], objects: list[str], trials: int, seed0: int, lo
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--trials", type=int, default=5, help="sim picks per model and object")
-    p.add_argument("--models", nargs="+", default=["ur5", "ur5e"], help="models to pick with (the sim fits these)")
+    p.add_argument("--models", nargs="+", default=None, help="models to pick with (default: all six)")
     p.add_argument("--objects", nargs="+", default=["drill"])
     p.add_argument("--seed0", type=int, default=1000)
     p.add_argument("--joints", type=int, default=1000, help="random joint vectors for table 1")
     p.add_argument("--no-picks", action="store_true", help="table 1 only")
     args = p.parse_args(argv)
+    from robot.ur_models import MODELS
+
+    models = args.models or list(MODELS)
+    unknown = [m for m in models if m not in MODELS]
+    if unknown or args.trials < 1:
+        print(f"error: {'unknown model(s) ' + ', '.join(unknown) if unknown else '--trials must be at least 1'}: "
+              f"use --models from {', '.join(MODELS)}", file=sys.stderr)
+        return 2
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     t0 = time.perf_counter()
     print("\n".join(kinematics_rows(args.joints, 0)))
     if not args.no_picks:
         print()
-        print("\n".join(pick_rows(args.models, args.objects, args.trials, args.seed0, log)))
+        print("\n".join(pick_rows(models, args.objects, args.trials, args.seed0, log)))
     log(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
 

@@ -45,18 +45,21 @@ def T_plane_board(spec: BoardSpec, px_per_square: int = 80, margin_squares: floa
     return T_plane_image @ img.T_image_board, img
 
 
-def build_board_scene(spec: BoardSpec, seed: int = 0, xy_base=BOARD_XY_BASE, yaw_deg: float = 0.0,
+def build_board_scene(spec: BoardSpec, seed: int = 0, xy_base=None, yaw_deg: float = 0.0,
                       px_per_square: int = 80, robot_model: str = "ur5"):
-    """A sim scene with the board on the table, no object near it and the given UR arm; returns (scene,
+    """A sim scene with the board on the table (centred at `xy_base` in the base frame; default BOARD_XY_BASE,
+    scaled to the table's layout for the arm), no object near it and the given UR arm; returns (scene,
     T_world_board)."""
-    from sim_scenes.scene import SceneConfig, TexturedPlane, build_scene, make_pose, rot_z
+    from sim_scenes.scene import SceneConfig, TexturedPlane, build_scene, sim_layout
 
     if spec.kind != "charuco":
         raise AnyOKPError("the sim calibration board must be a ChArUco board (its pose is unambiguous)")
 
     T_pb, img = T_plane_board(spec, px_per_square)
-    # a provisional base frame: the scene's T_world_base is fixed (yaw pi about the origin)
-    T_world_base = make_pose(rot_z(math.pi), [0.0, 0.0, 0.0])
+    layout = sim_layout(robot_model)  # the scene's base frame, known before it is built
+    T_world_base = layout.T_world_base
+    if xy_base is None:
+        xy_base = tuple(layout.scale * np.asarray(BOARD_XY_BASE))
     T_world_plane = board_plane_pose(T_world_base, xy_base, yaw_deg)
     plane = TexturedPlane("calib_board", img.rgb, img.size_m, T_world_plane)
     scene = build_scene(SceneConfig(object="paper_box", n_instances=0, seed=seed, planes=[plane],

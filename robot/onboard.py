@@ -513,19 +513,19 @@ def setup_sim(args, log) -> OnboardSetup:
     """The object alone on the sim table, placed in front of the robot's first pose (as a user would put it)."""
     from sim_scenes.render import project_keypoints
 
-    from .sim_world import OBSERVE_POINT_BASE, SimWorld, object_model
+    from .sim_world import SimWorld, object_model
 
     from .ur_models import resolve_robot_model
 
     model = object_model(args.object)
     arm = resolve_robot_model(args.robot_model)
     world = SimWorld(args.object, 1, args.seed, 0, robot_model=arm)
-    place_alone(world, OBSERVE_POINT_BASE[:2])
+    place_alone(world, world.observe_point[:2])  # the workspace centre of the table laid out for this arm
     scene = world.scene
     q_first = world.observation_joints(float(model.size[2]))[0]
     world.backend.reset_arm(q_first)
     table_z = float((np.linalg.inv(scene.T_world_base) @ np.array([0.0, 0.0, 0.0, 1.0]))[2])
-    backend = _safe(world.backend, args, log, arm)
+    backend = _safe(world.backend, args, log, arm, table_z=table_z)
 
     def visible(rgb: np.ndarray) -> tuple[list[str], np.ndarray]:
         kp = project_keypoints(scene, "wrist", rgb.shape[1], rgb.shape[0], renderer=world.backend.renderer)[0]
@@ -560,14 +560,16 @@ def place_alone(world, xy: np.ndarray) -> None:
     scene.settle()
 
 
-def _safe(inner: RobotBackend, args, log, robot_model: str, T_tool0_tcp: np.ndarray | None = None) -> RobotBackend:
-    """The backend behind the safety layer (limits of this arm model), or the dry-run recorder."""
+def _safe(inner: RobotBackend, args, log, robot_model: str, T_tool0_tcp: np.ndarray | None = None,
+          table_z: float = 0.0) -> RobotBackend:
+    """The backend behind the safety layer (limits of this arm model above a table at base-frame height
+    `table_z`), or the dry-run recorder."""
     from .safety import DryRunBackend, SafeBackend, SafetyLimits
 
     kin = build_kinematics(robot_model, T_tool0_tcp=T_tool0_tcp)
     if args.dry_run:
         return DryRunBackend(inner=inner, fk=kin.fk, printer=log)
-    return SafeBackend(inner, SafetyLimits.for_model(robot_model), fk=kin.fk)
+    return SafeBackend(inner, SafetyLimits.for_model(robot_model, table_z), fk=kin.fk)
 
 
 def setup_rtde(args, log) -> OnboardSetup:

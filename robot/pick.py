@@ -48,6 +48,7 @@ class Setup:
     robot_model: str = "ur5"  # robot.ur_models name: the kinematics every step plans with
     workspace: Workspace | None = None  # where objects may stand: survey views are planned over it
     tool: ToolGeometry | None = None  # the robot's own tool, masked out of the wrist camera's detections
+    elbow_min_z: float | None = None  # base frame: the elbow stays above this (None: PBVSConfig's, for a UR5 on z=0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,11 +94,10 @@ def _override_frames(args, camera: CameraInfo, T_tool0_camera: np.ndarray) -> tu
 
 def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
     """Support scene -> cached prototypes; query scene by seed; sim backend parked at the observation pose."""
-    from .sim_world import (SimWorld, card_from_model, check_sim_reach, learn_cached, object_model,
+    from .sim_world import (EXTRA_TARGETS_BASE, SimWorld, card_from_model, learn_cached, object_model,
                             sim_tool_geometry, sim_workspace)
 
     model = resolve_robot_model(getattr(args, "robot_model", None))
-    check_sim_reach(model)  # before anything is learned or built
 
     if getattr(args, "card", None):  # the user's card and its prototypes (e.g. from robot.onboard), the scene's objects to pick from
         card, protos = load_card_prototypes(args.card, okp)
@@ -113,8 +113,7 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
                      clutter=bool(getattr(args, "clutter", False)), robot_model=model)
     q_obs = world.observation_joints(float(card.size[2]))
     try:
-        q_extra = world.observation_joints(float(card.size[2]), 70.0, 0.45,
-                                           ((0.38, 0.0), (0.38, -0.2), (0.38, 0.2), (0.62, -0.15), (0.62, 0.15)))
+        q_extra = world.observation_joints(float(card.size[2]), 70.0, 0.45, EXTRA_TARGETS_BASE)
     except RobotError:
         q_extra = []
     world.backend.reset_arm(q_obs[0])  # scene setup: the episode starts at the observation pose
@@ -125,13 +124,16 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
         from .safety import DryRunBackend
 
         backend = DryRunBackend(inner=world.backend, fk=world.backend.kin.fk, printer=log)
+    lay = world.layout
     log(f"sim: {model}, {len(scene.instances)} instance(s) of '{scene_object}' (seed {args.seed}), looking for "
-        f"'{args.object}'")
+        f"'{args.object}'" + (f"; table laid out at {lay.scale:.2f}x the UR5's" if lay.scale != 1.0 else "")
+        + (f", base on a {100 * lay.pedestal:.0f} cm pedestal" if lay.pedestal > 0 else ""))
     table_z = float((np.linalg.inv(scene.T_world_base) @ np.array([0.0, 0.0, 0.0, 1.0]))[2])  # table top: world z = 0
     perception = Perception(okp, protos, card, camera, T_tool0_camera, table_z=table_z)
     return Setup(backend, card, perception, scene.T_tool0_tcp.copy(),
                  q_obs, world.truth, T_object_view, q_extra, [world.backend.close],
-                 workspace=sim_workspace(table_z), tool=sim_tool_geometry(), robot_model=model)
+                 workspace=sim_workspace(lay), tool=sim_tool_geometry(), robot_model=model,
+                 elbow_min_z=world.elbow_min_z)
 
 
 def load_card_prototypes(path: str, okp) -> tuple[ObjectCard, "Prototypes"]:
@@ -250,6 +252,8 @@ class PickRun:
                                 model=setup.robot_model)
         self.ctrl = Controller(self.kin)
         self.cfg = PBVSConfig(max_iters=max_servo, T_object_view=setup.T_object_view)
+        if setup.elbow_min_z is not None:
+            self.cfg.elbow_min_z = float(setup.elbow_min_z)
         self.n_detect = 0
         if setup.tool is not None and setup.perception.tool_mask is None:
             setup.perception.tool_mask = tool_mask(setup.tool, setup.perception.camera,

@@ -95,14 +95,15 @@ class SafetyLimits:
         return cls.for_model("ur5")
 
     @classmethod
-    def for_model(cls, robot_model: str) -> "SafetyLimits":
-        """Starting limits for a UR model (robot.ur_models): a box of its reach above the table (z = 0), its joint
-        limits, slow speeds. Shrink the box to your cell before use on a robot."""
+    def for_model(cls, robot_model: str, table_z: float = 0.0) -> "SafetyLimits":
+        """Starting limits for a UR model (robot.ur_models): a box of its reach above the table (at base-frame
+        height `table_z`: 0 for an arm standing on it, below 0 for one on a pedestal), its joint limits, slow
+        speeds. Shrink the box to your cell before use on a robot."""
         from .ur_models import get_model
 
         arm = get_model(robot_model)
         r = arm.reach
-        return cls(workspace_min=np.array([-r, -r, 0.0]), workspace_max=np.array([r, r, r + 0.15]),
+        return cls(workspace_min=np.array([-r, -r, table_z]), workspace_max=np.array([r, r, r + 0.15]),
                    joint_min=arm.lower, joint_max=arm.upper)
 
     @classmethod

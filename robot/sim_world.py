@@ -16,7 +16,10 @@ from .objects import ObjectCard
 from .pbvs import look_at
 
 CACHE_ENV = "ANYOKP_SERVO_CACHE"
-OBSERVE_POINT_BASE = np.array([0.475, 0.0, 0.0])  # centre of the scene's workspace rectangle
+OBSERVE_POINT_BASE = np.array([0.475, 0.0, 0.0])  # centre of the UR5 scene's workspace rectangle (SimWorld scales it)
+OBSERVE_TARGETS_BASE = ((0.5, 0.0), (0.5, -0.15), (0.5, 0.15))  # UR5 scene: points the survey views look at
+EXTRA_TARGETS_BASE = ((0.38, 0.0), (0.38, -0.2), (0.38, 0.2), (0.62, -0.15), (0.62, 0.15))  # looked from when
+# the survey found nothing (steeper views)
 OBSERVE_SEED_Q = np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0])  # arm over the workspace, elbow up
 
 
@@ -117,41 +120,17 @@ def learn_cached(okp, name: str, log=None):
     return protos, sup
 
 
-SIM_MAX_REACH = 1.0  # m: the sim table is laid out for a UR5-size arm (see check_sim_reach)
-
-
-def check_sim_reach(robot_model: str) -> None:
-    """Refuse an arm the sim table does not fit. Too short: the flange must get above the workspace's far corner
-    (the suction tool's length above the table) with 5 cm to spare. Too long: the survey looks at objects 0.3-0.65 m
-    out from 0.45 m away, close to the base, where a UR10(e) finds no joint solution (tried: IK misses by 2-5 cm)."""
-    from sim_scenes.scene import TCP_OFFSET, WORKSPACE_X, WORKSPACE_Y
-
-    from .ur_models import MODELS, get_model
-
-    arm = get_model(robot_model)
-    far = float(np.hypot(WORKSPACE_X[1], max(abs(y) for y in WORKSPACE_Y)))
-    need = float(np.hypot(far, TCP_OFFSET)) + 0.05
-    ok = " or ".join(n for n, m in MODELS.items() if need <= m.reach <= SIM_MAX_REACH)
-    if arm.reach < need:
-        raise RobotError(f"the {arm.name} reaches {arm.reach:.2f} m but the sim workspace needs {need:.2f} m (objects "
-                         f"up to {far:.2f} m from the base): use --robot-model {ok} in sim")
-    if arm.reach > SIM_MAX_REACH:
-        raise RobotError(f"the {arm.name} (reach {arm.reach:.2f} m) is too big for the sim table, laid out for a "
-                         f"UR5-size arm: its survey views close to the base have no joint solution; use "
-                         f"--robot-model {ok} in sim")
-
-
 class SimWorld:
-    """The query scene with N instances (plus distractors) by seed, and a SimBackend on it, for a UR model
-    (`robot_model`, robot.ur_models; one whose reach does not cover the workspace is refused)."""
+    """The query scene with N instances (plus distractors) by seed, and a SimBackend on it, for any UR model
+    (`robot_model`, robot.ur_models): the table is laid out for the arm's size (sim_scenes.scene.sim_layout)."""
 
     def __init__(self, scene_object: str, n_instances: int = 3, seed: int = 0, distractors: int = 0,
                  frame_hook: FrameHook | None = None, clutter: bool = False, robot_model: str = "ur5") -> None:
         from anyokp.errors import AnyOKPError
-        from sim_scenes.scene import SceneConfig, build_scene
+        from sim_scenes.scene import SceneConfig, build_scene, sim_layout
 
-        check_sim_reach(robot_model)
         try:
+            self.layout = sim_layout(robot_model)
             self.scene = build_scene(SceneConfig(object=scene_object, n_instances=n_instances, seed=seed,
                                                  distractors=distractors, clutter=clutter, robot_model=robot_model))
         except AnyOKPError as e:
@@ -160,26 +139,47 @@ class SimWorld:
         self.backend = SimBackend(self.scene, frame_hook=frame_hook)
         self.backend.reset_arm(OBSERVE_SEED_Q)
 
+    @property
+    def observe_point(self) -> np.ndarray:
+        """Base-frame point on the table at the workspace's centre (OBSERVE_POINT_BASE scaled to the layout)."""
+        return np.array([*(self.layout.scale * OBSERVE_POINT_BASE[:2]), self.layout.table_z])
+
+    @property
+    def elbow_min_z(self) -> float:
+        """How high (base frame) the elbow must stay over this table: PBVSConfig's UR5 value scaled to the layout."""
+        from .pbvs import PBVSConfig
+
+        return self.layout.table_z + self.layout.scale * PBVSConfig.elbow_min_z
+
     def observation_joints(self, size_z: float, elevation_deg: float = 60.0, distance: float = 0.45,
-                           targets_base: tuple = ((0.5, 0.0), (0.5, -0.15), (0.5, 0.15))) -> list[np.ndarray]:
-        """Joints of the survey views: the wrist camera looks from the robot's side at points of the workspace (at
-        half the object's height), `elevation_deg` above the table and `distance` away; unreachable ones are
+                           targets_base: tuple = OBSERVE_TARGETS_BASE, steepest_deg: float = 85.0) -> list[np.ndarray]:
+        """Joints of the survey views: the wrist camera looks from the robot's side at points of the workspace
+        (`targets_base`, given for the UR5 table and scaled to the layout; at half the object's height),
+        `elevation_deg` above the table and `distance` away. On a table scaled down for an arm shorter than the
+        UR5, a view the arm cannot reach is tried steeper, 5 deg at a time up to `steepest_deg` (the views of its
+        near points from the robot's side would need the wrist over the arm's own base); a point seen from none is
         skipped. The first is the reference view and the safe pose."""
-        el = np.radians(elevation_deg)
+        k, z = self.layout.scale, self.layout.table_z
+        top = max(elevation_deg, steepest_deg) if k < 1.0 else elevation_deg
+        elevations = np.arange(elevation_deg, top + 1e-9, 5.0)
         out, q_seed = [], OBSERVE_SEED_Q
         for x, y in targets_base:
-            target = np.array([x, y, 0.5 * size_z])
+            target = np.array([k * x, k * y, z + 0.5 * size_z])
             toward_robot = -target[:2] / np.linalg.norm(target[:2])
-            eye = target + distance * np.array([np.cos(el) * toward_robot[0], np.cos(el) * toward_robot[1],
-                                                np.sin(el)])
-            res = self.backend.ctrl.solve_ik(q_seed, look_at(eye, target), "camera", max_steps=800)
-            if res.converged:
-                out.append(res.q)
-                q_seed = res.q
+            for el in np.radians(elevations):
+                eye = target + distance * np.array([np.cos(el) * toward_robot[0], np.cos(el) * toward_robot[1],
+                                                    np.sin(el)])
+                res = self.backend.ctrl.solve_ik(q_seed, look_at(eye, target), "camera", max_steps=800)
+                if res.converged:
+                    out.append(res.q)
+                    q_seed = res.q
+                    break
         if not out:
-            raise RobotError(f"no survey view is reachable for the {self.backend.robot_model} in this scene (the sim "
-                             f"table is laid out for a UR5-sized arm: objects 0.30-0.65 m out, looked at from "
-                             f"{distance:.2f} m): use --robot-model ur5 or ur5e in sim")
+            ws = self.layout
+            raise RobotError(f"no survey view is reachable for the {self.backend.robot_model} in this scene (objects "
+                             f"{ws.workspace_x[0]:.2f}-{ws.workspace_x[1]:.2f} m out, looked at from {distance:.2f} "
+                             f"m at {elevations[0]:.0f}-{elevations[-1]:.0f} deg): the camera mount or the object does "
+                             "not suit this arm")
         return out
 
     def truth(self) -> list[tuple[np.ndarray, bool]]:
@@ -200,11 +200,9 @@ def sim_tool_geometry():
                          ToolPart("box", T_pad, tuple(float(h) for h in PAD_HALF))])
 
 
-def sim_workspace(table_z: float):
-    """Where the sim places objects (sim_scenes.scene's workspace rectangle, base frame) as a robot.survey
-    Workspace."""
-    from sim_scenes.scene import WORKSPACE_X, WORKSPACE_Y
-
+def sim_workspace(layout):
+    """Where the sim places objects (a sim_scenes.scene.SimLayout's workspace rectangle and table height, base
+    frame) as a robot.survey Workspace."""
     from .survey import Workspace
 
-    return Workspace(tuple(WORKSPACE_X), tuple(WORKSPACE_Y), float(table_z))
+    return Workspace(tuple(layout.workspace_x), tuple(layout.workspace_y), float(layout.table_z))

@@ -3,9 +3,10 @@ example-robot-data; its URDF is `robot.ur_models.robot_description`, the one Pin
 and a wrist camera, and 1-4 instances of one object (plus distractors) at random non-overlapping poses, all
 generated from a seed.
 
-World frame: z up, table top at z = 0, the UR5 `base_link` at the origin. The robot's `base` frame (the URDF's,
-which Pinocchio and the controller use) is yawed by pi from `base_link`, so "in front of the robot" is world -x;
-`Scene.T_world_base` converts. Cameras are reported in the OpenCV convention (x right, y down, z forward).
+World frame: z up, table top at z = 0, the arm's `base_link` above the origin (on the table for a UR5-size arm,
+on a pedestal for a smaller one: `sim_layout`). The robot's `base` frame (the URDF's, which Pinocchio and the
+controller use) is yawed by pi from `base_link`, so "in front of the robot" is world -x; `Scene.T_world_base`
+converts. Cameras are reported in the OpenCV convention (x right, y down, z forward).
 """
 from __future__ import annotations
 
@@ -51,10 +52,13 @@ WRIST_FOVY_DEG = math.degrees(2 * math.atan(CAMERA_HEIGHT / 2 / CAMERA_FOCAL_PX)
 WRIST_CAMERA_OFFSET = np.array([0.0, -0.085, 0.01])
 WRIST_CAMERA_TILT_DEG = 17.0
 
-# Objects are placed in this rectangle of the robot's `base` frame (reachable, in front of the robot).
+# Objects are placed in this rectangle of the robot's `base` frame (reachable, in front of the robot): the UR5's
+# layout; other arm sizes get it scaled (`sim_layout`).
 WORKSPACE_X = (0.30, 0.65)
 WORKSPACE_Y = (-0.30, 0.30)
 SUPPORT_POSITION_BASE = np.array([0.47, 0.0])
+LAYOUT_REACH = 0.85  # m: the reach of the arm (UR5, UR5e) the constants above are laid out for
+VIEW_HEIGHT = 0.60  # m above the table: about where the survey and servo views stand (set by the camera and objects)
 
 # Arm configurations: HOME looks down at the workspace centre with the wrist camera; PARK lies back, behind the
 # robot (world +x), out of every dataset camera's view.
@@ -105,6 +109,59 @@ class SceneInstance:
     object: str
     body_id: int
     is_target: bool
+
+
+@dataclass(frozen=True)
+class SimLayout:
+    """Where the arm and the objects stand for one arm size. The UR5's layout (scale 1, no pedestal) is the one the
+    module constants describe. Another arm gets the horizontal layout scaled by its reach over the UR5's (the
+    workspace rectangle, the support position, the table), so that objects lie where the arm is dexterous: not over
+    its base, where the wrist meets the shoulder singularity, nor at the edge of its reach. Heights are not scaled:
+    the views' height above the table comes from the camera and the objects, so an arm shorter than the UR5 stands
+    on a pedestal that makes up what its scaled reach lacks, (1 - scale) * VIEW_HEIGHT."""
+
+    robot_model: str
+    scale: float
+    pedestal: float  # m: height of `base_link` above the table top
+    base_radius: float  # m: radius of the arm's base (and its pedestal); objects are kept off it
+
+    @property
+    def workspace_x(self) -> tuple[float, float]:
+        """Base-frame x range of the object positions (m)."""
+        return (self.scale * WORKSPACE_X[0], self.scale * WORKSPACE_X[1])
+
+    @property
+    def workspace_y(self) -> tuple[float, float]:
+        """Base-frame y range of the object positions (m)."""
+        return (self.scale * WORKSPACE_Y[0], self.scale * WORKSPACE_Y[1])
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Base-frame xy of the workspace's reference point (the support position, scaled)."""
+        return self.scale * SUPPORT_POSITION_BASE
+
+    @property
+    def table_z(self) -> float:
+        """Height of the table top in the robot's base frame (m); +0.0 without a pedestal, as the base frame gives."""
+        return 0.0 - self.pedestal
+
+    @property
+    def T_world_base(self) -> np.ndarray:
+        """The robot's `base` frame in the world (yawed by pi, raised by the pedestal)."""
+        return make_pose(rot_z(math.pi), [0.0, 0.0, self.pedestal])
+
+
+def sim_layout(robot_model: str = "ur5") -> SimLayout:
+    """The layout of the sim table for a UR model (robot.ur_models): see SimLayout."""
+    from robot.errors import RobotError
+    from robot.ur_models import get_model
+
+    try:
+        arm = get_model(robot_model)
+    except RobotError as e:
+        raise AnyOKPError(str(e)) from None
+    scale = arm.reach / LAYOUT_REACH
+    return SimLayout(arm.name, scale, max(0.0, (1.0 - scale) * VIEW_HEIGHT), 1.5 * arm.radius[0])
 
 
 def ur5_urdf_path() -> Path:
@@ -356,10 +413,10 @@ def _wrist_camera_R() -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
 
 
-def _robot_spec(robot_model: str = "ur5") -> mujoco.MjSpec:
+def _robot_spec(robot_model: str = "ur5", pedestal: float = 0.0) -> mujoco.MjSpec:
     """The arm's URDF (robot.ur_models: example-robot-data's with meshes re-pointed, or the generated cylinder
-    model) as a spec with tool0 kept, servos, gravity compensation, suction cup and wrist camera; the scene is built
-    inside it so that joint and body names keep the URDF's."""
+    model) as a spec with tool0 kept, servos, gravity compensation, suction cup and wrist camera, `base_link`
+    raised by `pedestal`; the scene is built inside it so that joint and body names keep the URDF's."""
     from robot.errors import RobotError
     from robot.ur_models import PACKAGE_PREFIX, get_model, mesh_root, robot_description
 
@@ -371,6 +428,8 @@ def _robot_spec(robot_model: str = "ur5") -> mujoco.MjSpec:
         raise AnyOKPError(str(e)) from None
     for mesh in robot.meshes:
         mesh.file = mesh.file.replace(PACKAGE_PREFIX, pkg)
+    if pedestal > 0.0:
+        robot.body("base_link").pos = [0.0, 0.0, pedestal]
     robot.compiler.discardvisual = False
     robot.body("tool0").fuse = False
     robot.body("base").fuse = False
@@ -423,8 +482,10 @@ def _robot_spec(robot_model: str = "ur5") -> mujoco.MjSpec:
     return robot
 
 
-def _add_table(spec: mujoco.MjSpec, rng: np.random.Generator, config: SceneConfig, asset_dir: Path) -> None:
-    """Table top (plane at z = 0, random wood/cloth/noise or a clean paper texture), frame, legs, floor, sky."""
+def _add_table(spec: mujoco.MjSpec, rng: np.random.Generator, config: SceneConfig, asset_dir: Path,
+               layout: SimLayout) -> None:
+    """Table top (plane at z = 0, random wood/cloth/noise or a clean paper texture; its size scaled with the
+    layout), frame, legs, the arm's pedestal (when it has one), floor, sky."""
     if config.support:
         img = textures.paper(rng, 256)
         tile = 0.5
@@ -435,7 +496,7 @@ def _add_table(spec: mujoco.MjSpec, rng: np.random.Generator, config: SceneConfi
         img, tile = textures.wood(np.random.default_rng(12345)), 0.9
     textures.add_textured_material(spec, "table_top", img, asset_dir, texrepeat=(1 / tile, 1 / tile),
                                    texuniform=True, specular=0.15, shininess=0.2)
-    cx, hx, hy = -0.35, 0.75, 0.8
+    cx, hx, hy = -0.35 * layout.scale, 0.75 * layout.scale, 0.8 * layout.scale
     spec.worldbody.add_geom(name="table_top", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[hx, hy, 0.05],
                             pos=[cx, 0, 0], material="table_top", friction=[0.8, 0.005, 0.0001])
     spec.worldbody.add_geom(name="table_frame", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, 0.02],
@@ -445,6 +506,11 @@ def _add_table(spec: mujoco.MjSpec, rng: np.random.Generator, config: SceneConfi
             spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.03, 0.37],
                                     pos=[cx + sx * (hx - 0.05), sy * (hy - 0.05), -0.41],
                                     rgba=[0.3, 0.3, 0.32, 1], contype=0, conaffinity=0)
+    if layout.pedestal > 0.0 and config.with_robot:
+        spec.worldbody.add_geom(name="pedestal", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                                size=[layout.base_radius, layout.pedestal / 2, 0], pos=[0, 0, layout.pedestal / 2],
+                                rgba=[0.3, 0.3, 0.32, 1], friction=[0.8, 0.005, 0.0001], contype=0,
+                                conaffinity=1)  # objects touch it, the arm's links (contype 2) do not
     floor = textures.noise(np.random.default_rng(777), 256) if not config.support else textures.paper(rng, 128)
     textures.add_textured_material(spec, "floor", floor, asset_dir, texrepeat=(1.0, 1.0), texuniform=True,
                                    specular=0.05, shininess=0.1)
@@ -560,16 +626,19 @@ def _beside(rng: np.random.Generator, rect: np.ndarray, xy_prev: np.ndarray, yaw
 
 
 def _place(rng: np.random.Generator, rects: list[np.ndarray], yaws: list[float], n_targets: int,
-           T_world_base: np.ndarray, clutter: bool = False) -> list[np.ndarray | None]:
+           T_world_base: np.ndarray, clutter: bool = False, layout: SimLayout | None = None) -> list[np.ndarray | None]:
     """Non-overlapping table poses (world) for objects with the given footprints and base-frame yaws, packed
-    around a random centre: targets inside the workspace, distractors also in a 10 cm band around it. With
-    `clutter` the targets stand in a row, each touching or nearly touching the one before. Targets that cannot
-    fit raise; a distractor that cannot fit gets None (left out)."""
-    lo = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]])
-    hi = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]])
+    around a random centre: targets inside the layout's workspace, distractors also in a 10 cm band around it,
+    none on the robot's base. With `clutter` the targets stand in a row, each touching or nearly touching the one
+    before. Targets that cannot fit raise; a distractor that cannot fit gets None (left out)."""
+    layout = layout or sim_layout()
+    lo = np.array([layout.workspace_x[0], layout.workspace_y[0]])
+    hi = np.array([layout.workspace_x[1], layout.workspace_y[1]])
+    r = layout.base_radius
+    base = _corners(np.array([[-r, -r], [r, r]]), np.zeros(2), 0.0, 0.01)
     for restart in range(20):
         centre = lo + (hi - lo) * (0.3 + 0.4 * rng.random(2))
-        placed: list[np.ndarray] = []
+        placed: list[np.ndarray] = [base]
         xys: list[np.ndarray | None] = []
         for k, (rect, yaw) in enumerate(zip(rects, yaws)):
             band = 0.0 if k < n_targets else 0.10
@@ -706,7 +775,8 @@ def build_scene(config: SceneConfig) -> Scene:
     asset_dir = Path(config.asset_dir) if config.asset_dir is not None else textures.default_asset_dir()
     asset_dir.mkdir(parents=True, exist_ok=True)
 
-    spec = _robot_spec(config.robot_model) if config.with_robot else mujoco.MjSpec()
+    layout = sim_layout(config.robot_model)
+    spec = _robot_spec(config.robot_model, layout.pedestal) if config.with_robot else mujoco.MjSpec()
     spec.modelname = f"anyokp_{obj.name}"
     spec.compiler.discardvisual = False
     spec.option.timestep = 0.002
@@ -717,25 +787,28 @@ def build_scene(config: SceneConfig) -> Scene:
     spec.visual.global_.offheight = max(CAMERA_HEIGHT, 960)
     spec.visual.map.znear = 0.005
     spec.stat.extent = 2.0
-    spec.stat.center = [-0.35, 0.0, 0.0]
+    k = layout.scale
+    spec.stat.center = [-0.35 * k, 0.0, 0.0]
 
-    T_world_base = make_pose(rot_z(math.pi), [0.0, 0.0, 0.0])
-    centre_ws = T_world_base @ np.array([SUPPORT_POSITION_BASE[0], SUPPORT_POSITION_BASE[1], 0.0, 1.0])
-    _add_table(spec, rng, config, asset_dir)
+    T_world_base = layout.T_world_base
+    centre_ws = T_world_base @ np.array([layout.centre[0], layout.centre[1], layout.table_z, 1.0])  # on the table
+    _add_table(spec, rng, config, asset_dir, layout)
     _add_lights(spec, rng, config, centre_ws[:3])
     _add_planes(spec, config.planes, asset_dir)
-    spec.worldbody.add_camera(name="overview", pos=[-1.45, 0.85, 0.95],
-                              quat=list(_quat_wxyz(look_at([-1.45, 0.85, 0.95], [-0.45, 0.0, 0.05])[:3, :3] @ _CV_FROM_MJ)),
+    eye = [-1.45 * k, 0.85 * k, 0.95]
+    spec.worldbody.add_camera(name="overview", pos=eye,
+                              quat=list(_quat_wxyz(look_at(eye, [-0.45 * k, 0.0, 0.05])[:3, :3] @ _CV_FROM_MJ)),
                               fovy=WRIST_FOVY_DEG)
-    spec.worldbody.add_camera(name="survey", pos=[-0.47, 0.0, 0.6],
-                              quat=list(_quat_wxyz(look_at([-0.47, 0.0, 0.6], [-0.47, 0.001, 0.0])[:3, :3] @ _CV_FROM_MJ)),
+    eye = [-0.47 * k, 0.0, 0.6]
+    spec.worldbody.add_camera(name="survey", pos=eye,
+                              quat=list(_quat_wxyz(look_at(eye, [-0.47 * k, 0.001, 0.0])[:3, :3] @ _CV_FROM_MJ)),
                               fovy=WRIST_FOVY_DEG)
 
     instances: list[tuple[str, str, bool]] = []
     if config.support:
         if config.n_instances != 1 or config.distractors:
             raise AnyOKPError("a support scene holds exactly one instance and no distractors")
-        T = T_world_base @ make_pose(np.eye(3), [SUPPORT_POSITION_BASE[0], SUPPORT_POSITION_BASE[1], 0.0])
+        T = T_world_base @ make_pose(np.eye(3), [layout.centre[0], layout.centre[1], 0.0])
         T[2, 3] = 0.002
         obj.add_to(spec, spec.worldbody, f"{obj.name}_0", asset_dir, T, None)
         instances.append((f"{obj.name}_0", obj.name, True))
@@ -749,7 +822,7 @@ def build_scene(config: SceneConfig) -> Scene:
             yaws[1:] = [yaws[0] + math.radians(rng.uniform(-8.0, 8.0)) for _ in range(n_t - 1)]
         yaws += [rng.uniform(-math.pi, math.pi) for _ in distractor_models]
         rects = [footprint_rect(obj)] * n_t + [footprint_rect(d) for d in distractor_models]
-        poses = _place(rng, rects, yaws, n_t, T_world_base, clutter=config.clutter)
+        poses = _place(rng, rects, yaws, n_t, T_world_base, clutter=config.clutter, layout=layout)
         for k in range(n_t):
             obj.add_to(spec, spec.worldbody, f"{obj.name}_{k}", asset_dir, poses[k], None)
             instances.append((f"{obj.name}_{k}", obj.name, True))

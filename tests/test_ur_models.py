@@ -1,6 +1,6 @@
 """The UR model table: DH FK against example-robot-data's URDFs, the generated descriptions against the table,
-MuJoCo against Pinocchio for every model, limits, --robot-model / robot_model resolution, and the sim (hand-eye and
-the e2e pick) on the UR5e."""
+MuJoCo against Pinocchio for every model, limits, --robot-model / robot_model resolution, the sim table's layout
+for every model, and the sim (hand-eye on the UR5e, the e2e pick on the UR5e and on a short and a long arm)."""
 import argparse
 import math
 
@@ -130,15 +130,86 @@ def test_safety_template_starts_from_the_model(tmp_path):
     np.testing.assert_allclose(ur5.workspace_max, [0.85, 0.85, 1.0])  # the UR5 defaults are what they were
 
 
-@pytest.mark.parametrize("model, words", [("ur3", "the ur3 reaches 0.50 m but the sim workspace needs"),
-                                          ("ur10e", "the ur10e (reach 1.30 m) is too big for the sim table")])
-def test_sim_refuses_arms_the_table_does_not_fit(model, words, capsys):
-    from robot.pick import main
+@pytest.mark.parametrize("model", list(U.MODELS))
+def test_sim_table_is_laid_out_for_every_model(model):
+    """The sim runs any model: the table is laid out for the arm's size (the UR5's scaled with the reach, a pedestal
+    under a shorter arm), the objects stand in that workspace off the base, every fixed survey view is reached
+    within the IK tolerance, and over the workspace's corners and centre the arm reaches the pre-grasp pose and
+    the straight grasp and lift lines with the elbow clear of the table."""
+    from robot.controller import pose_error
+    from robot.pbvs import PBVSConfig, PBVSPicker, look_at
+    from robot.sim_world import OBSERVE_TARGETS_BASE, SimWorld, card_from_model, object_model
+    from sim_scenes.scene import WORKSPACE_X, sim_layout
 
-    assert main(["--object", "drill", "--robot-model", model]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith(f"error: {words}") and "use --robot-model ur5 or ur5e in sim" in err[-1]
-    assert not any("Traceback" in line for line in err)
+    lay = sim_layout(model)
+    arm = U.get_model(model)
+    assert lay.scale == pytest.approx(arm.reach / 0.85)
+    if model in ("ur5", "ur5e"):  # the UR5's table is the one the module constants describe
+        assert (lay.scale, lay.pedestal, lay.workspace_x) == (1.0, 0.0, WORKSPACE_X)
+    assert (lay.pedestal > 0) == (arm.reach < 0.85)
+    world = SimWorld("drill", 3, 1, robot_model=model)
+    try:
+        sc, b = world.scene, world.backend
+        T_bw = np.linalg.inv(sc.T_world_base)
+        assert np.isclose(T_bw[2, 3], -lay.pedestal) and lay.table_z == -lay.pedestal
+        for i in range(len(sc.instances)):
+            p = (T_bw @ sc.instance_pose(i))[:3, 3]
+            assert lay.workspace_x[0] - 1e-3 <= p[0] <= lay.workspace_x[1] + 1e-3
+            assert lay.workspace_y[0] - 1e-3 <= p[1] <= lay.workspace_y[1] + 1e-3
+            assert abs(p[2] - lay.table_z) < 0.01  # on the table, not on the pedestal or the arm
+        card = card_from_model(object_model("drill"))
+        q_obs = world.observation_joints(float(card.size[2]))
+        assert len(q_obs) >= 2
+        for q in q_obs:
+            T_cam = b.kin.fk(q, "camera")
+            centres = [np.array([lay.scale * x, lay.scale * y, lay.table_z + 0.5 * card.size[2]])
+                       for x, y in OBSERVE_TARGETS_BASE]
+            seen = [c for c in centres if np.allclose(look_at(T_cam[:3, 3], c)[:3, 2], T_cam[:3, 2], atol=1e-3)]
+            assert seen, "a survey view looks at none of its targets"
+        cfg = PBVSConfig(elbow_min_z=world.elbow_min_z)
+        picker = PBVSPicker(b, b.ctrl, card, cfg, lambda m: None)
+        T_tcp = b.kin.frame_offset("tcp")
+        for x in (lay.workspace_x[0], np.mean(lay.workspace_x), lay.workspace_x[1]):
+            for y in (lay.workspace_y[0], 0.0, lay.workspace_y[1]):
+                if x != np.mean(lay.workspace_x) and y == 0.0:
+                    continue
+                T_obj = np.eye(4)
+                T_obj[:3, 3] = [x, y, lay.table_z]
+                T_grasp = picker.grasp_tcp_pose(T_obj)
+                T_pre = T_grasp.copy()
+                T_pre[2, 3] += cfg.pregrasp_m
+                res = picker.ik(T_pre, "tcp")
+                assert res.converged and picker.arm_clear(res.q), (x, y, res.pos_err)
+                assert pose_error(b.kin.fk(res.q, "tcp"), T_pre)[0] < 1e-3
+                path = b.ctrl.linear_path(res.q, T_grasp @ np.linalg.inv(T_tcp), "tool0")
+                T_up = T_grasp.copy()
+                T_up[2, 3] += cfg.lift_m
+                b.ctrl.linear_path(path[-1], T_up @ np.linalg.inv(T_tcp), "tool0")
+    finally:
+        b.close()
+
+
+def test_near_base_view_of_a_big_arm_is_refused_not_approximated():
+    """A UR10 asked for the UR5 table's centre survey view (camera 0.45 m from a point 0.5 m out, 60 deg up: the
+    wrist would sit over the base, at the shoulder singularity) gets no joints: the IK stalls centimetres short
+    and says so (converged False), and the sim's survey skips such a view instead of moving to a pose that far
+    off; on the UR10's own table (sim_layout) the same view, scaled, is reached."""
+    from robot.controller import Controller
+    from robot.pbvs import look_at
+    from sim_scenes.scene import WRIST_CAMERA_OFFSET, _wrist_camera_R, make_pose, sim_layout
+
+    kin = URKinematics(T_tool0_camera=make_pose(_wrist_camera_R(), WRIST_CAMERA_OFFSET), model="ur10")
+    ctrl = Controller(kin)
+    q0 = np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0])
+    el = math.radians(60)
+    for k in (1.0, sim_layout("ur10").scale):
+        target = np.array([0.5 * k, 0.0, 0.05])
+        eye = target + 0.45 * np.array([-math.cos(el), 0.0, math.sin(el)])
+        res = ctrl.solve_ik(q0, look_at(eye, target), "camera", max_steps=800)
+        if k == 1.0:
+            assert not res.converged and res.pos_err > 0.005
+        else:
+            assert res.converged and res.pos_err <= 1e-4
 
 
 @pytest.mark.slow
@@ -159,8 +230,10 @@ def test_sim_hand_eye_on_ur5e(tmp_path):
 
 
 @pytest.mark.slow
-def test_pick_on_ur5e(tmp_path, monkeypatch):
-    """The e2e sim pick (as tests/test_pick.py on the UR5) on the e-Series arm: same scene, same checks."""
+@pytest.mark.parametrize("model", ["ur5e", "ur3e", "ur10"])
+def test_pick_on_other_models(model, tmp_path, monkeypatch):
+    """The e2e sim pick (as tests/test_pick.py on the UR5) on the e-Series UR5 (the same table), and on a short and
+    a long arm (the table laid out for their size): same checks."""
     from types import SimpleNamespace
 
     from anyokp import AnyOKP
@@ -168,11 +241,11 @@ def test_pick_on_ur5e(tmp_path, monkeypatch):
 
     monkeypatch.setenv("ANYOKP_SERVO_CACHE", str(tmp_path))
     args = SimpleNamespace(object="drill", card=None, scene_object=None, instances=3, seed=1001, distractors=0,
-                           camera_file=None, handeye_file=None, dry_run=False, robot_model="ur5e")
+                           camera_file=None, handeye_file=None, dry_run=False, robot_model=model)
     lines = []
     setup = setup_sim(args, AnyOKP(backbone="effnet_lite0"), lines.append)
     try:
-        assert setup.robot_model == "ur5e" and setup.backend.kin.robot_model == "ur5e"
+        assert setup.robot_model == model and setup.backend.kin.robot_model == model
         s = PickRun(setup, "nearest", 3, lines.append).run()
     finally:
         for close in setup.closers:
@@ -180,7 +253,7 @@ def test_pick_on_ur5e(tmp_path, monkeypatch):
     assert s["success"], f"{s.get('reason')}\n" + "\n".join(lines)
     gt = s["ground_truth"]
     assert gt["chosen_lift_m"] >= 0.10 and gt["others_moved_max_m"] < 0.02 and gt["pose_error_mm"] < 25.0
-    assert any(line.startswith("sim: ur5e,") for line in lines)
+    assert any(line.startswith(f"sim: {model},") for line in lines)
 
 
 def test_hand_eye_on_a_ur5e_takes_the_model_from_robot_yaml(monkeypatch, tmp_path, capsys):
