@@ -96,6 +96,9 @@ class Backbone:
         self._std = torch.tensor(std, dtype=torch.float32, device=device).view(1, 3, 1, 1)
         self.runtime = "torch"  # who runs the network (anyokp.runtimes); the features, and so settings(), are the same
         self._runner = None
+        #: Feature channels [lo, hi) that are a per-pixel positive multiple of a bilinear resize (align_corners
+        #: False) of a coarser map, which extract(..., with_coarse=True) also returns; None when there is none.
+        self.coarse_channels: tuple[int, int] | None = None
 
     def settings(self) -> dict:
         """Everything a .okp file must match to be reused with this extractor (JSON types only)."""
@@ -109,8 +112,9 @@ class Backbone:
             "weights": self._weights_id,
         }
 
-    def extract(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, S, S) float RGB in [0, 1], S == input_size -> (B, D, 64, 64) float32 features on self.device."""
+    def extract(self, images: torch.Tensor, with_coarse: bool = False):
+        """(B, 3, S, S) float RGB in [0, 1], S == input_size -> (B, D, 64, 64) float32 features on self.device;
+        with_coarse: (features, the coarse map behind `coarse_channels` (B, hi - lo, h, w) or None)."""
         if not isinstance(images, torch.Tensor) or images.ndim != 4 or images.shape[1] != 3:
             shape = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
             raise AnyOKPError(f"{self.name} expects a (B, 3, {self.input_size}, {self.input_size}) tensor, got {shape}")
@@ -123,8 +127,12 @@ class Backbone:
             raise AnyOKPError(f"{self.name} expects float RGB in [0, 1], got dtype {images.dtype}")
         with torch.no_grad():
             x = (images.to(device=self.device, dtype=torch.float32) - self._mean) / self._std
-            z = self._features(x) if self._runner is None else self._runner(x)
-            return z.float().contiguous()
+            if not with_coarse:
+                z = self._features(x) if self._runner is None else self._runner(x)
+                return z.float().contiguous()
+            outs = self._features_parts(x) if self._runner is None else self._runner.run(x)
+            coarse = outs[1].float().contiguous() if len(outs) > 1 and outs[1] is not None else None
+            return outs[0].float().contiguous(), coarse
 
     def with_runtime(self, runtime: str) -> "Backbone":
         """This extractor run by `runtime` (torch, onnxruntime, openvino): a copy sharing the torch model, whose
@@ -135,11 +143,17 @@ class Backbone:
 
         other = copy.copy(self)
         other.runtime = runtime
-        other._runner = build_runtime(runtime, self.name, self._model, self._features, self.settings(), self.input_size)
+        fn = self._features if self.coarse_channels is None else self._features_parts
+        other._runner = build_runtime(runtime, self.name, self._model, fn, self.settings(), self.input_size,
+                                      outputs=1 if self.coarse_channels is None else 2)
         return other
 
     def _features(self, x: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
+
+    def _features_parts(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """(features,) or (features, coarse map) when `coarse_channels` is set."""
+        return (self._features(x),)
 
     def __repr__(self) -> str:
         return (f"Backbone({self.name}, input {self.input_size}, D={self.feature_dim}, {self._weights_id}, "
@@ -157,12 +171,18 @@ class _VitBackbone(Backbone):
 class _EffNetHypercolumn(Backbone):
     """Stride-4/8/16 stages, each resized to 64x64, L2-normalised per pixel, weighted, then concatenated."""
 
-    def __init__(self, *args: Any, stage_blocks: list[int], stage_weights: list[float], **kwargs: Any) -> None:
+    def __init__(self, *args: Any, stage_blocks: list[int], stage_weights: list[float],
+                 coarse_channels: tuple[int, int] | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._stage_blocks = stage_blocks
         self._stage_weights = stage_weights
+        self.coarse_channels = coarse_channels  # the last stage when it is coarser than the grid (upsampled)
 
     def _features(self, x: torch.Tensor) -> torch.Tensor:
+        return self._features_parts(x)[0]
+
+    def _features_parts(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The hypercolumn and, when the last stage is upsampled, that stage's own output (its coarse map)."""
         m = self._model
         x = m.bn1(m.conv_stem(x.contiguous(memory_format=torch.channels_last)))
         maps = []
@@ -172,7 +192,8 @@ class _EffNetHypercolumn(Backbone):
                 w = self._stage_weights[self._stage_blocks.index(i)]
                 z = F.interpolate(x, size=(GRID, GRID), mode="bilinear", align_corners=False)
                 maps.append(w * F.normalize(z, dim=1))
-        return torch.cat(maps, dim=1)
+        z = torch.cat(maps, dim=1)
+        return (z,) if self.coarse_channels is None else (z, x.contiguous())
 
 
 # ---------------------------------------------------------------- weight files
@@ -422,10 +443,12 @@ def _build_effnet(path: Path | None, device: torch.device) -> Backbone:
         "stage_norm": "l2 per pixel after bilinear resize to 64x64",
     }
     model = model.to(memory_format=torch.channels_last)  # ~20 % faster convolutions on CPU (oneDNN)
+    last_stride = _EFFNET_STAGES[-1][0]
+    coarse = (sum(channels[:-1]), sum(channels)) if _EFFNET_INPUT // last_stride < GRID else None
     return _EffNetHypercolumn(
         "effnet_lite0", model, _EFFNET_INPUT, sum(channels), False, weights_id,
         str(path) if path is not None else "random", device, _EFFNET_MEAN, _EFFNET_STD, layout,
-        stage_blocks=stage_blocks, stage_weights=weights,
+        stage_blocks=stage_blocks, stage_weights=weights, coarse_channels=coarse,
     )
 
 

@@ -158,6 +158,45 @@ if numba is not None:
                 arg[q] = bi
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
+    def _add_upsampled(g, c, rows, weights):  # pragma: no cover - compiled
+        """g[q] += sum over k < 4 of weights[q, k] * c[rows[q, k]]."""
+        n = g.shape[1]
+        for q in numba.prange(g.shape[0]):
+            w0, w1, w2, w3 = weights[q, 0], weights[q, 1], weights[q, 2], weights[q, 3]
+            if w0 == 0.0 and w1 == 0.0 and w2 == 0.0 and w3 == 0.0:
+                continue
+            a, b, d, e = c[rows[q, 0]], c[rows[q, 1]], c[rows[q, 2]], c[rows[q, 3]]
+            dst = g[q]
+            for j in range(n):
+                dst[j] += w0 * a[j] + w1 * b[j] + w2 * d[j] + w3 * e[j]
+
+    @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
+    def _coarse_fit(part, coarse, y0, y1, ly, x0, x1, lx, scale, dev):  # pragma: no cover - compiled
+        """Per pixel of part (C, H, W): u = the bilinear resize of coarse (C, h, w) there; scale = |part| / |u|
+        and dev = |part - scale * u| / |part| (0 where part is 0), in float64."""
+        c_n, h, w = part.shape
+        for qy in numba.prange(h):
+            uu = np.zeros(w)
+            pp = np.zeros(w)
+            pu = np.zeros(w)
+            a, b, fy = y0[qy], y1[qy], ly[qy]
+            for ch in range(c_n):
+                for qx in range(w):
+                    fx = lx[qx]
+                    top = (1.0 - fx) * coarse[ch, a, x0[qx]] + fx * coarse[ch, a, x1[qx]]
+                    bot = (1.0 - fx) * coarse[ch, b, x0[qx]] + fx * coarse[ch, b, x1[qx]]
+                    u = (1.0 - fy) * top + fy * bot
+                    v = np.float64(part[ch, qy, qx])
+                    uu[qx] += u * u
+                    pp[qx] += v * v
+                    pu[qx] += u * v
+            for qx in range(w):
+                s = np.sqrt(pp[qx] / uu[qx]) if uu[qx] > 0 else 0.0
+                scale[qy, qx] = s
+                d2 = pp[qx] - 2.0 * s * pu[qx] + s * s * uu[qx]
+                dev[qy, qx] = np.sqrt(max(d2, 0.0) / pp[qx]) if pp[qx] > 0 else 0.0
+
+    @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
     def _query_norms(z, out):  # pragma: no cover - compiled
         """out = squared norm of every pixel's binned vector of a (D, H, W) map (zero outside, `pool3` pooling)."""
         d_n, h, w = z.shape
@@ -206,6 +245,24 @@ def search(g: np.ndarray, p: np.ndarray, hq: int, wq: int, layout: SearchLayout,
     with _LOCK:
         _pooled(g, hq, wq, layout.views, layout.pool_mask, p)
         _search(g, p, hq, wq, layout.views, layout.inv, layout.pen, layout.grid_width, best, arg)
+
+
+def add_upsampled(g: np.ndarray, c: np.ndarray, rows: np.ndarray, weights: np.ndarray) -> None:
+    """g (nq, R) += each query pixel's mix of 4 rows of c (nc, R): rows (nq, 4) int64, weights (nq, 4) float32
+    (a bilinear resize along the query axes, times a per-pixel scale)."""
+    with _LOCK:
+        _add_upsampled(g, c, rows, weights)
+
+
+def coarse_fit(part: np.ndarray, coarse: np.ndarray, taps_y: tuple, taps_x: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """How well part (C, H, W) is a per-pixel multiple of coarse (C, h, w) resized bilinearly (taps from
+    anyokp.matching.bilinear_taps): (scale (H, W), relative deviation (H, W)), both float64."""
+    scale = np.empty(part.shape[1:])
+    dev = np.empty(part.shape[1:])
+    with _LOCK:
+        _coarse_fit(np.ascontiguousarray(part, np.float32), np.ascontiguousarray(coarse, np.float32),
+                    *taps_y, *taps_x, scale, dev)
+    return scale, dev
 
 
 def query_sq_norms(z: np.ndarray) -> np.ndarray:

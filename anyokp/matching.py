@@ -38,11 +38,11 @@ class Workspace:
 _LOCAL = threading.local()
 
 
-def _workspace() -> Workspace:
-    """This thread's workspace: detections running in parallel threads never share buffers."""
+def _workspace(name: str = "gram") -> Workspace:
+    """This thread's workspace `name`: detections running in parallel threads never share buffers."""
     if not hasattr(_LOCAL, "ws"):
-        _LOCAL.ws = Workspace()
-    return _LOCAL.ws
+        _LOCAL.ws = {}
+    return _LOCAL.ws.setdefault(name, Workspace())
 
 
 def _slices(axes: tuple[int, ...], shape: tuple[int, ...], step: int) -> tuple[tuple, tuple]:
@@ -143,7 +143,8 @@ def _to_grid_index(i: torch.Tensor, box: tuple[int, int, int, int], width: int) 
 
 
 def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
-                    support_sq_norms: torch.Tensor | None = None, boxes: torch.Tensor | None = None
+                    support_sq_norms: torch.Tensor | None = None, boxes: torch.Tensor | None = None,
+                    query_coarse: tuple[torch.Tensor, tuple[int, int]] | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 6-7, fast path: for every query pixel, the index of its most similar support pixel and that cosine.
 
@@ -151,12 +152,16 @@ def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
     `boxes` (V, 4) rows (y0, y1, x0, x1) limit each view's search to that crop (less its inner ring, see
     `crop_valid`). Returns (best_index (Hq*Wq,) long, best_similarity (Hq*Wq,) float). `support_sq_norms` (the
     binned norms of the support, precomputed at learn time, (H, W) or (V, H, W)) saves recomputing them.
+    `query_coarse` (coarse map (C, h, w), channels (lo, hi)): the query's channels lo:hi are a per-pixel positive
+    multiple of that map resized bilinearly (Backbone.coarse_channels); the CPU search then takes their Gram at
+    the coarse resolution (same result; ignored where the query does not fit that form).
     """
     if zs.dim() == 3:
         zs = zs[None]
         support_sq_norms = None if support_sq_norms is None else support_sq_norms.reshape(1, *zs.shape[-2:])
     if binning and zq.device.type == "cpu" and bpp_cpu.available():
-        return _best_prototypes_fused(zs, zq, support_sq_norms, boxes)
+        factor = None if query_coarse is None else _coarse_factor(zq, *query_coarse)
+        return _best_prototypes_fused(zs, zq, support_sq_norms, boxes, factor)
     # The query side is shared by all views; its norm is a positive factor per query pixel, so the best view
     # does not depend on it and it is applied once at the end.
     zq_pooled = pool3(zq) if binning else None
@@ -237,11 +242,48 @@ def _support_blocks(zs: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tens
     return out
 
 
-def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
+def bilinear_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """torch's bilinear resize (align_corners=False) along one axis: each output index's two input indices and
+    the weight of the second."""
+    src = np.maximum((np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5, 0.0)
+    i0 = np.minimum(src.astype(np.int64), n_in - 1)
+    return i0, np.minimum(i0 + 1, n_in - 1), src - i0
+
+
+#: Largest relative deviation, at any query pixel, of the query's coarse channels from their coarse form for the
+#: CPU search to use it; beyond it the search takes the plain Gram.
+COARSE_TOL = 1e-4
+
+
+def _coarse_factor(zq: torch.Tensor, coarse: torch.Tensor, span: tuple[int, int]
+                   ) -> tuple[int, int, torch.Tensor, np.ndarray, np.ndarray] | None:
+    """(lo, hi, coarse map as (h*w, C), rows (Hq*Wq, 4), weights (Hq*Wq, 4)) with zq[lo:hi] at a query pixel
+    equal to sum_k weights[k] * coarse[rows[k]], or None where zq's channels do not have that form."""
+    lo, hi = (int(v) for v in span)
+    c, hc, wc = coarse.shape
+    D, hq, wq = zq.shape
+    if c != hi - lo or not 0 <= lo < hi <= D or coarse.device != zq.device:
+        return None
+    coarse = coarse.float().contiguous()
+    y0, y1, ly = bilinear_taps(hc, hq)
+    x0, x1, lx = bilinear_taps(wc, wq)
+    scale, dev = bpp_cpu.coarse_fit(zq[lo:hi].numpy(), coarse.numpy(), (y0, y1, ly), (x0, x1, lx))
+    if not dev.max(initial=0.0) <= COARSE_TOL:
+        return None
+    rows = np.stack(np.broadcast_arrays(y0[:, None] * wc + x0, y0[:, None] * wc + x1, y1[:, None] * wc + x0,
+                                        y1[:, None] * wc + x1), -1).reshape(-1, 4)
+    ly, lx = ly[:, None], lx[None]
+    w = np.stack(np.broadcast_arrays((1 - ly) * (1 - lx), (1 - ly) * lx, ly * (1 - lx), ly * lx), -1).reshape(-1, 4)
+    weights = (w * scale.reshape(-1, 1)).astype(np.float32)
+    return lo, hi, coarse.reshape(c, -1).T, np.ascontiguousarray(rows), weights
+
+
+def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None,
+                           factor: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """`best_prototypes` with binning on the CPU: one Gram matmul of the query with the searched pixels of all
     views and their ring (`_support_blocks`, side by side up to FUSED_COLUMNS), then compiled passes for the pooled
-    Gram and the 17 shifted terms, the support norm and the argmax over views (anyokp.bpp_cpu)."""
+    Gram and the 17 shifted terms, the support norm and the argmax over views (anyokp.bpp_cpu). With `factor`
+    (`_coarse_factor`) the coarse channels' Gram is taken at the coarse resolution and resized into the plain one."""
     D, hq, wq = zq.shape
     nq = hq * wq
     q = zq.reshape(D, -1).T
@@ -261,7 +303,17 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
         layout = bpp_cpu.SearchLayout(rows, *(np.concatenate([b[k] for b in chunk]) for k in (2, 3, 4)),
                                       grid_width=zs.shape[-1])
         g, p = ws.get((nq, cols), zq.device, n=2)
-        torch.mm(q, torch.cat([b[0] for b in chunk], dim=1) if n > 1 else chunk[0][0], out=g)
+        s = torch.cat([b[0] for b in chunk], dim=1) if n > 1 else chunk[0][0]
+        if factor is None:
+            torch.mm(q, s, out=g)
+        else:
+            lo, hi, coarse, taps, weights = factor
+            torch.mm(q[:, :lo], s[:lo], out=g)
+            if hi < D:
+                g.addmm_(q[:, hi:], s[hi:])
+            cg, = _workspace("coarse").get((coarse.shape[0], cols), zq.device, n=1)
+            torch.mm(coarse, s[lo:hi], out=cg)
+            bpp_cpu.add_upsampled(g.numpy(), cg.numpy(), taps, weights)
         bpp_cpu.search(g.numpy(), p.numpy(), hq, wq, layout, best, arg)
     norms = torch.from_numpy(bpp_cpu.query_sq_norms(zq.numpy()))
     return torch.from_numpy(arg), torch.from_numpy(best) * norms.reshape(-1).clamp_min(1e-24).rsqrt()

@@ -121,13 +121,24 @@ class AnyOKP:
     # -- features ------------------------------------------------------------------------------------------
     def features(self, rgb: np.ndarray, timings: dict | None = None) -> tuple[torch.Tensor, torch.Tensor, Letterbox]:
         """Backbone + objectness attention: (Z_A (D, 64, 64), objectness O (64, 64) in [-1, 1], letterbox)."""
+        z, o, lb, _ = self._features(rgb, timings)
+        return z, o, lb
+
+    def _features(self, rgb: np.ndarray, timings: dict | None = None, with_coarse: bool = False
+                  ) -> tuple[torch.Tensor, torch.Tensor, Letterbox, torch.Tensor | None]:
+        """`features`, and with_coarse: the backbone's coarse map behind its `coarse_channels` (or None)."""
         t0 = time.perf_counter()
         rgb = to_rgb_uint8(rgb)
         lb = Letterbox(rgb.shape[1], rgb.shape[0], self.backbone.input_size, self.backbone.grid)
         x = torch.from_numpy(lb.image(rgb)).to(self.device).permute(2, 0, 1)[None].float().div_(255.0)
         tl = _sync_time(self.device)
+        coarse = None
         with torch.inference_mode():
-            z = self.backbone.extract(x)[0].float()
+            if with_coarse and self.backbone.coarse_channels is not None:
+                z, coarse = self.backbone.extract(x, with_coarse=True)
+                z, coarse = z[0].float(), None if coarse is None else coarse[0]
+            else:
+                z = self.backbone.extract(x)[0].float()
             t1 = _sync_time(self.device)
             if self.objectness:
                 z, o = objectness_attention(z, self.alpha)
@@ -137,7 +148,7 @@ class AnyOKP:
             timings["letterbox"] = tl - t0
             timings["backbone"] = t1 - tl
             timings["objectness"] = _sync_time(self.device) - t1
-        return z, o, lb
+        return z, o, lb, coarse
 
     # -- learning -----------------------------------------------------------------------------------------
     def learn(self, support_rgb: np.ndarray, keypoints: np.ndarray | Sequence, names: Sequence[str] | None = None,
@@ -295,12 +306,15 @@ class AnyOKP:
         H, W = rgb.shape[:2]
         protos = protos if protos.support_features.device == self.device else protos.to(self.device)
         timings: dict[str, float] = {}
-        z, o, lb = self.features(rgb, timings)
+        # the coarse map lets the CPU search take the upsampled channels' Gram at their own resolution
+        use_coarse = self.fast and self.binning and self.device.type == "cpu"
+        z, o, lb, coarse = self._features(rgb, timings, with_coarse=use_coarse)
         t1 = _sync_time(self.device)
         with torch.inference_mode():
             if self.fast:
+                qc = None if coarse is None else (coarse, self.backbone.coarse_channels)
                 idx, sim = best_prototypes(protos.support_features, z, self.binning, protos.support_sq_norms,
-                                           protos.support_boxes)
+                                           protos.support_boxes, query_coarse=qc)
             else:
                 idx, sim = best_prototypes_reference(protos.support_features, z, self.binning, protos.support_boxes)
             t2 = _sync_time(self.device)

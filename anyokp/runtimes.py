@@ -71,7 +71,17 @@ class Runtime:
         arr = x.detach().to("cpu", torch.float32).contiguous().numpy()
         return torch.from_numpy(np.concatenate([self._run(arr[i:i + 1]) for i in range(arr.shape[0])], axis=0))
 
+    def run(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Every output of the graph (the features first, then e.g. the backbone's coarse map), batch by batch."""
+        arr = x.detach().to("cpu", torch.float32).contiguous().numpy()
+        per = [self._run_all(arr[i:i + 1]) for i in range(arr.shape[0])]
+        return [torch.from_numpy(np.concatenate([p[k] for p in per], axis=0)) for k in range(len(per[0]))]
+
     def _run(self, arr: np.ndarray) -> np.ndarray:
+        """The features of one (1, 3, S, S) input."""
+        return self._run_all(arr)[0]
+
+    def _run_all(self, arr: np.ndarray) -> list[np.ndarray]:
         raise NotImplementedError
 
 
@@ -93,8 +103,8 @@ class OnnxRuntimeRunner(Runtime):
         self._session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self._input = self._session.get_inputs()[0].name
 
-    def _run(self, arr: np.ndarray) -> np.ndarray:
-        return self._session.run(None, {self._input: arr})[0]
+    def _run_all(self, arr: np.ndarray) -> list[np.ndarray]:
+        return self._session.run(None, {self._input: arr})
 
 
 class OpenVinoRunner(Runtime):
@@ -109,23 +119,29 @@ class OpenVinoRunner(Runtime):
         self._model = core.compile_model(str(path), "CPU", {
             "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads})
         self._request = self._model.create_infer_request()
+        self._outputs = len(self._model.outputs)
         self._lock = threading.Lock()  # one infer request: calls from several threads take turns
 
-    def _run(self, arr: np.ndarray) -> np.ndarray:
+    def _run_all(self, arr: np.ndarray) -> list[np.ndarray]:
         with self._lock:
             self._request.infer({0: arr})
-            return np.array(self._request.get_output_tensor(0).data, copy=True)  # the request reuses its buffer
+            # the request reuses its buffers: copy
+            return [np.array(self._request.get_output_tensor(k).data, copy=True) for k in range(self._outputs)]
 
 
 _RUNNERS: dict[str, type[Runtime]] = {"onnxruntime": OnnxRuntimeRunner, "openvino": OpenVinoRunner}
 
 
-def export_key(settings: dict, input_size: int) -> str:
-    """A short hash of everything the exported graph depends on: backbone settings, input size, library versions."""
+def export_key(settings: dict, input_size: int, outputs: int = 1) -> str:
+    """A short hash of everything the exported graph depends on: backbone settings, input size, library versions,
+    and the number of outputs (a graph that also gives the coarse map is another file)."""
     import timm
 
-    blob = json.dumps({"settings": settings, "input": input_size, "torch": torch.__version__,
-                       "timm": timm.__version__, "format": _FORMAT}, sort_keys=True)
+    spec = {"settings": settings, "input": input_size, "torch": torch.__version__, "timm": timm.__version__,
+            "format": _FORMAT}
+    if outputs != 1:
+        spec["outputs"] = outputs
+    blob = json.dumps(spec, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -137,13 +153,23 @@ class _Features(torch.nn.Module):
         self.model = model
         self._fn = fn
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor):
         return self._fn(x)
 
 
-def export_onnx(model: torch.nn.Module, fn: Callable[[torch.Tensor], torch.Tensor], input_size: int, path: Path) -> Path:
-    """Export fn (the backbone's normalised-input -> features function) for a (1, 3, S, S) input to `path`,
-    written atomically (a temporary file in the same folder, then a rename)."""
+#: Names of the exported graph's outputs, in order (the features, then the backbone's coarse map if it gives one).
+OUTPUT_NAMES = ("features", "coarse")
+
+
+def _first(out: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:
+    return out[0] if isinstance(out, (tuple, list)) else out
+
+
+def export_onnx(model: torch.nn.Module, fn: Callable[[torch.Tensor], torch.Tensor], input_size: int, path: Path,
+                outputs: int = 1) -> Path:
+    """Export fn (the backbone's normalised-input -> features function, or -> a tuple of `outputs` tensors with
+    the features first) for a (1, 3, S, S) input to `path`, written atomically (a temporary file in the same
+    folder, then a rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -152,7 +178,7 @@ def export_onnx(model: torch.nn.Module, fn: Callable[[torch.Tensor], torch.Tenso
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
             torch.onnx.export(_Features(model, fn).eval(), (example,), tmp, dynamo=False, opset_version=17,
-                              input_names=["x"], output_names=["features"], do_constant_folding=True)
+                              input_names=["x"], output_names=list(OUTPUT_NAMES[:outputs]), do_constant_folding=True)
         os.replace(tmp, path)
     except AnyOKPError:
         raise
@@ -182,14 +208,16 @@ def _check_input() -> torch.Tensor:
 
 
 def build_runtime(name: str, backbone_name: str, model: torch.nn.Module, fn: Callable[[torch.Tensor], torch.Tensor],
-                  settings: dict, input_size: int) -> Runtime:
-    """The runner `name` for a backbone: export (or reuse the cached) ONNX file, load it, check it against torch."""
+                  settings: dict, input_size: int,
+                  outputs: int = 1) -> Runtime:
+    """The runner `name` for a backbone: export (or reuse the cached) ONNX file, load it, check it against torch.
+    outputs: how many tensors fn returns (1: a tensor; more: a tuple, the features first)."""
     folder = cache_dir() / "runtimes"
-    key = export_key(settings, input_size)
+    key = export_key(settings, input_size, outputs)
     path = folder / f"{backbone_name}-{key}.onnx"
     if not path.is_file():
         try:
-            export_onnx(model, fn, input_size, path)
+            export_onnx(model, fn, input_size, path, outputs)
         except OSError as e:
             raise AnyOKPError(f"cannot write the exported backbone to '{folder}' ({e.strerror}): set {CACHE_ENV} "
                               f"to a writable folder, or use --runtime torch") from None
@@ -199,7 +227,7 @@ def build_runtime(name: str, backbone_name: str, model: torch.nn.Module, fn: Cal
     except Exception as e:  # a truncated or foreign file in the cache: export again once
         path.unlink(missing_ok=True)
         try:
-            export_onnx(model, fn, input_size, path)
+            export_onnx(model, fn, input_size, path, outputs)
             runner = _RUNNERS[name](path, threads)
         except AnyOKPError:
             raise
@@ -221,7 +249,7 @@ def _verify(runner: Runtime, name: str, model: torch.nn.Module, fn, input_size: 
     x = torch.nn.functional.interpolate(_check_input(), size=(input_size, input_size), mode="bilinear",
                                         align_corners=False)
     with torch.no_grad():
-        ref = fn(x).float()
+        ref = _first(fn(x)).float()
     got = runner(x)
     cos = min_cosine(ref, got) if got.shape == ref.shape else float("nan")
     if not cos >= 1.0 - COSINE_TOL:

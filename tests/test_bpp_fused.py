@@ -90,3 +90,25 @@ def test_query_norms_match_the_binned_norms():
     z = torch.randn(24, 37, 29, generator=torch.Generator().manual_seed(6))
     torch.testing.assert_close(torch.from_numpy(bpp_cpu.query_sq_norms(z.numpy())), binned_sq_norms(z),
                                rtol=1e-5, atol=1e-5)
+
+
+def test_coarse_channels_give_the_same_search():
+    """Query channels that are a per-pixel multiple of a bilinearly upsampled coarse map (effnet's stride-16 stage):
+    their Gram taken at the coarse resolution gives the plain search's answer; other maps fall back to it."""
+    g = torch.Generator().manual_seed(7)
+    coarse = torch.randn(12, 16, 16, generator=g)
+    up = torch.nn.functional.interpolate(coarse[None], size=(32, 32), mode="bilinear", align_corners=False)[0]
+    scale = torch.rand(32, 32, generator=g) + 0.5
+    zq = torch.cat([torch.randn(8, 32, 32, generator=g), up * scale, torch.randn(4, 32, 32, generator=g)])
+    zs = torch.randn(3, 24, 32, 32, generator=g)
+    boxes = torch.tensor([[0, 32, 0, 32], [4, 28, 10, 32], [0, 14, 0, 13]])
+    with torch.inference_mode():
+        assert matching._coarse_factor(zq, coarse, (8, 20)) is not None
+        i_plain, s_plain = best_prototypes(zs, zq, True, None, boxes)
+        i_c, s_c = best_prototypes(zs, zq, True, None, boxes, query_coarse=(coarse, (8, 20)))
+        i_ref, _ = best_prototypes_reference(zs, zq, True, boxes)
+        assert matching._coarse_factor(zq, coarse.flip(1), (8, 20)) is None  # not its coarse map: plain Gram
+        i_bad, s_bad = best_prototypes(zs, zq, True, None, boxes, query_coarse=(coarse.flip(1), (8, 20)))
+    assert (i_c == i_plain).all() and (i_c == i_ref).all()
+    torch.testing.assert_close(s_c, s_plain, atol=1e-5, rtol=0)
+    assert (i_bad == i_plain).all() and torch.equal(s_bad, s_plain)
