@@ -49,6 +49,8 @@ class Setup:
     workspace: Workspace | None = None  # where objects may stand: survey views are planned over it
     tool: ToolGeometry | None = None  # the robot's own tool, masked out of the wrist camera's detections
     elbow_min_z: float | None = None  # base frame: the elbow stays above this (None: PBVSConfig's, for a UR5 on z=0)
+    survey_elevations: tuple[float, ...] | None = None  # plan_survey's view elevations (None: its defaults)
+    view_candidates: tuple | None = None  # PBVSConfig.view_candidates (None: its defaults)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -133,7 +135,8 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
     return Setup(backend, card, perception, scene.T_tool0_tcp.copy(),
                  q_obs, world.truth, T_object_view, q_extra, [world.backend.close],
                  workspace=sim_workspace(lay), tool=sim_tool_geometry(), robot_model=model,
-                 elbow_min_z=world.elbow_min_z)
+                 elbow_min_z=world.elbow_min_z, survey_elevations=world.survey_elevations(),
+                 view_candidates=world.view_candidates(T_object_view, float(card.size[2])))
 
 
 def load_card_prototypes(path: str, okp) -> tuple[ObjectCard, "Prototypes"]:
@@ -254,6 +257,8 @@ class PickRun:
         self.cfg = PBVSConfig(max_iters=max_servo, T_object_view=setup.T_object_view)
         if setup.elbow_min_z is not None:
             self.cfg.elbow_min_z = float(setup.elbow_min_z)
+        if setup.view_candidates is not None:
+            self.cfg.view_candidates = tuple(setup.view_candidates)
         self.n_detect = 0
         if setup.tool is not None and setup.perception.tool_mask is None:
             setup.perception.tool_mask = tool_mask(setup.tool, setup.perception.camera,
@@ -304,8 +309,9 @@ class PickRun:
         observation views."""
         if self.s.workspace is None:
             return list(self.s.observe_joints)
+        more = {"elevations": tuple(self.s.survey_elevations)} if self.s.survey_elevations is not None else {}
         self.plan = plan_survey(self._reach, self.s.perception.camera, self.s.perception.tool_mask, self.s.workspace,
-                                self.s.card.size, self.s.observe_joints[0], log=self.log,
+                                self.s.card.size, self.s.observe_joints[0], log=self.log, **more,
                                 context=(self.s.robot_model, self.s.perception.T_tool0_camera.round(6).tobytes(),
                                          np.asarray(self.s.T_tool0_tcp).round(6).tobytes()))
         return list(self.plan.joints)

@@ -151,6 +151,37 @@ class SimWorld:
 
         return self.layout.table_z + self.layout.scale * PBVSConfig.elbow_min_z
 
+    def steeper(self, elevation_deg: float) -> float:
+        """A view elevation (deg) for this table: unchanged on a UR5-size or bigger arm's; on the table scaled down
+        for a shorter arm, steepened so that the camera's standoff toward the robot scales with the table,
+        cos(el') = scale cos(el). The standoff itself is set by the object and the camera, not by the arm: without
+        this the camera of a short arm looks at near objects from over its own base, across its own links."""
+        k = self.layout.scale
+        if k >= 1.0:
+            return float(elevation_deg)
+        return float(np.degrees(np.arccos(k * np.cos(np.radians(elevation_deg)))))
+
+    def survey_elevations(self, elevations: tuple[float, ...] = (55.0, 65.0, 75.0)) -> tuple[float, ...] | None:
+        """robot.survey.plan_survey's elevations for this table (`steeper`); None on a UR5-size arm's table (the
+        planner's defaults)."""
+        if self.layout.scale >= 1.0:
+            return None
+        return tuple(round(self.steeper(e), 1) for e in elevations)
+
+    def view_candidates(self, T_object_view: np.ndarray | None, size_z: float,
+                        candidates: tuple | None = None) -> tuple | None:
+        """robot.pbvs.PBVSConfig.view_candidates for this table: each candidate's elevation (the support view's,
+        from T_object_view, where it names none) made `steeper`; None on a UR5-size arm's table (the defaults)."""
+        from .pbvs import PBVSConfig
+
+        if self.layout.scale >= 1.0 or T_object_view is None:
+            return None
+        p = T_object_view[:3, 3] - np.array([0.0, 0.0, 0.5 * size_z])
+        el0 = float(np.degrees(np.arctan2(p[2], np.linalg.norm(p[:2]))))
+        cands = PBVSConfig.view_candidates if candidates is None else candidates
+        return tuple((round(self.steeper(max(el0, el) if el is not None else el0), 1), zoom, daz)
+                     for el, zoom, daz in cands)
+
     def observation_joints(self, size_z: float, elevation_deg: float = 60.0, distance: float = 0.45,
                            targets_base: tuple = OBSERVE_TARGETS_BASE, steepest_deg: float = 85.0) -> list[np.ndarray]:
         """Joints of the survey views: the wrist camera looks from the robot's side at points of the workspace

@@ -158,6 +158,17 @@ def test_sim_table_is_laid_out_for_every_model(model):
             assert lay.workspace_y[0] - 1e-3 <= p[1] <= lay.workspace_y[1] + 1e-3
             assert abs(p[2] - lay.table_z) < 0.01  # on the table, not on the pedestal or the arm
         card = card_from_model(object_model("drill"))
+        T_view = np.eye(4)
+        T_view[:3, 3] = [-0.3, 0.0, 0.3]  # a support view 45 deg up
+        if lay.scale >= 1.0:  # the UR5's views, unchanged
+            assert world.survey_elevations() is None and world.view_candidates(T_view, 0.0) is None
+        else:  # a short arm looks down more steeply: the camera's standoff toward the robot scales with the table
+            els = world.survey_elevations()
+            assert all(e > d for e, d in zip(els, (55.0, 65.0, 75.0)))
+            assert np.allclose(np.cos(np.radians(els)), lay.scale * np.cos(np.radians([55.0, 65.0, 75.0])), atol=2e-3)
+            cands = world.view_candidates(T_view, 0.0)
+            assert cands[0][0] == pytest.approx(np.degrees(np.arccos(lay.scale * np.cos(np.radians(45.0)))), abs=0.1)
+            assert len(cands) == len(PBVSConfig.view_candidates) and all(c[0] > 45.0 for c in cands)
         q_obs = world.observation_joints(float(card.size[2]))
         assert len(q_obs) >= 2
         for q in q_obs:
