@@ -9,6 +9,7 @@ all views is kept per query pixel.
 """
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass
 
@@ -19,7 +20,12 @@ try:
 except ImportError:  # the torch path in anyokp.matching does the same work
     numba = None
 
-_LOCK = threading.Lock()  # numba's default threading layer runs one parallel kernel at a time
+if numba is not None and "NUMBA_THREADING_LAYER" not in os.environ:
+    # numba's own pool whose idle threads sleep: an OpenMP pool's spinning threads take a core from torch's pool
+    # (and from other processes) between kernels; on 2 busy cores that made every pass 1.5-5x slower
+    numba.config.THREADING_LAYER = "workqueue"
+
+_LOCK = threading.Lock()  # the workqueue layer runs one parallel kernel at a time
 #: The ring of support cells kept around the searched pixels: the pooled samples read 3 cells away, each a 3x3 mean.
 RING = 4
 

@@ -75,6 +75,8 @@ class Runtime:
         """Every output of the graph (the features first, then e.g. the backbone's coarse map), batch by batch."""
         arr = x.detach().to("cpu", torch.float32).contiguous().numpy()
         per = [self._run_all(arr[i:i + 1]) for i in range(arr.shape[0])]
+        if len(per) == 1:  # one image: its outputs as they are, no copy
+            return [torch.from_numpy(a) for a in per[0]]
         return [torch.from_numpy(np.concatenate([p[k] for p in per], axis=0)) for k in range(len(per[0]))]
 
     def _run(self, arr: np.ndarray) -> np.ndarray:

@@ -23,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import timm  # noqa: F401  (before anything that may open an EGL context, see tests/conftest.py)
 import torch
 
@@ -62,6 +63,12 @@ def whole_first_view(protos):
     boxes = protos.support_boxes.clone()
     boxes[0] = torch.tensor([0, protos.support_features.shape[-2], 0, protos.support_features.shape[-1]])
     return dataclasses.replace(protos, support_boxes=boxes)
+
+
+def same_detection(a, b) -> bool:
+    """The same candidates (identity, position within 1e-4 px, score within 1e-4) and instances (keypoints)."""
+    return (a.candidates.shape == b.candidates.shape and np.allclose(a.candidates, b.candidates, rtol=0, atol=1e-4)
+            and [sorted(i.keypoints) for i in a.instances] == [sorted(i.keypoints) for i in b.instances])
 
 
 def timed_detect(okp, protos, q, draw: bool) -> dict[str, float]:
@@ -155,6 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     old = {c: whole_first_view(p) for c, p in protos.items()}
     a, b = fast.detect(q, protos[1]), today.detect(q, old[1])
     same = (a.candidates.shape == b.candidates.shape, len(a.instances) == len(b.instances))
+    # the fused CPU search against the tensor-pass BPP on the same views and features: the same answer
+    with todays_bpp():
+        a_t = {c: fast.detect(q, protos[c]) for c in protos}
+    same_bpp = all(same_detection(fast.detect(q, protos[c]), a_t[c]) for c in protos)
 
     print(f"\n### Stages of detect(), one support view (median of {args.repeats}, ms)\n")
     new_t, old_t = interleaved([(fast, protos[1], False), (today, old[1], True)], q, args.repeats, draw=True)
@@ -168,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nsame number of candidates / instances as today's path: {same[0]} / {same[1]} "
           f"({len(a.candidates)} candidates, {len(a.instances)} instances); box of view 0: "
           f"{protos[1].support_boxes[0].tolist()}")
+    print(f"default path, fused BPP against the tensor-pass BPP on the same views ({', '.join(map(str, protos))} "
+          f"views): same candidates and instances: {same_bpp}")
 
     print(f"\n### Whole detect() per support-view count (rotated views; median of {args.repeats}, ms)\n")
     print("| views | rotations (deg) | searched support cells | default ms | BPP ms | today's path ms | ratio | "
