@@ -207,8 +207,9 @@ def searched_rect(box: tuple[int, int, int, int], height: int, width: int) -> tu
 
 
 #: Gram columns searched per matmul in the fused CPU search: views are taken together up to this many cells
-#: (one view larger than this alone), bounding the two (query pixels x columns) float32 buffers (~100 MB each).
-FUSED_COLUMNS = 6144
+#: (one view larger than this alone), bounding the two (query pixels x columns) float32 buffers (~50 MB each);
+#: one matmul for all 5 views of the bench was no faster than one per view (2.7 % slower, single thread).
+FUSED_COLUMNS = 3072
 
 
 def _support_blocks(zs: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None
@@ -264,7 +265,7 @@ def _coarse_factor(zq: torch.Tensor, coarse: torch.Tensor, span: tuple[int, int]
     D, hq, wq = zq.shape
     if c != hi - lo or not 0 <= lo < hi <= D or coarse.device != zq.device:
         return None
-    coarse = coarse.float().contiguous()
+    zq, coarse = zq.detach(), coarse.detach().float().contiguous()
     y0, y1, ly = bilinear_taps(hc, hq)
     x0, x1, lx = bilinear_taps(wc, wq)
     scale, dev = bpp_cpu.coarse_fit(zq[lo:hi].numpy(), coarse.numpy(), (y0, y1, ly), (x0, x1, lx))
@@ -284,6 +285,7 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
     views and their ring (`_support_blocks`, side by side up to FUSED_COLUMNS), then compiled passes for the pooled
     Gram and the 17 shifted terms, the support norm and the argmax over views (anyokp.bpp_cpu). With `factor`
     (`_coarse_factor`) the coarse channels' Gram is taken at the coarse resolution and resized into the plain one."""
+    zq, zs = zq.detach(), zs.detach()
     D, hq, wq = zq.shape
     nq = hq * wq
     q = zq.reshape(D, -1).T
