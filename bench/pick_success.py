@@ -23,6 +23,7 @@ import timm  # noqa: F401  (must load before any MuJoCo EGL context: triton's LL
 
 if not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # runs from a checkout without `pip install -e .`
 
 CAUSES = ("not found", "pose refused", "grasp missed", "dropped", "other")
 

@@ -48,6 +48,10 @@ class PBVSConfig:
     view_candidates: tuple = ((None, 1.0, 0), (60, 1.0, 0), (None, 1.0, 20), (None, 1.0, -20), (60, 1.0, 20),
                               (60, 1.0, -20), (70, 1.0, 0), (60, 1.0, 40), (60, 1.0, -40), (70, 1.0, 30),
                               (70, 1.0, -30), (80, 1.0, 0), (70, 1.3, 0), (80, 1.3, 0))
+    # Base-frame height the tool keeps on joint moves that would sweep it lower (set by the pick: the table top +
+    # the tallest thing on it (the workspace's max_height, else 1.5 x the object's height) + 5 cm): such a move
+    # rises straight up first, crosses at this height and comes straight down; None moves straight in joint space.
+    clear_z: float | None = None
     joint_speed: float = 1.0
     joint_accel: float = 2.0
     linear_speed: float = 0.15
@@ -189,6 +193,46 @@ class PBVSPicker:
                 best = res
         return best if best is not None else res
 
+    #: What must stay above the objects on a joint move: the tool, the camera and the wrist.
+    CLEAR_FRAMES = ("tcp", "tool0", "camera", "wrist_3_link", "wrist_2_link")
+
+    def lowest(self, q: np.ndarray) -> float:
+        """Height of the lowest of CLEAR_FRAMES at joints q (base frame)."""
+        return float(min(self.kin.fk(q, f)[2, 3] for f in self.CLEAR_FRAMES))
+
+    def path_min_z(self, q0: np.ndarray, q1: np.ndarray, n: int = 24) -> float:
+        """Lowest height of CLEAR_FRAMES along the joint-space line from q0 to q1."""
+        qs = np.asarray(q0, float)[None] + np.linspace(0.0, 1.0, n)[:, None] * (np.asarray(q1, float) - q0)[None]
+        return min(self.lowest(q) for q in qs)
+
+    def move_joints_clear(self, q: np.ndarray, speed: float | None = None, accel: float | None = None) -> None:
+        """Joint move to q that never sweeps the tool below `clear_z` through the objects: when the straight joint
+        path would dip below it, rise straight up, cross over the goal at that height, and come straight down."""
+        speed = self.cfg.joint_speed if speed is None else speed
+        accel = self.cfg.joint_accel if accel is None else accel
+        q0 = self.backend.joint_positions()
+        z = self.cfg.clear_z
+        if z is None or self.path_min_z(q0, q) >= z:
+            self.backend.move_joints(q, speed, accel)
+            return
+        T_now, T_goal = self.kin.fk(q0, "tool0"), self.kin.fk(q, "tool0")
+        low = self.lowest(q0)
+        if low < z:
+            T_up = T_now.copy()
+            T_up[2, 3] += z - low
+            self.backend.move_linear(T_up, self.cfg.linear_speed, self.cfg.linear_accel)
+        goal_low = self.lowest(q)
+        T_over = T_goal.copy()
+        T_over[2, 3] += max(0.0, z - goal_low)
+        res = self.ik(T_over, "tool0")
+        if res.converged and self.arm_clear(res.q):
+            self.backend.move_joints(res.q, speed, accel)
+            if goal_low < z:
+                self.backend.move_linear(T_goal, self.cfg.linear_speed, self.cfg.linear_accel)
+            return
+        self.log(f"no pose {100 * (z - goal_low):.0f} cm above the goal is reachable: joint move from up here")
+        self.backend.move_joints(q, speed, accel)
+
     def move_frame(self, T_base_frame: np.ndarray | list[np.ndarray], frame: str, what: str) -> np.ndarray:
         """Joint-space move putting `frame` at the first reachable pose (see `ik`); returns it.
 
@@ -198,7 +242,7 @@ class PBVSPicker:
         for T in poses:
             res = self.ik(T, frame)
             if res.converged and self.arm_clear(res.q):
-                self.backend.move_joints(res.q, self.cfg.joint_speed, self.cfg.joint_accel)
+                self.move_joints_clear(res.q)
                 return T
             best = res if best is None or res.pos_err < best.pos_err else best
         raise RobotError(f"{what} is unreachable ({1000 * best.pos_err:.0f} mm, {np.degrees(best.rot_err):.0f} deg "
@@ -234,7 +278,7 @@ class PBVSPicker:
             if not (res.converged and self.arm_clear(res.q)):
                 best = res if best is None or res.pos_err < best.pos_err else best
                 continue
-            self.backend.move_joints(res.q, self.cfg.joint_speed, self.cfg.joint_accel)
+            self.move_joints_clear(res.q)
             around = getattr(perceive, "around", None)  # a tracked target (robot.target_track) sees only itself
             T_new = self._match(around(T_est) if around is not None else perceive(), T_est)
             if T_new is not None:

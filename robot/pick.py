@@ -69,9 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="sim: scene seed")
     p.add_argument("--instances", type=int, default=3, help="sim: number of instances of the object")
     p.add_argument("--distractors", type=int, default=0, help="sim: number of other objects")
-    p.add_argument("--workspace", help="rtde: X0,X1,Y0,Y1,Z: the table area objects stand on (base frame, m; Z = "
-                                       "the table's height); the survey plans its views over it (default: it looks "
-                                       "from the start pose only)")
+    p.add_argument("--workspace", help="rtde: X0,X1,Y0,Y1,Z[,H]: the table area objects stand on (base frame, m; Z = "
+                                       "the table's height, H = the tallest thing on it, default 1.5 x the object's "
+                                       "height); the survey plans its views over it and joint moves keep the tool 5 cm "
+                                       "above Z + H (default: it looks from the start pose only)")
     p.add_argument("--clutter", action="store_true", help="sim: the instances stand in a row, touching or nearly "
                                                        "touching")
     p.add_argument("--scene-object", help="sim: fill the query scene with this object instead (a scene without "
@@ -92,6 +93,10 @@ def _override_frames(args, camera: CameraInfo, T_tool0_camera: np.ndarray) -> tu
     if args.handeye_file:
         T_tool0_camera = load_handeye_file(args.handeye_file)
     return camera, T_tool0_camera
+
+
+#: The tallest object the sim table may hold (the extinguisher standing, 22.3 cm): the sim workspace's max_height.
+SIM_TALLEST_M = 0.23
 
 
 def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
@@ -134,7 +139,7 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
     perception = Perception(okp, protos, card, camera, T_tool0_camera, table_z=table_z)
     return Setup(backend, card, perception, scene.T_tool0_tcp.copy(),
                  q_obs, world.truth, T_object_view, q_extra, [world.backend.close],
-                 workspace=sim_workspace(lay), tool=sim_tool_geometry(), robot_model=model,
+                 workspace=replace(sim_workspace(lay), max_height=SIM_TALLEST_M), tool=sim_tool_geometry(), robot_model=model,
                  elbow_min_z=world.elbow_min_z, survey_elevations=world.survey_elevations(),
                  view_candidates=world.view_candidates(T_object_view, float(card.size[2])))
 
@@ -213,15 +218,17 @@ def setup_rtde(args, okp, log: Callable[[str], None]) -> Setup:
 
 
 def parse_workspace(text: str) -> Workspace:
-    """'X0,X1,Y0,Y1,Z' (metres, base frame) -> Workspace; anything else is a one-line RobotError."""
+    """'X0,X1,Y0,Y1,Z[,H]' (metres, base frame; H the tallest thing on the table) -> Workspace; anything else is a
+    one-line RobotError."""
     try:
         v = [float(t) for t in text.split(",")]
     except ValueError:
         v = []
-    if len(v) != 5 or not np.isfinite(v).all() or v[0] >= v[1] or v[2] >= v[3]:
-        raise RobotError(f"--workspace '{text}': give X0,X1,Y0,Y1,Z in metres (base frame) with X0 < X1 and Y0 < Y1, "
-                         "e.g. 0.3,0.65,-0.3,0.3,0.0")
-    return Workspace((v[0], v[1]), (v[2], v[3]), v[4])
+    if (len(v) not in (5, 6) or not np.isfinite(v).all() or v[0] >= v[1] or v[2] >= v[3]
+            or (len(v) == 6 and not 0 < v[5] < 1.0)):
+        raise RobotError(f"--workspace '{text}': give X0,X1,Y0,Y1,Z[,H] in metres (base frame) with X0 < X1, Y0 < Y1 "
+                         "and 0 < H < 1 the height of the tallest thing on the table, e.g. 0.3,0.65,-0.3,0.3,0.0,0.25")
+    return Workspace((v[0], v[1]), (v[2], v[3]), v[4], v[5] if len(v) == 6 else None)
 
 
 def _fmt_pose(T: np.ndarray) -> str:
@@ -259,6 +266,11 @@ class PickRun:
             self.cfg.elbow_min_z = float(setup.elbow_min_z)
         if setup.view_candidates is not None:
             self.cfg.view_candidates = tuple(setup.view_candidates)
+        table_z = setup.perception.table_z if setup.perception.table_z is not None else (
+            setup.workspace.table_z if setup.workspace is not None else None)
+        if table_z is not None:  # joint moves keep the tool above the objects (PBVSConfig.clear_z)
+            tallest = setup.workspace.max_height if setup.workspace is not None else None
+            self.cfg.clear_z = float(table_z) + (1.5 * float(setup.card.size[2]) if tallest is None else tallest) + 0.05
         self.n_detect = 0
         if setup.tool is not None and setup.perception.tool_mask is None:
             setup.perception.tool_mask = tool_mask(setup.tool, setup.perception.camera,
@@ -324,9 +336,11 @@ class PickRun:
         table_z = perc.table_z if perc.table_z is not None else (self.s.workspace.table_z if self.s.workspace
                                                                   else None)
 
+        mover = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
+
         def move_to(q: np.ndarray) -> None:
             self.phase("survey", "")
-            self.s.backend.move_joints(q, 0.5, 1.0)
+            mover.move_joints_clear(q, 0.5, 1.0)
 
         sv = Surveyor(lambda: self.observe(self.survey_reproj_px), move_to, self._reach, self._relook_poses,
                       perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,

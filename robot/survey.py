@@ -128,6 +128,7 @@ class Workspace:
     x: tuple[float, float]
     y: tuple[float, float]
     table_z: float = 0.0
+    max_height: float | None = None  # the tallest thing that may stand on it (m): joint moves keep above it
 
 
 @dataclass

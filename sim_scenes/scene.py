@@ -123,7 +123,8 @@ class SimLayout:
     robot_model: str
     scale: float
     pedestal: float  # m: height of `base_link` above the table top
-    base_radius: float  # m: radius of the arm's base (and its pedestal); objects are kept off it
+    base_radius: float  # m: radius of the arm's base (and its pedestal)
+    sweep_radius: float = 0.0  # m: the shoulder's sweep about the base axis (its motor housing, low): no object within
 
     @property
     def workspace_x(self) -> tuple[float, float]:
@@ -161,7 +162,10 @@ def sim_layout(robot_model: str = "ur5") -> SimLayout:
     except RobotError as e:
         raise AnyOKPError(str(e)) from None
     scale = arm.reach / LAYOUT_REACH
-    return SimLayout(arm.name, scale, max(0.0, (1.0 - scale) * VIEW_HEIGHT), 1.5 * arm.radius[0])
+    # the shoulder-lift housing stands out shoulder_offset from the base axis, one upper-arm radius thick, at the
+    # shoulder's height: an object nearer the base than that is hit whenever the arm pans (seen in the pick bench)
+    sweep = arm.shoulder_offset + arm.radius[1] + 0.03
+    return SimLayout(arm.name, scale, max(0.0, (1.0 - scale) * VIEW_HEIGHT), 1.5 * arm.radius[0], sweep)
 
 
 def ur5_urdf_path() -> Path:
@@ -595,7 +599,7 @@ def _corners(rect: np.ndarray, xy: np.ndarray, yaw: float, margin: float) -> np.
 
 
 def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
-    """Separating-axis test of two convex quadrilaterals (4x2 corners)."""
+    """Separating-axis test of two convex polygons (N x 2 corners, in order)."""
     for poly in (a, b):
         edges = np.roll(poly, -1, axis=0) - poly
         normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1)
@@ -629,14 +633,15 @@ def _place(rng: np.random.Generator, rects: list[np.ndarray], yaws: list[float],
            T_world_base: np.ndarray, clutter: bool = False, layout: SimLayout | None = None) -> list[np.ndarray | None]:
     """Non-overlapping table poses (world) for objects with the given footprints and base-frame yaws, packed
     around a random centre: targets inside the layout's workspace, distractors also in a 10 cm band around it,
-    none on the robot's base. With `clutter` the targets stand in a row, each touching or nearly touching the one
+    none on the robot's base or where its shoulder sweeps. With `clutter` the targets stand in a row, each touching or nearly touching the one
     before. Targets that cannot fit raise; a distractor that cannot fit gets None (left out)."""
     layout = layout or sim_layout()
     lo = np.array([layout.workspace_x[0], layout.workspace_y[0]])
     hi = np.array([layout.workspace_x[1], layout.workspace_y[1]])
-    r = layout.base_radius
-    base = _corners(np.array([[-r, -r], [r, r]]), np.zeros(2), 0.0, 0.01)
-    for restart in range(20):
+    r = max(layout.base_radius, layout.sweep_radius) + 0.01
+    ang = np.arange(16) * (2 * np.pi / 16)  # a 16-gon around the disc of radius r (the sweep is round, not square)
+    base = (r / math.cos(np.pi / 16)) * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    for restart in range(60):
         centre = lo + (hi - lo) * (0.3 + 0.4 * rng.random(2))
         placed: list[np.ndarray] = [base]
         xys: list[np.ndarray | None] = []

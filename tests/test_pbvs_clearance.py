@@ -1,0 +1,129 @@
+"""PBVS joint moves keep the tool above the objects: a move whose straight joint path would sweep the tool low
+rises first, crosses at the clearance height and comes straight down (a recording fake arm, Pinocchio FK)."""
+import numpy as np
+import pytest
+
+from robot.backends.base import RobotBackend
+from robot.controller import Controller
+from robot.kinematics import URKinematics
+from types import SimpleNamespace
+from robot.pbvs import PBVSConfig, PBVSPicker, look_down_pose
+
+TABLE_Z = 0.0
+
+
+class KinArm(RobotBackend):
+    """Joints -> FK; joint moves jump to the target, linear moves solve IK for the target (recorded with the path's
+    tool heights so the test can see how low each move went)."""
+
+    def __init__(self, kin, ctrl, q):
+        self.kin, self.ctrl, self.q = kin, ctrl, np.array(q, float)
+        self.moves = []  # (kind, lowest tool z along the move)
+
+    def _low(self, q):
+        return min(self.kin.fk(q, "tcp")[2, 3], self.kin.fk(q, "tool0")[2, 3])
+
+    def joint_positions(self):
+        return self.q.copy()
+
+    def tcp_pose(self):
+        return self.kin.fk(self.q)
+
+    def move_joints(self, q, speed=0.5, accel=1.0):
+        qs = self.q[None] + np.linspace(0, 1, 40)[:, None] * (np.asarray(q) - self.q)[None]
+        self.moves.append(("joint", min(self._low(x) for x in qs)))
+        self.q = np.array(q, float)
+
+    def move_linear(self, T, speed=0.1, accel=0.5):
+        z0 = self._low(self.q)
+        res = self.ctrl.solve_ik(self.q, T, "tool0", max_steps=600)
+        assert res.converged
+        self.moves.append(("linear", min(z0, self._low(res.q))))  # straight line: lowest at one of its ends
+        self.q = res.q
+
+    def servo_joints(self, q, dt):
+        self.q = np.array(q, float)
+
+    def servo_stop(self): ...
+    def gripper_open(self): ...
+    def gripper_close(self): ...
+    def gripper_grasped(self): return False
+    def time(self): return 0.0
+    def stop(self): ...
+    def camera_frame(self): return np.zeros((480, 640, 3), np.uint8)
+    def camera_info(self): ...
+
+
+@pytest.fixture(scope="module")
+def setup():
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = 0.12
+    kin = URKinematics(T_tool0_tcp=T_tcp)
+    return kin, Controller(kin), SimpleNamespace(size=np.array([0.2, 0.07, 0.19]))  # a drill-sized box
+
+
+def low_q(picker, x, y):
+    """Joints with the TCP 4 cm above the table at (x, y), pointing down."""
+    T = look_down_pose(np.array([x, y, TABLE_Z + 0.04]), 0.0, np.array([0.0, -1.0, 0.0]))
+    res = picker.ik(T, "tcp")
+    assert res.converged
+    return res.q
+
+
+@pytest.mark.parametrize("clear", [True, False])
+def test_a_low_to_low_move_rises_crosses_high_and_comes_down(setup, clear):
+    kin, ctrl, card = setup
+    z = TABLE_Z + 1.5 * card.size[2] + 0.05
+    arm = KinArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
+    picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=z if clear else None), log=lambda s: None)
+    qa, qb = low_q(picker, 0.45, 0.25), low_q(picker, 0.45, -0.25)
+    arm.q, arm.moves = qa, []
+    picker.move_joints_clear(qb)
+    T_end = kin.fk(arm.q, "tcp")
+    np.testing.assert_allclose(T_end[:3, 3], kin.fk(qb, "tcp")[:3, 3], atol=2e-3)  # it ends where asked
+    if not clear:
+        assert [k for k, _ in arm.moves] == ["joint"]
+        return
+    assert [k for k, _ in arm.moves] == ["linear", "joint", "linear"]  # up, across, down
+    assert arm.moves[1][1] >= z - 1e-3  # the crossing stays at the clearance height
+
+
+def test_a_move_that_stays_high_is_one_joint_move(setup):
+    kin, ctrl, card = setup
+    arm = KinArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
+    picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=0.1), log=lambda s: None)
+    T = look_down_pose(np.array([0.45, -0.1, 0.45]), 0.0, np.array([0.0, -1.0, 0.0]))
+    q = picker.ik(T, "tcp").q
+    picker.move_joints_clear(q)
+    assert [k for k, _ in arm.moves] == ["joint"]
+
+
+def test_workspace_takes_the_tallest_height_or_refuses_it():
+    from robot.errors import RobotError
+    from robot.pick import parse_workspace
+
+    ws = parse_workspace("0.3,0.65,-0.3,0.3,0.0,0.25")
+    assert ws.x == (0.3, 0.65) and ws.max_height == 0.25
+    assert parse_workspace("0.3,0.65,-0.3,0.3,0.0").max_height is None
+    for bad in ("0.3,0.65,-0.3,0.3,0.0,-0.1", "0.3,0.65,-0.3,0.3,0.0,2", "0.3,0.65,-0.3,0.3"):
+        with pytest.raises(RobotError, match="X0,X1,Y0,Y1,Z\\[,H\\]"):
+            parse_workspace(bad)
+
+
+def test_sim_objects_stay_out_of_the_shoulder_sweep():
+    """No object is placed where the shoulder's motor housing passes when the arm pans (it knocked a hammer)."""
+    import mujoco
+
+    from sim_scenes import scene as S
+
+    lay = S.sim_layout("ur5")
+    assert lay.sweep_radius == pytest.approx(0.13585 + 0.054 + 0.03)
+    for seed in range(12):
+        sc = S.build_scene(S.SceneConfig(object="hammer", n_instances=4, distractors=2, seed=seed))
+        mujoco.mj_forward(sc.model, sc.data)
+        T_base_world = np.linalg.inv(sc.T_world_base)
+        for inst in sc.instances:
+            for g in range(sc.model.ngeom):
+                if sc.model.geom_bodyid[g] == inst.body_id:
+                    p = T_base_world @ np.r_[sc.data.geom_xpos[g], 1.0]
+                    assert np.abs(p[:2]).max() > lay.sweep_radius - 0.03, (seed, inst.name)
