@@ -177,7 +177,7 @@ def test_live_camera_lost_reconnects_then_gives_up(tmp_path):
 
     def opener(kind, target):
         opened.append(kind)
-        return FakeCamera(60) if len(opened) == 1 else (FakeCamera(20) if len(opened) == 2 else Unopened(0))
+        return FakeCamera(200) if len(opened) == 1 else (FakeCamera(20) if len(opened) == 2 else Unopened(0))
 
     src = stream.open_source("0", reconnects=2, reconnect_delay=0.05, opener=opener, log=open(os.devnull, "w"))
     out = tmp_path / "det.jsonl"
