@@ -208,22 +208,22 @@ if numba is not None:
         d_n, h, w = z.shape
         na = np.zeros((h, w), np.float32)
         npl = np.zeros((h, w), np.float32)
+        zero = np.zeros(w, np.float32)
         for y in numba.prange(h):
-            row = np.empty(w + 2, np.float32)
+            col = np.zeros(w + 2, np.float32)  # the 3-row sum, zero padded left and right
+            inner = col[1:w + 1]
+            left, mid, right = col[:w], col[1:w + 1], col[2:]
+            acc_a, acc_p = na[y], npl[y]
             for d in range(d_n):
+                up = z[d, y - 1] if y > 0 else zero
+                cen = z[d, y]
+                down = z[d, y + 1] if y + 1 < h else zero
                 for x in range(w):
-                    na[y, x] += z[d, y, x] * z[d, y, x]
-                for x in range(w + 2):
-                    row[x] = 0.0
-                for a in range(3):
-                    yy = y + a - 1
-                    if yy < 0 or yy >= h:
-                        continue
-                    for x in range(w):
-                        row[x + 1] += z[d, yy, x]
+                    acc_a[x] += cen[x] * cen[x]
+                    inner[x] = up[x] + cen[x] + down[x]
                 for x in range(w):
-                    m = (row[x] + row[x + 1] + row[x + 2]) / 9.0
-                    npl[y, x] += m * m
+                    m = (left[x] + mid[x] + right[x]) / np.float32(9.0)
+                    acc_p[x] += m * m
         for y in numba.prange(h):
             for x in range(w):
                 s = na[y, x]
