@@ -77,8 +77,8 @@ def pick_rows(models: list[str], objects: list[str], trials: int, seed0: int, lo
     from robot.pick import PickRun, setup_sim
 
     okp = AnyOKP(backbone="effnet_lite0")
-    rows = ["| model | object | trials | success | pose error mm (mean / max) | servo iterations | median wall s |",
-            "|---|---|---:|---:|---:|---:|---:|"]
+    rows = ["| model | object | trials | scene refused | success (of the scenes built) | pose error mm (mean / max) | "
+            "servo iterations | median wall s |", "|---|---|---:|---:|---:|---:|---:|---:|"]
     for obj in objects:
         for model in models:
             res = []
@@ -88,7 +88,8 @@ def pick_rows(models: list[str], objects: list[str], trials: int, seed0: int, lo
                 try:
                     setup = setup_sim(args, okp, lambda s: None)
                 except RobotError as e:
-                    res.append({"cause": "other", "reason": f"setup: {e}"})
+                    res.append({"cause": "other", "reason": f"setup: {e}", "refused": True})
+                    log(f"{model} {obj} seed {seed0 + t}: scene refused: {e}")
                     continue
                 try:
                     s = PickRun(setup, "nearest", 3, lambda s: None).run()
@@ -99,12 +100,13 @@ def pick_rows(models: list[str], objects: list[str], trials: int, seed0: int, lo
                 res.append(s)
                 log(f"{model} {obj} seed {seed0 + t}: {'ok' if s['cause'] is None else 'FAIL ' + s.get('reason', '')}"
                     f", err {s.get('ground_truth', {}).get('pose_error_mm', float('nan'))} mm")
-            ok = [r for r in res if r.get("cause") is None]
+            built = [r for r in res if not r.get("refused")]
+            ok = [r for r in built if r.get("cause") is None]
             err = [r["ground_truth"]["pose_error_mm"] for r in ok]
             it = [r.get("servo_iterations", 0) for r in ok]
             wall = [r["wall_time_s"] for r in res if "wall_time_s" in r]
             e = f"{np.mean(err):.1f} / {np.max(err):.1f}" if err else "-"
-            rows.append(f"| {model} | {obj} | {len(res)} | {100 * len(ok) / max(len(res), 1):.0f} % | {e} | "
+            rows.append(f"| {model} | {obj} | {len(res)} | {len(res) - len(built)} | {len(ok)}/{len(built)} | {e} | "
                         f"{np.mean(it) if it else 0:.1f} | {np.median(wall) if wall else 0:.1f} |")
     return rows
 
