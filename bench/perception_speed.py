@@ -23,12 +23,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import timm  # noqa: F401  (before anything that may open an EGL context, see tests/conftest.py)
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a checkout without `pip install -e .`
+
+import anyokp  # noqa: E402,F401  (before torch: it sets torch's OpenMP wait policy, see anyokp/__init__.py)
+import numpy as np  # noqa: E402
+import timm  # noqa: E402,F401  (before anything that may open an EGL context, see tests/conftest.py)
+import torch  # noqa: E402
 
 #: Support views per count: in-plane rotations of the one support image (the cost per view is that of a real view).
 ROTATIONS = {1: (0.0,), 3: (0.0, -45.0, 45.0), 5: (0.0, -30.0, 30.0, -60.0, 60.0),
