@@ -188,12 +188,22 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
         rms, subset, T = best_up
         if support_z is not None:
             z_fit = float((T_support_camera @ T)[2, 3])
-            if abs(z_fit - support_z) > support_tol_m:
-                return PoseEstimate(None, rms, [ids[i] for i in subset],
-                                    f"the pose is {100 * (z_fit - support_z):+.0f} cm off the support surface")
-            T, err = fit_upright(obj[subset], img[subset], K, dist, np.asarray(T_support_camera, float), T,
-                                 yaw_starts=1, z=support_z)
-            rms = float(np.sqrt(np.mean(err ** 2)))
+            off = abs(z_fit - support_z) > support_tol_m
+            if off or rms > max_reproj_px:
+                # Wrong keypoints (a neighbouring duplicate's) can lift or sink the free-height fit or spoil it;
+                # on the surface (3 DoF) the others may still agree: the first subset of >= 4 keypoints that
+                # fits within half of max_reproj_px stands (half: a mixed-up false instance must not pass).
+                found = _on_surface(obj, img, K, dist, np.asarray(T_support_camera, float), T_full, support_z,
+                                    0.5 * max_reproj_px)
+                if found is None and off:
+                    return PoseEstimate(None, rms, [ids[i] for i in subset],
+                                        f"the pose is {100 * (z_fit - support_z):+.0f} cm off the support surface")
+                if found is not None:
+                    rms, subset, T = found
+            else:
+                T, err = fit_upright(obj[subset], img[subset], K, dist, np.asarray(T_support_camera, float), T,
+                                     yaw_starts=1, z=support_z)
+                rms = float(np.sqrt(np.mean(err ** 2)))
     inliers = [ids[i] for i in subset]
     depths = (T[:3, :3] @ obj[subset].T).T[:, 2] + T[2, 3]
     if (depths <= 0).any():
@@ -203,6 +213,23 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
     if rms > max_reproj_px:
         return PoseEstimate(None, rms, inliers, f"reprojection error {rms:.1f} px exceeds {max_reproj_px} px")
     return PoseEstimate(T, rms, inliers, "")
+
+
+def _on_surface(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray, T_support_camera: np.ndarray,
+                T_init: np.ndarray, support_z: float, max_reproj_px: float):
+    """(rms, subset, T_camera_object) of the first keypoint subset (all, then leave one out, then leave two out,
+    always >= MIN_POINTS) whose 3-DoF fit on the surface reprojects within max_reproj_px; None when none does."""
+    n = len(obj)
+    for drop in range(0, min(2, n - MIN_POINTS) + 1):
+        fits = []
+        for sub in combinations(range(n), n - drop):
+            sub = np.array(sub)
+            T, err = fit_upright(obj[sub], img[sub], K, dist, T_support_camera, T_init, z=support_z)
+            fits.append((float(np.sqrt(np.mean(err ** 2))), sub, T))
+        rms, sub, T = min(fits, key=lambda f: f[0])
+        if rms <= max_reproj_px:
+            return rms, sub, T
+    return None
 
 
 def _subsets(sel: np.ndarray):

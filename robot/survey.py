@@ -384,19 +384,20 @@ class SurveyResult:
 
 
 class Surveyor:
-    """Visit the survey views, then re-look once at each spot where a detection was partial (border, tool, too few
-    keypoints, refused pose) from the support viewpoint; merge everything in the base frame."""
+    """Visit the survey views, then re-look at each spot where a detection was partial (border, tool, too few
+    keypoints, refused pose) from the support viewpoint, and once more from the next reachable view when that still
+    gives no pose there; merge everything in the base frame."""
 
     def __init__(self, observe: Callable[[], "object"], move_to: Callable[[np.ndarray], None], reach: Reach,
                  relook_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]], camera: CameraInfo,
                  mask: np.ndarray | None, card, table_z: float, T_object_view: np.ndarray | None = None,
-                 view_poses: list[np.ndarray] | None = None, border_px: int = 12, max_relooks: int = 6,
-                 log: Callable[[str], None] = lambda s: None) -> None:
+                 view_poses: list[np.ndarray] | None = None, border_px: int = 12, max_relooks: int = 8,
+                 tries_per_spot: int = 2, log: Callable[[str], None] = lambda s: None) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
         self.camera, self.card, self.table_z = camera, card, float(table_z)
         self.valid = valid_region(camera, mask, border_px)
         self.T_object_view, self.view_poses = T_object_view, view_poses
-        self.max_relooks, self.log = max_relooks, log
+        self.max_relooks, self.tries_per_spot, self.log = max_relooks, tries_per_spot, log
         self.size = np.asarray(card.size, float)
         self.radius = merge_radius(self.size)
 
@@ -446,18 +447,28 @@ class Surveyor:
             looked_at.append(spot)
             T_ov = nearest_view(self.view_poses, self.T_object_view, c.T_base_object, T_bc)
             T_bo = c.T_base_object if c.T_base_object is not None else pseudo_pose(spot, T_ov, T_bc, self.table_z)
-            q = next((q for q in (self.reach(T) for T in self.relook_poses(T_bo, T_ov)) if q is not None), None)
+            reachable = (q for q in (self.reach(T) for T in self.relook_poses(T_bo, T_ov)) if q is not None)
+            q = next(reachable, None)
             if q is None:
                 self.log(f"re-look at ({spot[0]:.2f}, {spot[1]:.2f}): no view of it is reachable")
                 continue
-            relooks += 1
-            self.log(f"re-look {relooks} at ({spot[0]:.2f}, {spot[1]:.2f}) m from its support view: {why}")
-            if relooks > 1:
-                self.move_to(q_seen)
-            self.move_to(q)
-            _, n = self._look(n_views + relooks, found, True)
-            n_det += n
-            q_high = q_seen
+            for attempt in range(self.tries_per_spot):  # the support view first, then the next reachable variant
+                if attempt and (q := next(reachable, None)) is None:
+                    break
+                if attempt and relooks >= self.max_relooks:
+                    break
+                relooks += 1
+                self.log(f"re-look {relooks} at ({spot[0]:.2f}, {spot[1]:.2f}) m "
+                         + (f"from its support view: {why}" if not attempt else "from another view: still no pose there"))
+                if relooks > 1:
+                    self.move_to(q_seen)
+                self.move_to(q)
+                _, n = self._look(n_views + relooks, found, True)
+                n_det += n
+                q_high = q_seen
+                if any(not f.partial and np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius
+                       for f in found):
+                    break
         if relooks and q_high is not None:
             self.move_to(q_high)
         return SurveyResult(order_left_to_right(found), n_det, n_views, relooks)

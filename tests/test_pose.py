@@ -153,3 +153,27 @@ def test_known_support_height_fixes_depth_and_refuses_floating_poses():
     assert np.mean(e3) < 0.6 * np.mean(e4)
     floating = estimate_pose(kp, P6, K, max_reproj_px=12, T_support_camera=T_base_cam, support_z=0.10)
     assert not floating.ok and "off the support surface" in floating.reason
+
+
+def test_two_wrong_keypoints_of_six_are_left_out_on_the_support():
+    """Two keypoints taken from a neighbouring duplicate spoil every free fit (leave-one-out included); with the
+    surface height known, the four right ones fit on it and the two are left out of the inliers."""
+    P6 = np.array([[0.1, 0.03, 0.15], [-0.1, 0.03, 0.16], [0, 0, 0.02], [0.05, -0.03, 0.1], [-0.06, -0.02, 0.03],
+                   [0.02, 0.035, 0.2]])
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = cv2.Rodrigues(np.array([-np.radians(135), 0, 0]))[0]
+    T_base_cam[:3, 3] = (0.0, -0.32, 0.42)
+    rng = np.random.default_rng(5)
+    T_base_obj = np.eye(4)
+    T_base_obj[:2, 3] = (0.02, -0.01)
+    for wrong in ((5, 4), (0, 1), (2, 3)):
+        uv = _project(np.linalg.inv(T_base_cam) @ T_base_obj, P6) + rng.normal(0, 1.0, (6, 2))
+        uv[wrong[0]] += (0.0, 90.0)
+        uv[wrong[1]] += (90.0, 0.0)
+        kp = {k: tuple(uv[k]) for k in range(6)}
+        assert not estimate_pose(kp, P6, K, max_reproj_px=4, T_support_camera=T_base_cam).ok
+        est = estimate_pose(kp, P6, K, max_reproj_px=4, T_support_camera=T_base_cam, support_z=0.0)
+        assert est.ok, (wrong, est.reason)
+        assert sorted(est.inliers) == sorted(set(range(6)) - set(wrong))
+        T = T_base_cam @ est.T_camera_object
+        assert np.linalg.norm(T[:3, 3] - T_base_obj[:3, 3]) < 0.005

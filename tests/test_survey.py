@@ -241,3 +241,25 @@ def test_surveyor_relooks_once_at_a_partial_detection_and_goes_back_up():
     assert [m[0] for m in moves] == [0.0, 1.0, 9.0, 0.0]  # views, the re-look, back up where it was seen
     assert [f.cand.T_base_object[1, 3] for f in res.found] == [0.05, -0.1]
     assert all(f.relooked for f in res.found)
+
+
+def test_surveyor_relooks_a_second_time_from_another_view_when_the_first_gives_no_pose():
+    """The support view's re-look sees the instance again without a pose (another duplicate's keypoints mixed in):
+    one more re-look from the next reachable view finds it whole; then the spot is done."""
+    from types import SimpleNamespace
+
+    from robot.survey import Surveyor
+
+    T_bc, T_bc2 = _down(0.5, 0.0, 0.5), _down(0.45, 0.0, 0.5)
+    T_a = np.eye(4)
+    T_a[:3, 3] = [0.5, 0.05, 0.0]
+    whole = {0: (300.0, 200.0), 1: (340, 200), 2: (340, 260), 3: (300, 260)}
+    refused = Candidate(Instance(keypoints=whole, score=0.4), PoseEstimate(None, 30.0, [], "the pose is +7 cm off the support surface"), None)
+    looks = iter([[refused], [refused], [_cand(whole, T_a)]])
+    moves = []
+    sv = Surveyor(lambda: SimpleNamespace(candidates=next(looks), T_base_camera=T_bc), moves.append,
+                  lambda T: np.full(6, 9.0 if T[0, 3] == 0.5 else 8.0), lambda T_bo, T_ov: [T_bc, T_bc2], CAM, None,
+                  SimpleNamespace(size=np.array([0.1, 0.06, 0.05]), keypoints_3d=np.zeros((4, 3))), 0.0)
+    res = sv.run([np.zeros(6)])
+    assert res.relooks == 2 and len(res.found) == 1 and res.found[0].relooked
+    assert [m[0] for m in moves] == [0.0, 9.0, 0.0, 8.0, 0.0]  # survey, support re-look, up, other view, up
