@@ -488,6 +488,8 @@ def _rtde_backend(args, limits):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry: collect board views with the robot (or read saved ones), solve and write the hand-eye file."""
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless sim: offscreen EGL, before anything loads MuJoCo
     from robot.errors import RobotError
     from robot.ur_models import add_robot_model_arg, resolve_robot_model
 
