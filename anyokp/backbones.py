@@ -112,7 +112,8 @@ class Backbone:
             "weights": self._weights_id,
         }
 
-    def extract(self, images: torch.Tensor, with_coarse: bool = False):
+    def extract(self, images: torch.Tensor, with_coarse: bool = False
+                ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
         """(B, 3, S, S) float RGB in [0, 1], S == input_size -> (B, D, 64, 64) float32 features on self.device;
         with_coarse: (features, the coarse map behind `coarse_channels` (B, hi - lo, h, w) or None)."""
         if not isinstance(images, torch.Tensor) or images.ndim != 4 or images.shape[1] != 3:
