@@ -164,7 +164,7 @@ def parse_keypoint_file(data: bytes, filename: str = "keypoints.json") -> Suppor
 
 
 class FeatureCache:
-    """A model's `features` memoised by image content: while the user moves keypoints and tries again, neither
+    """A model's `_features` (what learn and detect extract with) memoised by image content: while the user moves keypoints and tries again, neither
     the support image nor the query changes, so "Try" needs no backbone pass after the first."""
 
     def __init__(self, features: Callable, size: int = 4) -> None:
@@ -172,16 +172,16 @@ class FeatureCache:
         self._cache: dict[str, tuple] = {}
         self.hits = 0
 
-    def __call__(self, rgb: np.ndarray, timings: dict | None = None):
+    def __call__(self, rgb: np.ndarray, timings: dict | None = None, with_coarse: bool = False):
         a = np.ascontiguousarray(rgb)
-        key = f"{a.shape}{a.dtype}" + hashlib.sha1(a.data).hexdigest()
+        key = f"{a.shape}{a.dtype}{with_coarse}" + hashlib.sha1(a.data).hexdigest()
         if key in self._cache:
             self.hits += 1
             self._cache[key] = self._cache.pop(key)  # most recent last
             if timings is not None:
                 timings.update(backbone=0.0, objectness=0.0)
             return self._cache[key]
-        out = self._features(a, timings)
+        out = self._features(a, timings, with_coarse)
         self._cache[key] = out
         while len(self._cache) > self._size:
             self._cache.pop(next(iter(self._cache)))
@@ -293,7 +293,8 @@ class AnnotationSession:
             from .pipeline import AnyOKP
 
             self._model = AnyOKP(backbone=self.backbone, device=self.device, weights=self.weights, rotations=self.rotations)
-            self._model.features = FeatureCache(self._model.features)
+            # learn() and detect() both take their features from AnyOKP._features: memoise that one
+            self._model._features = FeatureCache(self._model._features)
         return self._model
 
     def try_detect(self, body: dict) -> tuple[bytes, dict]:

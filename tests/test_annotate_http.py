@@ -272,10 +272,10 @@ def test_try_learns_the_clicks_and_draws_detections(tmp_path):
         # keypoints moved, same images: no backbone pass, and the same answer as without the feature cache
         moved = body | {"keypoints": (kps + [[3, -2], [0, 0], [0, 0], [0, 0]]).tolist()}
         okp = srv.session._model
-        hits = okp.features.hits
+        hits = okp._features.hits
         cached = json.loads(_request(srv, "POST", "/api/try", moved)[2])
-        assert okp.features.hits == hits + 2  # support (learn) and query (detect) both from the cache
-        del okp.features  # the model's own method again
+        assert okp._features.hits == hits + 2  # support (learn) and query (detect) both from the cache
+        del okp._features  # the model's own method again
         srv.session._protos_key = None
         fresh = json.loads(_request(srv, "POST", "/api/try", moved)[2])
         assert cached["detection"] == fresh["detection"]
