@@ -397,7 +397,8 @@ class PickRun:
                                      "pose_base": _pose_json(cands[j].T_base_object)} for i, j in enumerate(order)]
             res = self.survey_result
             summary["survey"] = {"views": res.views, "relooks": res.relooks,
-                                 "covered": round(self.plan.covered, 4) if self.plan is not None else None}
+                                 "covered": round(self.plan.covered, 4) if self.plan is not None else None,
+                                 "unresolved_base": [np.round(p, 3).tolist() for p in res.unresolved]}
             if not n_det:
                 raise RobotError(f"no instance of '{self.s.card.name}' found: nothing to pick")
             picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
@@ -406,6 +407,10 @@ class PickRun:
             while True:
                 idx = select_instance(remaining, self.policy)
                 chosen = remaining[idx]
+                warn = self._index_warning(chosen.T_base_object, res) if isinstance(self.policy, int) else None
+                if warn:
+                    self.log(f"warning: {warn}")
+                    summary["warnings"] = summary.get("warnings", []) + [warn]
                 chosen_T = chosen.T_base_object
                 summary["chosen"] = {"detection_id": chosen.instance.id,
                                      "left_to_right_index": order.index(next(i for i, c in enumerate(cands)
@@ -446,6 +451,19 @@ class PickRun:
         summary["sim_time_s" if self.s.truth else "robot_time_s"] = round(self.s.backend.time() - t_sim0, 3)
         summary["wall_time_s"] = round(time.perf_counter() - t_wall, 3)
         return summary
+
+    def _index_warning(self, T_chosen: np.ndarray, res) -> str | None:
+        """A warning when something the survey saw but never posed lies left of the chosen instance (base y larger;
+        left to right is decreasing y): were it an instance, the index would count one more. Not a refusal: most
+        such spots are look-alike detections on posed instances or other objects (measured: refusing on them turned
+        7 of 10 right drill picks into refusals)."""
+        margin = 0.5 * float(np.min(self.s.card.size[:2]))
+        left = [p for p in res.unresolved if p[1] > T_chosen[1, 3] - margin]
+        if not left:
+            return None
+        p = max(left, key=lambda q: q[1])
+        return (f"instance index {self.policy} may be off by one: something at ({p[0]:.2f}, {p[1]:.2f}) m, left of or "
+                "beside it, was detected but never posed from any view")
 
     def _ground_truth(self, summary: dict, truth0, T_est: np.ndarray | None) -> None:
         """Sim only: pose error at grasp, lift of the chosen instance, motion of the others (never fed back)."""

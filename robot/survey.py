@@ -381,6 +381,9 @@ class SurveyResult:
     views: int
     relooks: int
     log_lines: list[str] = field(default_factory=list)
+    # base-frame (x, y, z) of spots where something was detected but never posed, re-looks included: an index
+    # counted left to right is uncertain past them
+    unresolved: list[np.ndarray] = field(default_factory=list)
 
 
 class Surveyor:
@@ -432,7 +435,7 @@ class Surveyor:
             if k == len(views) and not found and not pending and extra_joints and len(views) == len(survey_joints):
                 self.log("nothing seen: looking from the extra views too")
                 views += list(extra_joints)
-        n_views, relooks, looked_at = len(views), 0, []
+        n_views, relooks, looked_at, unresolved = len(views), 0, [], []
         q_high = views[-1] if views else None  # re-looks are low: go back up between them and after them, so no
         # joint move sweeps the tool from one low pose to another through the objects
         for spot, c, T_bc, why, q_seen in pending:
@@ -443,7 +446,8 @@ class Surveyor:
             if relooks >= self.max_relooks:
                 self.log(f"re-look limit ({self.max_relooks}) reached: a detection at ({spot[0]:.2f}, {spot[1]:.2f}) "
                          "is left unchecked")
-                break
+                unresolved.append(spot)
+                continue
             looked_at.append(spot)
             T_ov = nearest_view(self.view_poses, self.T_object_view, c.T_base_object, T_bc)
             T_bo = c.T_base_object if c.T_base_object is not None else pseudo_pose(spot, T_ov, T_bc, self.table_z)
@@ -451,6 +455,7 @@ class Surveyor:
             q = next(reachable, None)
             if q is None:
                 self.log(f"re-look at ({spot[0]:.2f}, {spot[1]:.2f}): no view of it is reachable")
+                unresolved.append(spot)
                 continue
             for attempt in range(self.tries_per_spot):  # the support view first, then the next reachable variant
                 if attempt and (q := next(reachable, None)) is None:
@@ -469,6 +474,12 @@ class Surveyor:
                 if any(not f.partial and np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius
                        for f in found):
                     break
+            if not any(not f.partial and np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius
+                       for f in found):
+                unresolved.append(spot)
         if relooks and q_high is not None:
             self.move_to(q_high)
-        return SurveyResult(order_left_to_right(found), n_det, n_views, relooks)
+        # a spot that another instance's pose now explains (found there, even partly in view) is not unresolved
+        unresolved = [p for p in unresolved
+                      if not any(np.linalg.norm(f.cand.T_base_object[:2, 3] - p[:2]) < self.radius for f in found)]
+        return SurveyResult(order_left_to_right(found), n_det, n_views, relooks, unresolved=unresolved)
