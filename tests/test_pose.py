@@ -131,12 +131,18 @@ def test_upright_fit_steadier_than_full_pnp_on_four_noisy_points():
     assert worst_up < 0.015
 
 
-def test_known_support_height_fixes_depth_and_refuses_floating_poses():
+def _six_points_seen_from_above() -> tuple[np.ndarray, np.ndarray]:
+    """A 6-keypoint object (object frame, m) and a camera 45 deg above the table looking at it (base frame)."""
     P6 = np.array([[0.1, 0.03, 0.15], [-0.1, 0.03, 0.16], [0, 0, 0.02], [0.05, -0.03, 0.1], [-0.06, -0.02, 0.03],
                    [0.02, 0.035, 0.2]])
     T_base_cam = np.eye(4)
     T_base_cam[:3, :3] = cv2.Rodrigues(np.array([-np.radians(135), 0, 0]))[0]
     T_base_cam[:3, 3] = (0.0, -0.32, 0.42)
+    return P6, T_base_cam
+
+
+def test_known_support_height_fixes_depth_and_refuses_floating_poses():
+    P6, T_base_cam = _six_points_seen_from_above()
     rng = np.random.default_rng(2)
     e4, e3 = [], []
     for _ in range(10):
@@ -158,11 +164,7 @@ def test_known_support_height_fixes_depth_and_refuses_floating_poses():
 def test_two_wrong_keypoints_of_six_are_left_out_on_the_support():
     """Two keypoints taken from a neighbouring duplicate spoil every free fit (leave-one-out included); with the
     surface height known, the four right ones fit on it and the two are left out of the inliers."""
-    P6 = np.array([[0.1, 0.03, 0.15], [-0.1, 0.03, 0.16], [0, 0, 0.02], [0.05, -0.03, 0.1], [-0.06, -0.02, 0.03],
-                   [0.02, 0.035, 0.2]])
-    T_base_cam = np.eye(4)
-    T_base_cam[:3, :3] = cv2.Rodrigues(np.array([-np.radians(135), 0, 0]))[0]
-    T_base_cam[:3, 3] = (0.0, -0.32, 0.42)
+    P6, T_base_cam = _six_points_seen_from_above()
     rng = np.random.default_rng(5)
     T_base_obj = np.eye(4)
     T_base_obj[:2, 3] = (0.02, -0.01)
