@@ -351,11 +351,32 @@ def merge_radius(size: np.ndarray) -> float:
     return max(0.02, 0.45 * float(min(size[0], size[1])))
 
 
-def merge(found: list[Found], new: Found, radius: float) -> Found:
-    """Add a posed observation, or replace the estimate it duplicates when it is better; returns the kept entry."""
+def footprint_overlap(T_a: np.ndarray, T_b: np.ndarray, size: np.ndarray) -> float:
+    """Shared area of two estimates' table footprints (size[0] x size[1] about each pose, base-frame x-y) over
+    one footprint's area: ~1 for two estimates of one object, ~0 for neighbours (solid objects cannot overlap)."""
+    import cv2
+
+    def rect(T):
+        yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+        return ((float(T[0, 3]), float(T[1, 3])), (float(size[0]), float(size[1])), float(yaw))
+
+    kind, pts = cv2.rotatedRectangleIntersection(rect(T_a), rect(T_b))
+    if kind == cv2.INTERSECT_NONE or pts is None or len(pts) < 3:
+        return 0.0
+    return float(cv2.contourArea(cv2.convexHull(pts.astype(np.float32)))) / max(float(size[0] * size[1]), 1e-12)
+
+
+def merge(found: list[Found], new: Found, radius: float, size: np.ndarray | None = None,
+          min_overlap: float = 0.5) -> Found:
+    """Add a posed observation, or replace the estimate it duplicates when it is better; returns the kept entry.
+    Duplicates: centres within `radius`, or (with `size`) footprints sharing more than `min_overlap` of their area
+    (a long object's two estimates can lie farther apart than the radius along its length)."""
     p = new.cand.T_base_object[:3, 3]
-    d = [np.linalg.norm(f.cand.T_base_object[:3, 3] - p) for f in found]
-    if not d or min(d) >= radius:
+    d = np.array([np.linalg.norm(f.cand.T_base_object[:3, 3] - p) for f in found])
+    if size is not None and len(d):
+        ov = np.array([footprint_overlap(f.cand.T_base_object, new.cand.T_base_object, size) for f in found])
+        d = np.where(ov > min_overlap, np.minimum(d, 0.0), d)
+    if not len(d) or d.min() >= radius:
         found.append(new)
         return new
     f = found[int(np.argmin(d))]
@@ -364,6 +385,25 @@ def merge(found: list[Found], new: Found, radius: float) -> Found:
         f.cand, f.partial = new.cand, new.partial
     f.relooked = f.relooked or new.relooked
     return f
+
+
+def drop_overlapping(found: list[Found], size: np.ndarray, max_overlap: float = 0.3,
+                     log: Callable[[str], None] = lambda s: None) -> list[Found]:
+    """Solid objects cannot overlap: of two estimates whose footprints share more than `max_overlap` of their area
+    (but were not merged as one), keep the better supported one (more views, then the lower reprojection error),
+    typically a false instance made of two touching neighbours' keypoints."""
+    ranked = sorted(found, key=lambda f: (-len(f.views), float(f.cand.pose.reproj_error_px)))
+    kept: list[Found] = []
+    for f in ranked:
+        clash = next((k for k in kept if footprint_overlap(k.cand.T_base_object, f.cand.T_base_object, size)
+                      > max_overlap), None)
+        if clash is None:
+            kept.append(f)
+        else:
+            p, q = f.cand.T_base_object[:2, 3], clash.cand.T_base_object[:2, 3]
+            log(f"dropped the estimate at ({p[0]:.2f}, {p[1]:.2f}) m ({len(f.views)} view(s)): its footprint overlaps "
+                f"the one at ({q[0]:.2f}, {q[1]:.2f}) m ({len(clash.views)} view(s))")
+    return [f for f in found if any(f is k for k in kept)]
 
 
 def order_left_to_right(found: list[Found]) -> list[Found]:
@@ -412,7 +452,7 @@ class Surveyor:
         for c in obs.candidates:
             why = partial_reason(c, self.valid, self.card.keypoints_3d, obs.T_base_camera, self.camera.K, self.size)
             if c.T_base_object is not None:
-                merge(found, Found(c, [view_id], why, relooked), self.radius)
+                merge(found, Found(c, [view_id], why, relooked), self.radius, self.size)
             if why:
                 spot = spot_on_table(c, obs.T_base_camera, self.camera, self.table_z + 0.5 * float(self.size[2]))
                 if spot is not None:
@@ -482,4 +522,5 @@ class Surveyor:
         # a spot that another instance's pose now explains (found there, even partly in view) is not unresolved
         unresolved = [p for p in unresolved
                       if not any(np.linalg.norm(f.cand.T_base_object[:2, 3] - p[:2]) < self.radius for f in found)]
+        found = drop_overlapping(found, self.size, log=self.log)
         return SurveyResult(order_left_to_right(found), n_det, n_views, relooks, unresolved=unresolved)

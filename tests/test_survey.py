@@ -288,3 +288,43 @@ def test_a_spot_never_posed_is_unresolved_and_warns_an_index_pick_to_its_right()
     right[1, 3], left[1, 3] = spot[1] - 0.15, spot[1] + 0.15
     assert "instance index 1 may be off by one: something at" in PickRun._index_warning(run, right, res)
     assert PickRun._index_warning(run, left, res) is None  # nothing unposed to its left: the count holds
+
+
+def test_merge_joins_a_long_objects_estimates_along_its_length_but_not_touching_neighbours():
+    """Two estimates of one screwdriver 3 cm apart along its length (over the 2.1 cm merge radius) are one
+    instance (their footprints share ~88 %); a neighbour touching it side by side stays a second instance."""
+    from robot.survey import Found, merge, merge_radius
+
+    size = np.array([0.24, 0.046, 0.042])
+    def found_at(x, y):
+        T = np.eye(4)
+        T[:3, 3] = [x, y, 0.0]
+        return Found(_cand({0: (1.0, 1.0)}, T), [1], "")
+    found = []
+    merge(found, found_at(0.50, 0.0), merge_radius(size), size)
+    merge(found, found_at(0.53, 0.0), merge_radius(size), size)
+    assert len(found) == 1 and found[0].views == [1]
+    merge(found, found_at(0.50, 0.048), merge_radius(size), size)
+    assert len(found) == 2
+    merge(found, found_at(0.53, 0.0), merge_radius(size))  # without the footprint: 3 cm apart is two
+    assert len(found) == 3
+
+
+def test_an_estimate_overlapping_a_better_supported_one_is_dropped():
+    """Between two touching screwdrivers (footprints apart) a one-view estimate straddles them, sharing ~48 % of
+    its footprint with one: solid objects cannot overlap, so the one-view estimate goes; the neighbours stay."""
+    from robot.survey import Found, drop_overlapping
+
+    size = np.array([0.24, 0.046, 0.042])
+    def est(x, y, yaw, views, reproj):
+        T = np.eye(4)
+        c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+        T[:2, :2] = [[c, -s], [s, c]]
+        T[:2, 3] = [x, y]
+        return Found(Candidate(Instance({0: (1.0, 1.0)}, 0.6), PoseEstimate(np.eye(4), reproj, [0], ""), T), views, "")
+    a, b, c = (est(0.521, -0.015, -75.9, [2, 3, 5], 2.0), est(0.487, -0.040, -85.6, [8], 14.5),
+               est(0.466, -0.054, -74.1, [2, 3, 6], 3.4))
+    logged = []
+    assert drop_overlapping([a, b, c], size, log=logged.append) == [a, c]
+    assert "dropped the estimate at (0.49, -0.04) m (1 view(s))" in logged[0]
+    assert drop_overlapping([a, c], size) == [a, c]
