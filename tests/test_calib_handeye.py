@@ -12,7 +12,8 @@ from calib.boards import board_image, parse_board_spec, warp_board_view
 from calib.handeye import (BoardView, CollectConfig, ViewCollector, calibrate_hand_eye, check_rotation_diversity,
                            hand_eye_residual,
                            look_at, pink_ik, plan_camera_views, solve_hand_eye, write_handeye_file)
-from robot.backends.base import CameraInfo, RobotBackend
+from fakes.kinematic_arm import KinematicArm
+from robot.backends.base import CameraInfo
 from robot.kinematics import UR5Kinematics
 from robot.objects import load_handeye_file
 
@@ -92,18 +93,12 @@ def test_planned_views_face_the_board_and_are_diverse():
         plan_camera_views(SPEC.center, 2)
 
 
-class FakeArm(RobotBackend):
+class FakeArm(KinematicArm):
     """Joints -> Pinocchio FK; the wrist camera (mounted at X_TRUE) sees the board through an exact homography."""
 
     def __init__(self, q, board=B_TRUE):
         self.kin, self.q, self.board, self.img = UR5Kinematics(), np.array(q, float), board, board_image(SPEC, 100)
         self.moves = []
-
-    def joint_positions(self):
-        return self.q.copy()
-
-    def tcp_pose(self):
-        return self.kin.fk(self.q)
 
     def move_joints(self, q, speed=0.5, accel=1.0):
         self.moves.append(np.array(q, float))
@@ -112,15 +107,6 @@ class FakeArm(RobotBackend):
     def move_linear(self, T, speed=0.1, accel=0.5):
         raise AssertionError("the hand-eye collector moves in joint space")
 
-    def servo_joints(self, q, dt):
-        self.q = np.array(q, float)
-
-    def servo_stop(self): ...
-    def gripper_open(self): ...
-    def gripper_close(self): ...
-    def gripper_grasped(self): return False
-    def time(self): return 0.0
-    def stop(self): ...
 
     def camera_frame(self):
         return warp_board_view(self.img, K, np.linalg.inv(self.tcp_pose() @ X_TRUE) @ self.board, 640, 480)

@@ -1,18 +1,19 @@
 """PBVS joint moves keep the tool above the objects: a move whose straight joint path would sweep the tool low
 rises first, crosses at the clearance height and comes straight down (a recording fake arm, Pinocchio FK)."""
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
-from robot.backends.base import RobotBackend
+from fakes.kinematic_arm import KinematicArm
 from robot.controller import Controller
 from robot.kinematics import URKinematics
-from types import SimpleNamespace
 from robot.pbvs import PBVSConfig, PBVSPicker, look_down_pose
 
 TABLE_Z = 0.0
 
 
-class KinArm(RobotBackend):
+class KinArm(KinematicArm):
     """Joints -> FK; joint moves jump to the target, linear moves solve IK for the target (recorded with the path's
     tool heights so the test can see how low each move went)."""
 
@@ -22,12 +23,6 @@ class KinArm(RobotBackend):
 
     def _low(self, q):
         return min(self.kin.fk(q, "tcp")[2, 3], self.kin.fk(q, "tool0")[2, 3])
-
-    def joint_positions(self):
-        return self.q.copy()
-
-    def tcp_pose(self):
-        return self.kin.fk(self.q)
 
     def move_joints(self, q, speed=0.5, accel=1.0):
         qs = self.q[None] + np.linspace(0, 1, 40)[:, None] * (np.asarray(q) - self.q)[None]
@@ -41,15 +36,6 @@ class KinArm(RobotBackend):
         self.moves.append(("linear", min(z0, self._low(res.q))))  # straight line: lowest at one of its ends
         self.q = res.q
 
-    def servo_joints(self, q, dt):
-        self.q = np.array(q, float)
-
-    def servo_stop(self): ...
-    def gripper_open(self): ...
-    def gripper_close(self): ...
-    def gripper_grasped(self): return False
-    def time(self): return 0.0
-    def stop(self): ...
     def camera_frame(self): return np.zeros((480, 640, 3), np.uint8)
     def camera_info(self): ...
 
