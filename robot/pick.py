@@ -359,7 +359,8 @@ class PickRun:
         for i, (f, c) in enumerate(zip(res.found, out)):
             self.log(f"  [{i}] {_fmt_pose(c.T_base_object)}, score {c.instance.score:.2f}, "
                      f"{len(c.instance.keypoints)} keypoints, reproj {c.pose.reproj_error_px:.1f} px, "
-                     f"views {','.join(map(str, f.views))}" + (f" ({f.partial})" if f.partial else ""))
+                     f"views {','.join(map(str, f.views))}" + (f" ({f.partial})" if f.partial else "")
+                     + (" (posed by the views together)" if f.multiview else ""))
         return out, res.detections
 
     def _safe_retreat(self) -> None:
@@ -398,7 +399,8 @@ class PickRun:
             res = self.survey_result
             summary["survey"] = {"views": res.views, "relooks": res.relooks,
                                  "covered": round(self.plan.covered, 4) if self.plan is not None else None,
-                                 "unresolved_base": [np.round(p, 3).tolist() for p in res.unresolved]}
+                                 "unresolved_base": [np.round(p, 3).tolist() for p in res.unresolved],
+                                 "posed_by_views": sum(f.multiview for f in res.found)}
             if not n_det:
                 raise RobotError(f"no instance of '{self.s.card.name}' found: nothing to pick")
             picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)

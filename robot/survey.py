@@ -15,10 +15,13 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from anyokp.types import Instance
+
 from .backends.base import CameraInfo
 from .errors import RobotError
+from .multiview_pose import MultiViewPose, Sighting, fit_instances
 from .pbvs import look_at
-from .pose import MIN_POINTS
+from .pose import MIN_POINTS, PoseEstimate
 from .select import Candidate
 
 Reach = Callable[[np.ndarray], "np.ndarray | None"]  # T_base_camera -> joints that put the camera there, or None
@@ -339,6 +342,7 @@ class Found:
     views: list[int]
     partial: str
     relooked: bool = False
+    multiview: bool = False  # posed by several views together (robot.multiview_pose), no single view posed it
 
     def quality(self) -> tuple:
         return (self.cand.T_base_object is not None, not self.partial, len(self.cand.instance.keypoints),
@@ -364,6 +368,13 @@ def footprint_overlap(T_a: np.ndarray, T_b: np.ndarray, size: np.ndarray) -> flo
     if kind == cv2.INTERSECT_NONE or pts is None or len(pts) < 3:
         return 0.0
     return float(cv2.contourArea(cv2.convexHull(pts.astype(np.float32)))) / max(float(size[0] * size[1]), 1e-12)
+
+
+def on_footprint(p: np.ndarray, T_base_object: np.ndarray, size: np.ndarray, margin: float = 0.01) -> bool:
+    """Whether base-frame point p lies over an estimate's table footprint (size[0] x size[1], plus `margin`): a
+    spot of mixed keypoints there is that instance's, whatever its centroid says."""
+    d = np.asarray(T_base_object, float)[:2, :2].T @ (np.asarray(p, float)[:2] - T_base_object[:2, 3])
+    return bool(np.all(np.abs(d) <= 0.5 * np.asarray(size, float)[:2] + margin))
 
 
 def merge(found: list[Found], new: Found, radius: float, size: np.ndarray | None = None,
@@ -426,6 +437,31 @@ class SurveyResult:
     unresolved: list[np.ndarray] = field(default_factory=list)
 
 
+def unexplained(candidates: list[Candidate], T_base_camera: np.ndarray, view_id: int) -> list[Sighting]:
+    """One view's keypoints that no pose explains: every keypoint of an unposed detection, the keypoints a posed
+    one left out of its fit (often a touching neighbour's)."""
+    out = []
+    for c in candidates:
+        used = set(c.pose.inliers) if c.T_base_object is not None else set()
+        kp = {k: uv for k, uv in c.instance.keypoints.items() if k not in used}
+        if kp:
+            out.append(Sighting(kp, np.asarray(T_base_camera, float), view_id, float(c.instance.score)))
+    return out
+
+
+def multiview_found(m: MultiViewPose, sightings: list[Sighting], relooked_from: int) -> Found:
+    """A multi-view pose as a survey entry: its keypoints as the sighting that gives most of them saw them."""
+    by_sighting: dict[int, dict[int, tuple[float, float]]] = {}
+    for s, k in m.inliers:
+        by_sighting.setdefault(s, {})[k] = sightings[s].keypoints[k]
+    best = max(by_sighting, key=lambda s: len(by_sighting[s]))
+    score = float(np.mean([sightings[s].score for s in by_sighting]))
+    inst = Instance(keypoints=dict(sorted(by_sighting[best].items())), score=score)
+    T_co = np.linalg.inv(sightings[best].T_base_camera) @ m.T_base_object
+    cand = Candidate(inst, PoseEstimate(T_co, m.rms_px, m.keypoint_ids, ""), m.T_base_object)
+    return Found(cand, m.views, "", any(v >= relooked_from for v in m.views), multiview=True)
+
+
 class Surveyor:
     """Visit the survey views, then re-look at each spot where a detection was partial (border, tool, too few
     keypoints, refused pose) from the support viewpoint, and once more from the next reachable view when that still
@@ -443,12 +479,15 @@ class Surveyor:
         self.max_relooks, self.tries_per_spot, self.log = max_relooks, tries_per_spot, log
         self.size = np.asarray(card.size, float)
         self.radius = merge_radius(self.size)
+        self.sightings: list[Sighting] = []  # every view's keypoints that no pose explains, for the multi-view fit
+        self._first_relook = 1 << 30
 
     def _look(self, view_id: int, found: list[Found], relooked: bool) -> tuple[list, int]:
         """One observation merged into `found`; returns (partial detections as (spot, candidate, T_base_camera),
         number of detections)."""
         obs = self.observe()
         partial = []
+        self.sightings += unexplained(obs.candidates, obs.T_base_camera, view_id)
         for c in obs.candidates:
             why = partial_reason(c, self.valid, self.card.keypoints_3d, obs.T_base_camera, self.camera.K, self.size)
             if c.T_base_object is not None:
@@ -459,8 +498,29 @@ class Surveyor:
                     partial.append((spot, c, obs.T_base_camera, why))
         return partial, len(obs.candidates)
 
+    def _posed_by_views(self, found: list[Found]) -> list[Found]:
+        """Instances no single view posed, posed by the views' unexplained keypoints together (multiview_pose); one
+        that lands on an instance already found (centre within the merge radius or footprints overlapping) is that
+        instance's leftovers, not a new one."""
+        if not self.sightings:
+            return []
+        K, dist = np.asarray(self.camera.K, float), self.camera.dist
+        out: list[Found] = []
+        for m in fit_instances(self.sightings, self.card.keypoints_3d, K, dist, self.table_z):
+            p = m.T_base_object[:3, 3]
+            if any(np.linalg.norm(f.cand.T_base_object[:2, 3] - p[:2]) < self.radius
+                   or footprint_overlap(f.cand.T_base_object, m.T_base_object, self.size) > 0.3
+                   for f in found + out):
+                continue
+            yaw = np.degrees(np.arctan2(m.T_base_object[1, 0], m.T_base_object[0, 0]))
+            self.log(f"posed from {len(m.views)} views together (no single view posed it): ({p[0]:.3f}, "
+                     f"{p[1]:.3f}) m, yaw {yaw:.1f} deg, keypoints {m.keypoint_ids}, reproj {m.rms_px:.1f} px")
+            out.append(multiview_found(m, self.sightings, self._first_relook))
+        return out
+
     def run(self, survey_joints: list[np.ndarray], extra_joints: list[np.ndarray] | None = None) -> SurveyResult:
         found: list[Found] = []
+        self.sightings = []
         pending: list = []
         n_det = 0
         views = list(survey_joints)
@@ -476,6 +536,7 @@ class Surveyor:
                 self.log("nothing seen: looking from the extra views too")
                 views += list(extra_joints)
         n_views, relooks, looked_at, unresolved = len(views), 0, [], []
+        self._first_relook = n_views + 1  # view ids above the survey's are re-looks
         q_high = views[-1] if views else None  # re-looks are low: go back up between them and after them, so no
         # joint move sweeps the tool from one low pose to another through the objects
         for spot, c, T_bc, why, q_seen in pending:
@@ -519,8 +580,10 @@ class Surveyor:
                 unresolved.append(spot)
         if relooks and q_high is not None:
             self.move_to(q_high)
+        found = drop_overlapping(found, self.size, log=self.log)
+        found += self._posed_by_views(found)
         # a spot that another instance's pose now explains (found there, even partly in view) is not unresolved
         unresolved = [p for p in unresolved
-                      if not any(np.linalg.norm(f.cand.T_base_object[:2, 3] - p[:2]) < self.radius for f in found)]
-        found = drop_overlapping(found, self.size, log=self.log)
+                      if not any(np.linalg.norm(f.cand.T_base_object[:2, 3] - p[:2]) < self.radius
+                                 or on_footprint(p, f.cand.T_base_object, self.size) for f in found)]
         return SurveyResult(order_left_to_right(found), n_det, n_views, relooks, unresolved=unresolved)
