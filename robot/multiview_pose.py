@@ -157,25 +157,26 @@ def upright_T(x: np.ndarray, table_z: float) -> np.ndarray:
 def _one_per_keypoint(r: np.ndarray, p: Pooled, inl: np.ndarray) -> np.ndarray:
     """The inliers with one observation per (view, keypoint): of two detections of one view that both hold keypoint
     k near the pose, the closer one counts (the other is a neighbour's)."""
-    keep = inl.copy()
     idx = np.flatnonzero(inl)
-    key = p.view[idx] * 1000 + p.ids[idx]
-    order = idx[np.lexsort((r[idx], key))]
-    first = np.r_[True, np.diff(p.view[order] * 1000 + p.ids[order]) != 0]
-    keep[:] = False
+    order = idx[np.lexsort((r[idx], p.ids[idx], p.view[idx]))]
+    v, k = p.view[order], p.ids[order]
+    first = np.r_[True, (np.diff(v) != 0) | (np.diff(k) != 0)]
+    keep = np.zeros_like(inl)
     keep[order[first]] = True
     return keep
 
 
 def fit_instances(sightings: list[Sighting], kp3d: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
                   table_z: float, tol_px: float = 12.0, max_rms_px: float = 8.0, min_keypoints: int = MIN_POINTS,
-                  min_views: int = 2, min_per_view: int = 2, max_rounds: int = 8) -> list[MultiViewPose]:
+                  min_views: int = 2, min_per_view: int = 2, max_rounds: int = 8,
+                  max_hypotheses: int = 20000) -> list[MultiViewPose]:
     """Upright poses that several views' unexplained keypoints agree on, best supported first.
 
     Greedy RANSAC: the pose with the most observations within tol_px is refined on them (twice, re-deciding the
     inliers), kept when at least `min_views` views each give `min_per_view` of its keypoints, `min_keypoints`
     different keypoints are among them and their RMS reprojection error is at most max_rms_px; its observations are
-    then spent and the next is sought, for at most `max_rounds` rounds."""
+    then spent and the next is sought, for at most `max_rounds` rounds. Past `max_hypotheses` pair hypotheses a
+    fixed random sample of them is scored (memory: the score table is hypotheses x observations)."""
     K = np.asarray(K, float)
     if not sightings:
         return []
@@ -185,6 +186,8 @@ def fit_instances(sightings: list[Sighting], kp3d: np.ndarray, K: np.ndarray, di
     hyp = pair_hypotheses(lift(p, kp3d, K, table_z), p.ids, kp3d)
     if not len(hyp):
         return []
+    if len(hyp) > max_hypotheses:
+        hyp = hyp[np.random.default_rng(0).choice(len(hyp), max_hypotheses, replace=False)]
     R = residuals_px(hyp, p, kp3d, K, table_z)  # (H, N)
     free = np.ones(len(p.ids), bool)
     out: list[MultiViewPose] = []
