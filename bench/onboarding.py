@@ -2,6 +2,9 @@
 and pick success with the onboarded card + prototypes next to the exact card, on the same seeds.
 
     python bench/onboarding.py [--objects drill hammer] [--views 6] [--trials 20] [--seed0 1000] [--out DIR]
+                               [--scene-seeds 0 23 41] [--no-picks]
+
+Each --scene-seeds value onboards the object once more in that scene (its yaw and appearance); picks use the first.
 
 Onboarding uses only the first view's projected keypoints (the stand-in for a user's clicks), with
 --drop-unconfirmed (a keypoint no second view confirms is left out, as a user told so would rerun); the grasp handed to
@@ -58,6 +61,8 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=6)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seed0", type=int, default=1000)
+    ap.add_argument("--scene-seeds", type=int, nargs="+", default=[0],
+                    help="onboard each object in these scene seeds (picks use the first one's card)")
     ap.add_argument("--out", default=None, help="keep the onboarded folders here (default: a temp folder)")
     ap.add_argument("--backbone", default="effnet_lite0")
     ap.add_argument("--no-picks", action="store_true", help="onboard and score keypoints_3d only")
@@ -73,43 +78,65 @@ def main() -> int:
     root.mkdir(parents=True, exist_ok=True)
     rows = []
     for obj in args.objects:
-        d = root / obj
-        t0 = time.perf_counter()
-        js = root / f"{obj}.json"
-        rc = 0
-        if not (args.reuse and js.is_file() and (d / "card.yaml").is_file()):
-            rc = onboard(["--object", obj, "--out", str(d), "--views", str(args.views), "--overwrite", "--json", str(js),
-                          "--drop-unconfirmed"])
-        t_on = time.perf_counter() - t0
-        if rc != 0:
-            rows.append((obj, "onboarding failed", rc))
+        for k, scene_seed in enumerate(args.scene_seeds):
+            rows.append(bench_one(args, okp, root, obj, scene_seed, picks=not args.no_picks and k == 0,
+                                  onboard=onboard, run_trials=run_trials, log=log))
+    print(f"\nOnboarding ({args.backbone}, {args.views} views asked, picks on seeds {args.seed0}.."
+          f"{args.seed0 + args.trials - 1}, nearest policy)\n")
+    print("| object | scene seed | keypoints | views used | kp3d mean mm | kp3d max mm | pick exact card | pick onboarded "
+          "| onboard s |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    met = 0
+    for r in rows:
+        if "error" in r:
+            print(f"| {r['object']} | {r['seed']} | exit {r['rc']}: {r['error']} | | | | | | |")
             continue
-        summ = json.loads(js.read_text())
+        met += r["mean_mm"] <= 2.0 and r["max_mm"] <= 5.0
+        pct = lambda v: "" if np.isnan(v) else f"{100 * v:.0f} %"  # noqa: E731
+        print(f"| {r['object']} | {r['seed']} | {r['keypoints']} | {r['views']} | {r['mean_mm']:.2f} | {r['max_mm']:.2f} "
+              f"| {pct(r['exact'])} | {pct(r['onboarded'])} | {r['seconds']:.0f} |")
+    print(f"\nwithin mean <= 2 mm and max <= 5 mm: {met} of {len(rows)} onboardings")
+    return 0
+
+
+def bench_one(args, okp, root: Path, obj: str, scene_seed: int, picks: bool, onboard, run_trials, log) -> dict:
+    """Onboard `obj` in scene `scene_seed` (and with `picks`, pick with the exact and the onboarded card): a row."""
+    d = root / (obj if scene_seed == 0 else f"{obj}_s{scene_seed}")
+    js = d.with_suffix(".json")
+    t0 = time.perf_counter()
+    rc = 0
+    if not (args.reuse and js.is_file() and (d / "card.yaml").is_file()):
+        err = d.with_suffix(".err")
+        import contextlib
+        import io
+
+        buf = io.StringIO()
+        with contextlib.redirect_stderr(buf):
+            rc = onboard(["--object", obj, "--out", str(d), "--views", str(args.views), "--overwrite", "--json",
+                          str(js), "--drop-unconfirmed", "--seed", str(scene_seed)])
+        sys.stderr.write(buf.getvalue())
+        err.write_text(buf.getvalue())
+        if rc != 0:
+            lines = [ln for ln in buf.getvalue().splitlines() if ln.startswith("error:")]
+            return {"object": obj, "seed": scene_seed, "rc": rc, "error": lines[-1][7:] if lines else "see log"}
+    t_on = time.perf_counter() - t0
+    summ = json.loads(js.read_text())
+    row = {"object": obj, "seed": scene_seed, "keypoints": len(summ["keypoints"]), "views": summ["views"],
+           "mean_mm": gt_row(summ)[0], "max_mm": gt_row(summ)[1], "exact": float("nan"), "onboarded": float("nan"),
+           "seconds": t_on}
+    if picks:
         # the exact grasp mapped into the onboarded frame (the pick compares perception, not grasps): a bench card
         import yaml
 
         card = yaml.safe_load((d / "card.yaml").read_text())
         card["grasp"]["position"] = [float(v) for v in aligned_grasp(d / "card.yaml", obj).split(",")]
-        bench_card = d / "card_bench_grasp.yaml"
+        bench_card = d.parent / f"{d.name}_bench_grasp.yaml"
         bench_card.write_text(yaml.safe_dump(card, sort_keys=False))
-        if args.no_picks:
-            rows.append((obj, len(summ["keypoints"]), summ["views"], gt_row(summ), float("nan"), float("nan"), t_on))
-            continue
         exact = run_trials(okp, obj, args.trials, args.seed0, "nearest", (0, 0), False, log)
         onb = run_trials(okp, obj, args.trials, args.seed0, "nearest", (0, 0), False, log, card=str(bench_card))
-        rows.append((obj, len(summ["keypoints"]), summ["views"], gt_row(summ),
-                     np.mean([s["cause"] is None for s in exact]), np.mean([s["cause"] is None for s in onb]), t_on))
-    print(f"\nOnboarding ({args.backbone}, {args.views} views asked, picks on seeds {args.seed0}.."
-          f"{args.seed0 + args.trials - 1}, nearest policy)\n")
-    print("| object | keypoints | views used | kp3d mean mm | kp3d max mm | pick exact card | pick onboarded | onboard s |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for r in rows:
-        if len(r) == 3:
-            print(f"| {r[0]} | {r[1]} (exit {r[2]}) | | | | | | |")
-        else:
-            print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3][0]:.2f} | {r[3][1]:.2f} | {100 * r[4]:.0f} % | {100 * r[5]:.0f} % "
-                  f"| {r[6]:.0f} |")
-    return 0
+        row["exact"] = float(np.mean([s["cause"] is None for s in exact]))
+        row["onboarded"] = float(np.mean([s["cause"] is None for s in onb]))
+    return row
 
 
 if __name__ == "__main__":

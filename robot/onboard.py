@@ -4,7 +4,8 @@ The user gives the first view's 2D keypoints (a `support.json` for the image tak
 projection of the object's keypoints in that view stands in for the clicks, the only ground truth used). The wrist
 camera then visits N views on a cap around the object; in each, the prototypes learned so far detect the keypoints,
 and the detections that agree with the views before (reprojection, or the two-view geometry) become a new support
-view. Every keypoint is triangulated in the base frame from all views that found it (robot.triangulate) and
+view. Every keypoint is triangulated in the base frame from all views that found it (robot.triangulate), and its
+depth along the click's ray is then fixed by photo-consistency with all views (robot.ray_refine). The points are
 expressed in a table-top object frame: origin on the table under the keypoints' centroid, z up (the base z axis,
 the table normal), x towards the first keypoint. Written to DIR (atomically, as one folder): card.yaml,
 prototypes.okp (all views), views/view_NN.png + .json (support JSON + the camera pose), report.json.
@@ -55,10 +56,11 @@ class OnboardConfig:
     search_px: int = 12  # how far (px) refinement may move a detection
     min_ncc: float = 0.6  # refinement below this correlation keeps the detection as it was
     ray_patch_px: int = 6  # half-size of the first view's patch swept along a keypoint's ray
-    min_ray_ncc: float = 0.7  # a ray fit scoring less leaves the keypoint to triangulation
+    min_ray_ncc: float = 0.5  # a ray fit scoring less places nothing (with one view >= view_ncc at least)
     view_ncc: float = 0.8  # a view whose patch correlates this well at the fit sees the keypoint
     min_keypoint_height_m: float = 0.004  # keypoints lie on the object, at least this far above the table
-    lone_ray_ncc: float = 0.85  # a keypoint no two detections triangulate needs a ray fit this clear
+    lone_depth_margin: float = 0.1  # a keypoint no two detections triangulate needs a ray fit this clear of rivals
+    min_depth_margin: float = 0.05  # the ray fit must beat any other depth along the ray (> 5 mm away) by this
     drop_unconfirmed: bool = False  # leave out keypoints no second view confirms (else: an error, exit 2)
 
 
@@ -269,9 +271,9 @@ class Onboarder:
         """Every clicked keypoint in 3D, the object frame, and the final support views (the keypoints' projections in
         every view that sees them), learned into the multi-view prototypes.
 
-        A keypoint's 3D point starts from the triangulation of its consistent detections and is then refined along
-        the first view's ray by photo-consistency with all views (robot.ray_refine); without a good fit the
-        triangulation stands, and with neither the keypoint is an error.
+        A keypoint's 3D point lies on the first view's ray through its click, at the depth that is most
+        photo-consistent with all views (robot.ray_refine), searched around the triangulation of its detections
+        where they triangulate; a keypoint whose depth no view confirms, or is ambiguous, is an error (or left out).
         """
         from anyokp.views import SupportView
 
@@ -298,27 +300,17 @@ class Onboarder:
                                 X0, radius=self.cfg.ray_patch_px, span_m=span,
                                 min_z=self.s.table_z + self.cfg.min_keypoint_height_m)
             sees = [] if fit is None else [i + 1 for i, c in enumerate(fit.per_view) if c >= self.cfg.view_ncc]
-            rep = {"clicked_in_view": 0}
-            # without a triangulation to bound it, the sweep is wide: only a clear fit seen by 2 views confirms it
-            confirmed = fit is not None and (t is not None or (fit.ncc >= self.cfg.lone_ray_ncc and len(sees) >= 2))
-            if confirmed and fit.ncc >= self.cfg.min_ray_ncc and sees and (
-                    t is None or np.linalg.norm(fit.point - t.point) < span):
-                points[name], seen[name] = fit.point, [0] + sees
-                rep.update(method="ray photo-consistency", ncc=round(fit.ncc, 3),
-                           view_ncc=np.round(fit.per_view, 3).tolist())
-            elif t is not None:
-                points[name], seen[name] = t.point, [obs[j][0] for j in t.inliers]
-                rep.update(method="triangulation", std_mm=np.round(1000 * t.std_m, 3).tolist(),
-                           baseline_deg=round(t.max_angle_deg, 1))
-            elif self.cfg.drop_unconfirmed:
-                self.log(f"warning: keypoint '{name}' was found in {len(obs)} view(s) and no other view confirms its "
-                         "depth: left out of the card (--drop-unconfirmed)")
+            why = self._unconfirmed_why(fit, t is not None, sees, len(obs))
+            if why is not None:
+                if not self.cfg.drop_unconfirmed:
+                    raise RobotError(f"keypoint '{name}': {why}; click it where it is clearly visible and seen face-on, "
+                                     "add views (--views), or pass --drop-unconfirmed to leave it out")
+                self.log(f"warning: keypoint '{name}': {why}: left out of the card (--drop-unconfirmed)")
                 dropped.append(name)
                 continue
-            else:
-                raise RobotError(f"keypoint '{name}' was found in {len(obs)} view(s) and no other view confirms its "
-                                 "depth: it needs 2 views; add views (--views), click it where it is clearly visible, "
-                                 "or pass --drop-unconfirmed to leave it out")
+            points[name], seen[name] = fit.point, [0] + sees
+            rep = {"clicked_in_view": 0, "method": "ray photo-consistency", "ncc": round(fit.ncc, 3),
+                   "depth_margin": round(fit.ncc - fit.rival_ncc, 3), "view_ncc": np.round(fit.per_view, 3).tolist()}
             X = points[name]
             det = [(i, v.keypoints[name]) for i, v in obs]
             res = [float(np.linalg.norm(project(projection_matrix(self.K, visited[i].T_base_camera), X[None])[0]
@@ -353,6 +345,22 @@ class Onboarder:
                 "support": support, "prototypes": protos, "report": report,
                 "skipped_views": [i for i, v in enumerate(visited) if any(v is w for w in skipped)], "dropped": dropped,
                 "view_pose": np.linalg.inv(T_base_object) @ final[0].T_base_camera}
+
+    def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
+        """Why a keypoint's ray fit cannot place it (None when it can). The fit alone decides: a triangulation of
+        the 2D detections only seeds it, as those detections are off by 5-50 mm where they chase a look-alike."""
+        if fit is None or not sees or fit.ncc < self.cfg.min_ray_ncc:
+            return (f"found in {n_found} view(s), but no other view confirms its depth along the first view's ray"
+                    + ("" if fit is None else f" (best NCC {fit.ncc:.2f})"))
+        if fit.ncc - fit.rival_ncc < self.cfg.min_depth_margin:
+            gap = 1000 * abs(fit.rival_depth_m - fit.depth_m)
+            return (f"two depths {gap:.0f} mm apart along the first view's ray fit it alike (NCC {fit.ncc:.3f} and "
+                    f"{fit.rival_ncc:.3f}): it is seen edge-on or on a plain surface there")
+        if not triangulated and (fit.ncc - fit.rival_ncc < self.cfg.lone_depth_margin or len(sees) < 2):
+            # without a triangulation to bound it the sweep is wide: only a clear fit seen by 2 views confirms it
+            return (f"no two detections triangulate it and its depth fit is not clear enough (NCC {fit.ncc:.2f}, "
+                    f"{fit.rival_ncc:.2f} at another depth)")
+        return None
 
     def gray(self, rgb: np.ndarray) -> np.ndarray:
         """Float grey image without lens distortion (what the ray refinement's pinhole model needs)."""
@@ -511,7 +519,7 @@ def rigid_alignment_error(est: np.ndarray, true: np.ndarray) -> np.ndarray:
 # -- setups ------------------------------------------------------------------------------------------------------
 def setup_sim(args, log) -> OnboardSetup:
     """The object alone on the sim table, placed in front of the robot's first pose (as a user would put it)."""
-    from sim_scenes.render import project_keypoints
+    from sim_scenes.render import incidence_deg, on_visible_surface, project_keypoints
 
     from .sim_world import SimWorld, object_model
 
@@ -525,18 +533,36 @@ def setup_sim(args, log) -> OnboardSetup:
     q_first = world.observation_joints(float(model.size[2]))[0]
     world.backend.reset_arm(q_first)
     table_z = float((np.linalg.inv(scene.T_world_base) @ np.array([0.0, 0.0, 0.0, 1.0]))[2])
-    backend = _safe(world.backend, args, log, arm, table_z=table_z)
+    renderer = world.backend.renderer
 
     def visible(rgb: np.ndarray) -> tuple[list[str], np.ndarray]:
-        kp = project_keypoints(scene, "wrist", rgb.shape[1], rgb.shape[0], renderer=world.backend.renderer)[0]
+        kp = project_keypoints(scene, "wrist", rgb.shape[1], rgb.shape[0], renderer=renderer)[0]
         vis = np.asarray(kp["visible"], bool)
         return [n for n, v in zip(model.keypoint_names, vis) if v], np.asarray(kp["uv"], float)[vis]
 
+    def clickable(grazing_deg: float | None = None) -> np.ndarray:
+        """(K,) bool: keypoints the first view shows on their own visible surface (what a user can click), and
+        with `grazing_deg`, whose surface is seen less edge-on than that."""
+        cam = world.backend.camera_info()
+        kp = project_keypoints(scene, "wrist", cam.width, cam.height, renderer=renderer)[0]
+        depth = renderer.depth("wrist")
+        ok = np.asarray(kp["visible"], bool) & on_visible_surface(kp["uv"], kp["depth"], depth)
+        if grazing_deg is not None:
+            ok &= incidence_deg(kp["uv"], depth, cam.K) < grazing_deg
+        return ok
+
+    # the most keypoints clickable and not seen edge-on, then the most clickable
+    turn = show_object(world, lambda: (int(clickable(75.0).sum()), int(clickable().sum())))
+    log(f"the object is turned {turn:+.0f} deg about the vertical to show the first view the most keypoints (as a "
+        "user shows it to the robot)")
+    backend = _safe(world.backend, args, log, arm, table_z=table_z)
+
     def clicks(rgb: np.ndarray) -> tuple[list[str], np.ndarray]:
-        names, uv = visible(rgb)
-        log(f"first view: {len(names)} of {len(model.keypoint_names)} keypoints visible (the stand-in for the "
-            "user's clicks)")
-        return names, uv
+        kp = project_keypoints(scene, "wrist", rgb.shape[1], rgb.shape[0], renderer=renderer)[0]
+        ok = clickable()
+        log(f"first view: {int(ok.sum())} of {len(model.keypoint_names)} keypoints on the visible surface (the "
+            "stand-in for the user's clicks)")
+        return [n for n, v in zip(model.keypoint_names, ok) if v], np.asarray(kp["uv"], float)[ok]
 
     def truth() -> np.ndarray:
         return np.asarray(model.keypoints_3d, float)
@@ -558,6 +584,33 @@ def place_alone(world, xy: np.ndarray) -> None:
     d.qpos[adr:adr + 2] = p_world[:2]
     mujoco.mj_forward(m, d)
     scene.settle()
+
+
+def show_object(world, score: Callable[[], tuple], step_deg: float = 30.0) -> float:
+    """Turn the sim scene's one instance about the vertical, in place, to the yaw (in `step_deg` steps from the
+    seed's) where `score()` (keypoints clickable in the first view) is highest, the smallest turn on a tie, as a
+    user turns an object to show it to the robot; returns the turn in degrees."""
+    import mujoco
+
+    scene = world.scene
+    m, d = scene.model, scene.data
+    adr = m.jnt_qposadr[m.body_jntadr[scene.instances[0].body_id]]
+    q0 = d.qpos[adr + 3:adr + 7].copy()
+    turns = sorted(np.arange(-180.0 + step_deg, 180.0 + 1e-9, step_deg), key=lambda a: (abs(a), a))
+
+    def turned(a: float) -> None:
+        qz = np.array([np.cos(np.radians(a) / 2), 0.0, 0.0, np.sin(np.radians(a) / 2)])
+        mujoco.mju_mulQuat(d.qpos[adr + 3:adr + 7], qz, q0)
+        mujoco.mj_forward(m, d)
+
+    scores = []
+    for a in turns:
+        turned(a)
+        scores.append(score())
+    best = turns[max(range(len(turns)), key=lambda i: (scores[i], -i))]
+    turned(best)
+    scene.settle()
+    return float(best)
 
 
 def _safe(inner: RobotBackend, args, log, robot_model: str, T_tool0_tcp: np.ndarray | None = None,

@@ -101,6 +101,35 @@ def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray
     return inside & clear
 
 
+def on_visible_surface(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: float = 0.003) -> np.ndarray:
+    """(N,) bool: the pixel under each point shows the point itself (rendered depth within `tol` of its own): what a
+    user sees and can click. `visibility` also admits points a little behind the object's own surface (a handle's
+    centre line), which a 2D detection may find but a click on the image cannot mean."""
+    h, w = depth.shape
+    inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
+    return inside & (np.abs(depth[vi, ui] - z) <= tol)
+
+
+def incidence_deg(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, r: int = 2) -> np.ndarray:
+    """(N,) angle between the viewing ray and the rendered surface's normal at each pixel (from the depth map's
+    back-projection, +-r px central differences): near 90 deg the surface is seen edge-on."""
+    h, w = depth.shape
+    u = np.clip(np.rint(uv[:, 0]).astype(int), r, w - 1 - r)
+    v = np.clip(np.rint(uv[:, 1]).astype(int), r, h - 1 - r)
+    K = np.asarray(K, float)
+
+    def back(uu, vv):
+        z = depth[vv, uu]
+        return np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+
+    n = np.cross(back(u + r, v) - back(u - r, v), back(u, v + r) - back(u, v - r))
+    ray = back(u, v)
+    cos = np.abs((n * ray).sum(-1)) / np.maximum(np.linalg.norm(n, axis=-1) * np.linalg.norm(ray, axis=-1), 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
+
+
 def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int = 480,
                       renderer: Renderer | None = None, tol: float = 0.012, self_tol: float = 0.03,
                       window: int = 1) -> list[dict]:

@@ -46,6 +46,28 @@ def test_rigid_alignment_error_ignores_the_frame():
     assert e.argmax() == 2 and 0.0005 < e[2] < 0.003  # the moved point keeps the largest share
 
 
+def test_a_keypoint_is_placed_only_by_a_clear_unambiguous_depth_fit():
+    from types import SimpleNamespace
+
+    from robot.onboard import OnboardConfig, Onboarder
+
+    o = Onboarder.__new__(Onboarder)
+    o.cfg = OnboardConfig()
+
+    def fit(ncc, rival, gap=0.012):
+        return SimpleNamespace(ncc=ncc, rival_ncc=rival, depth_m=0.4, rival_depth_m=0.4 + gap)
+
+    assert o._unconfirmed_why(fit(0.95, 0.5), True, [1, 2], 3) is None
+    assert "two depths 12 mm apart" in o._unconfirmed_why(fit(0.95, 0.93), True, [1, 2], 3)  # a grazing ray
+    assert "no other view confirms" in o._unconfirmed_why(fit(0.95, 0.5), True, [], 3)  # no view sees it well
+    assert "no other view confirms" in o._unconfirmed_why(fit(0.45, 0.1), True, [1], 3)
+    assert "no other view confirms" in o._unconfirmed_why(None, False, [], 1)
+    # no triangulation bounds the sweep: only a clear fit seen by 2 views places it
+    assert "not clear enough" in o._unconfirmed_why(fit(0.8, 0.72), False, [1, 2], 1)
+    assert "not clear enough" in o._unconfirmed_why(fit(0.8, 0.3), False, [1], 1)
+    assert o._unconfirmed_why(fit(0.8, 0.3), False, [1, 2], 1) is None
+
+
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "robot.onboard", *map(str, args)], capture_output=True, text=True)
 
@@ -77,7 +99,7 @@ def test_onboard_a_drill_offscreen_then_pick_with_its_card(tmp_path):
     assert sorted(p.name for p in (out / "views").iterdir())[:2] == ["view_00.json", "view_00.png"]
     rep = json.loads((out / "report.json").read_text())
     assert all(len(k["views"]) >= 2 for k in rep["keypoints"].values())
-    assert s["ground_truth"]["mean_mm"] < 15.0  # measured ~8 mm on this seed (bench/onboarding.py reports all six)
+    assert s["ground_truth"]["max_mm"] < 5.0  # measured 0.3 mean / 0.4 max mm on this seed (bench/onboarding.py: all six)
     from anyokp import Prototypes
 
     p = Prototypes.load(out / "prototypes.okp")

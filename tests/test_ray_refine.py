@@ -41,3 +41,22 @@ def test_a_flat_patch_gives_no_fit():
     T = look_at(np.array([0.1, 0.0, 0.4]), np.array([0.5, 0.0, 0.0]))
     flat = np.full((480, 640), 100.0, np.float32)
     assert refine_on_ray(K, T, flat, (320.0, 240.0), [(flat, T)], np.array([0.5, 0.0, 0.0])) is None
+
+
+def test_a_repeated_texture_shows_a_rival_depth_a_random_one_does_not():
+    """Stripes across the views' baseline match again one period along the ray: the fit names that rival depth."""
+    centre = np.array([0.5, 0.0, 0.0])
+    Ts = [look_at(centre + 0.45 * np.array([np.cos(a) * np.cos(0.9), np.sin(a) * np.cos(0.9), np.sin(0.9)]), centre)
+          for a in (np.pi, np.pi - 0.45, np.pi + 0.45)]
+    X = np.array([0.52, 0.03, 0.0])
+    uv0 = project(projection_matrix(K, Ts[0]), X[None])[0]
+    rng = np.random.default_rng(0)
+    random = cv2.GaussianBlur(rng.uniform(0, 255, (600, 600)).astype(np.float32), (0, 0), 2.0)
+    stripes = np.tile((127 + 100 * np.sin(np.arange(600) * 2 * np.pi / 12.0)).astype(np.float32)[:, None], (1, 600))
+    fits = {}
+    for name, tex in (("random", random), ("stripes", stripes)):
+        imgs = [render_plane(T, tex) for T in Ts]
+        fits[name] = refine_on_ray(K, Ts[0], imgs[0], uv0, list(zip(imgs[1:], Ts[1:])), X + [0.0, 0.0, 0.01])
+    assert fits["random"].ncc - fits["random"].rival_ncc > 0.2
+    f = fits["stripes"]
+    assert f.ncc - f.rival_ncc < 0.05 and abs(f.rival_depth_m - f.depth_m) > 0.005

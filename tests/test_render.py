@@ -8,7 +8,7 @@ import pytest
 
 from sim_scenes import scene as S
 from sim_scenes import textures
-from sim_scenes.render import Renderer, project_keypoints, project_points, visibility
+from sim_scenes.render import Renderer, incidence_deg, on_visible_surface, project_keypoints, project_points, visibility
 
 
 @dataclass
@@ -143,3 +143,19 @@ def test_visibility_rules_on_synthetic_depth():
     # on instance 3's own surface and only 2 cm behind it: visible; 50 cm behind: still hidden
     vis_own = visibility(uv, z, depth, seg, 3, window=0)
     assert vis_own.tolist() == [False, True, True, False, False]
+
+
+def test_clickable_points_lie_on_the_visible_surface_and_incidence_follows_the_tilt():
+    """A plane z_c = 0.4 + 0.4 x_c (tilted 21.8 deg about the camera's y axis): a point on it is on the visible
+    surface, one 10 mm behind it is not; the surface normal meets the central ray at the tilt angle."""
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    u, v = np.meshgrid(np.arange(640), np.arange(480))
+    xn = (u - K[0, 2]) / K[0, 0]
+    depth = 0.4 / (1 - 0.4 * xn)  # z = 0.4 + 0.4 x with x = xn z
+    uv = np.array([[319.5, 239.5], [319.5, 239.5], [700.0, 10.0]])
+    z = np.array([0.4, 0.41, 0.4])
+    assert on_visible_surface(uv, z, depth).tolist() == [True, False, False]  # the last is outside the image
+    assert abs(incidence_deg(uv[:1], depth, K)[0] - np.degrees(np.arctan(0.4))) < 0.5
+    flat = np.full((480, 640), 0.5)
+    assert incidence_deg(np.array([[100.0, 100.0]]), flat, K)[0] == pytest.approx(
+        np.degrees(np.arctan(np.hypot(100 - 319.5, 100 - 239.5) / 500.0)), abs=0.5)
