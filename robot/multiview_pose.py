@@ -18,7 +18,6 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from .pose import MIN_POINTS
 
 
 @dataclass
@@ -33,12 +32,14 @@ class Sighting:
 
 @dataclass
 class Pooled:
-    """Every sighting's keypoints as flat arrays: keypoint id, undistorted pixel, sighting index, view id."""
+    """Every sighting's keypoints as flat arrays: keypoint id, undistorted pixel, sighting index, view id and
+    viewpoint (views from one camera pose, e.g. a re-look repeated from the same place, share a viewpoint)."""
 
     ids: np.ndarray  # (N,) int
     uv: np.ndarray  # (N, 2) undistorted pixels (pinhole K)
     sighting: np.ndarray  # (N,) int
     view: np.ndarray  # (N,) int
+    viewpoint: np.ndarray  # (N,) int
     T_cam_base: np.ndarray  # (S, 4, 4) each sighting's inverse camera pose
 
 
@@ -68,7 +69,25 @@ def pool(sightings: list[Sighting], K: np.ndarray, dist: np.ndarray | None) -> P
     if len(uv) and np.any(d):
         uv = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, d, P=K).reshape(-1, 2)
     Tcb = np.array([np.linalg.inv(np.asarray(s.T_base_camera, float)) for s in sightings]).reshape(-1, 4, 4)
-    return Pooled(np.asarray(ids, int), uv, np.asarray(sid, int), np.asarray(view, int), Tcb)
+    sid = np.asarray(sid, int)
+    vp = viewpoints([s.T_base_camera for s in sightings])
+    return Pooled(np.asarray(ids, int), uv, sid, np.asarray(view, int), vp[sid], Tcb)
+
+
+def viewpoints(T_base_cameras: list[np.ndarray], tol_m: float = 0.01, tol_deg: float = 3.0) -> np.ndarray:
+    """(S,) viewpoint index of each camera pose: poses within tol_m and tol_deg (optical axis) of an earlier one
+    share its index (two looks from one place are one view's worth of evidence, not two)."""
+    reps: list[np.ndarray] = []
+    out = np.zeros(len(T_base_cameras), int)
+    cos_tol = np.cos(np.radians(tol_deg))
+    for s, T in enumerate(T_base_cameras):
+        T = np.asarray(T, float)
+        same = [i for i, R in enumerate(reps) if np.linalg.norm(R[:3, 3] - T[:3, 3]) < tol_m
+                and float(R[:3, 2] @ T[:3, 2]) > cos_tol]
+        if not same:
+            reps.append(T)
+        out[s] = same[0] if same else len(reps) - 1
+    return out
 
 
 def lift(p: Pooled, kp3d: np.ndarray, K: np.ndarray, table_z: float, min_down: float = 0.2) -> np.ndarray:
@@ -132,7 +151,7 @@ def refine(x0: np.ndarray, p: Pooled, sel: np.ndarray, kp3d: np.ndarray, K: np.n
 
 
 def _subset(p: Pooled, sel: np.ndarray) -> Pooled:
-    return Pooled(p.ids[sel], p.uv[sel], p.sighting[sel], p.view[sel], p.T_cam_base)
+    return Pooled(p.ids[sel], p.uv[sel], p.sighting[sel], p.view[sel], p.viewpoint[sel], p.T_cam_base)
 
 
 def _signed_residuals(x: np.ndarray, p: Pooled, kp3d: np.ndarray, K: np.ndarray, table_z: float) -> np.ndarray:
@@ -155,11 +174,11 @@ def upright_T(x: np.ndarray, table_z: float) -> np.ndarray:
 
 
 def _one_per_keypoint(r: np.ndarray, p: Pooled, inl: np.ndarray) -> np.ndarray:
-    """The inliers with one observation per (view, keypoint): of two detections of one view that both hold keypoint
-    k near the pose, the closer one counts (the other is a neighbour's)."""
+    """The inliers with one observation per (viewpoint, keypoint): of two detections from one viewpoint that both
+    hold keypoint k near the pose, the closer one counts (the other is a neighbour's or the same look repeated)."""
     idx = np.flatnonzero(inl)
-    order = idx[np.lexsort((r[idx], p.ids[idx], p.view[idx]))]
-    v, k = p.view[order], p.ids[order]
+    order = idx[np.lexsort((r[idx], p.ids[idx], p.viewpoint[idx]))]
+    v, k = p.viewpoint[order], p.ids[order]
     first = np.r_[True, (np.diff(v) != 0) | (np.diff(k) != 0)]
     keep = np.zeros_like(inl)
     keep[order[first]] = True
@@ -167,21 +186,22 @@ def _one_per_keypoint(r: np.ndarray, p: Pooled, inl: np.ndarray) -> np.ndarray:
 
 
 def fit_instances(sightings: list[Sighting], kp3d: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
-                  table_z: float, tol_px: float = 12.0, max_rms_px: float = 8.0, min_keypoints: int = MIN_POINTS,
-                  min_views: int = 2, min_per_view: int = 2, max_rounds: int = 8,
+                  table_z: float, tol_px: float = 12.0, max_rms_px: float = 8.0, min_keypoints: int = 3,
+                  min_viewpoints: int = 2, min_observations: int = 5, max_rounds: int = 8,
                   max_hypotheses: int = 20000) -> list[MultiViewPose]:
     """Upright poses that several views' unexplained keypoints agree on, best supported first.
 
     Greedy RANSAC: the pose with the most observations within tol_px is refined on them (twice, re-deciding the
-    inliers), kept when at least `min_views` views each give `min_per_view` of its keypoints, `min_keypoints`
-    different keypoints are among them and their RMS reprojection error is at most max_rms_px; its observations are
-    then spent and the next is sought, for at most `max_rounds` rounds. Past `max_hypotheses` pair hypotheses a
-    fixed random sample of them is scored (memory: the score table is hypotheses x observations)."""
+    inliers, one per viewpoint and keypoint), and kept when its inliers come from at least `min_viewpoints` camera
+    poses, hold `min_keypoints` different keypoints and `min_observations` in all (3 unknowns against 2 per
+    observation) and reproject with an RMS error of at most max_rms_px; its observations are then spent and the next
+    is sought, for at most `max_rounds` rounds. Past `max_hypotheses` pair hypotheses a fixed random sample of them
+    is scored (memory: the score table is hypotheses x observations)."""
     K = np.asarray(K, float)
     if not sightings:
         return []
     p = pool(sightings, K, dist)
-    if len(p.ids) < min_keypoints:
+    if len(p.ids) < min_observations:
         return []
     hyp = pair_hypotheses(lift(p, kp3d, K, table_z), p.ids, kp3d)
     if not len(hyp):
@@ -194,7 +214,7 @@ def fit_instances(sightings: list[Sighting], kp3d: np.ndarray, K: np.ndarray, di
     for _ in range(max_rounds):
         votes = ((R < tol_px) & free[None]).sum(axis=1)
         h = int(np.argmax(votes))
-        if votes[h] < min_keypoints:
+        if votes[h] < min_observations:
             break
         x, inl = hyp[h], (R[h] < tol_px) & free
         for _ in range(2):
@@ -203,25 +223,21 @@ def fit_instances(sightings: list[Sighting], kp3d: np.ndarray, K: np.ndarray, di
             r = residuals_px(x, p, kp3d, K, table_z)[0]
             inl = _one_per_keypoint(r, p, (r < tol_px) & free)
         free &= ~((R[h] < tol_px) | inl)  # the hypothesis' votes are spent whether or not it stands
-        pose = _accept(x, r, inl, p, table_z, max_rms_px, min_keypoints, min_views, min_per_view)
+        pose = _accept(x, r, inl, p, table_z, max_rms_px, min_keypoints, min_viewpoints, min_observations)
         if pose is not None:
             out.append(pose)
     return out
 
 
 def _accept(x: np.ndarray, r: np.ndarray, inl: np.ndarray, p: Pooled, table_z: float, max_rms_px: float,
-            min_keypoints: int, min_views: int, min_per_view: int) -> MultiViewPose | None:
-    """The refined pose as a MultiViewPose when enough views and keypoints agree on it closely enough, else None."""
-    if not inl.any():
+            min_keypoints: int, min_viewpoints: int, min_observations: int) -> MultiViewPose | None:
+    """The refined pose as a MultiViewPose when enough viewpoints and keypoints agree on it closely enough."""
+    if (int(inl.sum()) < min_observations or len(np.unique(p.viewpoint[inl])) < min_viewpoints
+            or len(np.unique(p.ids[inl])) < min_keypoints):
         return None
-    views, counts = np.unique(p.view[inl], return_counts=True)
-    good_views = views[counts >= min_per_view]
-    keep = inl & np.isin(p.view, good_views)
-    if len(good_views) < min_views or len(np.unique(p.ids[keep])) < min_keypoints:
-        return None
-    rms = float(np.sqrt(np.mean(r[keep] ** 2)))
+    rms = float(np.sqrt(np.mean(r[inl] ** 2)))
     if rms > max_rms_px:
         return None
-    idx = np.flatnonzero(keep)
-    return MultiViewPose(upright_T(x, table_z), rms, good_views.tolist(), sorted(set(p.ids[idx].tolist())),
-                         list(zip(p.sighting[idx].tolist(), p.ids[idx].tolist())))
+    idx = np.flatnonzero(inl)
+    return MultiViewPose(upright_T(x, table_z), rms, sorted(set(p.view[idx].tolist())),
+                         sorted(set(p.ids[idx].tolist())), list(zip(p.sighting[idx].tolist(), p.ids[idx].tolist())))

@@ -19,7 +19,7 @@ from anyokp.types import Instance
 
 from .backends.base import CameraInfo
 from .errors import RobotError
-from .multiview_pose import MultiViewPose, Sighting, fit_instances
+from .multiview_pose import MultiViewPose, Sighting, fit_instances, viewpoints
 from .pbvs import look_at
 from .pose import MIN_POINTS, PoseEstimate
 from .select import Candidate
@@ -437,6 +437,15 @@ class SurveyResult:
     unresolved: list[np.ndarray] = field(default_factory=list)
 
 
+def distinct_poses(poses: list[np.ndarray]) -> list[np.ndarray]:
+    """The camera poses less those that repeat an earlier one (multiview_pose.viewpoints): a steeper re-look variant
+    equals the support view when that is already as steep, and a second look from the same place sees nothing new."""
+    if not poses:
+        return []
+    first = np.unique(viewpoints(poses), return_index=True)[1]
+    return [poses[i] for i in sorted(first)]
+
+
 def unexplained(candidates: list[Candidate], T_base_camera: np.ndarray, view_id: int) -> list[Sighting]:
     """One view's keypoints that no pose explains: every keypoint of an unposed detection, the keypoints a posed
     one left out of its fit (often a touching neighbour's)."""
@@ -552,7 +561,8 @@ class Surveyor:
             looked_at.append(spot)
             T_ov = nearest_view(self.view_poses, self.T_object_view, c.T_base_object, T_bc)
             T_bo = c.T_base_object if c.T_base_object is not None else pseudo_pose(spot, T_ov, T_bc, self.table_z)
-            reachable = (q for q in (self.reach(T) for T in self.relook_poses(T_bo, T_ov)) if q is not None)
+            reachable = (q for q in (self.reach(T) for T in distinct_poses(self.relook_poses(T_bo, T_ov)))
+                         if q is not None)
             q = next(reachable, None)
             if q is None:
                 self.log(f"re-look at ({spot[0]:.2f}, {spot[1]:.2f}): no view of it is reachable")

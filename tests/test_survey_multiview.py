@@ -93,11 +93,15 @@ def test_pixel_noise_gives_millimetres():
 
 
 def test_one_view_or_inconsistent_keypoints_give_no_pose():
-    """One view alone is no multi-view pose (the single-view fit already refused it), and keypoints scattered at
-    random over three views agree on nothing."""
+    """One view alone is no multi-view pose (the single-view fit already refused it), nor is it looked at twice from
+    the same place; keypoints scattered at random over three views agree on nothing."""
     T_a, _, views = _scene()
     one = [Sighting(_project(views[0], T_a, list(range(6))), views[0], 1)]
     assert fit_instances(one, KP3D, CAM.K, CAM.dist, TABLE_Z) == []
+    again = one + [Sighting(dict(one[0].keypoints), views[0].copy(), 2)]  # a re-look from the same place
+    assert fit_instances(again, KP3D, CAM.K, CAM.dist, TABLE_Z) == []
+    assert len(fit_instances(again + [Sighting(_project(views[1], T_a, [0, 4]), views[1], 3)], KP3D, CAM.K,
+                             CAM.dist, TABLE_Z)) == 1  # a second place with two keypoints does it
     rng = np.random.default_rng(0)
     scattered = [Sighting({k: tuple(rng.uniform([0, 0], [640, 480])) for k in range(6)}, T, v + 1)
                  for v, T in enumerate(views)]
@@ -133,3 +137,14 @@ def test_the_surveyor_adds_the_instance_no_view_posed_and_orders_it():
     assert a.multiview and a.views == [1, 2, 3] and not a.partial
     assert np.abs(a.cand.T_base_object[:3, 3] - T_a[:3, 3]).max() < 1e-6
     assert any("posed from 3 views together" in line for line in logged)
+
+
+def test_relook_poses_that_repeat_one_are_skipped():
+    """A steeper re-look variant equal to the support view (already that steep) is not visited twice."""
+    from robot.survey import distinct_poses
+
+    T_a, _, views = _scene()
+    same = views[0].copy()
+    same[:3, 3] += 0.002
+    assert [id(T) for T in distinct_poses([views[0], same, views[1], views[0]])] == [id(views[0]), id(views[1])]
+    assert distinct_poses([]) == []
