@@ -63,6 +63,8 @@ def main() -> int:
     ap.add_argument("--seed0", type=int, default=1000)
     ap.add_argument("--scene-seeds", type=int, nargs="+", default=[0],
                     help="onboard each object in these scene seeds (picks use the first one's card)")
+    ap.add_argument("--max-turn", type=float, default=None,
+                    help="robot.onboard --max-turn: the stand-in user's largest turn of the object (default: its own)")
     ap.add_argument("--out", default=None, help="keep the onboarded folders here (default: a temp folder)")
     ap.add_argument("--backbone", default="effnet_lite0")
     ap.add_argument("--no-picks", action="store_true", help="onboard and score keypoints_3d only")
@@ -113,7 +115,8 @@ def bench_one(args, okp, root: Path, obj: str, scene_seed: int, picks: bool, onb
         buf = io.StringIO()
         with contextlib.redirect_stderr(buf):
             rc = onboard(["--object", obj, "--out", str(d), "--views", str(args.views), "--overwrite", "--json",
-                          str(js), "--drop-unconfirmed", "--seed", str(scene_seed)])
+                          str(js), "--drop-unconfirmed", "--seed", str(scene_seed),
+                          *([] if args.max_turn is None else ["--max-turn", str(args.max_turn)])])
         sys.stderr.write(buf.getvalue())
         err.write_text(buf.getvalue())
         if rc != 0:

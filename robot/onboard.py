@@ -552,7 +552,8 @@ def setup_sim(args, log) -> OnboardSetup:
         return ok
 
     # the most keypoints clickable and not seen edge-on, then the most clickable
-    turn = show_object(world, lambda: (int(clickable(75.0).sum()), int(clickable().sum())))
+    turn = show_object(world, lambda: (int(clickable(75.0).sum()), int(clickable().sum())),
+                       turns=None if args.turn is None else (float(args.turn),), max_turn_deg=args.max_turn)
     log(f"the object is turned {turn:+.0f} deg about the vertical to show the first view the most keypoints (as a "
         "user shows it to the robot)")
     backend = _safe(world.backend, args, log, arm, table_z=table_z)
@@ -586,17 +587,21 @@ def place_alone(world, xy: np.ndarray) -> None:
     scene.settle()
 
 
-def show_object(world, score: Callable[[], tuple], step_deg: float = 30.0) -> float:
+def show_object(world, score: Callable[[], tuple], step_deg: float = 30.0, turns: tuple[float, ...] | None = None,
+                max_turn_deg: float = 180.0) -> float:
     """Turn the sim scene's one instance about the vertical, in place, to the yaw (in `step_deg` steps from the
-    seed's) where `score()` (keypoints clickable in the first view) is highest, the smallest turn on a tie, as a
-    user turns an object to show it to the robot; returns the turn in degrees."""
+    seed's, at most `max_turn_deg` either way, or one of `turns`) where `score()` (keypoints clickable in the first
+    view) is highest, the smallest turn on a tie, as a user turns an object to show it to the robot; returns the
+    turn in degrees."""
     import mujoco
 
     scene = world.scene
     m, d = scene.model, scene.data
     adr = m.jnt_qposadr[m.body_jntadr[scene.instances[0].body_id]]
     q0 = d.qpos[adr + 3:adr + 7].copy()
-    turns = sorted(np.arange(-180.0 + step_deg, 180.0 + 1e-9, step_deg), key=lambda a: (abs(a), a))
+    if turns is None:
+        turns = tuple(a for a in np.arange(-180.0 + step_deg, 180.0 + 1e-9, step_deg) if abs(a) <= max_turn_deg + 1e-9)
+    turns = sorted(turns, key=lambda a: (abs(a), a))
 
     def turned(a: float) -> None:
         qz = np.array([np.cos(np.radians(a) / 2), 0.0, 0.0, np.sin(np.radians(a) / 2)])
@@ -686,6 +691,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mass", type=float, default=None, help="the object's mass in kg (for the card)")
     p.add_argument("--rotations", default=None, help="also learn every view turned by these angles, e.g. 0,-45,45")
     p.add_argument("--seed", type=int, default=0, help="sim: scene seed (the object's yaw and appearance)")
+    p.add_argument("--turn", type=float, default=None,
+                   help="sim: turn the object by this many degrees about the vertical before the first view (default: "
+                        "the stand-in user turns it, in 30 deg steps, to show the most keypoints face-on)")
+    p.add_argument("--max-turn", type=float, default=180.0,
+                   help="sim: the stand-in user's largest turn either way, in degrees (default 180)")
     p.add_argument("--support", help="rtde: support.json of the image taken at the first pose; when the file does "
                                      "not exist, the browser annotator opens on that image and saves it there")
     p.add_argument("--annotate-port", type=int, default=8080, help="rtde: port of the annotator page (127.0.0.1)")

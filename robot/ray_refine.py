@@ -44,14 +44,15 @@ def _zncc_rows(a: np.ndarray) -> np.ndarray:
 def refine_on_ray(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref: Sequence[float],
                   others: Sequence[tuple[np.ndarray, np.ndarray]], X_init: np.ndarray, radius: int = 10,
                   span_m: float = 0.03, step_m: float = 0.001, fine_step_m: float = 0.0001,
-                  keep_frac: float = 0.5, min_z: float | None = None, rival_m: float = 0.005) -> RayFit | None:
+                  keep_frac: float = 0.5, min_z: float | None = None, rival_m: float = 0.005,
+                  rival_dip: float = 0.02) -> RayFit | None:
     """Best depth on the reference ray through uv_ref: grey images (float32) and camera poses (base frame) of the
     other views in `others`; X_init (base frame) seeds the search within +-span_m. Each hypothesis scores the mean
     NCC of its best `keep_frac` of the views (views that do not see the point must not decide). Depths whose point lies
     below `min_z` (base z; the table top plus a margin) are not considered: a patch on the object's outline that
-    shows the table correlates best where it lies on the table. The best local maximum more than `rival_m` away
-    is returned too: a score close to it means the depth is ambiguous (a ray that grazes a surface, a repeated
-    texture). None when no view can score."""
+    shows the table correlates best where it lies on the table. The best other peak (more than `rival_m` away and
+    `rival_dip` above the valley between) is returned too: a score close to it means the depth is ambiguous (a ray
+    that grazes a surface, a repeated texture). None when no view can score."""
     if not others:
         return None
     K = np.asarray(K, float)
@@ -126,10 +127,23 @@ def refine_on_ray(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref
         if den < 0:
             d += float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) * fine_step_m
     pv = scores(np.array([d]), normals[mj:mj + 1], per_view=True)[:, 0, 0]
-    prof = sc.max(axis=1)  # the coarse score profile along the ray, best normal per depth
-    peak = np.r_[True, prof[1:] >= prof[:-1]] & np.r_[prof[:-1] >= prof[1:], True]
-    far = peak & (np.abs(coarse - d) > rival_m) & np.isfinite(prof)
-    rival = int(np.argmax(np.where(far, prof, -np.inf))) if far.any() else None
+    rival = _rival_peak(coarse, sc.max(axis=1), d, rival_m, rival_dip)
+    prof = sc.max(axis=1)
     return RayFit(C0 + d * rc, float(ncc_f[dj, mj]), len(others), d, pv,
                   float(prof[rival]) if rival is not None else -1.0,
                   float(coarse[rival]) if rival is not None else float("nan"))
+
+
+def _rival_peak(depths: np.ndarray, prof: np.ndarray, best: float, min_gap: float, min_dip: float) -> int | None:
+    """Index of the highest other peak of a score profile along the ray: a local maximum more than min_gap from
+    `best` with a dip of at least min_dip below it on the way to `best` (a shoulder of the best peak is no rival)."""
+    ok = np.isfinite(prof)
+    p = np.where(ok, prof, -np.inf)
+    peak = ok & np.r_[True, p[1:] >= p[:-1]] & np.r_[p[:-1] >= p[1:], True]
+    ib = int(np.argmin(np.abs(depths - best)))
+    out, top = None, -np.inf
+    for i in np.flatnonzero(peak & (np.abs(depths - best) > min_gap)):
+        lo, hi = (i, ib) if i < ib else (ib, i)
+        if p[i] - p[lo:hi + 1].min() >= min_dip and p[i] > top:
+            out, top = int(i), p[i]
+    return out
