@@ -8,7 +8,12 @@ different keypoint names propose upright poses (x, y, yaw; 2D Kabsch on two poin
 votes for the pose that reprojects it within a few pixels (RANSAC); the winner is refined on the reprojection error in
 all its views (scipy least squares) and stands only when several views and keypoints agree on it. A neighbour's stray
 keypoint reprojects far off and is left out. The pose is on the table by construction (the same surface the
-single-view `_on_surface` fit uses), so the agreement across views is the check that counts.
+single-view `_on_surface` fit uses), so the agreement across views is the check that counts; evidence is counted per
+viewpoint (two looks from one camera pose are one).
+
+Why not triangulate each keypoint (robot/triangulate.py) and fit the card to the 3D points: with the height known,
+a keypoint that only one view got right still counts (in the traced failures most keypoints of the unposed instance
+were right in one or two views only), and two keypoints already fix an upright pose.
 """
 from __future__ import annotations
 
@@ -17,7 +22,6 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
-
 
 
 @dataclass
