@@ -498,7 +498,7 @@ def write_outputs(out: Path, card: dict, result: dict, overwrite: bool = False) 
 
 
 def report_dict(result: dict) -> dict:
-    """report.json: per keypoint the views that saw it, the residual and 3D std; per view its source and count."""
+    """report.json: per keypoint its depth fit, the views that saw it and the residual; per view its source and count."""
     rep = {"keypoints": result["report"], "views": [{"index": i, "source": v.source, "keypoints": len(v.keypoints)}
                                                     for i, v in enumerate(result["views"])],
            "views_without_detections": result["skipped_views"], "dropped_keypoints": result["dropped"]}
