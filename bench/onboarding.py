@@ -58,7 +58,7 @@ def gt_row(summary: dict) -> tuple[float, float]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--objects", nargs="+", default=list(OBJECTS))
-    ap.add_argument("--views", type=int, default=6)
+    ap.add_argument("--views", type=int, default=9)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seed0", type=int, default=1000)
     ap.add_argument("--scene-seeds", type=int, nargs="+", default=[0],
@@ -133,7 +133,7 @@ def bench_one(args, okp, root: Path, obj: str, scene_seed: int, picks: bool, onb
 
         card = yaml.safe_load((d / "card.yaml").read_text())
         card["grasp"]["position"] = [float(v) for v in aligned_grasp(d / "card.yaml", obj).split(",")]
-        bench_card = d.parent / f"{d.name}_bench_grasp.yaml"
+        bench_card = d / "card_bench_grasp.yaml"  # beside card.yaml: its paths are relative to the card
         bench_card.write_text(yaml.safe_dump(card, sort_keys=False))
         exact = run_trials(okp, obj, args.trials, args.seed0, "nearest", (0, 0), False, log)
         onb = run_trials(okp, obj, args.trials, args.seed0, "nearest", (0, 0), False, log, card=str(bench_card))

@@ -40,7 +40,7 @@ CARD, PROTOTYPES, REPORT, VIEWS = "card.yaml", "prototypes.okp", "report.json", 
 class OnboardConfig:
     """How the views are chosen and which detections are trusted."""
 
-    views: int = 6  # support views in all, the user's first one included
+    views: int = 9  # support views in all, the user's first one included (9 reach +-75 deg of azimuth from the first)
     #: (azimuth from the first view, elevation or None for the first view's), in the order they are tried: steps of
     #: 25 deg at the first view's elevation, with lower views between them (their epipolar lines cross the others')
     poses_deg: tuple[tuple[float, float | None], ...] = (
@@ -684,7 +684,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--object", required=True, help="the object's name (sim: one of the sim objects)")
     p.add_argument("--out", required=True, help="folder to write card.yaml, prototypes.okp, views/, report.json")
     p.add_argument("--backend", choices=("sim", "rtde"), default="sim")
-    p.add_argument("--views", type=int, default=OnboardConfig.views, help="support views in all (default 6)")
+    p.add_argument("--views", type=int, default=OnboardConfig.views, help="support views in all (default 9)")
     p.add_argument("--grasp", default=None, help="suction grasp: x,y,z (object frame, m) or keypoint names joined "
                                                  "by + (straight down onto them); default: over the keypoints' "
                                                  "centroid at the highest keypoint")
