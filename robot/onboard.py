@@ -540,27 +540,28 @@ def setup_sim(args, log) -> OnboardSetup:
         vis = np.asarray(kp["visible"], bool)
         return [n for n, v in zip(model.keypoint_names, vis) if v], np.asarray(kp["uv"], float)[vis]
 
-    def clickable(grazing_deg: float | None = None) -> np.ndarray:
-        """(K,) bool: keypoints the first view shows on their own visible surface (what a user can click), and
-        with `grazing_deg`, whose surface is seen less edge-on than that."""
+    def clickable() -> tuple[np.ndarray, np.ndarray]:
+        """(K,) bools from one rendering: keypoints the first view shows on their own visible surface (what a user
+        can click), and those of them whose surface is not seen edge-on (< 75 deg incidence)."""
         cam = world.backend.camera_info()
         kp = project_keypoints(scene, "wrist", cam.width, cam.height, renderer=renderer)[0]
         depth = renderer.depth("wrist")
         ok = np.asarray(kp["visible"], bool) & on_visible_surface(kp["uv"], kp["depth"], depth)
-        if grazing_deg is not None:
-            ok &= incidence_deg(kp["uv"], depth, cam.K) < grazing_deg
-        return ok
+        return ok, ok & (incidence_deg(kp["uv"], depth, cam.K) < 75.0)
 
-    # the most keypoints clickable and not seen edge-on, then the most clickable
-    turn = show_object(world, lambda: (int(clickable(75.0).sum()), int(clickable().sum())),
-                       turns=None if args.turn is None else (float(args.turn),), max_turn_deg=args.max_turn)
+    def score() -> tuple[int, int]:
+        ok, face_on = clickable()
+        return int(face_on.sum()), int(ok.sum())  # the most clickable and not edge-on, then the most clickable
+
+    turn = show_object(world, score, turns=None if args.turn is None else (float(args.turn),),
+                       max_turn_deg=args.max_turn)
     log(f"the object is turned {turn:+.0f} deg about the vertical to show the first view the most keypoints (as a "
         "user shows it to the robot)")
     backend = _safe(world.backend, args, log, arm, table_z=table_z)
 
     def clicks(rgb: np.ndarray) -> tuple[list[str], np.ndarray]:
         kp = project_keypoints(scene, "wrist", rgb.shape[1], rgb.shape[0], renderer=renderer)[0]
-        ok = clickable()
+        ok = clickable()[0]
         log(f"first view: {int(ok.sum())} of {len(model.keypoint_names)} keypoints on the visible surface (the "
             "stand-in for the user's clicks)")
         return [n for n, v in zip(model.keypoint_names, ok) if v], np.asarray(kp["uv"], float)[ok]
