@@ -540,17 +540,17 @@ def setup_sim(args, log) -> OnboardSetup:
         vis = np.asarray(kp["visible"], bool)
         return [n for n, v in zip(model.keypoint_names, vis) if v], np.asarray(kp["uv"], float)[vis]
 
-    def clickable() -> tuple[np.ndarray, np.ndarray]:
-        """(K,) bools from one rendering: keypoints the first view shows on their own visible surface (what a user
-        can click), and those of them whose surface is not seen edge-on (< 75 deg incidence)."""
+    def clickable() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """From one rendering of the first view: the keypoints' (K, 2) pixels, which of them lie on their own
+        visible surface (what a user can click), and which of those are not seen edge-on (< 75 deg incidence)."""
         cam = world.backend.camera_info()
         kp = project_keypoints(scene, "wrist", cam.width, cam.height, renderer=renderer)[0]
         depth = renderer.depth("wrist")
         ok = np.asarray(kp["visible"], bool) & on_visible_surface(kp["uv"], kp["depth"], depth)
-        return ok, ok & (incidence_deg(kp["uv"], depth, cam.K) < 75.0)
+        return np.asarray(kp["uv"], float), ok, ok & (incidence_deg(kp["uv"], depth, cam.K) < 75.0)
 
     def score() -> tuple[int, int]:
-        ok, face_on = clickable()
+        _, ok, face_on = clickable()
         return int(face_on.sum()), int(ok.sum())  # the most clickable and not edge-on, then the most clickable
 
     turn = show_object(world, score, turns=None if args.turn is None else (float(args.turn),),
@@ -560,11 +560,10 @@ def setup_sim(args, log) -> OnboardSetup:
     backend = _safe(world.backend, args, log, arm, table_z=table_z)
 
     def clicks(rgb: np.ndarray) -> tuple[list[str], np.ndarray]:
-        kp = project_keypoints(scene, "wrist", rgb.shape[1], rgb.shape[0], renderer=renderer)[0]
-        ok = clickable()[0]
+        uv, ok, _ = clickable()
         log(f"first view: {int(ok.sum())} of {len(model.keypoint_names)} keypoints on the visible surface (the "
             "stand-in for the user's clicks)")
-        return [n for n, v in zip(model.keypoint_names, ok) if v], np.asarray(kp["uv"], float)[ok]
+        return [n for n, v in zip(model.keypoint_names, ok) if v], uv[ok]
 
     def truth() -> np.ndarray:
         return np.asarray(model.keypoints_3d, float)

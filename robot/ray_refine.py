@@ -23,7 +23,7 @@ class RayFit:
     n_views: int
     depth_m: float
     per_view: np.ndarray  # (V,) NCC of each view at the best hypothesis (-1 where the patch left the image)
-    rival_ncc: float = -1.0  # the best score of a local maximum farther than `rival_m` along the ray
+    rival_ncc: float = -1.0  # the best score of another peak along the ray (see refine_on_ray), -1 if none
     rival_depth_m: float = float("nan")
 
 
@@ -127,8 +127,8 @@ def refine_on_ray(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref
         if den < 0:
             d += float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) * fine_step_m
     pv = scores(np.array([d]), normals[mj:mj + 1], per_view=True)[:, 0, 0]
-    rival = _rival_peak(coarse, sc.max(axis=1), d, rival_m, rival_dip)
-    prof = sc.max(axis=1)
+    prof = sc.max(axis=1)  # the coarse score profile along the ray, best normal per depth
+    rival = _rival_peak(coarse, prof, d, rival_m, rival_dip)
     return RayFit(C0 + d * rc, float(ncc_f[dj, mj]), len(others), d, pv,
                   float(prof[rival]) if rival is not None else -1.0,
                   float(coarse[rival]) if rival is not None else float("nan"))
