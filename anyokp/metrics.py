@@ -15,6 +15,9 @@ and NaN recalls; GT with no prediction gives recalls 0 and NaN precisions. GT in
 min_keypoints(n_kp) visible keypoints can never be found as instances: they are left out of the R_INS
 denominator (n_gt_ins counts only the others), while their visible keypoints still count for R_KP. Every
 predicted instance counts in the P_INS denominator.
+Support views of several sides: where no one support view shows all n_kp keypoints, `covisible` (the most one
+view shows, Prototypes.max_covisible) takes n_kp's place in min_keypoints, as an instance seen from one viewpoint
+cannot show more; with a single support view the two are the same.
 """
 from __future__ import annotations
 
@@ -104,13 +107,14 @@ def image_metrics(
     n_kp: int,
     width: int,
     radius_frac: float = 0.05,
+    covisible: int | None = None,
 ) -> dict:
     """R_KP, P_KP, R_INS, P_INS of one image's grouped instances against its GT (rules in the module docstring).
 
     pred: predicted instances {k: (u, v)}; gt: the visible GT keypoints of each GT instance {k: (u, v)}.
     Returns the four scores plus the raw counts tp_kp, n_pred_kp, n_gt_kp, tp_ins, n_pred_ins, n_gt_ins.
     """
-    tau = min_keypoints(n_kp)
+    tau = min_keypoints(n_kp if covisible is None else min(int(covisible), n_kp))
     radius = _radius(width, radius_frac)
     P = _check_instances(pred, "pred", n_kp)
     G = _check_instances(gt, "gt", n_kp)

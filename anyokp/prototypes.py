@@ -84,6 +84,11 @@ class Prototypes:
         """(V, K) bool: which keypoints each support view has a prototype of (the view-consistency rule's input)."""
         return (self.prototype_index >= 0).any(dim=2).cpu().numpy()
 
+    def max_covisible(self) -> int:
+        """The most keypoints one support view shows: what an instance seen from one viewpoint can have at best (all
+        of them for a single view; fewer for views of an object's several sides)."""
+        return max(1, int(self.presence().sum(axis=1).max())) if self.n_views else self.n_kp
+
     def proto_identity(self) -> torch.Tensor:
         """(V*G*G,) long: the identity each support pixel of each view is a prototype of, -1 for the others.
 

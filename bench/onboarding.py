@@ -1,8 +1,8 @@
 """CAD-free onboarding in sim, per object: keypoints_3d error against the true 3D keypoints after a rigid alignment,
 and pick success with the onboarded card + prototypes next to the exact card, on the same seeds.
 
-    python bench/onboarding.py [--objects drill hammer] [--views 6] [--trials 20] [--seed0 1000] [--out DIR]
-                               [--scene-seeds 0 23 41] [--no-picks]
+    python bench/onboarding.py [--objects drill hammer] [--views 6] [--placements 2] [--trials 20] [--seed0 1000]
+                               [--out DIR] [--scene-seeds 0 23 41] [--no-picks]
 
 Each --scene-seeds value onboards the object once more in that scene (its yaw and appearance); picks use the first.
 
@@ -59,6 +59,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--objects", nargs="+", default=list(OBJECTS))
     ap.add_argument("--views", type=int, default=9)
+    ap.add_argument("--placements", type=int, default=1,
+                    help="robot.onboard --placements: show the object this many times, turned ~180 deg between")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seed0", type=int, default=1000)
     ap.add_argument("--scene-seeds", type=int, nargs="+", default=[0],
@@ -83,7 +85,7 @@ def main() -> int:
         for k, scene_seed in enumerate(args.scene_seeds):
             rows.append(bench_one(args, okp, root, obj, scene_seed, picks=not args.no_picks and k == 0,
                                   onboard=onboard, run_trials=run_trials, log=log))
-    print(f"\nOnboarding ({args.backbone}, {args.views} views asked, picks on seeds {args.seed0}.."
+    print(f"\nOnboarding ({args.backbone}, {args.views} views asked x {args.placements} placement(s), picks on seeds {args.seed0}.."
           f"{args.seed0 + args.trials - 1}, nearest policy)\n")
     print("| object | scene seed | keypoints | views used | kp3d mean mm | kp3d max mm | pick exact card | pick onboarded "
           "| onboard s |")
@@ -115,7 +117,7 @@ def bench_one(args, okp, root: Path, obj: str, scene_seed: int, picks: bool, onb
         buf = io.StringIO()
         with contextlib.redirect_stderr(buf):
             rc = onboard(["--object", obj, "--out", str(d), "--views", str(args.views), "--overwrite", "--json",
-                          str(js), "--drop-unconfirmed", "--seed", str(scene_seed),
+                          str(js), "--drop-unconfirmed", "--seed", str(scene_seed), "--placements", str(args.placements),
                           *([] if args.max_turn is None else ["--max-turn", str(args.max_turn)])])
         sys.stderr.write(buf.getvalue())
         err.write_text(buf.getvalue())

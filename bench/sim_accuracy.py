@@ -206,6 +206,8 @@ def run_benchmark(data: str | os.PathLike, backbone: str = "effnet_lite0", frame
         "categories": cats,
         "table1": {v: _mean_of(cats, "table1", v) for v in ("binning", "no_binning")},
         "table2": {m: _mean_of(cats, "table2", m) for m in (["anyokp", "sift"] if sift else ["anyokp"])},
+        "table2_strict": {k: v for k, v in mean_metrics([c["table2_strict"] for c in cats.values()]).items()
+                          if k in SCORES},
         "seconds_per_frame": {m: float(np.mean([cats[n]["seconds_per_frame"][m] for n in names]))
                               for m in (["anyokp", "sift"] if sift else ["anyokp"])},
     }
@@ -252,7 +254,7 @@ def _run_category(cat, frames: int | None, on: AnyOKP, off: AnyOKP, sift, viz: P
     if sift is not None:
         sift.learn(sup.rgb, sup.keypoints, sup.mask)
     n_kp = len(sup.names)
-    rows: dict[str, list[dict]] = {"t1_on": [], "t1_off": [], "anyokp": [], "sift": []}
+    rows: dict[str, list[dict]] = {"t1_on": [], "t1_off": [], "anyokp": [], "anyokp_strict": [], "sift": []}
     secs: dict[str, list[float]] = {"anyokp": [], "sift": []}
     seq = cat.frames[:frames]
     for f, frame in enumerate(seq):
@@ -263,7 +265,9 @@ def _run_category(cat, frames: int | None, on: AnyOKP, off: AnyOKP, sift, viz: P
         secs["anyokp"].append(det.timings["total"])
         gt_on = remap_gt(frame.instances, kept_on)
         rows["t1_on"].append(candidate_metrics(det.candidates, gt_on, W))
-        rows["anyokp"].append(image_metrics([i.keypoints for i in det.instances], gt_on, len(kept_on), W))
+        pred_on = [i.keypoints for i in det.instances]
+        rows["anyokp"].append(image_metrics(pred_on, gt_on, len(kept_on), W, covisible=p_on.max_covisible()))
+        rows["anyokp_strict"].append(image_metrics(pred_on, gt_on, len(kept_on), W))
         rows["t1_off"].append(candidate_metrics(off.detect(q, p_off).candidates, gt, W))
         if sift is not None:
             pred = sift.detect(q)
@@ -278,6 +282,7 @@ def _run_category(cat, frames: int | None, on: AnyOKP, off: AnyOKP, sift, viz: P
         "n_kp": n_kp, "n_ins": n_ins, "frames": len(seq), "keypoints": sup.names,
         "table1": {"binning": mean_metrics(rows["t1_on"]), "no_binning": mean_metrics(rows["t1_off"])},
         "table2": {"anyokp": mean_metrics(rows["anyokp"])},
+        "card_kp": len(kept_on), "covisible": p_on.max_covisible(), "table2_strict": mean_metrics(rows["anyokp_strict"]),
         "seconds_per_frame": {"anyokp": float(np.mean(secs["anyokp"]))},
         "per_frame": {"anyokp": [{k: r[k] for k in SCORES} for r in rows["anyokp"]]},
     }
@@ -351,6 +356,13 @@ def format_tables(res: dict) -> str:
         head = "| *Mean* | / | / |" if i == 0 else "| | | |"
         lines.append(f"{head} {label[m]} | *{_f(t['R_KP'])}* | *{_f(t['P_KP'])}* | *{_f(t['R_INS'])}* | "
                      f"*{_f(t['P_INS'])}* | {res['seconds_per_frame'][m]:.2f} |")
+    fewer = [n for n, c in cats.items() if c.get("covisible", c["n_kp"]) < c.get("card_kp", c["n_kp"])]
+    if fewer and "table2_strict" in res:  # support views of several sides: tau from what one view can show
+        t = res["table2_strict"]
+        lines += ["", f"Support views of several sides ({', '.join(fewer)}: no one view shows all N_KP): an instance "
+                  "needs max(2, N-1) up to 4 keypoints of the N one view shows at most; with N = N_KP instead (the "
+                  f"paper's rule for one view): R_KP {_f(t['R_KP'])}, P_KP {_f(t['P_KP'])}, R_INS {_f(t['R_INS'])}, "
+                  f"P_INS {_f(t['P_INS'])}"]
     lines += ["", "seconds per frame: " + ", ".join(f"{label[m]} {v:.2f} s" for m, v in res["seconds_per_frame"].items())
               + " (wall clock on this machine, whole detect())"]
     return "\n".join(lines)

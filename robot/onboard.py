@@ -18,6 +18,8 @@ import os
 import shutil
 import sys
 import tempfile
+import dataclasses
+import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -62,6 +64,8 @@ class OnboardConfig:
     lone_depth_margin: float = 0.1  # a keypoint no two detections triangulate needs a ray fit this clear of rivals
     min_depth_margin: float = 0.05  # the ray fit must beat any other depth along the ray (> 5 mm away) by this
     drop_unconfirmed: bool = False  # leave out keypoints no second view confirms (else: an error, exit 2)
+    placements: int = 1  # the object shown this many times, turned on the table in between (its other sides)
+    register_m: float = 0.005  # a later placement's shared keypoints must fit the first's within this
 
 
 @dataclass
@@ -78,6 +82,9 @@ class OnboardSetup:
     truth_keypoints: Callable[[], np.ndarray] | None = None  # sim: true 3D keypoints, for the report only
     truth_view: Callable[[np.ndarray], tuple[list[str], np.ndarray]] | None = None  # sim: true 2D keypoints of a view
     robot_model: str = "ur5"  # robot.ur_models name: the kinematics the views are planned with
+    #: before placement p (1, 2, ...): the object is turned on the table (sim: the stand-in does it; a robot: the
+    #: user, asked to); gets the keypoint names placed so far
+    next_placement: Callable[[int, list[str]], None] | None = None
 
 
 @dataclass
@@ -90,6 +97,24 @@ class View:
     keypoints: dict[str, np.ndarray]
     source: str  # "user" or "detected"
     truth: dict[str, list[float]] | None = None  # sim only: the true visible keypoints (evaluation, never used)
+    placement: int = 0  # which placement of the object it was taken in (0: the first)
+
+
+@dataclass
+class Placement:
+    """One placement of the object: its views (the first has the user's clicks, base frame as measured) and the 3D
+    point of each keypoint clicked there (same frame), with the views that see it (indices into `visited`)."""
+
+    names: list[str]
+    visited: list[View]
+    grays: list[np.ndarray]
+    points: dict[str, np.ndarray]
+    seen: dict[str, list[int]]
+    report: dict[str, dict]
+    dropped: list[str]
+    skipped: list[int]
+    registration: dict = field(default_factory=lambda: {"placement": 0})
+    G: np.ndarray = field(default_factory=lambda: np.eye(4))  # its base frame -> the first placement's
 
 
 class Onboarder:
@@ -150,7 +175,34 @@ class Onboarder:
 
     # -- the run --------------------------------------------------------------------------------------------
     def run(self) -> dict:
-        """First view + clicks -> views around the object -> triangulated keypoints, card, multi-view prototypes."""
+        """For each placement of the object: first view + clicks -> views around it -> its keypoints on their rays;
+        then the placements registered into the first one, the card's frame and the multi-view prototypes."""
+        placements: list[Placement] = []
+        placed: dict[str, np.ndarray] = {}  # every keypoint placed so far, in the first placement's base frame
+        for p in range(self.cfg.placements):
+            if p > 0:
+                if self.s.next_placement is None:
+                    raise RobotError("this setup cannot have the object turned: use --placements 1")
+                self.s.backend.move_joints(self.s.first_joints, 0.5, 1.0)
+                self.s.next_placement(p, [n for q in placements for n in q.points])
+            got = self.survey(p, placements)
+            if isinstance(got, dict):  # dry run: the first placement's plan
+                return got
+            if got is not None and p > 0:
+                try:
+                    got.G = self.register(p, got, placed)
+                except RobotError as e:
+                    got = self._left_out(p, str(e).removeprefix(f"placement {p + 1} "))
+            if got is not None:
+                placements.append(got)
+                for n, X in got.points.items():
+                    placed.setdefault(n, (got.G @ np.r_[X, 1.0])[:3])
+        self.s.backend.move_joints(self.s.first_joints, 0.5, 1.0)
+        return self.assemble(placements)
+
+    def survey(self, p: int, before: list[Placement]) -> Placement | dict | None:
+        """One placement: the views around the object, each adding its consistent detections as a support view, and
+        the depth of every keypoint clicked in its first view (None: a later placement left out, with a warning)."""
         from anyokp.cli_io import progress
         from anyokp.views import SupportView
 
@@ -161,27 +213,34 @@ class Onboarder:
         T0 = b.tcp_pose() @ self.s.T_tool0_camera
         rgb0 = b.camera_frame()
         names, uv0 = self.s.first_clicks(rgb0)
-        if len(names) < 4:
+        tag = "" if self.cfg.placements == 1 else f"placement {p + 1}: "
+        if p == 0 and len(names) < 4:
             raise RobotError(f"the first view has {len(names)} keypoints: click at least 4 (a pose needs 4)")
+        placed = [n for q in before for n in q.points]
+        if p > 0 and len([n for n in names if n in placed]) < 2:
+            return self._left_out(p, f"its first view has {len([n for n in names if n in placed])} of the keypoints "
+                                     f"placed before ({', '.join(placed)}): click at least 2 of them, to register it")
         centre = self.centre_estimate(T0, uv0)
         plan = self.plan(T0, q0, centre)
-        self.log(f"onboarding: object near ({centre[0]:.3f}, {centre[1]:.3f}) m in the base frame; "
+        self.log(f"onboarding: {tag}object near ({centre[0]:.3f}, {centre[1]:.3f}) m in the base frame; "
                  f"{len(plan)} more view(s) reachable of {self.cfg.views - 1} asked")
         for i, (q, T, daz) in enumerate(plan, 1):
-            p = T[:3, 3]
-            self.log(f"  view {i}: azimuth {daz:+.0f} deg from the first, camera at ({p[0]:.3f}, {p[1]:.3f}, "
-                     f"{p[2]:.3f}) m, joints {np.round(q, 3).tolist()}")
+            c = T[:3, 3]
+            self.log(f"  view {i}: azimuth {daz:+.0f} deg from the first, camera at ({c[0]:.3f}, {c[1]:.3f}, "
+                     f"{c[2]:.3f}) m, joints {np.round(q, 3).tolist()}")
         if not plan:
             raise RobotError("no view around the object is reachable: move the object closer to the robot's "
                              "workspace centre")
         if self.dry_run:
-            return {"dry_run": True, "planned_views": [{"joints": np.round(q, 5).tolist(), "azimuth_deg": daz,
-                                                        "camera_position": np.round(T[:3, 3], 4).tolist()}
-                                                       for q, T, daz in plan]}
-        views = [View(rgb0, T0, q0, dict(zip(names, np.asarray(uv0, float))), "user", self._truth(rgb0))]
+            if self.cfg.placements > 1:
+                self.log(f"then {self.cfg.placements - 1} more placement(s): the object turned, the same views again")
+            return {"dry_run": True, "placements": self.cfg.placements,
+                    "planned_views": [{"joints": np.round(q, 5).tolist(), "azimuth_deg": daz,
+                                       "camera_position": np.round(T[:3, 3], 4).tolist()} for q, T, daz in plan]}
+        views = [View(rgb0, T0, q0, dict(zip(names, np.asarray(uv0, float))), "user", self._truth(rgb0), p)]
         protos = self.okp.learn_views([SupportView(rgb0, dict(zip(names, uv0)))])
         skipped = []
-        for i, (q, T_plan, daz) in enumerate(progress(plan, desc="onboarding views", unit="view"), 1):
+        for i, (q, T_plan, daz) in enumerate(progress(plan, desc=f"onboarding {tag}views", unit="view"), 1):
             b.move_joints(q, 0.5, 1.0)
             T = b.tcp_pose() @ self.s.T_tool0_camera
             rgb = b.camera_frame()
@@ -189,14 +248,25 @@ class Onboarder:
             self.refine(det, protos.names, views, rgb, T)
             kept = self.consistent_detection(det, protos.names, views, T, centre)
             if len(kept) < self.cfg.min_view_keypoints:
-                self.log(f"view {i}: {len(kept)} detection(s) agree with the views so far; none learned from it")
-                skipped.append(View(rgb, T, b.joint_positions(), {}, "detected", self._truth(rgb)))
+                self.log(f"{tag}view {i}: {len(kept)} detection(s) agree with the views so far; none learned from it")
+                skipped.append(View(rgb, T, b.joint_positions(), {}, "detected", self._truth(rgb), p))
                 continue
-            views.append(View(rgb, T, b.joint_positions(), kept, "detected", self._truth(rgb)))
+            views.append(View(rgb, T, b.joint_positions(), kept, "detected", self._truth(rgb), p))
             protos = self.okp.add_views(protos, [SupportView(rgb, kept)])
-            self.log(f"view {i}: added with {len(kept)} keypoint(s): {', '.join(kept)}")
-        b.move_joints(self.s.first_joints, 0.5, 1.0)
-        return self.finish(names, views, skipped, centre)
+            self.log(f"{tag}view {i}: added with {len(kept)} keypoint(s): {', '.join(kept)}")
+        try:
+            return self.place(names, views, skipped, centre, need=4 if p == 0 else 2)
+        except RobotError as e:
+            if p == 0:
+                raise
+            return self._left_out(p, str(e))
+
+    def _left_out(self, p: int, why: str) -> None:
+        """A later placement that cannot be used: an error, or (--drop-unconfirmed) a warning and the others kept."""
+        if not self.cfg.drop_unconfirmed:
+            raise RobotError(f"placement {p + 1}: {why}; or pass --drop-unconfirmed to go on without it")
+        self.log(f"warning: placement {p + 1} left out: {why} (--drop-unconfirmed)")
+        return None
 
     def _truth(self, rgb: np.ndarray) -> dict[str, list[float]] | None:
         if self.s.truth_view is None:
@@ -267,16 +337,14 @@ class Onboarder:
         return (len(Ts) - 1 in t.inliers and X[2] > self.s.table_z - 0.01 and np.linalg.norm(X[:2] - centre[:2]) < 0.3
                 and t.residuals_px[-1] < self.cfg.accept_px)
 
-    def finish(self, names: list[str], views: list[View], skipped: list[View], centre: np.ndarray) -> dict:
-        """Every clicked keypoint in 3D, the object frame, and the final support views (the keypoints' projections in
-        every view that sees them), learned into the multi-view prototypes.
+    def place(self, names: list[str], views: list[View], skipped: list[View], centre: np.ndarray,
+              need: int = 4) -> Placement:
+        """Every keypoint clicked in this placement's first view in 3D (this placement's base frame).
 
         A keypoint's 3D point lies on the first view's ray through its click, at the depth that is most
         photo-consistent with all views (robot.ray_refine), searched around the triangulation of its detections
         where they triangulate; a keypoint whose depth no view confirms, or is ambiguous, is an error (or left out).
         """
-        from anyokp.views import SupportView
-
         from .ray_refine import refine_on_ray
 
         visited = [views[0]] + sorted(views[1:] + skipped, key=lambda v: v.T_base_camera[:3, 3].tolist())
@@ -309,7 +377,7 @@ class Onboarder:
                 dropped.append(name)
                 continue
             points[name], seen[name] = fit.point, [0] + sees
-            rep = {"clicked_in_view": 0, "method": "ray photo-consistency", "ncc": round(fit.ncc, 3),
+            rep = {"method": "ray photo-consistency", "ncc": round(fit.ncc, 3),
                    "depth_margin": round(fit.ncc - fit.rival_ncc, 3), "view_ncc": np.round(fit.per_view, 3).tolist()}
             X = points[name]
             det = [(i, v.keypoints[name]) for i, v in obs]
@@ -318,7 +386,52 @@ class Onboarder:
             rep.update(views=seen[name], detected_in=[i for i, _ in det],
                        residual_px=round(float(np.sqrt(np.mean(np.square(res)))), 3) if res else None)
             report[name] = rep
-        order = [n for n in names if n in points]
+        if len(points) < need:
+            raise RobotError(f"only {len(points)} keypoints could be placed in 3D: "
+                             + ("a pose needs 4" if need == 4 else f"registering a placement needs {need}"))
+        skipped_idx = [i for i, v in enumerate(visited) if any(v is w for w in skipped)]
+        return Placement(list(names), visited, grays, points, seen, report, dropped, skipped_idx)
+
+    def assemble(self, placements: list[Placement]) -> dict:
+        """The placements in the first one's base frame (each registered on the keypoints it shares with those
+        before), the object frame, and the final support views (every placed keypoint's projection in every view
+        that sees it), learned into the multi-view prototypes."""
+        from anyokp.views import SupportView
+
+        from .ray_refine import point_view_ncc
+
+        visited, points, home, seen, report, dropped, skipped = [], {}, {}, {}, {}, [], []
+        for p, pl in enumerate(placements):
+            G = pl.G
+            off = len(visited)
+            visited += [dataclasses.replace(v, T_base_camera=G @ v.T_base_camera) for v in pl.visited]
+            skipped += [off + i for i in pl.skipped]
+            dropped += [n for n in pl.dropped if n not in points and n not in dropped]
+            for n, X in pl.points.items():
+                if n in points:
+                    continue
+                points[n], home[n] = (G @ np.r_[X, 1.0])[:3], (p, off)
+                seen[n] = [off + i for i in pl.seen[n]]
+                report[n] = {"clicked_in_view": off, "placement": p, **pl.report[n],
+                             "views": seen[n], "detected_in": [off + i for i in pl.report[n]["detected_in"]]}
+        grays = [g for pl in placements for g in pl.grays]
+        starts = np.cumsum([0] + [len(pl.visited) for pl in placements])
+        for n, (p, off) in home.items():  # which views of the other placements show the keypoint's patch
+            for q, pl in enumerate(placements):
+                if q == p:
+                    continue
+                # the patch of the click in that placement's own first view, where the user clicked it there too
+                ref = int(starts[q]) if n in pl.registration.get("shared", ()) else off
+                others = [i for i in range(starts[q], starts[q + 1]) if i != ref]
+                uv0 = self.undistort(np.asarray(visited[ref].keypoints[n])[None])[0]
+                ncc = point_view_ncc(self.K, visited[ref].T_base_camera, grays[ref], uv0,
+                                     [(grays[i], visited[i].T_base_camera) for i in others], points[n],
+                                     radius=self.cfg.ray_patch_px)
+                more = {i for i, c in zip(others, ncc) if c >= self.cfg.view_ncc} | ({ref} if ref != off else set())
+                seen[n] = sorted(set(seen[n]) | more)
+            report[n]["views"] = seen[n]
+        order = [n for pl in placements for n in pl.names if n in points]
+        order = list(dict.fromkeys(order))
         if len(order) < 4:
             raise RobotError(f"only {len(order)} keypoints could be placed in 3D: a pose needs 4")
         X = np.array([points[n] for n in order])
@@ -327,14 +440,16 @@ class Onboarder:
         final = []
         for i, v in enumerate(visited):
             ks = [n for n in order if i in seen[n]]
-            if i == 0:
-                kv = {n: np.asarray(v.keypoints[n], float) for n in ks}  # the user's clicks as given
-            else:
-                kv = dict(zip(ks, self.project_distorted(np.array([points[n] for n in ks]), v.T_base_camera)))
+            clicked = [n for n in ks if v.source == "user" and n in v.keypoints]  # the user's clicks as given
+            proj = [n for n in ks if n not in clicked]
+            kv = {n: np.asarray(v.keypoints[n], float) for n in clicked}
+            if proj:
+                kv.update(zip(proj, self.project_distorted(np.array([points[n] for n in proj]), v.T_base_camera)))
+            kv = {n: kv[n] for n in order if n in kv}
             h, w = v.rgb.shape[:2]
             kv = {n: q for n, q in kv.items() if 0 <= q[0] <= w - 1 and 0 <= q[1] <= h - 1}
-            if i == 0 or len(kv) >= self.cfg.min_view_keypoints:
-                final.append(View(v.rgb, v.T_base_camera, v.joints, kv, "user" if i == 0 else "projected", v.truth))
+            if v.source == "user" or len(kv) >= self.cfg.min_view_keypoints:
+                final.append(dataclasses.replace(v, keypoints=kv, source="user" if v.source == "user" else "projected"))
         support = [SupportView(v.rgb, v.keypoints, T_object_camera=np.linalg.inv(T_base_object) @ v.T_base_camera)
                    for v in final]
         protos = self.okp.learn_views(support)
@@ -342,9 +457,48 @@ class Onboarder:
             idx = [order.index(n) for n in protos.names]
             kp3, order = kp3[idx], list(protos.names)
         return {"names": order, "keypoints_3d": kp3, "T_base_object": T_base_object, "views": final,
-                "support": support, "prototypes": protos, "report": report,
-                "skipped_views": [i for i, v in enumerate(visited) if any(v is w for w in skipped)], "dropped": dropped,
+                "support": support, "prototypes": protos, "report": report, "skipped_views": skipped,
+                "dropped": [n for n in dropped if n not in points],
+                "placements": [pl.registration for pl in placements],
                 "view_pose": np.linalg.inv(T_base_object) @ final[0].T_base_camera}
+
+    def register(self, p: int, pl: Placement, points: dict[str, np.ndarray]) -> np.ndarray:
+        """The turn and shift on the table (4x4, base frame) that takes this placement's keypoints onto those
+        placed before, from the keypoints both placed (the object stands the same way up, so 2 suffice): the
+        largest set of them that agrees within register_m, so one shared keypoint placed off cannot skew it."""
+        common = [n for n in pl.points if n in points]
+        if len(common) < 2:
+            raise RobotError(f"placement {p + 1} placed {len(common)} of the keypoints placed before "
+                             f"({', '.join(points)}): click at least 2 of them in its first view")
+        A = np.array([pl.points[n] for n in common])
+        B = np.array([points[n] for n in common])
+        best = None
+        for i, j in itertools.combinations(range(len(common)), 2):
+            G, err = _planar_fit(A[[i, j]], B[[i, j]], A, B)
+            inl = err <= self.cfg.register_m
+            if inl[[i, j]].all():
+                G, err = _planar_fit(A[inl], B[inl], A, B)
+                inl = err <= self.cfg.register_m
+            key = (int(inl.sum()), -float(err[inl].sum()) if inl.any() else 0.0)
+            if best is None or key > best[0]:
+                best = (key, G, err, inl)
+        _, G, err, inl = best
+        ang = float(np.degrees(np.arctan2(G[1, 0], G[0, 0])))
+        pl.registration = {"placement": p, "shared": [n for n, k in zip(common, inl) if k],
+                           "not_agreeing": [n for n, k in zip(common, inl) if not k], "turn_deg": round(ang, 2),
+                           "residual_mm": {n: round(1000 * float(e), 3) for n, e in zip(common, err)}}
+        if inl.sum() < 2:
+            worst = common[int(np.argmax(err))]
+            raise RobotError(f"placement {p + 1} does not fit the one before: '{worst}' is {1000 * err.max():.1f} mm "
+                             "off after the best turn on the table (keep the object the same way up, and click the "
+                             "same points)")
+        if not inl.all():
+            self.log(f"placement {p + 1}: {', '.join(pl.registration['not_agreeing'])} placed "
+                     f"{', '.join(f'{1000 * e:.1f}' for e in err[~inl])} mm away from the first placement's: "
+                     "registered without, the first placement's point kept")
+        self.log(f"placement {p + 1}: turned {ang:+.1f} deg on the table, registered on "
+                 f"{', '.join(pl.registration['shared'])} (at most {1000 * err[inl].max():.2f} mm off)")
+        return G
 
     def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
         """Why a keypoint's ray fit cannot place it (None when it can). The fit alone decides: a triangulation of
@@ -374,6 +528,18 @@ class Onboarder:
         uv, _ = cv2.projectPoints(np.asarray(X, float).reshape(-1, 1, 3), rvec, Ti[:3, 3], self.K,
                                   np.asarray(self.s.camera.dist, float))
         return uv.reshape(-1, 2)
+
+
+def _planar_fit(A: np.ndarray, B: np.ndarray, A_all: np.ndarray, B_all: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The turn about z and shift in x, y (4x4) that best takes points A onto B (2D Kabsch), and each of A_all's
+    distances to B_all after it (z as measured: the object stands the same way up)."""
+    ca, cb = A[:, :2].mean(0), B[:, :2].mean(0)
+    H = (A[:, :2] - ca).T @ (B[:, :2] - cb)
+    ang = np.arctan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+    G = np.eye(4)
+    G[:2, :2] = [[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]]
+    G[:2, 3] = cb - G[:2, :2] @ ca
+    return G, np.linalg.norm((A_all @ G[:3, :3].T + G[:3, 3]) - B_all, axis=1)
 
 
 def _closest_on_ray(K: np.ndarray, T: np.ndarray, uv: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -487,6 +653,7 @@ def write_outputs(out: Path, card: dict, result: dict, overwrite: bool = False) 
             (tmp / VIEWS / f"view_{i:02d}.json").write_text(json.dumps({
                 "names": names, "keypoints": np.round(sv.keypoints, 3).tolist(), "source": v.source,
                 "T_base_camera": np.round(v.T_base_camera, 6).tolist(), "joints": np.round(v.joints, 6).tolist(),
+                "placement": v.placement,
                 **({"ground_truth_sim_only": v.truth} if v.truth is not None else {})}, indent=1))
         result["prototypes"].save(tmp / PROTOTYPES)
         (tmp / CARD).write_text(yaml.safe_dump(card, sort_keys=False))
@@ -501,7 +668,8 @@ def report_dict(result: dict) -> dict:
     """report.json: per keypoint its depth fit, the views that saw it and the residual; per view its source and count."""
     rep = {"keypoints": result["report"], "views": [{"index": i, "source": v.source, "keypoints": len(v.keypoints)}
                                                     for i, v in enumerate(result["views"])],
-           "views_without_detections": result["skipped_views"], "dropped_keypoints": result["dropped"]}
+           "views_without_detections": result["skipped_views"], "dropped_keypoints": result["dropped"],
+           "placements": result.get("placements", [])}
     if "truth" in result:
         rep["ground_truth"] = result["truth"]
     return rep
@@ -568,8 +736,20 @@ def setup_sim(args, log) -> OnboardSetup:
     def truth() -> np.ndarray:
         return np.asarray(model.keypoints_3d, float)
 
+    def next_placement(p: int, placed: list[str]) -> None:
+        """The stand-in user turns the object to show its other side: the turn nearest 180 deg (30 deg steps) whose
+        first view still shows 2 of the keypoints placed so far face-on, to register the placements by."""
+        want = np.isin(model.keypoint_names, placed)
+
+        def shared() -> tuple[int, int]:
+            _, ok, face_on = clickable()
+            return min(2, int((face_on & want).sum())), min(2, int((ok & want).sum()))
+
+        turn = show_object(world, shared, turns=(180.0, 150.0, -150.0, 120.0, -120.0, 90.0, -90.0), prefer_deg=180.0)
+        log(f"placement {p + 1}: the object is turned {turn:+.0f} deg more on the table, to show its other side")
+
     return OnboardSetup(backend, world.backend.camera_info(), scene.T_tool0_camera, table_z, q_first, clicks,
-                        [world.backend.close], truth, visible, arm)
+                        [world.backend.close], truth, visible, arm, next_placement)
 
 
 def place_alone(world, xy: np.ndarray) -> None:
@@ -588,11 +768,11 @@ def place_alone(world, xy: np.ndarray) -> None:
 
 
 def show_object(world, score: Callable[[], tuple], step_deg: float = 30.0, turns: tuple[float, ...] | None = None,
-                max_turn_deg: float = 180.0) -> float:
-    """Turn the sim scene's one instance about the vertical, in place, to the yaw (in `step_deg` steps from the
-    seed's, at most `max_turn_deg` either way, or one of `turns`) where `score()` (keypoints clickable in the first
-    view) is highest, the smallest turn on a tie, as a user turns an object to show it to the robot; returns the
-    turn in degrees."""
+                max_turn_deg: float = 180.0, prefer_deg: float = 0.0) -> float:
+    """Turn the sim scene's one instance about the vertical, in place, to the yaw (in `step_deg` steps from its
+    current one, at most `max_turn_deg` either way, or one of `turns`) where `score()` (keypoints clickable in the
+    first view) is highest, on a tie the turn nearest `prefer_deg` either way, as a user turns an object to show it to
+    the robot; returns the turn in degrees."""
     import mujoco
 
     scene = world.scene
@@ -601,7 +781,7 @@ def show_object(world, score: Callable[[], tuple], step_deg: float = 30.0, turns
     q0 = d.qpos[adr + 3:adr + 7].copy()
     if turns is None:
         turns = tuple(a for a in np.arange(-180.0 + step_deg, 180.0 + 1e-9, step_deg) if abs(a) <= max_turn_deg + 1e-9)
-    turns = sorted(turns, key=lambda a: (abs(a), a))
+    turns = sorted(turns, key=lambda a: (abs(abs(a) - prefer_deg), a))
 
     def turned(a: float) -> None:
         qz = np.array([np.cos(np.radians(a) / 2), 0.0, 0.0, np.sin(np.radians(a) / 2)])
@@ -654,8 +834,23 @@ def setup_rtde(args, log) -> OnboardSetup:
     inner = RTDEBackend(cfg, camera=cam, camera_info=camera, read_only=args.dry_run, fk=kin.fk)
     backend = _safe(inner, args, log, cfg.robot_model, cfg.T_tool0_tcp)
 
+    state = {"placement": 0}
+
+    def next_placement(p: int, placed: list[str]) -> None:
+        state["placement"] = p
+        log(f"placement {p + 1}: turn the object on the table (about 180 deg, the same way up, in the same spot) so "
+            f"that the camera sees its other side and at least 2 of {', '.join(placed)}; then press Enter")
+        try:
+            input()
+        except EOFError:
+            raise RobotError(f"--placements {args.placements}: no Enter on standard input to say the object is "
+                             "turned: run it in a terminal") from None
+
     def clicks(rgb: np.ndarray) -> tuple[list[str], np.ndarray]:
-        path = Path(args.support) if args.support else Path(args.out).with_name(f"{Path(args.out).name}_support.json")
+        p = state["placement"]
+        given = args.support or []
+        default = Path(args.out).with_name(f"{Path(args.out).name}_support{'' if p == 0 else f'_{p + 1}'}.json")
+        path = Path(given[p]) if p < len(given) else default
         if not path.is_file():  # click them now in the browser annotator, on the image the robot just took
             from anyokp.annotate import serve
 
@@ -676,7 +871,7 @@ def setup_rtde(args, log) -> OnboardSetup:
         return list(ann.names), ann.keypoints
 
     return OnboardSetup(backend, camera, T_tool0_camera, float(args.table_z), inner.joint_positions(), clicks,
-                        [backend.close, cam.close], robot_model=cfg.robot_model)
+                        [backend.close, cam.close], robot_model=cfg.robot_model, next_placement=next_placement)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -696,8 +891,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "the stand-in user turns it, in 30 deg steps, to show the most keypoints face-on)")
     p.add_argument("--max-turn", type=float, default=180.0,
                    help="sim: the stand-in user's largest turn either way, in degrees (default 180)")
-    p.add_argument("--support", help="rtde: support.json of the image taken at the first pose; when the file does "
-                                     "not exist, the browser annotator opens on that image and saves it there")
+    p.add_argument("--support", action="append", help="rtde: support.json of the image taken at the first pose "
+                   "(once per placement); when the file does not exist, the browser annotator opens on that image "
+                   "and saves it there (default OUT_support.json, OUT_support_2.json, ...)")
+    p.add_argument("--placements", type=int, default=OnboardConfig.placements,
+                   help="show the object this many times, turned on the table in between (about 180 deg: its other "
+                        "side), each with its own clicks and views; 2 keypoints clicked in every placement register "
+                        "them (default 1)")
     p.add_argument("--annotate-port", type=int, default=8080, help="rtde: port of the annotator page (127.0.0.1)")
     p.add_argument("--robot-ip")
     p.add_argument("--robot-config")
@@ -733,6 +933,11 @@ def main(argv: list[str] | None = None) -> int:
         check_json_argument(args)
         if args.views < 2:
             raise RobotError("--views must be at least 2 (a keypoint needs 2 views to be triangulated)")
+        if args.placements < 1:
+            raise RobotError(f"--placements {args.placements}: give 1 or more")
+        if args.support and len(args.support) > args.placements:
+            raise RobotError(f"{len(args.support)} --support files for {args.placements} placement(s): give one per "
+                             "placement (--placements)")
         out = Path(args.out)
         if not args.dry_run:
             if out.exists() and any(out.iterdir()) and not args.overwrite:
@@ -747,7 +952,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.rotations:
             okp.rotations = parse_rotations(args.rotations)
         setup = setup_sim(args, log) if args.backend == "sim" else setup_rtde(args, log)
-        cfg = OnboardConfig(views=args.views, drop_unconfirmed=args.drop_unconfirmed)
+        cfg = OnboardConfig(views=args.views, drop_unconfirmed=args.drop_unconfirmed, placements=args.placements)
         result = Onboarder(setup, okp, cfg, log, args.dry_run).run()
         if args.dry_run:
             emit_result({"object": args.object, **result}, args.json)
@@ -756,7 +961,8 @@ def main(argv: list[str] | None = None) -> int:
         log(f"grasp: {how}")
         card = card_dict(args.object, result, grasp, args.mass)
         summary = {"object": args.object, "out": str(out), "views": len(result["views"]),
-                   "keypoints": {n: result["report"][n] for n in result["names"]}, "grasp": how}
+                   "keypoints": {n: result["report"][n] for n in result["names"]}, "grasp": how,
+                   "placements": result["placements"]}
         if setup.truth_keypoints is not None:
             true = setup.truth_keypoints()
             from .sim_world import object_model

@@ -55,52 +55,11 @@ def refine_on_ray(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref
     that grazes a surface, a repeated texture). None when no view can score."""
     if not others:
         return None
-    K = np.asarray(K, float)
-    Kinv = np.linalg.inv(K)
-    R0, C0 = T_ref[:3, :3], T_ref[:3, 3]
-    g = np.arange(-radius, radius + 1, dtype=np.float64)
-    du, dv = np.meshgrid(g, g)
-    P = np.stack([uv_ref[0] + du.ravel(), uv_ref[1] + dv.ravel()], axis=1)  # (N, 2) reference patch pixels
-    ref = cv2.remap(gray_ref, P[:, 0].astype(np.float32)[None], P[:, 1].astype(np.float32)[None], cv2.INTER_LINEAR)
-    ref = _zncc_rows(ref.astype(np.float64).ravel())
-    if not np.isfinite(ref).all() or np.abs(ref).sum() < 1e-3:
+    sweep = _PlaneSweep(K, T_ref, gray_ref, uv_ref, others, radius, keep_frac)
+    if not sweep.ok:
         return None
-    rays = (np.c_[P, np.ones(len(P))] @ Kinv.T) @ R0.T  # (N, 3) base-frame ray directions
-    rc = R0 @ Kinv @ np.array([uv_ref[0], uv_ref[1], 1.0])
-    rc /= np.linalg.norm(rc)
-    # plane normals facing the reference camera: the cap about -rc
-    z = -rc
-    x = np.cross(z, [0.0, 0.0, 1.0]) if abs(z[2]) < 0.99 else np.cross(z, [1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    B = np.stack([x, np.cross(z, x), z], axis=1)
-    normals = _normals() @ B.T  # (M, 3)
+    rc, C0, normals, scores = sweep.rc, sweep.C0, sweep.normals, sweep.scores
     d_init = float((np.asarray(X_init, float) - C0) @ rc)
-
-    def scores(depths: np.ndarray, ns: np.ndarray, per_view: bool = False) -> np.ndarray:
-        X0 = C0[None] + depths[:, None] * rc[None]  # (D, 3) patch centres on the ray
-        # for every (depth, normal): where each patch ray meets the plane through X0 with that normal
-        num = ((X0 - C0)[:, None, :] * ns[None]).sum(-1)  # (D, M)
-        den = rays @ ns.T  # (N, M)
-        t = num[:, :, None] / np.where(np.abs(den.T) < 1e-9, 1e-9, den.T)[None]  # (D, M, N)
-        X = C0 + t[..., None] * rays[None, None]  # (D, M, N, 3)
-        each = []
-        for gray, T in others:
-            Ti = np.linalg.inv(T)
-            xc = X @ Ti[:3, :3].T + Ti[:3, 3]
-            front = xc[..., 2] > 1e-3
-            uv = (xc @ K.T)[..., :2] / np.where(front, xc[..., 2], 1.0)[..., None]
-            mu = uv[..., 0].reshape(-1, len(P)).astype(np.float32)
-            mv = uv[..., 1].reshape(-1, len(P)).astype(np.float32)
-            s = cv2.remap(gray, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-            s = _zncc_rows(s.astype(np.float64)).reshape(t.shape)
-            c = np.nan_to_num((s * ref[None, None]).sum(-1), nan=-1.0)
-            each.append(np.where(front.all(-1), c, -1.0))
-        each = np.stack(each)  # (V, D, M)
-        if per_view:
-            return each
-        # views that do not see the point (occluded, off the image) score low: the best ones decide, at least 2
-        k = max(min(2, len(others)), int(np.ceil(keep_frac * len(others))))
-        return -np.sort(-each, axis=0)[:k].mean(axis=0)
 
     def penalty(depths: np.ndarray) -> np.ndarray:
         """(D,) inf where the patch centre would lie below min_z, else 0."""
@@ -132,6 +91,74 @@ def refine_on_ray(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref
     return RayFit(C0 + d * rc, float(ncc_f[dj, mj]), len(others), d, pv,
                   float(prof[rival]) if rival is not None else -1.0,
                   float(coarse[rival]) if rival is not None else float("nan"))
+
+
+class _PlaneSweep:
+    """The reference patch of a click and its ray; scores (depth, normal) hypotheses by NCC in the other views."""
+
+    def __init__(self, K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref: Sequence[float],
+                 others: Sequence[tuple[np.ndarray, np.ndarray]], radius: int, keep_frac: float) -> None:
+        self.K = np.asarray(K, float)
+        self.others, self.keep_frac = others, keep_frac
+        Kinv = np.linalg.inv(self.K)
+        R0, self.C0 = T_ref[:3, :3], T_ref[:3, 3]
+        g = np.arange(-radius, radius + 1, dtype=np.float64)
+        du, dv = np.meshgrid(g, g)
+        P = np.stack([uv_ref[0] + du.ravel(), uv_ref[1] + dv.ravel()], axis=1)  # (N, 2) reference patch pixels
+        ref = cv2.remap(gray_ref, P[:, 0].astype(np.float32)[None], P[:, 1].astype(np.float32)[None],
+                        cv2.INTER_LINEAR)
+        self.ref = _zncc_rows(ref.astype(np.float64).ravel())
+        self.ok = bool(np.isfinite(self.ref).all() and np.abs(self.ref).sum() >= 1e-3)
+        self.n = len(P)
+        self.rays = (np.c_[P, np.ones(len(P))] @ Kinv.T) @ R0.T  # (N, 3) base-frame ray directions
+        rc = R0 @ Kinv @ np.array([uv_ref[0], uv_ref[1], 1.0])
+        self.rc = rc / np.linalg.norm(rc)
+        # plane normals facing the reference camera: the cap about -rc
+        z = -self.rc
+        x = np.cross(z, [0.0, 0.0, 1.0]) if abs(z[2]) < 0.99 else np.cross(z, [1.0, 0.0, 0.0])
+        x /= np.linalg.norm(x)
+        self.normals = _normals() @ np.stack([x, np.cross(z, x), z], axis=1).T  # (M, 3)
+
+    def scores(self, depths: np.ndarray, ns: np.ndarray, per_view: bool = False) -> np.ndarray:
+        """(D, M) aggregate NCC of every (depth, normal) hypothesis, or (V, D, M) per view."""
+        C0, rays, K = self.C0, self.rays, self.K
+        X0 = C0[None] + depths[:, None] * self.rc[None]  # (D, 3) patch centres on the ray
+        # for every (depth, normal): where each patch ray meets the plane through X0 with that normal
+        num = ((X0 - C0)[:, None, :] * ns[None]).sum(-1)  # (D, M)
+        den = rays @ ns.T  # (N, M)
+        t = num[:, :, None] / np.where(np.abs(den.T) < 1e-9, 1e-9, den.T)[None]  # (D, M, N)
+        X = C0 + t[..., None] * rays[None, None]  # (D, M, N, 3)
+        each = []
+        for gray, T in self.others:
+            Ti = np.linalg.inv(T)
+            xc = X @ Ti[:3, :3].T + Ti[:3, 3]
+            front = xc[..., 2] > 1e-3
+            uv = (xc @ K.T)[..., :2] / np.where(front, xc[..., 2], 1.0)[..., None]
+            mu = uv[..., 0].reshape(-1, self.n).astype(np.float32)
+            mv = uv[..., 1].reshape(-1, self.n).astype(np.float32)
+            s = cv2.remap(gray, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+            s = _zncc_rows(s.astype(np.float64)).reshape(t.shape)
+            c = np.nan_to_num((s * self.ref[None, None]).sum(-1), nan=-1.0)
+            each.append(np.where(front.all(-1), c, -1.0))
+        each = np.stack(each)  # (V, D, M)
+        if per_view:
+            return each
+        # views that do not see the point (occluded, off the image) score low: the best ones decide, at least 2
+        k = max(min(2, len(self.others)), int(np.ceil(self.keep_frac * len(self.others))))
+        return -np.sort(-each, axis=0)[:k].mean(axis=0)
+
+
+def point_view_ncc(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref: Sequence[float],
+                   others: Sequence[tuple[np.ndarray, np.ndarray]], X: np.ndarray, radius: int = 10) -> np.ndarray:
+    """(V,) how well each of `others` (grey image, camera pose) shows the clicked patch at the known point X on its
+    ray: the NCC of the best local plane through X (-1 where the patch leaves a view). Says which views see X."""
+    if not others:
+        return np.zeros(0)
+    sweep = _PlaneSweep(K, T_ref, gray_ref, uv_ref, others, radius, 1.0)
+    if not sweep.ok:
+        return np.full(len(others), -1.0)
+    d = float((np.asarray(X, float) - sweep.C0) @ sweep.rc)
+    return sweep.scores(np.array([d]), sweep.normals, per_view=True)[:, 0].max(axis=1)
 
 
 def _rival_peak(depths: np.ndarray, prof: np.ndarray, best: float, min_gap: float, min_dip: float) -> int | None:

@@ -62,6 +62,9 @@ def test_instance_needs_min_keypoints_tp():
     assert (m3["tp_kp"], m3["tp_ins"], m3["R_INS"], m3["P_INS"]) == (3, 1, 1.0, 1.0)
     assert m3["P_KP"] == 0.75 and m3["R_KP"] == 0.75
     assert (m2["tp_kp"], m2["tp_ins"], m2["R_INS"], m2["P_INS"]) == (2, 0, 0.0, 0.0)
+    # keypoints of several sides, at most 3 seen from one viewpoint: 2 TP keypoints make an instance
+    m2v = image_metrics([two], gt, n_kp=4, width=W, covisible=3)
+    assert (m2v["tp_ins"], m2v["R_INS"], m2v["P_INS"]) == (1, 1.0, 1.0) and m2v["R_KP"] == m2["R_KP"]
 
 
 def test_instance_mixing_two_objects_has_tp_keypoints_but_is_no_tp_instance():

@@ -41,6 +41,7 @@ def test_learn_views_lays_out_keypoints_by_name_and_marks_hidden_ones(okp):
     p = okp.learn_views(views())
     assert p.n_views == 2 and p.names == NAMES
     assert p.presence().tolist() == [[True] * 4, [True, True, True, False]]
+    assert p.max_covisible() == 4  # the first view shows all four: instances need 3, as with one view
     ident = p.proto_identity().reshape(2, -1)
     assert 3 in ident[0].tolist() and 3 not in ident[1].tolist()  # no prototype of the hidden one in view 1
     e = [tuple(x) for x in p.edges.tolist()]
@@ -73,6 +74,9 @@ def test_a_new_name_in_an_added_view_becomes_a_new_identity(okp):
     p = okp.add_views(base, [SupportView(rgb1, kps1)])
     assert p.names == NAMES[:3] + ["chin"]
     assert p.presence().tolist() == [[True, True, True, False], [True, True, True, True]]
+    assert p.max_covisible() == 4
+    two_sides = okp.add_views(okp.learn(rgb0, kps0[:2], NAMES[:2]), [SupportView(rgb1, {k: v for k, v in kps1.items() if k not in NAMES[:2]})])
+    assert two_sides.n_kp == 4 and two_sides.max_covisible() == 2  # no view shows more than 2 of the 4
     assert (3, 0) not in [tuple(e) for e in p.edges.tolist()] and any(3 in e for e in p.edges.tolist())
 
 

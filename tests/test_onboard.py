@@ -119,3 +119,52 @@ def test_dry_run_prints_the_views_moves_nothing_writes_nothing(tmp_path):
     assert out["dry_run"] and len(out["planned_views"]) == 3
     assert all(len(v["joints"]) == 6 for v in out["planned_views"]) and "view 1: azimuth" in r.stderr
     assert not (tmp_path / "h").exists()
+
+
+def _placement(points: dict):
+    from robot.onboard import Placement
+
+    return Placement(list(points), [], [], {n: np.asarray(p, float) for n, p in points.items()},
+                     {n: [0] for n in points}, {}, [], [])
+
+
+def test_a_second_placement_is_registered_by_a_turn_on_the_table():
+    from robot.onboard import OnboardConfig, Onboarder
+
+    o = Onboarder.__new__(Onboarder)
+    o.cfg, o.log = OnboardConfig(), lambda m: None
+    first = {"a": [0.50, 0.00, 0.03], "b": [0.55, 0.02, 0.08], "c": [0.47, 0.05, 0.05]}
+    a = np.radians(170.0)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    centre = np.array([0.5, 0.02, 0.0])
+    moved = {n: R.T @ (np.asarray(p) - centre) + centre + [0.01, -0.02, 0] for n, p in first.items()}
+    moved["d"] = np.array([0.52, 0.1, 0.06])  # seen only in the second placement
+    pl = _placement({n: moved[n] for n in ("a", "b", "d")})
+    G = o.register(1, pl, {n: np.asarray(p) for n, p in first.items()})
+    for n in ("a", "b"):  # 2 shared keypoints fix the turn and the shift
+        assert np.allclose((G @ np.r_[moved[n], 1])[:3], first[n], atol=1e-9)
+    assert np.isclose(pl.registration["turn_deg"], 170.0) and pl.registration["shared"] == ["a", "b"]
+    assert np.allclose(G[2], [0, 0, 1, 0]) and np.allclose((G @ np.r_[moved["c"], 1])[:3], first["c"])
+    with pytest.raises(RobotError, match="placed 1 of the keypoints placed before"):
+        o.register(1, _placement({"a": moved["a"], "d": moved["d"]}), {n: np.asarray(p) for n, p in first.items()})
+    off = dict(moved, b=moved["b"] + [0.0, 0.0, 0.009])  # placed 9 mm off in the second placement
+    pl = _placement({n: off[n] for n in ("a", "b", "c")})
+    G = o.register(1, pl, {n: np.asarray(p) for n, p in first.items()})  # the two that agree register it
+    assert pl.registration["not_agreeing"] == ["b"] and np.allclose((G @ np.r_[moved["c"], 1])[:3], first["c"])
+    with pytest.raises(RobotError, match="mm off after the best turn"):  # two shared, and they disagree
+        o.register(1, _placement({n: off[n] for n in ("a", "b")}), {n: np.asarray(p) for n, p in first.items()})
+
+
+@pytest.mark.slow
+def test_a_second_placement_adds_the_far_side_in_the_first_ones_frame(tmp_path):
+    out = tmp_path / "drill"
+    assert main(["--object", "drill", "--out", str(out), "--views", "5", "--placements", "2", "--drop-unconfirmed",
+                 "--json", str(tmp_path / "s.json")]) == 0
+    s = json.loads((tmp_path / "s.json").read_text())
+    reg = s["placements"][1]
+    assert len(reg["shared"]) >= 2 and max(reg["residual_mm"][n] for n in reg["shared"]) < 2.0
+    assert abs(abs(reg["turn_deg"]) - 180.0) < 5.0  # the stand-in turned it by 180 deg
+    placed_second = [n for n, k in s["keypoints"].items() if k["placement"] == 1]
+    assert placed_second and s["ground_truth"]["max_mm"] < 5.0  # its far-side keypoints, in the first frame
+    views = [json.loads(p.read_text()) for p in sorted((out / "views").glob("view_*.json"))]
+    assert {v["placement"] for v in views} == {0, 1} and [v["source"] for v in views].count("user") == 2

@@ -60,3 +60,21 @@ def test_a_repeated_texture_shows_a_rival_depth_a_random_one_does_not():
     assert fits["random"].ncc - fits["random"].rival_ncc > 0.2
     f = fits["stripes"]
     assert f.ncc - f.rival_ncc < 0.05 and abs(f.rival_depth_m - f.depth_m) > 0.005
+
+
+def test_point_view_ncc_says_which_views_show_a_known_point():
+    from robot.ray_refine import point_view_ncc
+
+    rng = np.random.default_rng(1)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (600, 600)).astype(np.float32), (0, 0), 2.0)
+    other = cv2.GaussianBlur(rng.uniform(0, 255, (600, 600)).astype(np.float32), (0, 0), 2.0)
+    centre = np.array([0.5, 0.0, 0.0])
+    Ts = [look_at(centre + 0.45 * np.array([np.cos(a) * np.cos(0.9), np.sin(a) * np.cos(0.9), np.sin(0.9)]), centre)
+          for a in (np.pi, np.pi - 0.6, np.pi + 2.5)]
+    X = np.array([0.51, -0.02, 0.0])
+    uv0 = project(projection_matrix(K, Ts[0]), X[None])[0]
+    # view 1 sees the same plane from 34 deg away; view 2 shows another texture there (the point hidden)
+    ncc = point_view_ncc(K, Ts[0], render_plane(Ts[0], tex), uv0,
+                         [(render_plane(Ts[1], tex), Ts[1]), (render_plane(Ts[2], other), Ts[2])], X, radius=6)
+    assert ncc.shape == (2,) and ncc[0] > 0.9 and ncc[1] < 0.5
+    assert point_view_ncc(K, Ts[0], render_plane(Ts[0], tex), uv0, [], X).shape == (0,)
