@@ -415,20 +415,20 @@ class Onboarder:
                 report[n] = {"clicked_in_view": off, "placement": p, **pl.report[n],
                              "views": seen[n], "detected_in": [off + i for i in pl.report[n]["detected_in"]]}
         grays = [g for pl in placements for g in pl.grays]
-        starts = np.cumsum([0] + [len(pl.visited) for pl in placements])
-        for n, (p, off) in home.items():  # which views of the other placements show the keypoint's patch
-            for q, pl in enumerate(placements):
-                if q == p:
-                    continue
-                # the patch of the click in that placement's own first view, where the user clicked it there too
-                ref = int(starts[q]) if n in pl.registration.get("shared", ()) else off
-                others = [i for i in range(starts[q], starts[q + 1]) if i != ref]
-                uv0 = self.undistort(np.asarray(visited[ref].keypoints[n])[None])[0]
-                ncc = point_view_ncc(self.K, visited[ref].T_base_camera, grays[ref], uv0,
-                                     [(grays[i], visited[i].T_base_camera) for i in others], points[n],
-                                     radius=self.cfg.ray_patch_px)
-                more = {i for i, c in zip(others, ncc) if c >= self.cfg.view_ncc} | ({ref} if ref != off else set())
-                seen[n] = sorted(set(seen[n]) | more)
+        for n in home:  # the views that show the keypoint's patch, each judged against the nearest view seeing it
+            seen[n] = sorted(set(seen[n]) | {i for i, v in enumerate(visited)  # clicked again in a later placement
+                                             if v.source == "user" and n in v.keypoints
+                                             and n in placements[v.placement].registration.get("shared", ())})
+            found = list(seen[n])
+            for i in [i for i in range(len(visited)) if i not in found]:
+                d = visited[i].T_base_camera[:3, 2]
+                ref = max(found, key=lambda j: float(visited[j].T_base_camera[:3, 2] @ d))
+                uv = project(projection_matrix(self.K, visited[ref].T_base_camera), points[n][None])[0]
+                ncc = point_view_ncc(self.K, visited[ref].T_base_camera, grays[ref], uv,
+                                     [(grays[i], visited[i].T_base_camera)], points[n], radius=self.cfg.ray_patch_px)
+                if ncc[0] >= self.cfg.view_ncc:
+                    seen[n].append(i)
+            seen[n] = sorted(seen[n])
             report[n]["views"] = seen[n]
         order = [n for pl in placements for n in pl.names if n in points]
         order = list(dict.fromkeys(order))
