@@ -412,13 +412,13 @@ class Onboarder:
                     continue
                 points[n], home[n] = (G @ np.r_[X, 1.0])[:3], (p, off)
                 seen[n] = [off + i for i in pl.seen[n]]
-                report[n] = {"clicked_in_view": off, "placement": p, **pl.report[n],
+                report[n] = {"clicked_in_view": off, "placement": pl.registration["placement"], **pl.report[n],
                              "views": seen[n], "detected_in": [off + i for i in pl.report[n]["detected_in"]]}
         grays = [g for pl in placements for g in pl.grays]
+        shared = {pl.registration["placement"]: pl.registration.get("shared", ()) for pl in placements}
         for n in home:  # the views that show the keypoint's patch, each judged against the nearest view seeing it
             seen[n] = sorted(set(seen[n]) | {i for i, v in enumerate(visited)  # clicked again in a later placement
-                                             if v.source == "user" and n in v.keypoints
-                                             and n in placements[v.placement].registration.get("shared", ())})
+                                             if v.source == "user" and n in v.keypoints and n in shared[v.placement]})
             found = list(seen[n])
             for i in [i for i in range(len(visited)) if i not in found]:
                 d = visited[i].T_base_camera[:3, 2]

@@ -168,3 +168,15 @@ def test_a_second_placement_adds_the_far_side_in_the_first_ones_frame(tmp_path):
     assert placed_second and s["ground_truth"]["max_mm"] < 5.0  # its far-side keypoints, in the first frame
     views = [json.loads(p.read_text()) for p in sorted((out / "views").glob("view_*.json"))]
     assert {v["placement"] for v in views} == {0, 1} and [v["source"] for v in views].count("user") == 2
+
+
+def test_a_later_placement_that_cannot_be_used_stops_or_with_drop_unconfirmed_is_left_out():
+    from robot.onboard import OnboardConfig, Onboarder
+
+    o = Onboarder.__new__(Onboarder)
+    said = []
+    o.cfg, o.log = OnboardConfig(), said.append
+    with pytest.raises(RobotError, match="placement 2: does not fit.*--drop-unconfirmed"):
+        o._left_out(1, "does not fit")
+    o.cfg = OnboardConfig(drop_unconfirmed=True)
+    assert o._left_out(1, "does not fit") is None and "placement 2 left out: does not fit" in said[-1]
