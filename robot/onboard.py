@@ -400,8 +400,8 @@ class Onboarder:
 
         from .ray_refine import point_view_ncc
 
-        visited, points, home, seen, report, dropped, skipped = [], {}, {}, {}, {}, [], []
-        for p, pl in enumerate(placements):
+        visited, points, seen, report, dropped, skipped = [], {}, {}, {}, [], []
+        for pl in placements:
             G = pl.G
             off = len(visited)
             visited += [dataclasses.replace(v, T_base_camera=G @ v.T_base_camera) for v in pl.visited]
@@ -410,13 +410,13 @@ class Onboarder:
             for n, X in pl.points.items():
                 if n in points:
                     continue
-                points[n], home[n] = (G @ np.r_[X, 1.0])[:3], (p, off)
+                points[n] = (G @ np.r_[X, 1.0])[:3]
                 seen[n] = [off + i for i in pl.seen[n]]
                 report[n] = {"clicked_in_view": off, "placement": pl.registration["placement"], **pl.report[n],
                              "views": seen[n], "detected_in": [off + i for i in pl.report[n]["detected_in"]]}
         grays = [g for pl in placements for g in pl.grays]
         shared = {pl.registration["placement"]: pl.registration.get("shared", ()) for pl in placements}
-        for n in home:  # the views that show the keypoint's patch, each judged against the nearest view seeing it
+        for n in points:  # the views that show the keypoint's patch, each judged against the nearest view seeing it
             seen[n] = sorted(set(seen[n]) | {i for i, v in enumerate(visited)  # clicked again in a later placement
                                              if v.source == "user" and n in v.keypoints and n in shared[v.placement]})
             found = list(seen[n])
