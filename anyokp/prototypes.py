@@ -84,10 +84,12 @@ class Prototypes:
         """(V, K) bool: which keypoints each support view has a prototype of (the view-consistency rule's input)."""
         return (self.prototype_index >= 0).any(dim=2).cpu().numpy()
 
-    def max_covisible(self) -> int:
+    def max_covisible(self, presence: np.ndarray | None = None) -> int:
         """The most keypoints one support view shows: what an instance seen from one viewpoint can have at best (all
-        of them for a single view; fewer for views of an object's several sides)."""
-        return max(1, int(self.presence().sum(axis=1).max())) if self.n_views else self.n_kp
+        of them for a single view; fewer for views of an object's several sides). `presence`: presence(), if at hand."""
+        if not self.n_views:
+            return self.n_kp
+        return max(1, int((self.presence() if presence is None else presence).sum(axis=1).max()))
 
     def proto_identity(self) -> torch.Tensor:
         """(V*G*G,) long: the identity each support pixel of each view is a prototype of, -1 for the others.
