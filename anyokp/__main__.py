@@ -64,7 +64,7 @@ def cmd_learn(args) -> int:
         img = load_rgb(img_path)
         mask_path = args.mask or ann.mask
         mask = load_rgb(mask_path)[..., 0] > 127 if mask_path else None
-        views.append(SupportView(img, ann.keypoints, ann.names, mask))
+        views.append(SupportView(img, ann.keypoints, ann.names, mask, unlabelled=ann.unlabelled))
     okp = _model_for(args, base) if base is not None else _model(args, args.backbone or "auto")
     if args.rotations:
         from .views import parse_rotations

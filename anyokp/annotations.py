@@ -20,6 +20,7 @@ class SupportAnnotation:
     names: list[str]
     keypoints: np.ndarray
     mask: Path | None = None
+    unlabelled: np.ndarray | None = None  # (M, 2) spots where an unlabelled keypoint may show (views.SupportView)
 
 
 def read_json(path: str | os.PathLike, what: str) -> dict:
@@ -38,7 +39,8 @@ def read_json(path: str | os.PathLike, what: str) -> dict:
 
 
 def load_support_keypoints(path: str | os.PathLike) -> SupportAnnotation:
-    """Read `{"names": [...], "keypoints": [[u, v], ...], "mask": "m.png"}` or a COCO keypoint file with one annotation."""
+    """Read `{"names": [...], "keypoints": [[u, v], ...], "mask": "m.png", "unlabelled": [[u, v], ...]}` (mask and
+    unlabelled optional) or a COCO keypoint file with one annotation."""
     p = Path(path)
     data = read_json(p, "keypoint file")
     if "annotations" in data:
@@ -55,21 +57,23 @@ def load_support_keypoints(path: str | os.PathLike) -> SupportAnnotation:
     mask = data.get("mask")
     if mask is not None and not isinstance(mask, str):
         raise AnyOKPError(f"keypoint file '{p}': 'mask' must be the file name of a mask PNG")
+    spots = data.get("unlabelled")
+    spots = None if spots is None or spots == [] else _as_points(spots, p, "unlabelled spots")
     return SupportAnnotation(list(names) if names is not None else [f"kp{i}" for i in range(len(kps))], kps,
-                             (p.parent / mask) if mask else None)
+                             (p.parent / mask) if mask else None, spots)
 
 
-def _as_points(raw, p: Path) -> np.ndarray:
+def _as_points(raw, p: Path, what: str = "keypoints") -> np.ndarray:
     if isinstance(raw, (str, bytes, dict)) or raw is None:
-        raise AnyOKPError(f"keypoints in '{p}' must be a list of [u, v] number pairs")
+        raise AnyOKPError(f"{what} in '{p}' must be a list of [u, v] number pairs")
     try:
         kps = np.asarray(raw, dtype=np.float64)
     except (TypeError, ValueError, OverflowError):
-        raise AnyOKPError(f"keypoints in '{p}' must be [u, v] number pairs") from None
+        raise AnyOKPError(f"{what} in '{p}' must be [u, v] number pairs") from None
     if kps.ndim != 2 or kps.shape[1] != 2:
-        raise AnyOKPError(f"keypoints in '{p}' have shape {kps.shape}: expected a list of [u, v] pairs")
+        raise AnyOKPError(f"{what} in '{p}' have shape {kps.shape}: expected a list of [u, v] pairs")
     if not np.isfinite(kps).all():
-        raise AnyOKPError(f"keypoints in '{p}' contain NaN or infinite values: give finite pixel coordinates")
+        raise AnyOKPError(f"{what} in '{p}' contain NaN or infinite values: give finite pixel coordinates")
     return kps
 
 

@@ -108,6 +108,11 @@ def binned_numerator(zq: torch.Tensor, zs: torch.Tensor, pooled_by_matmul: bool 
     return num.view(nq, ns)
 
 
+#: Squared norm stored for a support pixel kept out of the search (a view's unlabelled spots, see
+#: views.SupportView): its inverse norm is ~1e-15, so its similarity to every query pixel is 0 on every search
+#: path (the reference path zeroes it outright). Finite, so a `.okp` holding it passes the finite-value check.
+EXCLUDED_SQ_NORM = 1e30
+
 #: Cells a cropped support view keeps around the pixels it searches: a binned vector reads up to SPACING + 1
 #: cells away (the pooled map's shifted samples), so inside this ring the crop computes it exactly.
 CROP_RING = SPACING + 1
@@ -322,16 +327,19 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
 
 
 def best_prototypes_reference(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
-                              boxes: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                              boxes: torch.Tensor | None = None, support_sq_norms: torch.Tensor | None = None
+                              ) -> tuple[torch.Tensor, torch.Tensor]:
     """The paper's way, kept as the reference: concatenate 17 D channels, normalise, one big matmul, argmax
-    (per support view, over the same pixels the fast path searches)."""
+    (per support view, over the same pixels the fast path searches). `support_sq_norms` is read only for the
+    pixels kept out of the search (EXCLUDED_SQ_NORM): their similarity is 0, as on the fast path."""
     if zs.dim() == 3:
         zs = zs[None]
-    return _over_views(_reference_in_view, zs, zq, binning, None, boxes)
+        support_sq_norms = None if support_sq_norms is None else support_sq_norms.reshape(1, *zs.shape[-2:])
+    return _over_views(_reference_in_view, zs, zq, binning, support_sq_norms, boxes)
 
 
-def _reference_in_view(zs: torch.Tensor, zq: torch.Tensor, binning: bool, _sq, box: tuple[int, int, int, int]
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
+def _reference_in_view(zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: torch.Tensor | None,
+                       box: tuple[int, int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     D, H, W = zs.shape
     bs = bin_features(zs) if binning else zs
     bq = bin_features(zq) if binning else zq
@@ -340,6 +348,8 @@ def _reference_in_view(zs: torch.Tensor, zq: torch.Tensor, binning: bool, _sq, b
     keep[y0:y1, x0:x1] = crop_valid(box, H, W, binning)
     cols = torch.nonzero(keep.reshape(-1)).flatten().to(zs.device)
     bs = F.normalize(bs.reshape(bs.shape[0], -1)[:, cols], dim=0)
+    if sq is not None:
+        bs = bs * (sq.reshape(-1)[cols] < EXCLUDED_SQ_NORM / 2).to(bs.dtype)[None]
     bq = F.normalize(bq.reshape(bq.shape[0], -1), dim=0)
     best, idx = (bs.T @ bq).max(dim=0)
     return cols[idx], best

@@ -13,7 +13,7 @@ from .enhance import binned_sq_norms, objectness_attention, objectness_map
 from .errors import AnyOKPError
 from .grouping import edge_descriptors, edge_similarity, group_candidates
 from .imageio import to_rgb_uint8
-from .matching import CROP_RING, best_prototypes, best_prototypes_reference, candidate_keypoints
+from .matching import CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_prototypes_reference, candidate_keypoints
 from .metrics import min_keypoints as default_min_keypoints
 from .prototypes import Prototypes, binned_vectors, foreground_edges, prototype_indices
 from .types import Detection, Instance
@@ -235,12 +235,15 @@ class AnyOKP:
                 raise AnyOKPError(f"mask is {mask.shape[1]}x{mask.shape[0]} but the support image is {W}x{H}: use a mask of the image's size")
             mask = (mask[..., 0] if mask.ndim == 3 else mask) > 0
         centre_kps = kps[present] if present.any() else kps
+        spots = view.unlabelled
         recs = []
         for j, a in enumerate(self.rotations):
-            out, uv, m, inside = rotate_support(rgb, kps, mask, a, centre=rotation_centre(centre_kps, mask))
+            out, uv, m, inside = rotate_support(rgb, np.vstack([kps, spots]), mask, a,
+                                                centre=rotation_centre(centre_kps, mask))
+            uv, inside, uv_spots = uv[:K], inside[:K], uv[K:][inside[K:]]
             # every view, the first too, is searched only around the object: BPP cost grows with the object's area
             # (sim tuning seed 101: same grouped R/P as searching view 0 whole; bench/perception_speed.py)
-            rec = self._learn_view(out, uv, m, inside & present, crop=True)
+            rec = self._learn_view(out, uv, m, inside & present, crop=True, unlabelled=uv_spots)
             rec["meta"] = {"source": source, "rotation": float(a), "size": [W, H],
                            "keypoints": [uv[k].tolist() if rec["present"][k] else None for k in range(K)],
                            "T_object_camera": None if view.T_object_camera is None else view.T_object_camera.tolist()}
@@ -273,9 +276,10 @@ class AnyOKP:
         return out
 
     def _learn_view(self, rgb: np.ndarray, kps: np.ndarray, mask: np.ndarray | None, inside: np.ndarray,
-                    crop: bool = False) -> dict:
+                    crop: bool = False, unlabelled: np.ndarray | None = None) -> dict:
         """Features, prototype indices and vectors of one support view (keypoints outside it get none); a
-        cropped view is searched only around the object (its background repeats the first view's)."""
+        cropped view is searched only around the object (its background repeats the first view's); the cells
+        around its `unlabelled` spots are kept out of the search (`exclude_spots`)."""
         z, o, lb = self.features(rgb)
         G = z.shape[-1]
         gxy = lb.to_grid(kps)
@@ -286,6 +290,8 @@ class AnyOKP:
             vecs = binned_vectors(z, ys, xs) if self.binning else z[:, ys, xs].T
             vecs = vecs * (pidx.reshape(-1, 1) >= 0)
             sq = binned_sq_norms(z) if self.binning else (z * z).sum(0)
+        if unlabelled is not None and len(unlabelled):
+            sq = exclude_spots(sq, lb.to_grid(unlabelled), pidx)
         if mask is not None:
             fg = lb.mask(mask)
         elif self.objectness:
@@ -316,7 +322,8 @@ class AnyOKP:
                 idx, sim = best_prototypes(protos.support_features, z, self.binning, protos.support_sq_norms,
                                            protos.support_boxes, query_coarse=qc)
             else:
-                idx, sim = best_prototypes_reference(protos.support_features, z, self.binning, protos.support_boxes)
+                idx, sim = best_prototypes_reference(protos.support_features, z, self.binning, protos.support_boxes,
+                                                     protos.support_sq_norms)
             t2 = _sync_time(self.device)
             timings["bpp"] = t2 - t1
             cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp, self.nms_radius)
@@ -466,3 +473,19 @@ def _check_names(names, n: int) -> list[str]:
     if dup:
         raise AnyOKPError(f"duplicate keypoint name '{dup[0]}': every keypoint needs its own name")
     return names
+
+
+def exclude_spots(sq: torch.Tensor, grid_xy: np.ndarray, pidx: torch.Tensor) -> torch.Tensor:
+    """A view's (G, G) squared norms with the 3x3 cells around each spot (grid coordinates) set to
+    EXCLUDED_SQ_NORM, except the view's own prototype cells (`pidx`, (K, P) flat indices, -1 for none)."""
+    G = sq.shape[-1]
+    cx, cy = np.floor(grid_xy[:, 0]).astype(int), np.floor(grid_xy[:, 1]).astype(int)
+    d = np.arange(-1, 2)
+    ys = (cy[:, None, None] + d[None, :, None]).repeat(3, 2).reshape(-1)
+    xs = (cx[:, None, None] + d[None, None, :]).repeat(3, 1).reshape(-1)
+    ok = (ys >= 0) & (ys < G) & (xs >= 0) & (xs < G)
+    cells = np.setdiff1d(ys[ok] * G + xs[ok], pidx[pidx >= 0].cpu().numpy())
+    out = sq.clone().reshape(-1)
+    out[torch.as_tensor(cells, dtype=torch.long, device=out.device)] = EXCLUDED_SQ_NORM
+    return out.reshape(sq.shape)
+

@@ -81,11 +81,16 @@ def rotate_support(rgb: np.ndarray, keypoints: np.ndarray, mask: np.ndarray | No
 
 class SupportView:
     """One real support image of the object: its own keypoints by name (a keypoint hidden in it is simply absent),
-    an optional foreground mask and, when known, the camera pose in the object frame it was taken from."""
+    an optional foreground mask and, when known, the camera pose in the object frame it was taken from.
+
+    `unlabelled`: pixels where a keypoint this view does not label may show (e.g. the projection of a known 3D
+    keypoint the view could not confirm). The search keeps them out: otherwise a query's keypoint pixel finds its
+    best match there, on no prototype, and that keypoint loses its candidate.
+    """
 
     def __init__(self, rgb: np.ndarray, keypoints: dict[str, Sequence[float]] | np.ndarray | Sequence,
                  names: Sequence[str] | None = None, mask: np.ndarray | None = None,
-                 T_object_camera: np.ndarray | None = None):
+                 T_object_camera: np.ndarray | None = None, unlabelled: Sequence[Sequence[float]] | None = None):
         if isinstance(keypoints, dict):
             names, pts = list(keypoints), list(keypoints.values())
         else:
@@ -100,6 +105,13 @@ class SupportView:
             raise AnyOKPError(f"{len(self.names)} names for {len(kps)} keypoints: give one name per keypoint")
         self.keypoints = kps
         self.T_object_camera = None if T_object_camera is None else np.asarray(T_object_camera, np.float64).reshape(4, 4)
+        try:
+            self.unlabelled = np.asarray(unlabelled if unlabelled is not None and len(unlabelled) else np.zeros((0, 2)),
+                                         np.float64).reshape(-1, 2)
+        except (TypeError, ValueError):
+            raise AnyOKPError("unlabelled spots must be a list of [u, v] pixel pairs") from None
+        if not np.isfinite(self.unlabelled).all():
+            raise AnyOKPError("unlabelled spots contain NaN or infinite values: give finite pixel coordinates")
 
 
 def union_names(views: Sequence[SupportView], first: Sequence[str] = ()) -> list[str]:

@@ -450,7 +450,8 @@ class Onboarder:
             kv = {n: q for n, q in kv.items() if 0 <= q[0] <= w - 1 and 0 <= q[1] <= h - 1}
             if v.source == "user" or len(kv) >= self.cfg.min_view_keypoints:
                 final.append(dataclasses.replace(v, keypoints=kv, source="user" if v.source == "user" else "projected"))
-        support = [SupportView(v.rgb, v.keypoints, T_object_camera=np.linalg.inv(T_base_object) @ v.T_base_camera)
+        support = [SupportView(v.rgb, v.keypoints, T_object_camera=np.linalg.inv(T_base_object) @ v.T_base_camera,
+                               unlabelled=self.unlabelled_spots(v, points))
                    for v in final]
         protos = self.okp.learn_views(support)
         if list(protos.names) != order:  # learn_views orders names by first appearance: keep one order everywhere
@@ -520,6 +521,21 @@ class Onboarder:
         """Float grey image without lens distortion (what the ray refinement's pinhole model needs)."""
         g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
         return cv2.undistort(g, self.K, self.s.camera.dist) if np.any(self.s.camera.dist) else g
+
+    def unlabelled_spots(self, view: View, points: dict[str, np.ndarray]) -> np.ndarray:
+        """(M, 2) pixels of the placed keypoints a view does not label that fall in its image in front of the
+        camera: they may show there (their patch just did not match), so the search keeps them out (SupportView)."""
+        rest = [n for n in points if n not in view.keypoints]
+        if not rest:
+            return np.zeros((0, 2))
+        X = np.array([points[n] for n in rest])
+        Ti = np.linalg.inv(view.T_base_camera)
+        ahead = (X @ Ti[:3, :3].T + Ti[:3, 3])[:, 2] > 0
+        if not ahead.any():
+            return np.zeros((0, 2))
+        uv = self.project_distorted(X[ahead], view.T_base_camera)
+        h, w = view.rgb.shape[:2]
+        return uv[(uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)]
 
     def project_distorted(self, X: np.ndarray, T_base_camera: np.ndarray) -> np.ndarray:
         """Image pixels (with the lens distortion) of base-frame points seen from T_base_camera."""
@@ -651,7 +667,8 @@ def write_outputs(out: Path, card: dict, result: dict, overwrite: bool = False) 
             atomic_write_image(tmp / VIEWS / f"view_{i:02d}.png", v.rgb)
             names = list(sv.names)
             (tmp / VIEWS / f"view_{i:02d}.json").write_text(json.dumps({
-                "names": names, "keypoints": np.round(sv.keypoints, 3).tolist(), "source": v.source,
+                "names": names, "keypoints": np.round(sv.keypoints, 3).tolist(),
+                "unlabelled": np.round(sv.unlabelled, 3).tolist(), "source": v.source,
                 "T_base_camera": np.round(v.T_base_camera, 6).tolist(), "joints": np.round(v.joints, 6).tolist(),
                 "placement": v.placement,
                 **({"ground_truth_sim_only": v.truth} if v.truth is not None else {})}, indent=1))

@@ -130,3 +130,47 @@ def test_cli_learns_several_views_and_adds_one(tmp_path):
              "--backbone", "effnet_lite0")
     assert r.returncode == 2 and "--keypoints" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "z.okp").exists()
+
+
+def look_alike_support():
+    """Two copies of the object side by side, the left one labelled; the mask covers both (both are searched)."""
+    canvas = _background("gravel.png", (0.75, 0.8, 0.85), (640, 480))
+    M1 = _paste(canvas, object_crop(), (170, 240), 0.0, 0.6, 1.0, 1.0, (1, 1, 1))
+    M2 = _paste(canvas, object_crop(), (470, 240), 0.0, 0.6, 1.0, 1.0, (1, 1, 1))
+    mask = np.zeros(canvas.shape[:2], bool)
+    mask[150:330, 80:560] = True
+    return canvas, dict(zip(NAMES, (KEYPOINTS @ M1[:, :2].T + M1[:, 2]).tolist())), mask, KEYPOINTS @ M2[:, :2].T + M2[:, 2]
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_unlabelled_spots_give_a_look_alike_s_candidates_back(fast, tmp_path):
+    from anyokp.matching import EXCLUDED_SQ_NORM
+
+    rgb, kps, mask, spots = look_alike_support()
+    q, gt = query_scene(3)
+    plain = AnyOKP(backbone="effnet_lite0")
+    plain.fast = fast
+    without = plain.learn_views([SupportView(rgb, kps, mask=mask)])
+    with_spots = plain.learn_views([SupportView(rgb, kps, mask=mask, unlabelled=spots)])
+    excluded = with_spots.support_sq_norms[0] == EXCLUDED_SQ_NORM
+    assert int(excluded.sum()) == 4 * 9  # 3x3 cells around each of the 4 spots, none of them a prototype
+    assert not excluded.reshape(-1)[with_spots.prototype_index[0][with_spots.prototype_index[0] >= 0]].any()
+    a, b = plain.detect(q, without), plain.detect(q, with_spots)
+    assert len(b.candidates) > len(a.candidates)  # the unlabelled copy took a share of every keypoint's matches
+    assert [len(i.keypoints) for i in b.instances] == [4] * len(gt)
+    assert sum(len(i.keypoints) for i in a.instances) < 4 * len(gt)
+    with_spots.save(tmp_path / "s.okp")
+    assert torch.equal(Prototypes.load(tmp_path / "s.okp").support_sq_norms, with_spots.support_sq_norms)
+
+
+def test_unlabelled_spots_in_the_keypoint_json(tmp_path):
+    from anyokp.annotations import load_support_keypoints
+
+    f = tmp_path / "k.json"
+    f.write_text(json.dumps({"names": ["a", "b"], "keypoints": [[1, 2], [3, 4]], "unlabelled": [[5, 6]]}))
+    assert load_support_keypoints(f).unlabelled.tolist() == [[5.0, 6.0]]
+    f.write_text(json.dumps({"names": ["a", "b"], "keypoints": [[1, 2], [3, 4]], "unlabelled": [[5, "x"]]}))
+    with pytest.raises(AnyOKPError, match="unlabelled spots in .* must be"):
+        load_support_keypoints(f)
+    with pytest.raises(AnyOKPError, match="unlabelled spots contain NaN"):
+        SupportView(np.zeros((8, 8, 3), np.uint8), {"a": [1, 2]}, unlabelled=[[np.nan, 1.0]])
