@@ -70,9 +70,13 @@ def cmd_learn(args) -> int:
         from .views import parse_rotations
 
         okp.rotations = parse_rotations(args.rotations)
+    if args.scales:
+        from .views import parse_scales
+
+        okp.scales = parse_scales(args.scales)
     if base is not None:
         protos = okp.add_views(base, views)
-    elif len(views) == 1:
+    elif len(views) == 1 and not len(views[0].unlabelled):
         protos = okp.learn(views[0].rgb, views[0].keypoints, views[0].names, views[0].mask)
     else:
         protos = okp.learn_views(views)
@@ -82,7 +86,7 @@ def cmd_learn(args) -> int:
         f"{okp.backbone.name}{views} -> {args.out}")
     emit_result({"prototypes": str(args.out), "backbone": okp.backbone.name, "names": list(protos.names),
                  "keypoints": int(protos.n_kp), "edges": int(len(protos.edges)), "views": int(protos.n_views),
-                 "rotations": protos.rotations}, args.json)
+                 "rotations": protos.rotations, "scales": protos.scales}, args.json)
     return 0
 
 
@@ -190,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rotations", default=None,
                    help="also learn the support turned by these angles (degrees), e.g. 0,-45,45: finds objects "
                         "rotated in the image at one best-prototype search per view and frame (default: 0 only)")
+    p.add_argument("--scales", default=None,
+                   help="also learn the support scaled by these factors, e.g. 1,0.75: finds objects seen from farther "
+                        "away than the support, at one best-prototype search per copy and frame (default: 1 only)")
     _add_model_args(p)
     p.set_defaults(func=cmd_learn)
     p = sub.add_parser("detect", help="detect instances and their keypoints in an image")

@@ -17,7 +17,7 @@ from .matching import CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_prototy
 from .metrics import min_keypoints as default_min_keypoints
 from .prototypes import Prototypes, binned_vectors, foreground_edges, prototype_indices
 from .types import Detection, Instance
-from .views import SupportView, normalise_rotations, rotate_support, rotation_centre, union_names
+from .views import SupportView, normalise_rotations, normalise_scales, rotate_support, rotation_centre, union_names
 
 #: Edge-similarity threshold tau_E per backbone family (the paper tuned 0.3 for DINO; DESIGN.md: ~0.4 for effnet).
 TAU_E_DEFAULT = {"effnet_lite0": 0.4}
@@ -68,7 +68,7 @@ class AnyOKP:
                  objectness: bool | None = None, alpha: float = 5.0, binning: bool = True, tau_kp: float = 0.0,
                  tau_e: float | None = None, nms_radius: int = 3, n_seg: int = 8, min_keypoints: int | None = None,
                  fast: bool = True, rotations: Sequence[float] | None = None, tau_ins: float = 0.0,
-                 runtime: str | None = None):
+                 runtime: str | None = None, scales: Sequence[float] | None = None):
         # runtime: who runs the backbone (torch | onnxruntime | openvino; None: fastest installed on CPU, torch on CUDA)
         self.backbone = _bb.get_backbone(backbone, device=device, weights=weights, runtime=runtime)
         self.device = self.backbone.device
@@ -83,6 +83,9 @@ class AnyOKP:
         self.min_keypoints = min_keypoints
         #: In-plane rotations (degrees) of the support learned as extra views; view 0 is the support as clicked.
         self.rotations = normalise_rotations(rotations)
+        #: Scale factors of the support learned as extra views (each rotation at each scale; 1 is the image as
+        #: given): a copy at 0.75 covers queries seen from farther away than the support.
+        self.scales = normalise_scales(scales)
 
     @classmethod
     def for_prototypes(cls, protos: Prototypes, backbone: str | None = None, device: str | torch.device | None = None,
@@ -181,12 +184,12 @@ class AnyOKP:
         for i, view in enumerate(views):
             recs += self._view_records(view, names, n_src + i, first=not recs)
         n_src += len(views)
-        if sum(r["present"].any() for r in recs if r["meta"]["rotation"] == 0.0) == 0:
+        if sum(r["present"].any() for r in recs if _as_taken(r["meta"])) == 0:
             raise AnyOKPError("no keypoint in any support view: click at least 2 keypoints")
         # the edge graph: every pair that lies on the object in some real view (the union over views)
         edges = set() if base is None else {tuple(e) for e in base.edges.tolist()}
         for r in recs:
-            if r.get("allowed") is not None and r["meta"]["rotation"] == 0.0:
+            if r.get("allowed") is not None and _as_taken(r["meta"]):
                 edges |= r["allowed"]
         edges = sorted(edges)
         e = torch.as_tensor(edges, dtype=torch.long).reshape(-1, 2)
@@ -205,6 +208,8 @@ class AnyOKP:
         poses = [r["meta"].get("T_object_camera") for r in recs]
         meta = {"mask": bool((base is not None and base.meta.get("mask")) or any(v.mask is not None for v in views)),
                 "rotations": [r["meta"]["rotation"] for r in recs],
+                **({"scales": [r["meta"].get("scale", 1.0) for r in recs]}
+                   if any(r["meta"].get("scale", 1.0) != 1.0 for r in recs) else {}),
                 "views": [{k: v for k, v in r["meta"].items() if k != "T_object_camera"} for r in recs],
                 "n_real_views": n_src}
         if any(p is not None for p in poses):
@@ -216,7 +221,8 @@ class AnyOKP:
             support_boxes=stack("box"), meta=meta)
 
     def _view_records(self, view: SupportView, names: list[str], source: int, first: bool) -> list[dict]:
-        """One real view learned as it is and turned by each of `self.rotations`, keypoints laid out by `names`."""
+        """One real view learned as it is, turned by each of `self.rotations` and scaled by each of `self.scales`,
+        keypoints laid out by `names`."""
         rgb = to_rgb_uint8(view.rgb, "support image")
         H, W = rgb.shape[:2]
         dup = sorted({n for n in view.names if view.names.count(n) > 1})
@@ -237,14 +243,15 @@ class AnyOKP:
         centre_kps = kps[present] if present.any() else kps
         spots = view.unlabelled
         recs = []
-        for j, a in enumerate(self.rotations):
+        for a, sc in [(a, sc) for a in self.rotations for sc in self.scales]:
             out, uv, m, inside = rotate_support(rgb, np.vstack([kps, spots]), mask, a,
-                                                centre=rotation_centre(centre_kps, mask))
+                                                centre=rotation_centre(centre_kps, mask), scale=sc)
             uv, inside, uv_spots = uv[:K], inside[:K], uv[K:][inside[K:]]
             # every view, the first too, is searched only around the object: BPP cost grows with the object's area
             # (sim tuning seed 101: same grouped R/P as searching view 0 whole; bench/perception_speed.py)
             rec = self._learn_view(out, uv, m, inside & present, crop=True, unlabelled=uv_spots)
-            rec["meta"] = {"source": source, "rotation": float(a), "size": [W, H],
+            rec["meta"] = {"source": source, "rotation": float(a), **({"scale": float(sc)} if sc != 1.0 else {}),
+                           "size": [W, H],
                            "keypoints": [uv[k].tolist() if rec["present"][k] else None for k in range(K)],
                            "T_object_camera": None if view.T_object_camera is None else view.T_object_camera.tolist()}
             idx = np.flatnonzero(rec["present"])
@@ -403,6 +410,11 @@ def _sync_time(device: torch.device) -> float:
     if device.type == "cuda":
         torch.cuda.synchronize()
     return time.perf_counter()
+
+
+def _as_taken(meta: dict) -> bool:
+    """Whether a view record is a support image as taken (not one of its turned or scaled copies)."""
+    return meta["rotation"] == 0.0 and meta.get("scale", 1.0) == 1.0
 
 
 def _records_of(protos: Prototypes, K: int) -> list[dict]:

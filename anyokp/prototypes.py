@@ -80,6 +80,11 @@ class Prototypes:
         """The in-plane rotation (degrees) of each view; view 0 is the support as clicked."""
         return [float(a) for a in self.meta.get("rotations", [0.0] * self.n_views)]
 
+    @property
+    def scales(self) -> list[float]:
+        """The scale factor each view was copied at (1: the image as given)."""
+        return [float(a) for a in self.meta.get("scales", [1.0] * self.n_views)]
+
     def presence(self) -> np.ndarray:
         """(V, K) bool: which keypoints each support view has a prototype of (the view-consistency rule's input)."""
         return (self.prototype_index >= 0).any(dim=2).cpu().numpy()
@@ -211,6 +216,9 @@ def _check_meta(meta: dict, V: int, K: int, where: str) -> None:
     rot = meta.get("rotations")
     if rot is not None and (not isinstance(rot, list) or len(rot) != V or not all(_is_num(a) for a in rot)):
         _fail(where, f"'rotations' is not {V} angles")
+    sc = meta.get("scales")
+    if sc is not None and (not isinstance(sc, list) or len(sc) != V or not all(_is_num(a) and a > 0 for a in sc)):
+        _fail(where, f"'scales' is not {V} positive factors")
     views = meta.get("views")
     if views is not None and (not isinstance(views, list) or len(views) != V
                               or not all(_ok_view_record(m, K) for m in views)):

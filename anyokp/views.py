@@ -1,4 +1,5 @@
-"""Support views: real images of the object from other poses, and in-plane rotations of each (learn-time only).
+"""Support views: real images of the object from other poses, and in-plane rotations and scaled copies of each
+(learn-time only).
 
 CNN features are not rotation invariant, and the paper (Section V) names in-plane rotation as a failure mode;
 learning the same clicked keypoints from a few rotated copies of the support keeps the method one-shot and
@@ -49,6 +50,39 @@ def parse_rotations(text: str) -> tuple[float, ...]:
         raise AnyOKPError(f"--rotations '{text}': give comma-separated angles in degrees, e.g. 0,-30,30") from None
 
 
+#: Support scales measured on the sim benchmark (bench/sim_accuracy.py, onboarded views 1.1-1.5x closer than the
+#: dataset's cameras): a copy at 0.75 gave recall most (tuning seed 101); opt-in, as each copy costs a search.
+RECOMMENDED_SCALES: tuple[float, ...] = (1.0, 0.75)
+
+
+def normalise_scales(scales: Sequence[float] | None) -> tuple[float, ...]:
+    """Unique factors in [0.25, 4], with 1 (the support as clicked) first; None or () means (1,)."""
+    if scales is None:
+        return (1.0,)
+    try:
+        vals = [float(s) for s in scales]
+    except (TypeError, ValueError):
+        raise AnyOKPError(f"support scales {scales!r}: give a list of factors, e.g. 1,0.75") from None
+    if not all(np.isfinite(vals)) or not all(0.25 <= s <= 4.0 for s in vals):
+        raise AnyOKPError("support scales must be factors between 0.25 and 4 (1 is the image as given)")
+    out = [1.0]
+    for s in vals:
+        if all(abs(s - b) > 1e-6 for b in out):
+            out.append(s)
+    if len(out) > 4:
+        raise AnyOKPError(f"{len(out)} support scales: use at most 4 (each one costs a best-prototype search per frame)")
+    return tuple(out)
+
+
+def parse_scales(text: str) -> tuple[float, ...]:
+    """'1,0.75' -> (1.0, 0.75); a CLI helper with a one-line error."""
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise AnyOKPError(f"--scales '{text}': give comma-separated factors, e.g. 1,0.75") from None
+    return normalise_scales(vals)
+
+
 def rotation_centre(keypoints: np.ndarray, mask: np.ndarray | None) -> tuple[float, float]:
     """The object's centre: the mask's centroid when there is a mask, else the keypoints' centroid."""
     if mask is not None and mask.any():
@@ -59,19 +93,19 @@ def rotation_centre(keypoints: np.ndarray, mask: np.ndarray | None) -> tuple[flo
 
 
 def rotate_support(rgb: np.ndarray, keypoints: np.ndarray, mask: np.ndarray | None, angle_deg: float,
-                   centre: tuple[float, float] | None = None
+                   centre: tuple[float, float] | None = None, scale: float = 1.0
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
-    """The support turned by angle_deg (counter-clockwise on screen) about `centre` (default: the object's centre,
-    `rotation_centre`), same size.
+    """The support turned by angle_deg (counter-clockwise on screen) and scaled by `scale` about `centre`
+    (default: the object's centre, `rotation_centre`), same size.
 
-    Returns (rgb, keypoints, mask, inside): revealed corners repeat the border; `inside` marks the keypoints
+    Returns (rgb, keypoints, mask, inside): revealed borders repeat the image's edge; `inside` marks the keypoints
     that stay in the image (the others get no prototype in this view).
     """
     kps = np.asarray(keypoints, np.float64)
-    if angle_deg == 0.0:
+    if angle_deg == 0.0 and scale == 1.0:
         return rgb, kps, mask, np.ones(len(kps), bool)
     H, W = rgb.shape[:2]
-    A = cv2.getRotationMatrix2D(centre or rotation_centre(kps, mask), float(angle_deg), 1.0)
+    A = cv2.getRotationMatrix2D(centre or rotation_centre(kps, mask), float(angle_deg), float(scale))
     out = cv2.warpAffine(rgb, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     m = None if mask is None else cv2.warpAffine(mask.astype(np.uint8), A, (W, H), flags=cv2.INTER_NEAREST) > 0
     uv = kps @ A[:, :2].T + A[:, 2]

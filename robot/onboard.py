@@ -54,6 +54,7 @@ class OnboardConfig:
     min_angle_deg: float = 5.0  # rays of a keypoint must be at least this far apart
     min_view_keypoints: int = 3  # a view with fewer consistent detections adds nothing
     rotations: tuple[float, ...] = ()  # in-plane rotations learned on top of every view (anyokp.views)
+    scales: tuple[float, ...] = (1.0,)  # scaled copies of every view in the final prototypes (not while surveying)
     patch_px: int = 10  # half-size of the patch a detection is refined with
     search_px: int = 12  # how far (px) refinement may move a detection
     min_ncc: float = 0.6  # refinement below this correlation keeps the detection as it was
@@ -396,7 +397,7 @@ class Onboarder:
         """The placements in the first one's base frame (each registered on the keypoints it shares with those
         before), the object frame, and the final support views (every placed keypoint's projection in every view
         that sees it), learned into the multi-view prototypes."""
-        from anyokp.views import SupportView
+        from anyokp.views import SupportView, normalise_scales
 
         from .ray_refine import point_view_ncc
 
@@ -453,7 +454,11 @@ class Onboarder:
         support = [SupportView(v.rgb, v.keypoints, T_object_camera=np.linalg.inv(T_base_object) @ v.T_base_camera,
                                unlabelled=self.unlabelled_spots(v, points))
                    for v in final]
-        protos = self.okp.learn_views(support)
+        as_surveyed, self.okp.scales = self.okp.scales, normalise_scales(self.cfg.scales)
+        try:  # the views were taken at one distance: scaled copies serve queries from farther away, not the survey
+            protos = self.okp.learn_views(support)
+        finally:
+            self.okp.scales = as_surveyed
         if list(protos.names) != order:  # learn_views orders names by first appearance: keep one order everywhere
             idx = [order.index(n) for n in protos.names]
             kp3, order = kp3[idx], list(protos.names)
@@ -902,6 +907,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "centroid at the highest keypoint")
     p.add_argument("--mass", type=float, default=None, help="the object's mass in kg (for the card)")
     p.add_argument("--rotations", default=None, help="also learn every view turned by these angles, e.g. 0,-45,45")
+    p.add_argument("--scales", default=None,
+                   help="also learn every view scaled by these factors, e.g. 1,0.75 for a camera that will see the "
+                        "object from ~1.3x farther than the onboarding views (each copy costs detect time)")
     p.add_argument("--seed", type=int, default=0, help="sim: scene seed (the object's yaw and appearance)")
     p.add_argument("--turn", type=float, default=None,
                    help="sim: turn the object by this many degrees about the vertical before the first view (default: "
@@ -963,13 +971,15 @@ def main(argv: list[str] | None = None) -> int:
             if not out.parent.is_dir():
                 raise RobotError(f"the folder '{out.parent}' for --out does not exist: create it first")
         from anyokp import AnyOKP
-        from anyokp.views import parse_rotations
+        from anyokp.views import parse_rotations, parse_scales
 
         okp = AnyOKP(backbone=args.backbone)  # timm before any GL context (DESIGN.md sim facts)
         if args.rotations:
             okp.rotations = parse_rotations(args.rotations)
+        scales = parse_scales(args.scales) if args.scales else (1.0,)
         setup = setup_sim(args, log) if args.backend == "sim" else setup_rtde(args, log)
-        cfg = OnboardConfig(views=args.views, drop_unconfirmed=args.drop_unconfirmed, placements=args.placements)
+        cfg = OnboardConfig(views=args.views, drop_unconfirmed=args.drop_unconfirmed, placements=args.placements,
+                            scales=scales)
         result = Onboarder(setup, okp, cfg, log, args.dry_run).run()
         if args.dry_run:
             emit_result({"object": args.object, **result}, args.json)

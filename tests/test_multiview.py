@@ -130,6 +130,20 @@ def test_cli_learns_several_views_and_adds_one(tmp_path):
              "--backbone", "effnet_lite0")
     assert r.returncode == 2 and "--keypoints" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "z.okp").exists()
+    # scaled copies and unlabelled spots from the keypoint JSON
+    doc = json.loads(Path(b[1]).read_text())
+    doc["unlabelled"] = [[100.0, 100.0]]
+    Path(b[1]).write_text(json.dumps(doc))
+    r = _cli("learn", "--image", a[0], "--keypoints", a[1], "--image", b[0], "--keypoints", b[1], "--scales", "1,0.75",
+             "--out", tmp_path / "s.okp", "--backbone", "effnet_lite0")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["scales"] == [1.0, 0.75, 1.0, 0.75]
+    from anyokp.matching import EXCLUDED_SQ_NORM
+    s = Prototypes.load(tmp_path / "s.okp")
+    assert [(s.support_sq_norms[v] == EXCLUDED_SQ_NORM).any().item() for v in range(4)] == [False, False, True, True]
+    r = _cli("learn", "--image", a[0], "--keypoints", a[1], "--scales", "0", "--out", tmp_path / "t.okp",
+             "--backbone", "effnet_lite0")
+    assert r.returncode == 2 and "between 0.25 and 4" in r.stderr and not (tmp_path / "t.okp").exists()
 
 
 def look_alike_support():

@@ -11,7 +11,7 @@ import torch
 from anyokp import AnyOKP, AnyOKPError, Prototypes
 from anyokp.matching import best_prototypes, best_prototypes_reference
 from anyokp.metrics import image_metrics, mean_metrics
-from anyokp.views import normalise_rotations, parse_rotations, rotate_support
+from anyokp.views import normalise_rotations, normalise_scales, parse_rotations, parse_scales, rotate_support
 
 sys.path.insert(0, str(Path(__file__).parent))
 from photo_scenes import KEYPOINTS, NAMES, _background, _paste, object_crop, support_scene  # noqa: E402
@@ -164,3 +164,47 @@ def test_a_keypoint_turned_out_of_the_image_has_no_prototype_in_that_view():
     assert lost and protos.edge_prototypes[1, lost].abs().max() == 0 and protos.edge_prototypes[0, lost].abs().max() > 0
     y0, y1, x0, x1 = protos.support_boxes[1].tolist()
     assert 0 <= y0 < y1 <= 64 and 0 <= x0 < x1 <= 64 and (y1 - y0) * (x1 - x0) < 64 * 64
+
+
+def test_scales_are_normalised_with_the_image_as_given_first():
+    assert normalise_scales(None) == (1.0,) and normalise_scales([]) == (1.0,)
+    assert normalise_scales([0.75, 1.0, 0.75]) == (1.0, 0.75)
+    assert parse_scales("1, 0.75,0.5") == (1.0, 0.75, 0.5)
+    for bad, msg in [("0", "between 0.25 and 4"), ("1,x", "comma-separated"), ("0.3,0.4,0.5,0.6,0.7", "at most 4"),
+                     ("nan", "between")]:
+        with pytest.raises(AnyOKPError, match=msg):
+            parse_scales(bad)
+
+
+def small_query(seed: int, scale: float):
+    """2-3 copies pasted at `scale` (the support's copy is at 0.9: about half its size), turned +-10 deg, on brick."""
+    rng = np.random.default_rng(seed)
+    canvas = _background("brick.png", (0.8, 0.75, 0.7), (640, 480))
+    gt = []
+    for c in [(170, 150), (470, 170), (320, 360)][: 2 + seed % 2]:
+        M = _paste(canvas, object_crop(), c, float(rng.uniform(-10, 10)), scale, 1.0, 1.0, (1, 1, 1))
+        uv = KEYPOINTS @ M[:, :2].T + M[:, 2]
+        gt.append({k: tuple(uv[k]) for k in range(4)})
+    return canvas, gt
+
+
+@pytest.mark.slow
+def test_scaled_copies_find_objects_seen_half_as_large(tmp_path):
+    """Measured: the support alone R_KP 0.75 / 0.82 at query scales 0.5 / 0.42; with a 0.6 copy 1.0 / 1.0."""
+    s, kps = support_scene()
+    scores = {}
+    for scales in [(1.0,), (1.0, 0.6)]:
+        okp = AnyOKP("effnet_lite0", device="cpu", scales=scales)
+        protos = okp.learn(s, kps, NAMES)
+        if len(scales) > 1:  # the copy's keypoints are scaled about the object's centre, and survive the round trip
+            c = kps.mean(axis=0)
+            assert np.allclose(protos.meta["views"][1]["keypoints"], c + 0.6 * (kps - c), atol=1e-6)
+            protos = Prototypes.load(protos.save(tmp_path / "cat.okp"))
+            assert protos.n_views == 2 and protos.scales == [1.0, 0.6] and protos.rotations == [0.0, 0.0]
+        rows = []
+        for seed in range(3):
+            q, gt = small_query(seed, 0.5)
+            rows.append(image_metrics([i.keypoints for i in okp.detect(q, protos).instances], gt, 4, 640))
+        scores[len(scales)] = mean_metrics(rows)
+    assert scores[2]["R_KP"] >= 0.95 and scores[2]["P_KP"] >= 0.95 and scores[2]["R_INS"] >= 0.95
+    assert scores[2]["R_KP"] > scores[1]["R_KP"] + 0.15
