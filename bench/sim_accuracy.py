@@ -2,7 +2,7 @@
 
 python bench/sim_accuracy.py --backbone effnet_lite0 [--data DIR] [--frames N] [--objects a,b] [--seed S]
                              [--no-baseline] [--json-out FILE] [--tau-e X] [--tau-ins X] [--nms-radius R] [--tau-kp X]
-                             [--objectness on|off] [--rotations A,B,..] [--support-scale S] [--viz-dir DIR]
+                             [--objectness on|off] [--rotations A,B,..] [--scales 1,0.75] [--support-scale S] [--viz-dir DIR]
 
 Without --data the dataset of --seed (50 frames per category, or --frames if more) is generated once into a
 cache folder and reused. Support keypoints hidden in the support image are not clicked, so they are left out
@@ -199,9 +199,9 @@ def run_benchmark(data: str | os.PathLike, backbone: str = "effnet_lite0", frame
     res = {
         "backbone": on.backbone.name, "dataset": str(Path(data)), "seed": ds.seed, "frames_per_category":
         {n: cats[n]["frames"] for n in names},
-        "settings": {"objectness": on.objectness, "binning": True, "tau_e": on.edge_threshold(len(on.rotations)),
+        "settings": {"objectness": on.objectness, "binning": True, "tau_e": on.edge_threshold(len(on.rotations) * len(on.scales)),
                      "tau_kp": on.tau_kp, "tau_ins": on.tau_ins,
-                     "rotations": list(on.rotations),
+                     "rotations": list(on.rotations), "scales": list(on.scales),
                      "nms_radius": on.nms_radius, "alpha": on.alpha, "n_seg": on.n_seg, "support_scale": support_scale},
         "categories": cats,
         "table1": {v: _mean_of(cats, "table1", v) for v in ("binning", "no_binning")},
@@ -332,6 +332,7 @@ def format_tables(res: dict) -> str:
              f"tau_INS {s.get('tau_ins', 0.0):g}, "
              f"NMS radius {s['nms_radius']} cells, support views rotated by "
              f"{', '.join(f'{a:g}' for a in s.get('rotations', [0.0]))} deg, TP radius 5 % of the image width"
+             + (f", scaled copies x{', x'.join(f'{a:g}' for a in s['scales'][1:])}" if len(s.get("scales", [1.0])) > 1 else "")
              + (f", support image rescaled x{s['support_scale']:g}" if s.get("support_scale", 1.0) != 1.0 else ""),
              "", "### Table I: candidate keypoints after BPP + NMS, before grouping", "",
              "| Feature extractor | Feature enhance | Mean R_KP | Mean P_KP |", "|---|---|---:|---:|"]
@@ -396,6 +397,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--objectness", choices=("on", "off"), default=None, help="objectness attention (default: the backbone's)")
     ap.add_argument("--rotations", default=None,
                     help="support rotations in degrees learned as extra views, e.g. 0 or 0,-45,45 (default: the backbone's)")
+    ap.add_argument("--scales", default=None,
+                    help="support scales learned as extra copies of each view, e.g. 1,0.75 (default: 1 only)")
     ap.add_argument("--support-scale", type=float, default=1.0,
                     help="shrink (<1) or grow the support image before learning, to study object scale (default 1)")
     ap.add_argument("--viz-dir", default=None, help="write a candidates | instances + GT picture of every imperfect frame here")
@@ -431,11 +434,12 @@ def main(argv: list[str] | None = None) -> int:
                 if bad:
                     raise AnyOKPError(f"unknown object '{bad[0]}': choose from {', '.join(sorted(OBJECTS))}")
             data = cached_dataset(args.seed, args.frames or DEFAULT_FRAMES, objects, progress=not args.quiet)
-        from anyokp.views import parse_rotations
+        from anyokp.views import parse_rotations, parse_scales
 
         params = {"tau_e": args.tau_e, "tau_ins": args.tau_ins, "tau_kp": args.tau_kp, "nms_radius": args.nms_radius,
                   "objectness": None if args.objectness is None else args.objectness == "on",
-                  "rotations": None if args.rotations is None else parse_rotations(args.rotations)}
+                  "rotations": None if args.rotations is None else parse_rotations(args.rotations),
+                  "scales": None if args.scales is None else parse_scales(args.scales)}
         t0 = time.perf_counter()
         res = run_benchmark(data, args.backbone, args.frames, objects, not args.no_baseline, args.device, params,
                             args.viz_dir, progress=not args.quiet, support_scale=args.support_scale,
