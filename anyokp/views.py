@@ -21,33 +21,45 @@ from .errors import AnyOKPError
 RECOMMENDED_ROTATIONS: tuple[float, ...] = (0.0, -45.0, 45.0)
 
 
+def _floats(values: Sequence[float], what: str, example: str) -> list[float]:
+    try:
+        return [float(a) for a in values]
+    except (TypeError, ValueError):
+        raise AnyOKPError(f"support {what} {values!r}: give a list of {example}") from None
+
+
+def _unique(vals: Sequence[float], first: float, limit: int, what: str) -> tuple[float, ...]:
+    """`first`, then each value not yet in (within 1e-6), at most `limit` in all."""
+    out = [first]
+    for a in vals:
+        if all(abs(a - b) > 1e-6 for b in out):
+            out.append(a)
+    if len(out) > limit:
+        raise AnyOKPError(f"{len(out)} support {what}: use at most {limit} (each one costs a best-prototype search per frame)")
+    return tuple(out)
+
+
+def _split(text: str, flag: str, example: str) -> list[float]:
+    try:
+        return [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise AnyOKPError(f"{flag} '{text}': give comma-separated {example}") from None
+
+
 def normalise_rotations(rotations: Sequence[float] | None) -> tuple[float, ...]:
     """Unique finite angles in (-180, 180], with 0 (the support as clicked) first; None or () means (0,)."""
     if rotations is None:
         return (0.0,)
-    try:
-        vals = [float(a) for a in rotations]
-    except (TypeError, ValueError):
-        raise AnyOKPError(f"support rotations {rotations!r}: give a list of angles in degrees, e.g. 0,-30,30") from None
+    vals = _floats(rotations, "rotations", "angles in degrees, e.g. 0,-30,30")
     if not all(np.isfinite(vals)):
         raise AnyOKPError("support rotations must be finite angles in degrees")
-    out = [0.0]
-    for a in vals:
-        a = (a + 180.0) % 360.0 - 180.0 or 0.0
-        a = 180.0 if a == -180.0 else a
-        if all(abs(a - b) > 1e-6 for b in out):
-            out.append(a)
-    if len(out) > 16:
-        raise AnyOKPError(f"{len(out)} support rotations: use at most 16 (each one costs a best-prototype search per frame)")
-    return tuple(out)
+    wrapped = [(a + 180.0) % 360.0 - 180.0 or 0.0 for a in vals]
+    return _unique([180.0 if a == -180.0 else a for a in wrapped], 0.0, 16, "rotations")
 
 
 def parse_rotations(text: str) -> tuple[float, ...]:
     """'0,-30,30' -> (0.0, -30.0, 30.0); a CLI helper with a one-line error."""
-    try:
-        return normalise_rotations([float(t) for t in text.split(",") if t.strip()])
-    except ValueError:
-        raise AnyOKPError(f"--rotations '{text}': give comma-separated angles in degrees, e.g. 0,-30,30") from None
+    return normalise_rotations(_split(text, "--rotations", "angles in degrees, e.g. 0,-30,30"))
 
 
 #: Support scales measured on the sim benchmark (bench/sim_accuracy.py, onboarded views 1.1-1.5x closer than the
@@ -59,28 +71,15 @@ def normalise_scales(scales: Sequence[float] | None) -> tuple[float, ...]:
     """Unique factors in [0.25, 4], with 1 (the support as clicked) first; None or () means (1,)."""
     if scales is None:
         return (1.0,)
-    try:
-        vals = [float(s) for s in scales]
-    except (TypeError, ValueError):
-        raise AnyOKPError(f"support scales {scales!r}: give a list of factors, e.g. 1,0.75") from None
+    vals = _floats(scales, "scales", "factors, e.g. 1,0.75")
     if not all(np.isfinite(vals)) or not all(0.25 <= s <= 4.0 for s in vals):
         raise AnyOKPError("support scales must be factors between 0.25 and 4 (1 is the image as given)")
-    out = [1.0]
-    for s in vals:
-        if all(abs(s - b) > 1e-6 for b in out):
-            out.append(s)
-    if len(out) > 4:
-        raise AnyOKPError(f"{len(out)} support scales: use at most 4 (each one costs a best-prototype search per frame)")
-    return tuple(out)
+    return _unique(vals, 1.0, 4, "scales")
 
 
 def parse_scales(text: str) -> tuple[float, ...]:
     """'1,0.75' -> (1.0, 0.75); a CLI helper with a one-line error."""
-    try:
-        vals = [float(t) for t in text.split(",") if t.strip()]
-    except ValueError:
-        raise AnyOKPError(f"--scales '{text}': give comma-separated factors, e.g. 1,0.75") from None
-    return normalise_scales(vals)
+    return normalise_scales(_split(text, "--scales", "factors, e.g. 1,0.75"))
 
 
 def rotation_centre(keypoints: np.ndarray, mask: np.ndarray | None) -> tuple[float, float]:
