@@ -491,13 +491,11 @@ def exclude_spots(sq: torch.Tensor, grid_xy: np.ndarray, pidx: torch.Tensor) -> 
     """A view's (G, G) squared norms with the 3x3 cells around each spot (grid coordinates) set to
     EXCLUDED_SQ_NORM, except the view's own prototype cells (`pidx`, (K, P) flat indices, -1 for none)."""
     G = sq.shape[-1]
-    cx, cy = np.floor(grid_xy[:, 0]).astype(int), np.floor(grid_xy[:, 1]).astype(int)
-    d = np.arange(-1, 2)
-    ys = (cy[:, None, None] + d[None, :, None]).repeat(3, 2).reshape(-1)
-    xs = (cx[:, None, None] + d[None, None, :]).repeat(3, 1).reshape(-1)
+    dy, dx = (a.reshape(1, -1) for a in np.meshgrid(np.arange(-1, 2), np.arange(-1, 2), indexing="ij"))
+    ys = (np.floor(grid_xy[:, 1:2]).astype(int) + dy).reshape(-1)
+    xs = (np.floor(grid_xy[:, 0:1]).astype(int) + dx).reshape(-1)
     ok = (ys >= 0) & (ys < G) & (xs >= 0) & (xs < G)
     cells = np.setdiff1d(ys[ok] * G + xs[ok], pidx[pidx >= 0].cpu().numpy())
     out = sq.clone().reshape(-1)
     out[torch.as_tensor(cells, dtype=torch.long, device=out.device)] = EXCLUDED_SQ_NORM
     return out.reshape(sq.shape)
-
