@@ -447,8 +447,7 @@ class Onboarder:
             if proj:
                 kv.update(zip(proj, self.project_distorted(np.array([points[n] for n in proj]), v.T_base_camera)))
             kv = {n: kv[n] for n in order if n in kv}
-            h, w = v.rgb.shape[:2]
-            kv = {n: q for n, q in kv.items() if 0 <= q[0] <= w - 1 and 0 <= q[1] <= h - 1}
+            kv = {n: q for n, q in kv.items() if _in_image(np.asarray(q)[None], v.rgb)[0]}
             if v.source == "user" or len(kv) >= self.cfg.min_view_keypoints:
                 final.append(dataclasses.replace(v, keypoints=kv, source="user" if v.source == "user" else "projected"))
         support = [SupportView(v.rgb, v.keypoints, T_object_camera=np.linalg.inv(T_base_object) @ v.T_base_camera,
@@ -539,8 +538,7 @@ class Onboarder:
         if not ahead.any():
             return np.zeros((0, 2))
         uv = self.project_distorted(X[ahead], view.T_base_camera)
-        h, w = view.rgb.shape[:2]
-        return uv[(uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)]
+        return uv[_in_image(uv, view.rgb)]
 
     def project_distorted(self, X: np.ndarray, T_base_camera: np.ndarray) -> np.ndarray:
         """Image pixels (with the lens distortion) of base-frame points seen from T_base_camera."""
@@ -549,6 +547,12 @@ class Onboarder:
         uv, _ = cv2.projectPoints(np.asarray(X, float).reshape(-1, 1, 3), rvec, Ti[:3, 3], self.K,
                                   np.asarray(self.s.camera.dist, float))
         return uv.reshape(-1, 2)
+
+
+def _in_image(uv: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """(N,) bool: which pixels (N, 2) lie inside the image."""
+    h, w = rgb.shape[:2]
+    return (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
 
 
 def _planar_fit(A: np.ndarray, B: np.ndarray, A_all: np.ndarray, B_all: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
