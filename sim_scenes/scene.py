@@ -822,12 +822,19 @@ def build_scene(config: SceneConfig) -> Scene:
         yaw0 = reference_yaw(obj, centre_ws[:3]) - math.pi if config.n_instances else 0.0  # base-frame yaw
         yr = math.radians(config.yaw_range_deg)
         n_t = config.n_instances
-        yaws = [yaw0 + rng.uniform(-yr, yr) for _ in range(n_t)]
-        if config.clutter:  # side by side: the row shares the first instance's yaw, give or take 8 deg
-            yaws[1:] = [yaws[0] + math.radians(rng.uniform(-8.0, 8.0)) for _ in range(n_t - 1)]
-        yaws += [rng.uniform(-math.pi, math.pi) for _ in distractor_models]
         rects = [footprint_rect(obj)] * n_t + [footprint_rect(d) for d in distractor_models]
-        poses = _place(rng, rects, yaws, n_t, T_world_base, clutter=config.clutter, layout=layout)
+        tries = 8 if config.clutter else 1  # a row of long objects fits the workspace along some directions only
+        for attempt in range(tries):
+            yaws = [yaw0 + rng.uniform(-yr, yr) for _ in range(n_t)]
+            if config.clutter:  # side by side: the row shares the first instance's yaw, give or take 8 deg
+                yaws[1:] = [yaws[0] + math.radians(rng.uniform(-8.0, 8.0)) for _ in range(n_t - 1)]
+            yaws += [rng.uniform(-math.pi, math.pi) for _ in distractor_models]
+            try:
+                poses = _place(rng, rects, yaws, n_t, T_world_base, clutter=config.clutter, layout=layout)
+                break
+            except AnyOKPError:  # turn the row (a new yaw draw) and try again
+                if attempt == tries - 1:
+                    raise
         for k in range(n_t):
             obj.add_to(spec, spec.worldbody, f"{obj.name}_{k}", asset_dir, poses[k], None)
             instances.append((f"{obj.name}_{k}", obj.name, True))

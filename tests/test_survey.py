@@ -197,19 +197,20 @@ def test_drop_masked_keypoints():
     assert out == [a, c] and set(a.keypoints) == {1, 2} and a.edges == [(1, 2)] and set(a.keypoint_scores) == {1, 2}
 
 
-@pytest.mark.parametrize("obj", ["drill", "hammer"])
-def test_clutter_places_a_touching_row(obj):
-    """--clutter: 3 instances in a row, neighbours 0-1 cm apart (footprints), none inside another after settling."""
+@pytest.mark.parametrize("obj, seed, distractors", [("drill", 3, 0), ("hammer", 3, 0), ("hammer", 51001, 1)])
+def test_clutter_places_a_touching_row(obj, seed, distractors):
+    """--clutter: 3 instances in a row, neighbours 0-1 cm apart (footprints), none inside another after settling.
+    Hammer seed 51001: the row first drawn runs across the workspace's short side and cannot fit; it is turned."""
     from sim_scenes.scene import SceneConfig, build_scene, footprint_rect
 
-    scene = build_scene(SceneConfig(object=obj, n_instances=3, seed=3, clutter=True))
+    scene = build_scene(SceneConfig(object=obj, n_instances=3, seed=seed, clutter=True, distractors=distractors))
     scene.settle()
     assert not [p for p in scene.penetrations() if p[2] > 0.002]
     xy = np.array([scene.instance_pose(i)[:2, 3] for i in range(3)])
     width = float(np.diff(footprint_rect(scene.object_model)[:, 1])[0])
     nearest = [min(np.linalg.norm(xy[i] - xy[j]) for j in range(3) if j != i) for i in range(3)]
     assert all(width - 0.002 < d < width + 0.045 for d in nearest), (nearest, width)
-    plain = build_scene(SceneConfig(object=obj, n_instances=3, seed=3))
+    plain = build_scene(SceneConfig(object=obj, n_instances=3, seed=seed, distractors=distractors))
     assert not np.allclose(xy, [plain.instance_pose(i)[:2, 3] for i in range(3)], atol=0.01)
 
 
