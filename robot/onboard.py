@@ -49,6 +49,14 @@ class OnboardConfig:
         (25.0, None), (-25.0, None), (0.0, 40.0), (50.0, None), (-50.0, None), (40.0, 40.0), (-40.0, 40.0),
         (75.0, None), (-75.0, None), (100.0, None), (-100.0, None), (125.0, None), (-125.0, None))
     min_elevation_deg: float = 35.0  # steeper than this above the table
+    #: views taken once a placement's keypoints are placed, from where the object is detected later (farther and
+    #: lower than the cap, as the pick's survey and a camera across the table see it): (azimuth from the first view,
+    #: elevation, distance over the first view's), tried in this order. They add support views, not depth: their
+    #: keypoints are the placed points' projections where the view's patch matches, as in every view.
+    working_poses_deg: tuple[tuple[float, float, float], ...] = (
+        (0.0, 45.0, 1.35), (45.0, 45.0, 1.35), (-45.0, 45.0, 1.35), (0.0, 70.0, 1.35), (90.0, 45.0, 1.35),
+        (-90.0, 45.0, 1.35), (60.0, 70.0, 1.35), (-60.0, 70.0, 1.35), (135.0, 45.0, 1.35), (-135.0, 45.0, 1.35))
+    working_views: int = 0  # how many of those (0: none)
     accept_px: float = 6.0  # a detection agreeing with the views so far within this is added to its view
     triangulate_px: float = 4.0  # a view whose observation is off by more is rejected at the final triangulation
     min_angle_deg: float = 5.0  # rays of a keypoint must be at least this far apart
@@ -96,7 +104,7 @@ class View:
     T_base_camera: np.ndarray
     joints: np.ndarray
     keypoints: dict[str, np.ndarray]
-    source: str  # "user" or "detected"
+    source: str  # "user", "detected" (on the cap) or "working" (a working-distance view)
     truth: dict[str, list[float]] | None = None  # sim only: the true visible keypoints (evaluation, never used)
     placement: int = 0  # which placement of the object it was taken in (0: the first)
 
@@ -152,20 +160,25 @@ class Onboarder:
         t = (z - o[2]) / d[ok, 2]
         return (o + t[:, None] * d[ok]).mean(axis=0)
 
-    def plan(self, T_first: np.ndarray, q_first: np.ndarray, centre: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, float]]:
-        """Reachable camera poses on a cap around `centre` at the first view's distance: (joints, T_base_camera,
-        azimuth offset) for up to views-1 of them, nearest to the first view first."""
+    def plan(self, T_first: np.ndarray, q_first: np.ndarray, centre: np.ndarray, poses=None, n: int | None = None
+             ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+        """Reachable camera poses around `centre`, (joints, T_base_camera, azimuth offset) for up to n of them in
+        the order given: by default the cap at the first view's distance (views-1 of `poses_deg`); `poses` are
+        (azimuth offset, elevation or None for the first view's[, distance over the first view's]) in degrees."""
         rel = T_first[:3, 3] - centre
         dist = float(np.linalg.norm(rel))
         az0 = float(np.arctan2(rel[1], rel[0]))
         el0 = float(np.arcsin(np.clip(rel[2] / dist, -1, 1)))
+        poses = self.cfg.poses_deg if poses is None else poses
+        n = self.cfg.views - 1 if n is None else n
         out, q_seed = [], q_first
-        for daz, el_deg in self.cfg.poses_deg:
-            if len(out) >= self.cfg.views - 1:
+        for daz, el_deg, *factor in poses:
+            if len(out) >= n:
                 break
             el = max(el0 if el_deg is None else np.radians(el_deg), np.radians(self.cfg.min_elevation_deg))
             az = az0 + np.radians(daz)
-            eye = centre + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            r = dist * (factor[0] if factor else 1.0)
+            eye = centre + r * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
             if eye[2] < self.s.table_z + 0.15:
                 continue
             T = look_at(eye, centre)
@@ -223,11 +236,15 @@ class Onboarder:
                                      f"placed before ({', '.join(placed)}): click at least 2 of them, to register it")
         centre = self.centre_estimate(T0, uv0)
         plan = self.plan(T0, q0, centre)
+        working = self.plan(T0, q0, centre, self.cfg.working_poses_deg, self.cfg.working_views)
         self.log(f"onboarding: {tag}object near ({centre[0]:.3f}, {centre[1]:.3f}) m in the base frame; "
-                 f"{len(plan)} more view(s) reachable of {self.cfg.views - 1} asked")
-        for i, (q, T, daz) in enumerate(plan, 1):
+                 f"{len(plan)} more view(s) reachable of {self.cfg.views - 1} asked"
+                 + (f", {len(working)} working-distance view(s) of {self.cfg.working_views}"
+                    if self.cfg.working_views else ""))
+        for i, (q, T, daz) in enumerate(plan + working, 1):
             c = T[:3, 3]
-            self.log(f"  view {i}: azimuth {daz:+.0f} deg from the first, camera at ({c[0]:.3f}, {c[1]:.3f}, "
+            kind = "working view" if i > len(plan) else "view"
+            self.log(f"  {kind} {i}: azimuth {daz:+.0f} deg from the first, camera at ({c[0]:.3f}, {c[1]:.3f}, "
                      f"{c[2]:.3f}) m, joints {np.round(q, 3).tolist()}")
         if not plan:
             raise RobotError("no view around the object is reachable: move the object closer to the robot's "
@@ -235,9 +252,13 @@ class Onboarder:
         if self.dry_run:
             if self.cfg.placements > 1:
                 self.log(f"then {self.cfg.placements - 1} more placement(s): the object turned, the same views again")
+
+            def rows(views, kind):
+                return [{"joints": np.round(q, 5).tolist(), "azimuth_deg": daz, "kind": kind,
+                         "camera_position": np.round(T[:3, 3], 4).tolist()} for q, T, daz in views]
+
             return {"dry_run": True, "placements": self.cfg.placements,
-                    "planned_views": [{"joints": np.round(q, 5).tolist(), "azimuth_deg": daz,
-                                       "camera_position": np.round(T[:3, 3], 4).tolist()} for q, T, daz in plan]}
+                    "planned_views": rows(plan, "cap") + rows(working, "working")}
         views = [View(rgb0, T0, q0, dict(zip(names, np.asarray(uv0, float))), "user", self._truth(rgb0), p)]
         protos = self.okp.learn_views([SupportView(rgb0, dict(zip(names, uv0)))])
         skipped = []
@@ -256,11 +277,18 @@ class Onboarder:
             protos = self.okp.add_views(protos, [SupportView(rgb, kept)])
             self.log(f"{tag}view {i}: added with {len(kept)} keypoint(s): {', '.join(kept)}")
         try:
-            return self.place(names, views, skipped, centre, need=4 if p == 0 else 2)
+            placement = self.place(names, views, skipped, centre, need=4 if p == 0 else 2)
         except RobotError as e:
             if p == 0:
                 raise
             return self._left_out(p, str(e))
+        for q, _, _ in progress(working, desc=f"onboarding {tag}working-distance views", unit="view"):
+            b.move_joints(q, 0.5, 1.0)
+            rgb = b.camera_frame()
+            placement.visited.append(View(rgb, b.tcp_pose() @ self.s.T_tool0_camera, b.joint_positions(), {},
+                                          "working", self._truth(rgb), p))
+            placement.grays.append(self.gray(rgb))
+        return placement
 
     def _left_out(self, p: int, why: str) -> None:
         """A later placement that cannot be used: an error, or (--drop-unconfirmed) a warning and the others kept."""
@@ -449,7 +477,7 @@ class Onboarder:
             kv = {n: kv[n] for n in order if n in kv}
             kv = {n: q for n, q in kv.items() if _in_image(np.asarray(q)[None], v.rgb)[0]}
             if v.source == "user" or len(kv) >= self.cfg.min_view_keypoints:
-                final.append(dataclasses.replace(v, keypoints=kv, source="user" if v.source == "user" else "projected"))
+                final.append(dataclasses.replace(v, keypoints=kv, source="projected" if v.source == "detected" else v.source))
         support = [SupportView(v.rgb, v.keypoints, T_object_camera=np.linalg.inv(T_base_object) @ v.T_base_camera,
                                unlabelled=self.unlabelled_spots(v, points))
                    for v in final]
@@ -763,16 +791,20 @@ def setup_sim(args, log) -> OnboardSetup:
         return np.asarray(model.keypoints_3d, float)
 
     def next_placement(p: int, placed: list[str]) -> None:
-        """The stand-in user turns the object to show its other side: the turn nearest 180 deg (30 deg steps) whose
-        first view still shows 2 of the keypoints placed so far face-on, to register the placements by."""
+        """The stand-in user turns the object to show another side: with 2 placements the turn nearest 180 deg,
+        with N the turn nearest 360/N deg the same way each time (30 deg steps), whose first view still shows 2 of
+        the keypoints placed so far face-on, to register the placements by."""
         want = np.isin(model.keypoint_names, placed)
 
         def shared() -> tuple[int, int]:
             _, ok, face_on = clickable()
             return min(2, int((face_on & want).sum())), min(2, int((ok & want).sum()))
 
-        turn = show_object(world, shared, turns=(180.0, 150.0, -150.0, 120.0, -120.0, 90.0, -90.0), prefer_deg=180.0)
-        log(f"placement {p + 1}: the object is turned {turn:+.0f} deg more on the table, to show its other side")
+        step = 360.0 / args.placements
+        turns = ((180.0, 150.0, -150.0, 120.0, -120.0, 90.0, -90.0) if args.placements == 2
+                 else tuple(step + d for d in (0.0, -30.0, 30.0, -60.0, 60.0) if 0.0 < step + d < 360.0))
+        turn = show_object(world, shared, turns=turns, prefer_deg=step)
+        log(f"placement {p + 1}: the object is turned {turn:+.0f} deg more on the table, to show another side")
 
     return OnboardSetup(backend, world.backend.camera_info(), scene.T_tool0_camera, table_z, q_first, clicks,
                         [world.backend.close], truth, visible, arm, next_placement)
@@ -864,8 +896,9 @@ def setup_rtde(args, log) -> OnboardSetup:
 
     def next_placement(p: int, placed: list[str]) -> None:
         state["placement"] = p
-        log(f"placement {p + 1}: turn the object on the table (about 180 deg, the same way up, in the same spot) so "
-            f"that the camera sees its other side and at least 2 of {', '.join(placed)}; then press Enter")
+        log(f"placement {p + 1}: turn the object on the table (about {360 / args.placements:.0f} deg, the same way "
+            "each time, the same way up, in the same spot) so that the camera sees another side and at least 2 of "
+            f"{', '.join(placed)}; then press Enter")
         try:
             input()
         except EOFError:
@@ -906,6 +939,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="folder to write card.yaml, prototypes.okp, views/, report.json")
     p.add_argument("--backend", choices=("sim", "rtde"), default="sim")
     p.add_argument("--views", type=int, default=OnboardConfig.views, help="support views in all (default 9)")
+    p.add_argument("--working-views", type=int, default=OnboardConfig.working_views,
+                   help="support views more, taken once the keypoints are placed, 1.35x farther than the cap and "
+                        "lower (elevation 45 deg, some 70), as the pick and a fixed camera see the object (default "
+                        f"{OnboardConfig.working_views}; each view costs detect time)")
     p.add_argument("--grasp", default=None, help="suction grasp: x,y,z (object frame, m) or keypoint names joined "
                                                  "by + (straight down onto them); default: over the keypoints' "
                                                  "centroid at the highest keypoint")
@@ -982,8 +1019,10 @@ def main(argv: list[str] | None = None) -> int:
             okp.rotations = parse_rotations(args.rotations)
         scales = parse_scales(args.scales) if args.scales else (1.0,)
         setup = setup_sim(args, log) if args.backend == "sim" else setup_rtde(args, log)
+        if args.working_views < 0:
+            raise RobotError(f"--working-views {args.working_views}: give 0 or more")
         cfg = OnboardConfig(views=args.views, drop_unconfirmed=args.drop_unconfirmed, placements=args.placements,
-                            scales=scales)
+                            scales=scales, working_views=args.working_views)
         result = Onboarder(setup, okp, cfg, log, args.dry_run).run()
         if args.dry_run:
             emit_result({"object": args.object, **result}, args.json)

@@ -113,12 +113,17 @@ def test_onboard_a_drill_offscreen_then_pick_with_its_card(tmp_path):
 
 @pytest.mark.slow
 def test_dry_run_prints_the_views_moves_nothing_writes_nothing(tmp_path):
-    r = _cli("--object", "hammer", "--out", tmp_path / "h", "--views", "4", "--dry-run")
+    r = _cli("--object", "hammer", "--out", tmp_path / "h", "--views", "4", "--working-views", "2", "--dry-run")
     assert r.returncode == 0, r.stderr[-1500:]
     out = json.loads(r.stdout)
-    assert out["dry_run"] and len(out["planned_views"]) == 3
-    assert all(len(v["joints"]) == 6 for v in out["planned_views"]) and "view 1: azimuth" in r.stderr
+    views = out["planned_views"]
+    assert out["dry_run"] and [v["kind"] for v in views] == ["cap"] * 3 + ["working"] * 2
+    assert all(len(v["joints"]) == 6 for v in views) and "view 1: azimuth" in r.stderr and "working view 4" in r.stderr
     assert not (tmp_path / "h").exists()
+    # the working views stand 1.35x farther from the object than the cap, and lower (elevation 45 deg first)
+    centre = np.array([float(c) for c in r.stderr.split("object near (")[1].split(")")[0].split(",")])
+    reach = [np.linalg.norm(np.asarray(v["camera_position"])[:2] - centre) for v in views]
+    assert min(reach[3:]) > 1.2 * max(reach[:3])
 
 
 def _placement(points: dict):
