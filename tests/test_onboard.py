@@ -164,7 +164,7 @@ def test_a_second_placement_is_registered_by_a_turn_on_the_table():
 def test_a_second_placement_adds_the_far_side_in_the_first_ones_frame(tmp_path):
     out = tmp_path / "drill"
     assert main(["--object", "drill", "--out", str(out), "--views", "5", "--placements", "2", "--drop-unconfirmed",
-                 "--scales", "1,0.75", "--json", str(tmp_path / "s.json")]) == 0
+                 "--scales", "1,0.75", "--working-views", "1", "--json", str(tmp_path / "s.json")]) == 0
     s = json.loads((tmp_path / "s.json").read_text())
     reg = s["placements"][1]
     assert len(reg["shared"]) >= 2 and max(reg["residual_mm"][n] for n in reg["shared"]) < 2.0
@@ -173,6 +173,7 @@ def test_a_second_placement_adds_the_far_side_in_the_first_ones_frame(tmp_path):
     assert placed_second and s["ground_truth"]["max_mm"] < 5.0  # its far-side keypoints, in the first frame
     views = [json.loads(p.read_text()) for p in sorted((out / "views").glob("view_*.json"))]
     assert {v["placement"] for v in views} == {0, 1} and [v["source"] for v in views].count("user") == 2
+    assert "working" in [v["source"] for v in views]  # a working-distance view, labelled by the placed points
     # a placed keypoint a view does not label is an unlabelled spot there, kept out of the search
     assert any(v["unlabelled"] for v in views)
     from anyokp import Prototypes
