@@ -160,7 +160,8 @@ class Onboarder:
         t = (z - o[2]) / d[ok, 2]
         return (o + t[:, None] * d[ok]).mean(axis=0)
 
-    def plan(self, T_first: np.ndarray, q_first: np.ndarray, centre: np.ndarray, poses=None, n: int | None = None
+    def plan(self, T_first: np.ndarray, q_first: np.ndarray, centre: np.ndarray,
+             poses: tuple[tuple[float | None, ...], ...] | None = None, n: int | None = None
              ) -> list[tuple[np.ndarray, np.ndarray, float]]:
         """Reachable camera poses around `centre`, (joints, T_base_camera, azimuth offset) for up to n of them in
         the order given: by default the cap at the first view's distance (views-1 of `poses_deg`); `poses` are
