@@ -62,11 +62,6 @@ def parse_rotations(text: str) -> tuple[float, ...]:
     return normalise_rotations(_split(text, "--rotations", "angles in degrees, e.g. 0,-30,30"))
 
 
-#: Support scales measured on the sim benchmark (bench/sim_accuracy.py, onboarded views 1.1-1.5x closer than the
-#: dataset's cameras): a copy at 0.75 gave recall most (tuning seed 101); opt-in, as each copy costs a search.
-RECOMMENDED_SCALES: tuple[float, ...] = (1.0, 0.75)
-
-
 def normalise_scales(scales: Sequence[float] | None) -> tuple[float, ...]:
     """Unique factors in [0.25, 4], with 1 (the support as clicked) first; None or () means (1,)."""
     if scales is None:

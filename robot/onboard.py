@@ -306,7 +306,7 @@ class Onboarder:
 
     def refine(self, det, names: list[str], views: list[View], rgb: np.ndarray, T: np.ndarray) -> None:
         """Move each detected keypoint to the best normalised cross-correlation, within a few grid cells, of its
-        patch in the nearest view that has it (scaled by the depth ratio): the 64x64 grid alone is 10 px coarse."""
+        patch in the nearest view that has it (cap views share its distance): the 64x64 grid alone is 10 px coarse."""
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
         r, search = self.cfg.patch_px, self.cfg.search_px
         for inst in det.instances:
@@ -317,10 +317,8 @@ class Onboarder:
                 ref = min(have, key=lambda v: np.arccos(np.clip(v.T_base_camera[:3, 2] @ T[:3, 2], -1, 1)))
                 g_ref = cv2.cvtColor(ref.rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
                 u0, v0 = ref.keypoints[names[k]]
-                scale = 1.0  # cap views keep the first view's distance
+                # cap views keep the first view's distance: the patch needs no rescaling
                 tpl = cv2.getRectSubPix(g_ref, (2 * r + 1, 2 * r + 1), (float(u0), float(v0)))
-                if scale != 1.0:
-                    tpl = cv2.resize(tpl, None, fx=scale, fy=scale)
                 win = cv2.getRectSubPix(gray, (2 * (r + search) + 1, 2 * (r + search) + 1), (float(uv[0]), float(uv[1])))
                 if tpl.std() < 4.0:
                     continue  # a flat patch: nothing to correlate
