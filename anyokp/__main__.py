@@ -13,7 +13,7 @@ from .errors import AnyOKPError
 
 
 def _add_model_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backbone", default=None, help="auto (default for learn), dino_vitb8, dino_vits8, dino_vitb16, dinov2_vitb14, effnet_lite0; detect defaults to the prototypes' backbone")
+    p.add_argument("--backbone", default=None, help="auto (default for learn), dino_vitb8, dino_vits8, dino_vitb16, dinov2_vitb14, effnet_lite0 (effnet_lite1, effnet_lite2 with their packages); detect defaults to the prototypes' backbone")
     p.add_argument("--weights", default=None, help="local checkpoint for a DINO backbone (.safetensors or .pth)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
     p.add_argument("--runtime", default=None, choices=["auto", "torch", "onnxruntime", "openvino"],

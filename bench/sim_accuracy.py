@@ -220,25 +220,40 @@ def _mean_of(cats: dict, table: str, key: str) -> dict:
 
 
 def onboarded_prototypes(on: AnyOKP, folder: Path, cat, truth: bool = False):
-    """(prototypes, kept) from a robot.onboard folder of this category: its multi-view .okp, or with `truth` the
-    same view images relearned from the simulator's true keypoints of the onboarded names (the upper bound)."""
+    """(prototypes, kept) from a robot.onboard folder of this category: its multi-view .okp, or the same view images
+    relearned by `on`: with `truth` from the simulator's true keypoints of the onboarded names (the upper bound),
+    else from the onboarding's own keypoints when `on` has another backbone than the .okp (a backbone's row)."""
     from anyokp import Prototypes
-    from anyokp.views import SupportView
 
     d = Path(folder) / cat.name
     if not (d / "prototypes.okp").is_file():
         raise AnyOKPError(f"no onboarded prototypes for '{cat.name}' in '{folder}': run bench/onboarding.py --out {folder}")
     protos = Prototypes.load(d / "prototypes.okp")
-    if truth:
-        views = []
-        for j in sorted((d / "views").glob("view_*.json")):
-            raw = json.loads(j.read_text())
-            gt = {n: uv for n, uv in (raw.get("ground_truth_sim_only") or {}).items() if n in protos.names}
-            if len(gt) >= 2:
-                views.append(SupportView(load_rgb(j.with_suffix(".png")), gt))
-        protos = on.learn_views(views)
+    if truth or protos.backbone != on.backbone.name:
+        protos = relearn_onboarded(on, d, protos, truth)
     kept = np.array([cat.keypoint_names.index(n) for n in protos.names])
     return protos, kept
+
+
+def relearn_onboarded(on: AnyOKP, d: Path, protos, truth: bool):
+    """The onboarded views learned again by `on`, at the .okp's scales, with their camera poses and unlabelled spots:
+    their keypoints are the onboarding's (or with `truth` the simulator's true ones, views with >= 2 of them)."""
+    from anyokp.views import SupportView
+
+    poses = {m["source"]: T for m, T in zip(protos.meta["views"], protos.meta.get("view_poses") or [None] * protos.n_views)}
+    views = []
+    for i, j in enumerate(sorted((d / "views").glob("view_*.json"))):
+        raw = json.loads(j.read_text())
+        kps = ({n: uv for n, uv in (raw.get("ground_truth_sim_only") or {}).items() if n in protos.names} if truth
+               else dict(zip(raw["names"], raw["keypoints"])))
+        if len(kps) >= 2:
+            views.append(SupportView(load_rgb(j.with_suffix(".png")), kps, T_object_camera=poses.get(i),
+                                     unlabelled=None if truth else raw.get("unlabelled")))
+    as_given, on.scales = on.scales, sorted(set(protos.scales), reverse=True)
+    try:
+        return on.learn_views(views)
+    finally:
+        on.scales = as_given
 
 
 def _run_category(cat, frames: int | None, on: AnyOKP, off: AnyOKP, sift, viz: Path | None, bar,
