@@ -2,7 +2,7 @@
 and pick success with the onboarded card + prototypes next to the exact card, on the same seeds.
 
     python bench/onboarding.py [--objects drill hammer] [--views 6] [--placements 2] [--scales 1,0.75] [--working-views 6] [--trials 20] [--seed0 1000]
-                               [--out DIR] [--scene-seeds 0 23 41] [--no-picks]
+                               [--out DIR] [--scene-seeds 0 23 41] [--no-picks] [--cards both|exact|onboarded] [--reuse]
 
 Each --scene-seeds value onboards the object once more in that scene (its yaw and appearance); picks use the first.
 
@@ -74,6 +74,8 @@ def main() -> int:
     ap.add_argument("--out", default=None, help="keep the onboarded folders here (default: a temp folder)")
     ap.add_argument("--backbone", default="effnet_lite0")
     ap.add_argument("--no-picks", action="store_true", help="onboard and score keypoints_3d only")
+    ap.add_argument("--cards", choices=("both", "exact", "onboarded"), default="both",
+                    help="which cards pick (default both; one of them to rerun just that column)")
     ap.add_argument("--reuse", action="store_true", help="keep objects already onboarded in --out (their summary JSON)")
     args = ap.parse_args()
     from anyokp import AnyOKP
@@ -143,10 +145,10 @@ def bench_one(args, okp, root: Path, obj: str, scene_seed: int, picks: bool, onb
         card["grasp"]["position"] = [float(v) for v in aligned_grasp(d / "card.yaml", obj).split(",")]
         bench_card = d / "card_bench_grasp.yaml"  # beside card.yaml: its paths are relative to the card
         bench_card.write_text(yaml.safe_dump(card, sort_keys=False))
-        exact = run_trials(okp, obj, args.trials, args.seed0, "nearest", (0, 0), False, log)
-        onb = run_trials(okp, obj, args.trials, args.seed0, "nearest", (0, 0), False, log, card=str(bench_card))
-        row["exact"] = float(np.mean([s["cause"] is None for s in exact]))
-        row["onboarded"] = float(np.mean([s["cause"] is None for s in onb]))
+        for col, card in (("exact", None), ("onboarded", str(bench_card))):
+            if args.cards in ("both", col):
+                rs = run_trials(okp, obj, args.trials, args.seed0, "nearest", (0, 0), False, log, card=card)
+                row[col] = float(np.mean([s["cause"] is None for s in rs]))
     return row
 
 

@@ -69,6 +69,7 @@ class OnboardConfig:
     ray_patch_px: int = 6  # half-size of the first view's patch swept along a keypoint's ray
     min_ray_ncc: float = 0.5  # a ray fit scoring less places nothing (with one view >= view_ncc at least)
     view_ncc: float = 0.8  # a view whose patch correlates this well at the fit sees the keypoint
+    chain_views: bool = True  # a view so found serves in turn as the reference for its own neighbours
     min_keypoint_height_m: float = 0.004  # keypoints lie on the object, at least this far above the table
     lone_depth_margin: float = 0.1  # a keypoint no two detections triangulate needs a ray fit this clear of rivals
     min_depth_margin: float = 0.05  # the ray fit must beat any other depth along the ray (> 5 mm away) by this
@@ -426,8 +427,6 @@ class Onboarder:
         that sees it), learned into the multi-view prototypes."""
         from anyokp.views import SupportView, normalise_scales
 
-        from .ray_refine import point_view_ncc
-
         visited, points, seen, report, dropped, skipped = [], {}, {}, {}, [], []
         for pl in placements:
             G = pl.G
@@ -447,16 +446,7 @@ class Onboarder:
         for n in points:  # the views that show the keypoint's patch, each judged against the nearest view seeing it
             seen[n] = sorted(set(seen[n]) | {i for i, v in enumerate(visited)  # clicked again in a later placement
                                              if v.source == "user" and n in v.keypoints and n in shared[v.placement]})
-            found = list(seen[n])
-            for i in [i for i in range(len(visited)) if i not in found]:
-                d = visited[i].T_base_camera[:3, 2]
-                ref = max(found, key=lambda j: float(visited[j].T_base_camera[:3, 2] @ d))
-                uv = project(projection_matrix(self.K, visited[ref].T_base_camera), points[n][None])[0]
-                ncc = point_view_ncc(self.K, visited[ref].T_base_camera, grays[ref], uv,
-                                     [(grays[i], visited[i].T_base_camera)], points[n], radius=self.cfg.ray_patch_px)
-                if ncc[0] >= self.cfg.view_ncc:
-                    seen[n].append(i)
-            seen[n] = sorted(seen[n])
+            seen[n] = self.views_showing(n, points[n], seen[n], visited, grays)
             report[n]["views"] = seen[n]
         order = [n for pl in placements for n in pl.names if n in points]
         order = list(dict.fromkeys(order))
@@ -493,6 +483,30 @@ class Onboarder:
                 "dropped": [n for n in dropped if n not in points],
                 "placements": [pl.registration for pl in placements],
                 "view_pose": np.linalg.inv(T_base_object) @ final[0].T_base_camera}
+
+    def views_showing(self, name: str, X: np.ndarray, found: list[int], visited: list, grays: list) -> list[int]:
+        """`found` grown by every view whose patch at X matches the nearest view already showing it (NCC >=
+        view_ncc), repeated with each view so added, so that a keypoint is carried around the object step by step
+        rather than judged only against views 60-100 deg away, where no patch matches."""
+        from .ray_refine import point_view_ncc
+
+        found, judged = list(found), set()
+        axis = np.array([v.T_base_camera[:3, 2] for v in visited])
+        while True:
+            added = []
+            for i in [i for i in range(len(visited)) if i not in found]:
+                ref = max(found, key=lambda j: float(axis[j] @ axis[i]))
+                if (i, ref) in judged:
+                    continue
+                judged.add((i, ref))
+                uv = project(projection_matrix(self.K, visited[ref].T_base_camera), X[None])[0]
+                ncc = point_view_ncc(self.K, visited[ref].T_base_camera, grays[ref], uv,
+                                     [(grays[i], visited[i].T_base_camera)], X, radius=self.cfg.ray_patch_px)
+                if ncc[0] >= self.cfg.view_ncc:
+                    added.append(i)
+            if not added or not self.cfg.chain_views:
+                return sorted(found + added)
+            found += added
 
     def register(self, p: int, pl: Placement, points: dict[str, np.ndarray]) -> np.ndarray:
         """The turn and shift on the table (4x4, base frame) that takes this placement's keypoints onto those

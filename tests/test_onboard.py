@@ -195,3 +195,34 @@ def test_a_later_placement_that_cannot_be_used_stops_or_with_drop_unconfirmed_is
         o._left_out(1, "does not fit")
     o.cfg = OnboardConfig(drop_unconfirmed=True)
     assert o._left_out(1, "does not fit") is None and "placement 2 left out: does not fit" in said[-1]
+
+
+def test_a_keypoint_is_carried_from_view_to_neighbouring_view(monkeypatch):
+    """Views 0, 15, 30, 45 deg around the object; a patch matches only within 20 deg: chained, the keypoint found in
+    view 0 reaches all four; judged against view 0 alone (chain_views off) only the 15 deg one."""
+    import robot.ray_refine as rr
+    from robot.onboard import OnboardConfig, Onboarder, View
+
+    def cam(deg: float) -> np.ndarray:
+        a = np.radians(deg)
+        T = np.eye(4)
+        T[:3, 2] = [np.sin(a), 0.0, -np.cos(a)]  # optical axis, turned about y
+        return T
+
+    views = [View(np.zeros((4, 4, 3)), cam(d), np.zeros(6), {}, "detected") for d in (0, 15, 30, 45)]
+
+    def ncc_by_angle(K, T_ref, gray_ref, uv, others, X, radius=10):
+        cos = float(np.clip(T_ref[:3, 2] @ others[0][1][:3, 2], -1, 1))
+        return np.array([0.9 if np.degrees(np.arccos(cos)) < 20 else 0.3])
+
+    monkeypatch.setattr(rr, "point_view_ncc", ncc_by_angle)
+    o = Onboarder.__new__(Onboarder)
+    o.K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    X = np.array([0.0, 0.0, 1.0])
+    grays = [np.zeros((4, 4))] * 4
+    o.cfg = OnboardConfig()
+    assert o.views_showing("a", X, [0], views, grays) == [0, 1, 2, 3]
+    o.cfg = OnboardConfig(chain_views=False)
+    assert o.views_showing("a", X, [0], views, grays) == [0, 1]
+    o.cfg = OnboardConfig()
+    assert o.views_showing("a", X, [3], views, grays) == [0, 1, 2, 3]
