@@ -66,6 +66,8 @@ def cmd_learn(args) -> int:
         mask = load_rgb(mask_path)[..., 0] > 127 if mask_path else None
         views.append(SupportView(img, ann.keypoints, ann.names, mask, unlabelled=ann.unlabelled))
     okp = _model_for(args, base) if base is not None else _model(args, args.backbone or "auto")
+    if base is not None:  # new views are learned as the others were, unless told otherwise
+        okp.rotations, okp.scales = list(dict.fromkeys(base.rotations)), list(dict.fromkeys(base.scales))
     if args.rotations:
         from .views import parse_rotations
 
@@ -187,8 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                          'keypoint file, one after each --image')
     p.add_argument("--mask", default=None, help="optional foreground mask PNG (white = object), one image only")
     p.add_argument("--add-view", default=None, metavar="OKP",
-                   help="extend these prototypes with the given views (its backbone and settings; --out may be the "
-                        "same file, replaced atomically)")
+                   help="extend these prototypes with the given views (its backbone, settings, rotations and scales "
+                        "unless --rotations/--scales say otherwise; --out may be the same file, replaced atomically)")
     p.add_argument("--out", required=True, help="the .okp file to write")
     add_json_argument(p, "the learned summary")
     p.add_argument("--rotations", default=None,

@@ -138,6 +138,14 @@ def test_cli_learns_several_views_and_adds_one(tmp_path):
              "--out", tmp_path / "s.okp", "--backbone", "effnet_lite0")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["scales"] == [1.0, 0.75, 1.0, 0.75]
+    # a view added to turned, scaled prototypes is turned and scaled the same way
+    r = _cli("learn", "--image", a[0], "--keypoints", a[1], "--rotations", "0,30", "--scales", "1,0.75",
+             "--out", tmp_path / "r.okp", "--backbone", "effnet_lite0")
+    assert r.returncode == 0, r.stderr
+    r = _cli("learn", "--add-view", tmp_path / "r.okp", "--image", b[0], "--keypoints", b[1], "--out", tmp_path / "r.okp")
+    assert r.returncode == 0, r.stderr
+    p = Prototypes.load(tmp_path / "r.okp")
+    assert p.n_views == 8 and p.rotations[4:] == p.rotations[:4] and p.scales[4:] == p.scales[:4]
     from anyokp.matching import EXCLUDED_SQ_NORM
     s = Prototypes.load(tmp_path / "s.okp")
     assert [(s.support_sq_norms[v] == EXCLUDED_SQ_NORM).any().item() for v in range(4)] == [False, False, True, True]
