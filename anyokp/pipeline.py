@@ -20,7 +20,7 @@ from .types import Detection, Instance
 from .views import SupportView, normalise_rotations, normalise_scales, rotate_support, rotation_centre, union_names
 
 #: Edge-similarity threshold tau_E per backbone family (the paper tuned 0.3 for DINO; DESIGN.md: ~0.4 for effnet).
-TAU_E_DEFAULT = {"effnet_lite0": 0.4, "effnet_lite1": 0.4, "effnet_lite2": 0.4}  # Lite1/2: the family value, not tuned
+TAU_E_DEFAULT = {name: 0.4 for name in _bb.EFFNETS}  # tuned on Lite0; Lite1/2 take the family value
 #: Added to the default tau_E for prototypes with several support views: taking the best view per pair lifts the
 #: edge scores of wrong pairs too (sim tuning seed, effnet_lite0, views 0,+-45: 0.45 beat 0.4 on all four scores).
 TAU_E_MULTIVIEW_STEP = 0.05

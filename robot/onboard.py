@@ -443,10 +443,10 @@ class Onboarder:
                              "views": seen[n], "detected_in": [off + i for i in pl.report[n]["detected_in"]]}
         grays = [g for pl in placements for g in pl.grays]
         shared = {pl.registration["placement"]: pl.registration.get("shared", ()) for pl in placements}
-        for n in points:  # the views that show the keypoint's patch, each judged against the nearest view seeing it
+        for n in points:  # the views that show the keypoint's patch (views_showing)
             seen[n] = sorted(set(seen[n]) | {i for i, v in enumerate(visited)  # clicked again in a later placement
                                              if v.source == "user" and n in v.keypoints and n in shared[v.placement]})
-            seen[n] = self.views_showing(n, points[n], seen[n], visited, grays)
+            seen[n] = self.views_showing(points[n], seen[n], visited, grays)
             report[n]["views"] = seen[n]
         order = [n for pl in placements for n in pl.names if n in points]
         order = list(dict.fromkeys(order))
@@ -484,7 +484,7 @@ class Onboarder:
                 "placements": [pl.registration for pl in placements],
                 "view_pose": np.linalg.inv(T_base_object) @ final[0].T_base_camera}
 
-    def views_showing(self, name: str, X: np.ndarray, found: list[int], visited: list, grays: list) -> list[int]:
+    def views_showing(self, X: np.ndarray, found: list[int], visited: list, grays: list) -> list[int]:
         """`found` grown by every view whose patch at X matches the nearest view already showing it (NCC >=
         view_ncc), repeated with each view so added, so that a keypoint is carried around the object step by step
         rather than judged only against views 60-100 deg away, where no patch matches."""

@@ -221,8 +221,8 @@ def test_a_keypoint_is_carried_from_view_to_neighbouring_view(monkeypatch):
     X = np.array([0.0, 0.0, 1.0])
     grays = [np.zeros((4, 4))] * 4
     o.cfg = OnboardConfig()
-    assert o.views_showing("a", X, [0], views, grays) == [0, 1, 2, 3]
+    assert o.views_showing(X, [0], views, grays) == [0, 1, 2, 3]
     o.cfg = OnboardConfig(chain_views=False)
-    assert o.views_showing("a", X, [0], views, grays) == [0, 1]
+    assert o.views_showing(X, [0], views, grays) == [0, 1]
     o.cfg = OnboardConfig()
-    assert o.views_showing("a", X, [3], views, grays) == [0, 1, 2, 3]
+    assert o.views_showing(X, [3], views, grays) == [0, 1, 2, 3]
