@@ -67,7 +67,9 @@ def cmd_learn(args) -> int:
         views.append(SupportView(img, ann.keypoints, ann.names, mask, unlabelled=ann.unlabelled))
     okp = _model_for(args, base) if base is not None else _model(args, args.backbone or "auto")
     if base is not None:  # new views are learned as the others were, unless told otherwise
-        okp.rotations, okp.scales = list(dict.fromkeys(base.rotations)), list(dict.fromkeys(base.scales))
+        from .views import normalise_rotations, normalise_scales
+
+        okp.rotations, okp.scales = normalise_rotations(base.rotations), normalise_scales(base.scales)
     if args.rotations:
         from .views import parse_rotations
 

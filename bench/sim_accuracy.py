@@ -238,7 +238,7 @@ def onboarded_prototypes(on: AnyOKP, folder: Path, cat, truth: bool = False):
 def relearn_onboarded(on: AnyOKP, d: Path, protos, truth: bool):
     """The onboarded views learned again by `on`, at the .okp's scales, with their camera poses and unlabelled spots:
     their keypoints are the onboarding's (or with `truth` the simulator's true ones, views with >= 2 of them)."""
-    from anyokp.views import SupportView
+    from anyokp.views import SupportView, normalise_scales
 
     poses = {m["source"]: T for m, T in zip(protos.meta["views"], protos.meta.get("view_poses") or [None] * protos.n_views)}
     views = []
@@ -249,7 +249,7 @@ def relearn_onboarded(on: AnyOKP, d: Path, protos, truth: bool):
         if len(kps) >= 2:
             views.append(SupportView(load_rgb(j.with_suffix(".png")), kps, T_object_camera=poses.get(i),
                                      unlabelled=None if truth else raw.get("unlabelled")))
-    as_given, on.scales = on.scales, sorted(set(protos.scales), reverse=True)
+    as_given, on.scales = on.scales, normalise_scales(protos.scales)
     try:
         return on.learn_views(views)
     finally:
