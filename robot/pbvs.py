@@ -52,11 +52,32 @@ class PBVSConfig:
     # the tallest thing on it (the workspace's max_height, else 1.5 x the object's height) + 5 cm): such a move
     # rises straight up first, crosses at this height and comes straight down; None moves straight in joint space.
     clear_z: float | None = None
+    # Where objects may stand, as a base-frame box (lo xyz, hi xyz): the workspace rectangle grown by half an
+    # object's footprint, from the table to the tallest thing on it (set by the pick). The upper arm (shoulder to
+    # elbow, a capsule of `upper_arm_radius`) must keep out of it: a low elbow-up pose near the base otherwise
+    # rests the upper arm on a tall object standing there (measured: extinguishers near the base pushed 2 cm).
+    keepout: tuple[np.ndarray, np.ndarray] | None = None
+    upper_arm_radius: float = 0.07
     joint_speed: float = 1.0
     joint_accel: float = 2.0
     linear_speed: float = 0.15
     approach_speed: float = 0.05
     linear_accel: float = 0.5
+
+
+def upper_arm_axis(kin, q: np.ndarray, n: int = 8, start: float = 0.5) -> np.ndarray:
+    """(n, 3) base-frame points on the upper arm's axis (the URDF's upper_arm_link z axis) from `start` of its length
+    to the elbow. The shoulder half is left out: it rises from the shoulder's own height whatever the pose, over
+    the ring about the base that objects keep clear of; the elbow half is what comes down on them."""
+    T = kin.fk(q, "upper_arm_link")
+    elbow = kin.fk(q, "forearm_link")[:3, 3]
+    length = float(T[:3, 2] @ (elbow - T[:3, 3]))
+    return T[:3, 3] + np.linspace(start * length, length, n)[:, None] * T[:3, 2][None]
+
+
+def box_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Euclidean distance of each point to the axis-aligned box [lo, hi] (0 inside)."""
+    return np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0.0), axis=1)
 
 
 @dataclass
@@ -177,8 +198,14 @@ class PBVSPicker:
         return q
 
     def arm_clear(self, q: np.ndarray) -> bool:
-        """Whether the elbow stays high above the table (elbow-down solutions sweep the upper arm over objects)."""
-        return bool(self.kin.fk(q, "forearm_link")[2, 3] >= self.cfg.elbow_min_z)
+        """Whether the elbow stays high above the table (elbow-down solutions sweep the upper arm over objects) and
+        the upper arm keeps out of the objects' box (`PBVSConfig.keepout`)."""
+        if self.kin.fk(q, "forearm_link")[2, 3] < self.cfg.elbow_min_z:
+            return False
+        if self.cfg.keepout is None:
+            return True
+        lo, hi = (np.asarray(b, float) for b in self.cfg.keepout)
+        return bool(box_distance(upper_arm_axis(self.kin, q), lo, hi).min() >= self.cfg.upper_arm_radius)
 
     def ik(self, T: np.ndarray, frame: str):
         """IK of `frame` to T from the current joints, then from the canonical configuration, both pulled toward

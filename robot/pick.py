@@ -26,7 +26,7 @@ from .perceive import Observation, Perception
 from .target_track import TrackedTarget
 from .pose import PoseEstimate
 from .select import Candidate, left_to_right, parse_policy, select_instance
-from .ur_models import add_robot_model_arg, resolve_robot_model
+from .ur_models import add_robot_model_arg, get_model, resolve_robot_model
 from .survey import Surveyor, ToolGeometry, Workspace, plan_survey, tool_mask
 
 Truth = Callable[[], list[tuple[np.ndarray, bool]]]
@@ -270,7 +270,14 @@ class PickRun:
             setup.workspace.table_z if setup.workspace is not None else None)
         if table_z is not None:  # joint moves keep the tool above the objects (PBVSConfig.clear_z)
             tallest = setup.workspace.max_height if setup.workspace is not None else None
-            self.cfg.clear_z = float(table_z) + (1.5 * float(setup.card.size[2]) if tallest is None else tallest) + 0.05
+            top = float(table_z) + (1.5 * float(setup.card.size[2]) if tallest is None else tallest)
+            self.cfg.clear_z = top + 0.05
+            if setup.workspace is not None:  # the upper arm keeps out of where objects stand (PBVSConfig.keepout)
+                grow = 0.5 * float(np.hypot(*setup.card.size[:2]))
+                ws = setup.workspace
+                self.cfg.keepout = (np.array([ws.x[0] - grow, ws.y[0] - grow, float(table_z)]),
+                                    np.array([ws.x[1] + grow, ws.y[1] + grow, top]))
+                self.cfg.upper_arm_radius = 1.3 * get_model(setup.robot_model).radius[1]  # + the elbow's housing
         self.n_detect = 0
         if setup.tool is not None and setup.perception.tool_mask is None:
             setup.perception.tool_mask = tool_mask(setup.tool, setup.perception.camera,

@@ -113,3 +113,29 @@ def test_sim_objects_stay_out_of_the_shoulder_sweep():
                 if sc.model.geom_bodyid[g] == inst.body_id:
                     p = T_base_world @ np.r_[sc.data.geom_xpos[g], 1.0]
                     assert np.abs(p[:2]).max() > lay.sweep_radius - 0.03, (seed, inst.name)
+
+
+#: A servo-view pose the sim's extinguisher pick took (seed 1002): camera near the base looking out, elbow up at
+#: 0.33 m, so the elbow rule passed it, but the upper arm came down on a 22 cm extinguisher standing at (0.34, 0.15).
+Q_UPPER_ARM_LOW = [1.0155, -2.5378, 2.239, -0.2861, -1.0089, -2.7989]
+Q_GRASP = [2.9224, -1.755, 1.997, -1.8143, -1.5708, -0.5672]  # the same pick's grasp of an extinguisher at x 0.41
+
+
+def test_the_upper_arm_keeps_out_of_where_objects_stand(setup):
+    from robot.pbvs import box_distance, upper_arm_axis
+
+    kin, ctrl, card = setup
+    arm = KinArm(kin, ctrl, np.array(Q_GRASP))
+    box = (np.array([0.3 - 0.07, -0.3 - 0.07, TABLE_Z]), np.array([0.65 + 0.07, 0.3 + 0.07, TABLE_Z + 0.223]))
+    loose = PBVSPicker(arm, ctrl, card, PBVSConfig(), log=lambda s: None)
+    kept = PBVSPicker(arm, ctrl, card, PBVSConfig(keepout=box), log=lambda s: None)
+    assert loose.arm_clear(np.array(Q_UPPER_ARM_LOW))  # the elbow rule alone let it through
+    assert not kept.arm_clear(np.array(Q_UPPER_ARM_LOW))
+    assert kept.arm_clear(np.array(Q_GRASP))
+    # the axis: on upper_arm_link's z axis, ending at the elbow joint's height
+    P = upper_arm_axis(kin, np.array(Q_UPPER_ARM_LOW))
+    T = kin.fk(np.array(Q_UPPER_ARM_LOW), "upper_arm_link")
+    off = P - T[:3, 3]
+    np.testing.assert_allclose(np.cross(off, T[:3, 2]), 0.0, atol=1e-9)
+    assert P[-1, 2] == pytest.approx(kin.fk(np.array(Q_UPPER_ARM_LOW), "forearm_link")[2, 3], abs=0.02)
+    assert box_distance(np.array([[0.5, 0.0, 0.1], [0.5, 0.0, 0.323]]), *box) == pytest.approx([0.0, 0.1])
