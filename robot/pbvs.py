@@ -197,28 +197,31 @@ class PBVSPicker:
         q[0] += float(np.arctan2(point[1], point[0]))
         return q
 
-    def arm_clear(self, q: np.ndarray) -> bool:
-        """Whether the elbow stays high above the table (elbow-down solutions sweep the upper arm over objects) and
-        the upper arm keeps out of the objects' box (`PBVSConfig.keepout`)."""
+    def arm_clear(self, q: np.ndarray, keepout: bool = False) -> bool:
+        """Whether the elbow stays high above the table (elbow-down solutions sweep the upper arm over objects) and,
+        with `keepout`, the upper arm's elbow half stays out of the objects' box (`PBVSConfig.keepout`)."""
         if self.kin.fk(q, "forearm_link")[2, 3] < self.cfg.elbow_min_z:
             return False
-        if self.cfg.keepout is None:
+        if not keepout or self.cfg.keepout is None:
             return True
         lo, hi = (np.asarray(b, float) for b in self.cfg.keepout)
         return bool(box_distance(upper_arm_axis(self.kin, q), lo, hi).min() >= self.cfg.upper_arm_radius)
 
-    def ik(self, T: np.ndarray, frame: str):
+    def ik(self, T: np.ndarray, frame: str, keepout: bool = False):
         """IK of `frame` to T from the current joints, then from the canonical configuration, both pulled toward
-        the canonical posture; the first converged solution that keeps the arm clear, else the closest failure."""
+        the canonical posture; the first converged solution that keeps the arm clear (`arm_clear`, with `keepout`
+        also the upper arm), else one clear of the elbow rule only, else the closest failure."""
         q_can = self.canonical_q(T[:3, 3])
-        best = None
+        best = elbow_only = None
         for q0 in (self.backend.joint_positions(), q_can):
             res = self.ctrl.solve_ik(q0, T, frame, q_posture=q_can, max_steps=600)
-            if res.converged and self.arm_clear(res.q):
+            if res.converged and self.arm_clear(res.q, keepout):
                 return res
+            if res.converged and elbow_only is None and self.arm_clear(res.q):
+                elbow_only = res
             if not res.converged and (best is None or res.pos_err < best.pos_err):
                 best = res
-        return best if best is not None else res
+        return elbow_only or best or res
 
     #: What must stay above the objects on a joint move: the tool, the camera and the wrist.
     CLEAR_FRAMES = ("tcp", "tool0", "camera", "wrist_3_link", "wrist_2_link")
@@ -298,21 +301,34 @@ class PBVSPicker:
 
     def _look(self, T_est: np.ndarray, perceive: Perceive) -> np.ndarray:
         """Move to the best reachable view of the estimate and re-detect it there; when it is not seen, try the next
-        views (up to `max_view_tries`). TargetLost if never seen, RobotError if no view is reachable."""
-        tried, best = 0, None
+        views (up to `max_view_tries`). Views that keep the upper arm out of the objects' box come first, the others
+        (reachable with the elbow up) after them. TargetLost if never seen, RobotError if no view is reachable."""
+        tried, best, later = 0, None, []
+        around = getattr(perceive, "around", None)  # a tracked target (robot.target_track) sees only itself
+
+        def look_from(q: np.ndarray) -> np.ndarray | None:
+            self.move_joints_clear(q)
+            return self._match(around(T_est) if around is not None else perceive(), T_est)
+
         for T_view in self.view_poses(T_est):
-            res = self.ik(T_view, "camera")
+            res = self.ik(T_view, "camera", keepout=True)
             if not (res.converged and self.arm_clear(res.q)):
                 best = res if best is None or res.pos_err < best.pos_err else best
                 continue
-            self.move_joints_clear(res.q)
-            around = getattr(perceive, "around", None)  # a tracked target (robot.target_track) sees only itself
-            T_new = self._match(around(T_est) if around is not None else perceive(), T_est)
+            if not self.arm_clear(res.q, keepout=True):
+                later.append(res.q)
+                continue
+            T_new = look_from(res.q)
             if T_new is not None:
                 return T_new
             tried += 1
             if tried >= self.cfg.max_view_tries:
                 break
+        for q in later[:max(0, self.cfg.max_view_tries - tried)]:
+            T_new = look_from(q)
+            if T_new is not None:
+                return T_new
+            tried += 1
         if tried == 0:
             raise RobotError(f"no view of the target is reachable ({1000 * best.pos_err:.0f} mm from the closest): "
                              "move the object closer to the robot")

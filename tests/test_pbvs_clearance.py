@@ -129,9 +129,9 @@ def test_the_upper_arm_keeps_out_of_where_objects_stand(setup):
     box = (np.array([0.3 - 0.07, -0.3 - 0.07, TABLE_Z]), np.array([0.65 + 0.07, 0.3 + 0.07, TABLE_Z + 0.223]))
     loose = PBVSPicker(arm, ctrl, card, PBVSConfig(), log=lambda s: None)
     kept = PBVSPicker(arm, ctrl, card, PBVSConfig(keepout=box), log=lambda s: None)
-    assert loose.arm_clear(np.array(Q_UPPER_ARM_LOW))  # the elbow rule alone let it through
-    assert not kept.arm_clear(np.array(Q_UPPER_ARM_LOW))
-    assert kept.arm_clear(np.array(Q_GRASP))
+    assert loose.arm_clear(np.array(Q_UPPER_ARM_LOW), keepout=True)  # no box: the elbow rule alone let it through
+    assert kept.arm_clear(np.array(Q_UPPER_ARM_LOW)) and not kept.arm_clear(np.array(Q_UPPER_ARM_LOW), keepout=True)
+    assert kept.arm_clear(np.array(Q_GRASP), keepout=True)
     # the axis: on upper_arm_link's z axis, ending at the elbow joint's height
     P = upper_arm_axis(kin, np.array(Q_UPPER_ARM_LOW))
     T = kin.fk(np.array(Q_UPPER_ARM_LOW), "upper_arm_link")
@@ -139,3 +139,22 @@ def test_the_upper_arm_keeps_out_of_where_objects_stand(setup):
     np.testing.assert_allclose(np.cross(off, T[:3, 2]), 0.0, atol=1e-9)
     assert P[-1, 2] == pytest.approx(kin.fk(np.array(Q_UPPER_ARM_LOW), "forearm_link")[2, 3], abs=0.02)
     assert box_distance(np.array([[0.5, 0.0, 0.1], [0.5, 0.0, 0.323]]), *box) == pytest.approx([0.0, 0.1])
+
+
+def test_servo_views_that_keep_the_upper_arm_out_come_first(setup):
+    """A reachable view that puts the upper arm in the objects' box is tried only after the views that keep out."""
+    from robot.pbvs import TargetLost
+
+    kin, ctrl, card = setup
+    box = (np.array([0.23, -0.37, TABLE_Z]), np.array([0.72, 0.37, TABLE_Z + 0.223]))
+    arm = KinArm(kin, ctrl, np.array(Q_GRASP))
+    picker = PBVSPicker(arm, ctrl, card, PBVSConfig(keepout=box, max_view_tries=2), log=lambda s: None)
+    T_in = kin.fk(np.array(Q_UPPER_ARM_LOW), "camera")  # reachable only with the upper arm over the box's edge
+    T_out = look_down_pose(np.array([0.45, 0.0, 0.0]), 0.4, np.array([0.0, -1.0, 0.0]))
+    picker.view_poses = lambda T: [T_in, T_out]
+    seen = []
+    with pytest.raises(TargetLost):
+        picker._look(np.eye(4), lambda: seen.append(kin.fk(arm.q, "camera")[:3, 3]) or [])
+    assert len(seen) == 2
+    np.testing.assert_allclose(seen[0], T_out[:3, 3], atol=2e-3)  # the view that keeps out first
+    np.testing.assert_allclose(seen[1], T_in[:3, 3], atol=2e-3)
