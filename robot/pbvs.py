@@ -53,9 +53,9 @@ class PBVSConfig:
     # rises straight up first, crosses at this height and comes straight down; None moves straight in joint space.
     clear_z: float | None = None
     # Where objects may stand, as a base-frame box (lo xyz, hi xyz): the workspace rectangle grown by half an
-    # object's footprint, from the table to the tallest thing on it (set by the pick). The upper arm (shoulder to
-    # elbow, a capsule of `upper_arm_radius`) must keep out of it: a low elbow-up pose near the base otherwise
-    # rests the upper arm on a tall object standing there (measured: extinguishers near the base pushed 2 cm).
+    # object's footprint, from the table to the tallest thing on it (set by the pick). Servo views that keep the
+    # upper arm's elbow half (a capsule of `upper_arm_radius`) out of it are tried first: a low elbow-up pose near
+    # the base otherwise rests the upper arm on a tall object standing there (extinguishers pushed 2 cm).
     keepout: tuple[np.ndarray, np.ndarray] | None = None
     upper_arm_radius: float = 0.07
     joint_speed: float = 1.0

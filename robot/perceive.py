@@ -10,7 +10,7 @@ from anyokp.types import Detection
 from .backends.base import CameraInfo, RobotBackend
 from .errors import RobotError
 from .objects import ObjectCard
-from .pose import estimate_pose
+from .pose import PoseEstimate, estimate_pose
 from .select import Candidate
 
 
@@ -66,15 +66,19 @@ class Perception:
         det = self.okp.detect(rgb, self.protos)
         if self.tool_mask is not None:
             det.instances = drop_masked(det.instances, self.tool_mask)
-        cands = []
-        for inst in det.instances:
-            est = estimate_pose(inst.keypoints, self.card.keypoints_3d, self.camera.K, self.camera.dist,
-                                max_reproj_px=limit, ransac_px=1.5 * limit,
-                                T_support_camera=T_base_camera if self.upright else None,
-                                support_z=self.table_z if self.upright else None, support_tol_m=self.table_tol_m)
-            T = T_base_camera @ est.T_camera_object if est.ok else None
-            cands.append(Candidate(inst, est, T))
+        cands = [Candidate(inst, *self.pose_of(inst.keypoints, T_base_camera, limit)) for inst in det.instances]
         return Observation(rgb, det, cands, T_base_camera)
+
+    def pose_of(self, keypoints: dict, T_base_camera: np.ndarray, max_reproj_px: float | None = None
+                ) -> tuple[PoseEstimate, np.ndarray | None]:
+        """The pose of one instance's keypoints {id: (u, v)} seen from T_base_camera: the estimate, and the
+        base-frame pose when it is valid (else None)."""
+        limit = self.max_reproj_px if max_reproj_px is None else float(max_reproj_px)
+        est = estimate_pose(keypoints, self.card.keypoints_3d, self.camera.K, self.camera.dist,
+                            max_reproj_px=limit, ransac_px=1.5 * limit,
+                            T_support_camera=T_base_camera if self.upright else None,
+                            support_z=self.table_z if self.upright else None, support_tol_m=self.table_tol_m)
+        return est, (T_base_camera @ est.T_camera_object if est.ok else None)
 
 
 def drop_masked(instances: list, mask: np.ndarray) -> list:

@@ -4,8 +4,9 @@ Between looks the arm moves, so the image-space motion model of anyokp.track doe
 prediction in a new view is the card's 3D keypoints at the current estimate, projected into that view. Each look's
 instances are compared to it with the tracker's cost (median distance over shared keypoint identities,
 anyokp.track.pair_costs) under a gate: the target is the instance nearest its prediction, and when that instance
-has no valid pose the look returns nothing (the servo tries its next view) rather than a neighbouring duplicate's
-pose, which the old nearest-pose match would have taken.
+has no valid pose from all its keypoints, the pose is fit to those near their prediction (within 5 % of the image
+width), and when that fails too the look returns nothing (the servo tries its next view) rather than a neighbouring
+duplicate's pose, which the old nearest-pose match would have taken.
 """
 from __future__ import annotations
 
@@ -23,8 +24,11 @@ class TrackedTarget:
     """A `Perceive` for PBVSPicker: called plainly, every valid pose in view; `around(T)`, the target's only."""
 
     def __init__(self, observe: Callable[[], Observation], perception: Perception, gate: float = 0.15,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None, keypoint_gate: float = 0.05) -> None:
         self.observe, self.perception, self.gate = observe, perception, float(gate)
+        #: a keypoint this far from its prediction (fraction of the image width) is left out when the target's
+        #: keypoints all together give no pose
+        self.keypoint_gate = float(keypoint_gate)
         self.log = log or (lambda _msg: None)
         self.last_instance: int | None = None  # detection id of the target in the last look, None when not seen
 
@@ -58,6 +62,15 @@ class TrackedTarget:
         c = obs.candidates[i]
         self.last_instance = c.instance.id
         self.log(f"  target track: instance {c.instance.id}, {cost[i]:.0f} px from its prediction")
-        if c.T_base_object is None:
-            return []
-        return [c.T_base_object]
+        if c.T_base_object is not None:
+            return [c.T_base_object]
+        # no pose from all its keypoints (a neighbour's or a look-alike's mixed in): the ones near the prediction
+        near = {k: uv for k, uv in c.instance.keypoints.items() if np.isfinite(pred[k]).all()
+                and np.hypot(uv[0] - pred[k][0], uv[1] - pred[k][1]) <= self.keypoint_gate * self.perception.camera.width}
+        if len(near) < len(c.instance.keypoints):
+            _, T = self.perception.pose_of(near, obs.T_base_camera)
+            if T is not None:
+                self.log(f"  target track: posed from the {len(near)} of its {len(c.instance.keypoints)} keypoints "
+                         "near the prediction")
+                return [T]
+        return []

@@ -60,3 +60,30 @@ def test_target_without_a_pose_is_not_replaced_by_its_neighbour():
 def test_nothing_near_the_prediction_is_no_target():
     tt = target([seen(pose_at(0.15, 0.0))])
     assert tt.around(pose_at(0.0, 0.0)) == [] and tt.last_instance is None
+
+
+def test_target_with_a_neighbours_keypoints_mixed_in_is_posed_from_those_near_its_prediction():
+    """6 keypoints on the table, 2 of them a neighbour's (36 px off): no pose from all 6 (nor the estimator's own
+    subsets), the right one from the 4 near the prediction; a real Perception fits it."""
+    from robot.perceive import Perception
+
+    kp3d = np.array([[0.05, 0, 0.02], [-0.05, 0, 0.02], [0, 0.03, 0.04], [0, -0.03, 0.0], [0.03, 0.02, 0.0],
+                     [-0.03, -0.02, 0.05]])
+    names = [f"k{i}" for i in range(len(kp3d))]
+    card = SimpleNamespace(keypoint_names=names, keypoints_3d=kp3d)
+    perception = Perception(None, SimpleNamespace(names=names), card, CAM, np.eye(4), upright=True, table_z=0.0)
+    A = pose_at(0.01, -0.02)
+    T_co = np.linalg.inv(T_BASE_CAMERA) @ A
+    Xc = kp3d @ T_co[:3, :3].T + T_co[:3, 3]
+    uv = (Xc[:, :2] / Xc[:, 2:]) * [600, 600] + [319.5, 239.5]
+    uv[4:] += [30.0, -20.0]  # a touching neighbour's keypoints under the same identities
+    inst = Instance({k: (float(u), float(v)) for k, (u, v) in enumerate(uv)}, 1.0)
+    est, T = perception.pose_of(inst.keypoints, T_BASE_CAMERA)
+    assert T is None  # all six together: no pose
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), None, [Candidate(inst, est, None)], T_BASE_CAMERA)
+    tt = TrackedTarget(lambda: obs, perception)
+    got = tt.around(pose_at(0.012, -0.021))  # the estimate so far: 2 mm off
+    assert len(got) == 1
+    np.testing.assert_allclose(got[0][:3, 3], A[:3, 3], atol=1e-4)
+    tt.keypoint_gate = 0.1  # 64 px: the neighbour's keypoints pass the gate, and there is no pose again
+    assert tt.around(pose_at(0.012, -0.021)) == []
