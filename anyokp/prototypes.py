@@ -9,6 +9,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -111,6 +112,26 @@ class Prototypes:
                 ok = idx >= 0
                 ident[v, idx[ok]] = ks[ok]
         return ident.reshape(-1)
+
+    def select_views(self, keep: Sequence[int]) -> "Prototypes":
+        """A copy with only the support views `keep` (indices, in order; view 0 among them stays first). Edges are
+        kept as learned: a view without an edge's ends has zero descriptors there, as when it was learned."""
+        idx = [int(v) for v in keep]
+        if not idx or any(not 0 <= v < self.n_views for v in idx):
+            raise AnyOKPError(f"views {list(keep)} are not among the {self.n_views} support views: give indices "
+                              f"0..{self.n_views - 1}")
+        sel = torch.as_tensor(idx, dtype=torch.long, device=self.support_features.device)
+        t = {k: getattr(self, k).index_select(0, sel.to(getattr(self, k).device))
+             for k in (*_TENSORS, "support_boxes") if k != "edges"}
+        meta = dict(self.meta)
+        for k in ("rotations", "scales", "views", "view_poses"):
+            if isinstance(meta.get(k), list) and len(meta[k]) == self.n_views:
+                meta[k] = [meta[k][v] for v in idx]
+        return Prototypes(self.names, self.keypoints, self.support_size, self.settings, edges=self.edges, meta=meta, **t)
+
+    def turned_at_most(self, degrees: float) -> list[int]:
+        """Indices of the views turned in-plane by at most `degrees` (the real views and their near turns)."""
+        return [v for v, a in enumerate(self.rotations) if abs(a) <= degrees + 1e-9]
 
     def to(self, device: torch.device | str) -> "Prototypes":
         """A copy with the tensors on `device`."""

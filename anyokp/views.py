@@ -19,6 +19,10 @@ from .errors import AnyOKPError
 #: Extra views measured on the sim benchmark (bench/sim_accuracy.py --rotations): each one costs a best-prototype
 #: search per frame, so the default stays the paper's single view and these are opt-in (--rotations 0,-45,45).
 RECOMMENDED_ROTATIONS: tuple[float, ...] = (0.0, -45.0, 45.0)
+#: Every 45 deg around: what a look-down survey of objects lying at any yaw needs (turned 90-180 deg from the support
+#: in the image, a hammer was not found at the RECOMMENDED_ROTATIONS). The sim pick's survey detects with these and
+#: its servo, which looks from the support viewpoint, with the views of them turned by at most 45 deg.
+SURVEY_ROTATIONS: tuple[float, ...] = (0.0, -45.0, 45.0, -90.0, 90.0, -135.0, 135.0, 180.0)
 
 
 def _floats(values: Sequence[float], what: str, example: str) -> list[float]:

@@ -28,6 +28,10 @@ class Observation:
         return [c.T_base_object for c in self.candidates if c.T_base_object is not None]
 
 
+#: The most a support view may be turned in-plane for the servo's close looks to detect with it (degrees).
+SERVO_TURN_DEG = 45.0
+
+
 class Perception:
     """Detector + prototypes + object card + camera model + hand-eye: frames in, base-frame instance poses out.
 
@@ -44,7 +48,14 @@ class Perception:
         if len(protos.names) != len(card.keypoint_names):
             raise RobotError(f"the prototypes have {len(protos.names)} keypoints but the card '{card.name}' has "
                              f"{len(card.keypoint_names)}: learn them from this object's support keypoints")
-        self.okp, self.protos, self.card = okp, protos, card
+        self.okp, self.card = okp, card
+        #: the survey detects with every support view; the close looks, from the support viewpoint, with the views
+        #: turned by at most SERVO_TURN_DEG (a survey sees objects at any yaw, a servo view sees its target upright)
+        self.survey_protos = self.protos = protos
+        if hasattr(protos, "turned_at_most"):
+            near = protos.turned_at_most(SERVO_TURN_DEG)
+            if len(near) < protos.n_views:
+                self.protos = protos.select_views(near)
         self.camera = camera
         self.T_tool0_camera = np.asarray(T_tool0_camera, float)
         self.max_reproj_px = max_reproj_px
@@ -53,9 +64,10 @@ class Perception:
         #: (H, W) bool pixels where the robot's own tool shows (robot.survey.tool_mask): keypoints there are dropped
         self.tool_mask: np.ndarray | None = None
 
-    def observe(self, backend: RobotBackend, max_reproj_px: float | None = None) -> Observation:
+    def observe(self, backend: RobotBackend, max_reproj_px: float | None = None, survey: bool = False) -> Observation:
         """Grab a frame, detect, and estimate the pose of every detected instance (reprojection limit overridable:
-        a coarse survey can accept more than the close look that guides the grasp)."""
+        a coarse survey can accept more than the close look that guides the grasp; `survey`: with every support
+        view, `survey_protos`)."""
         limit = self.max_reproj_px if max_reproj_px is None else float(max_reproj_px)
         T_base_camera = backend.tcp_pose() @ self.T_tool0_camera
         rgb = backend.camera_frame()
@@ -63,7 +75,7 @@ class Perception:
         if (w, h) != (self.camera.width, self.camera.height):
             raise RobotError(f"camera frames are {w}x{h} but the camera file is for {self.camera.width}x"
                              f"{self.camera.height}: calibrate at the streaming resolution")
-        det = self.okp.detect(rgb, self.protos)
+        det = self.okp.detect(rgb, self.survey_protos if survey else self.protos)
         if self.tool_mask is not None:
             det.instances = drop_masked(det.instances, self.tool_mask)
         cands = [Candidate(inst, *self.pose_of(inst.keypoints, T_base_camera, limit)) for inst in det.instances]

@@ -285,8 +285,8 @@ class PickRun:
         self.plan = self.survey_result = None
         self.survey_reproj_px = 20.0  # the survey only locates instances; the servo's close looks refine them
 
-    def observe(self, max_reproj_px: float | None = None) -> Observation:
-        obs = self.s.perception.observe(self.s.backend, max_reproj_px)
+    def observe(self, max_reproj_px: float | None = None, survey: bool = False) -> Observation:
+        obs = self.s.perception.observe(self.s.backend, max_reproj_px, survey)
         self.n_detect += 1
         for c in obs.candidates:
             inst = c.instance
@@ -314,9 +314,15 @@ class PickRun:
         res = self.ctrl.solve_ik(q_can, T_base_camera, "camera", q_posture=q_can, max_steps=120)
         if not res.converged and res.pos_err > 0.02:
             return None
-        if not (res.converged and picker.arm_clear(res.q)):
-            res = picker.ik(T_base_camera, "camera")
+        if not (res.converged and picker.arm_clear(res.q, keepout=True)):  # a solution keeping the upper arm out?
+            full = picker.ik(T_base_camera, "camera", keepout=True)
+            if full.converged and (picker.arm_clear(full.q, keepout=True) or not picker.arm_clear(res.q)):
+                res = full
         return res.q if res.converged and picker.arm_clear(res.q) else None
+
+    def _keeps_out(self, q: np.ndarray) -> bool:
+        """Whether joints q keep the upper arm out of where objects stand (PBVSConfig.keepout)."""
+        return PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log).arm_clear(q, keepout=True)
 
     def _relook_poses(self, T_base_object: np.ndarray, T_object_view: np.ndarray | None) -> list[np.ndarray]:
         """Camera poses to re-look at an instance from, best first: its support view, then PBVS's variants."""
@@ -349,9 +355,9 @@ class PickRun:
             self.phase("survey", "")
             mover.move_joints_clear(q, 0.5, 1.0)
 
-        sv = Surveyor(lambda: self.observe(self.survey_reproj_px), move_to, self._reach, self._relook_poses,
+        sv = Surveyor(lambda: self.observe(self.survey_reproj_px, survey=True), move_to, self._reach, self._relook_poses,
                       perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,
-                      getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log)
+                      getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res
         T_ref = self.kin.fk(self.s.observe_joints[0], "camera")

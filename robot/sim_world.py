@@ -82,19 +82,19 @@ def render_support(name: str, width: int = 640, height: int = 480) -> Support:
 def learn_cached(okp, name: str, log=None):
     """(Prototypes, Support) of a sim object for this model's backbone; prototypes learned once and cached, keyed by
     the support image, keypoints, model settings and support views. The support is learned turned by
-    anyokp.views.RECOMMENDED_ROTATIONS unless the model names its own rotations (objects lie turned on the table)."""
+    anyokp.views.SURVEY_ROTATIONS unless the model names its own rotations (objects lie turned on the table)."""
     import copy
 
     from anyokp import Prototypes
     from anyokp.cli_io import log as stderr_log
     from anyokp.fileio import atomic_write_image, atomic_write_json
-    from anyokp.views import RECOMMENDED_ROTATIONS, normalise_rotations
+    from anyokp.views import SURVEY_ROTATIONS, normalise_rotations
     from sim_scenes.objects import write_card
 
     log = log or stderr_log
     if len(okp.rotations) <= 1:
         okp = copy.copy(okp)  # the caller's model keeps its settings; detection reads the views from the prototypes
-        okp.rotations = normalise_rotations(RECOMMENDED_ROTATIONS)
+        okp.rotations = normalise_rotations(SURVEY_ROTATIONS)
     sup = render_support(name)
     key = hashlib.sha1(sup.rgb.tobytes() + sup.keypoints.tobytes() + repr(okp.settings()).encode()
                        + repr(okp.rotations).encode()).hexdigest()[:10]

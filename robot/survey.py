@@ -480,8 +480,11 @@ class Surveyor:
                  relook_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]], camera: CameraInfo,
                  mask: np.ndarray | None, card, table_z: float, T_object_view: np.ndarray | None = None,
                  view_poses: list[np.ndarray] | None = None, border_px: int = 12, max_relooks: int = 8,
-                 tries_per_spot: int = 2, log: Callable[[str], None] = lambda s: None) -> None:
+                 tries_per_spot: int = 2, log: Callable[[str], None] = lambda s: None,
+                 keeps_out: Callable[[np.ndarray], bool] | None = None) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
+        #: joints -> whether the upper arm keeps out of where objects stand: re-look poses that do are tried first
+        self.keeps_out = keeps_out
         self.camera, self.card, self.table_z = camera, card, float(table_z)
         self.valid = valid_region(camera, mask, border_px)
         self.T_object_view, self.view_poses = T_object_view, view_poses
@@ -527,6 +530,20 @@ class Surveyor:
             out.append(multiview_found(m, self.sightings, self._first_relook))
         return out
 
+    def _reachable(self, poses: list[np.ndarray]):
+        """Joints of the reachable poses, lazily in order, those whose upper arm keeps out (`keeps_out`) first: a
+        re-look from near the base otherwise rests the upper arm on the tall object it looks at."""
+        later = []
+        for T in poses:
+            q = self.reach(T)
+            if q is None:
+                continue
+            if self.keeps_out is None or self.keeps_out(q):
+                yield q
+            else:
+                later.append(q)
+        yield from later
+
     def run(self, survey_joints: list[np.ndarray], extra_joints: list[np.ndarray] | None = None) -> SurveyResult:
         found: list[Found] = []
         self.sightings = []
@@ -561,8 +578,7 @@ class Surveyor:
             looked_at.append(spot)
             T_ov = nearest_view(self.view_poses, self.T_object_view, c.T_base_object, T_bc)
             T_bo = c.T_base_object if c.T_base_object is not None else pseudo_pose(spot, T_ov, T_bc, self.table_z)
-            reachable = (q for q in (self.reach(T) for T in distinct_poses(self.relook_poses(T_bo, T_ov)))
-                         if q is not None)
+            reachable = self._reachable(distinct_poses(self.relook_poses(T_bo, T_ov)))
             q = next(reachable, None)
             if q is None:
                 self.log(f"re-look at ({spot[0]:.2f}, {spot[1]:.2f}): no view of it is reachable")

@@ -266,6 +266,27 @@ def test_surveyor_relooks_a_second_time_from_another_view_when_the_first_gives_n
     assert [m[0] for m in moves] == [0.0, 9.0, 0.0, 8.0, 0.0]  # survey, support re-look, up, other view, up
 
 
+def test_relook_views_that_keep_the_upper_arm_out_come_first():
+    """The same scene, but the support view's joints (9) would rest the upper arm on objects: the other view (8)
+    re-looks first, and the support view after it when that gives no pose."""
+    from types import SimpleNamespace
+
+    from robot.survey import Surveyor
+
+    T_bc, T_bc2 = _down(0.5, 0.0, 0.5), _down(0.45, 0.0, 0.5)
+    whole = {0: (300.0, 200.0), 1: (340, 200), 2: (340, 260), 3: (300, 260)}
+    refused = Candidate(Instance(keypoints=whole, score=0.4), PoseEstimate(None, 30.0, [], "the pose is +7 cm off the support surface"), None)
+    looks = iter([[refused], [refused], [refused]])
+    moves = []
+    sv = Surveyor(lambda: SimpleNamespace(candidates=next(looks), T_base_camera=T_bc), moves.append,
+                  lambda T: np.full(6, 9.0 if T[0, 3] == 0.5 else 8.0), lambda T_bo, T_ov: [T_bc, T_bc2], CAM, None,
+                  SimpleNamespace(size=np.array([0.1, 0.06, 0.05]), keypoints_3d=np.zeros((4, 3))), 0.0,
+                  keeps_out=lambda q: q[0] != 9.0)
+    res = sv.run([np.zeros(6)])
+    assert res.relooks == 2
+    assert [m[0] for m in moves] == [0.0, 8.0, 0.0, 9.0, 0.0]
+
+
 def test_a_spot_never_posed_is_unresolved_and_warns_an_index_pick_to_its_right():
     """Both re-looks of a spot still give no pose: the survey reports it unresolved, and an index pick whose
     instance lies to its right (smaller base y) gets a warning that the count may be off; one to its left not."""

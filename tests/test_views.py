@@ -208,3 +208,28 @@ def test_scaled_copies_find_objects_seen_half_as_large(tmp_path):
         scores[len(scales)] = mean_metrics(rows)
     assert scores[2]["R_KP"] >= 0.95 and scores[2]["P_KP"] >= 0.95 and scores[2]["R_INS"] >= 0.95
     assert scores[2]["R_KP"] > scores[1]["R_KP"] + 0.15
+
+
+def test_select_views_keeps_the_views_asked_and_the_perception_splits_survey_from_servo(tmp_path):
+    """The views turned by at most 45 deg of a (0, -45, 45, 180) learn are the (0, -45, 45) learn itself; the pick's
+    Perception detects with all four in the survey and with those three in the servo's close looks."""
+    from types import SimpleNamespace
+
+    from robot.perceive import Perception
+
+    s, kps = support_scene()
+    all4 = AnyOKP("effnet_lite0", device="cpu", rotations=(0.0, -45.0, 45.0, 180.0)).learn(s, kps, NAMES)
+    three = AnyOKP("effnet_lite0", device="cpu", rotations=(0.0, -45.0, 45.0)).learn(s, kps, NAMES)
+    assert all4.turned_at_most(45) == [0, 1, 2]
+    sub = Prototypes.load(all4.select_views(all4.turned_at_most(45)).save(tmp_path / "sub.okp"))
+    assert sub.n_views == 3 and sub.rotations == [0.0, -45.0, 45.0] and len(sub.meta["views"]) == 3
+    for k in ("support_features", "prototype_index", "keypoint_prototypes", "edge_prototypes", "support_boxes"):
+        assert torch.allclose(getattr(sub, k).float(), getattr(three, k).float()), k
+    assert torch.equal(sub.edges, three.edges)
+    with pytest.raises(AnyOKPError, match="not among the 4 support views"):
+        all4.select_views([0, 4])
+    card = SimpleNamespace(keypoint_names=NAMES, keypoints_3d=np.zeros((len(NAMES), 3)))
+    cam = SimpleNamespace(width=640, height=480)
+    p = Perception(None, all4, card, cam, np.eye(4))
+    assert p.survey_protos.n_views == 4 and p.protos.n_views == 3
+    assert Perception(None, three, card, cam, np.eye(4)).protos is three
