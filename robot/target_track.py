@@ -5,7 +5,7 @@ prediction in a new view is the card's 3D keypoints at the current estimate, pro
 instances are compared to it with the tracker's cost (median distance over shared keypoint identities,
 anyokp.track.pair_costs) under a gate: the target is the instance nearest its prediction, and when that instance
 has no valid pose from all its keypoints, the pose is fit to those near their prediction (within 5 % of the image
-width), and when that fails too the look returns nothing (the servo tries its next view) rather than a neighbouring
+width, after the median offset of all), and when that fails too the look returns nothing (the servo tries its next view) rather than a neighbouring
 duplicate's pose, which the old nearest-pose match would have taken.
 """
 from __future__ import annotations
@@ -64,9 +64,13 @@ class TrackedTarget:
         self.log(f"  target track: instance {c.instance.id}, {cost[i]:.0f} px from its prediction")
         if c.T_base_object is not None:
             return [c.T_base_object]
-        # no pose from all its keypoints (a neighbour's or a look-alike's mixed in): the ones near the prediction
-        near = {k: uv for k, uv in c.instance.keypoints.items() if np.isfinite(pred[k]).all()
-                and np.hypot(uv[0] - pred[k][0], uv[1] - pred[k][1]) <= self.keypoint_gate * self.perception.camera.width}
+        # no pose from all its keypoints (a neighbour's or a look-alike's mixed in): the ones that agree with the
+        # prediction, once shifted by the median offset of all (the estimate so far may be a centimetre off)
+        ks = [k for k in c.instance.keypoints if np.isfinite(pred[k]).all()]
+        off = np.array([c.instance.keypoints[k] for k in ks], float) - pred[ks] if ks else np.zeros((0, 2))
+        shift = np.median(off, axis=0) if len(ks) else np.zeros(2)
+        near = {k: c.instance.keypoints[k] for k, d in zip(ks, off)
+                if np.hypot(*(d - shift)) <= self.keypoint_gate * self.perception.camera.width}
         if len(near) < len(c.instance.keypoints):
             _, T = self.perception.pose_of(near, obs.T_base_camera)
             if T is not None:

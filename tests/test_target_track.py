@@ -82,8 +82,8 @@ def test_target_with_a_neighbours_keypoints_mixed_in_is_posed_from_those_near_it
     assert T is None  # all six together: no pose
     obs = Observation(np.zeros((480, 640, 3), np.uint8), None, [Candidate(inst, est, None)], T_BASE_CAMERA)
     tt = TrackedTarget(lambda: obs, perception)
-    got = tt.around(pose_at(0.012, -0.021))  # the estimate so far: 2 mm off
+    got = tt.around(pose_at(0.015, -0.015))  # the estimate so far: 7 mm off (10 px: the median offset takes it)
     assert len(got) == 1
     np.testing.assert_allclose(got[0][:3, 3], A[:3, 3], atol=1e-4)
     tt.keypoint_gate = 0.1  # 64 px: the neighbour's keypoints pass the gate, and there is no pose again
-    assert tt.around(pose_at(0.012, -0.021)) == []
+    assert tt.around(pose_at(0.015, -0.015)) == []
