@@ -422,8 +422,9 @@ class PickRun:
             while True:
                 idx = select_instance(remaining, self.policy)
                 chosen = remaining[idx]
-                warn = self._index_warning(chosen.T_base_object, res) if isinstance(self.policy, int) else None
-                if warn:
+                warns = [self._index_warning(chosen.T_base_object, res),
+                         self._tie_warning(chosen, [cands[j] for j in order])] if isinstance(self.policy, int) else []
+                for warn in (w for w in warns if w):
                     self.log(f"warning: {warn}")
                     summary["warnings"] = summary.get("warnings", []) + [warn]
                 chosen_T = chosen.T_base_object
@@ -480,6 +481,22 @@ class PickRun:
         return (f"instance index {self.policy} may be off by one: something at ({p[0]:.2f}, {p[1]:.2f}) m, left of or "
                 "beside it, was detected but never posed from any view")
 
+    #: Instances whose base y differ by less than this stand one behind the other for the left-to-right order: the
+    #: survey's position error (a few mm each) can swap them.
+    TIE_M = 0.01
+
+    def _tie_warning(self, chosen, ordered: list) -> str | None:
+        """A warning when the chosen instance and its neighbour in the left-to-right order stand within TIE_M of
+        each other across (one behind the other): which of them is 'left' is then a tie."""
+        i = next(k for k, c in enumerate(ordered) if c is chosen)
+        y = chosen.T_base_object[1, 3]
+        for j in (i - 1, i + 1):
+            if 0 <= j < len(ordered) and abs(ordered[j].T_base_object[1, 3] - y) < self.TIE_M:
+                gap = 1000 * abs(ordered[j].T_base_object[1, 3] - y)
+                return (f"instance index {self.policy} is a tie with index {j}: they stand {gap:.0f} mm apart across "
+                        f"(one behind the other), so either may be 'left'; pick by position to be sure")
+        return None
+
     def _ground_truth(self, summary: dict, truth0, T_est: np.ndarray | None) -> None:
         """Sim only: pose error at grasp, lift of the chosen instance, motion of the others (never fed back)."""
         truth1 = self.s.truth()
@@ -515,11 +532,16 @@ class PickRun:
                 hit += 1
         out = {"survey_found": hit, "survey_false": len(free)}
         if chosen is not None and chosen in targets:
-            rank = sorted(targets, key=lambda j: -float(truth0[j][0][1, 3])).index(chosen)
+            ranked = sorted(targets, key=lambda j: -float(truth0[j][0][1, 3]))
+            rank = ranked.index(chosen)
             out["chosen_left_to_right"] = rank
             if isinstance(self.policy, int) and rank != self.policy and summary["success"]:
                 summary["success"] = False
                 summary["reason"] = f"ground truth: picked the instance at index {rank}, not {self.policy}"
+                if self.policy < len(ranked):  # how far across the asked one stands from the picked one
+                    gap = abs(float(truth0[ranked[self.policy]][0][1, 3] - truth0[chosen][0][1, 3]))
+                    out["index_gap_m"] = round(gap, 4)
+                    summary["reason"] += f" (the two stand {1000 * gap:.0f} mm apart across)"
         return out
 
 

@@ -312,6 +312,24 @@ def test_a_spot_never_posed_is_unresolved_and_warns_an_index_pick_to_its_right()
     assert PickRun._index_warning(run, left, res) is None  # nothing unposed to its left: the count holds
 
 
+def test_an_index_whose_neighbour_stands_behind_it_is_a_tie():
+    """Two drills 3 mm apart across (one behind the other): the survey's mm errors can swap them, so the pick warns."""
+    from types import SimpleNamespace
+
+    from robot.pick import PickRun
+
+    def at(x, y):
+        T = np.eye(4)
+        T[:2, 3] = x, y
+        return SimpleNamespace(T_base_object=T)
+
+    ordered = [at(0.45, 0.24), at(0.46, 0.013), at(0.32, -0.001), at(0.63, -0.004)]
+    run = SimpleNamespace(policy=3, TIE_M=PickRun.TIE_M)
+    assert "instance index 3 is a tie with index 2: they stand 3 mm apart" in PickRun._tie_warning(run, ordered[3], ordered)
+    run.policy = 1
+    assert PickRun._tie_warning(run, ordered[1], ordered) is None  # 14 mm from the next: the order holds
+
+
 def test_merge_joins_a_long_objects_estimates_along_its_length_but_not_touching_neighbours():
     """Two estimates of one screwdriver 3 cm apart along its length (over the 2.1 cm merge radius) are one
     instance (their footprints share ~88 %); a neighbour touching it side by side stays a second instance."""
