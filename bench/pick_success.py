@@ -26,6 +26,9 @@ if not os.environ.get("DISPLAY"):
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # runs from a checkout without `pip install -e .`
 
 CAUSES = ("not found", "pose refused", "grasp missed", "dropped", "other")
+#: A wrong index between two instances standing this close across (one behind the other) is an index tie
+#: (robot.pick.PickRun.TIE_M: the pick warns about it); still a failure, counted apart in the table.
+TIE_M = 0.01
 
 
 def failure_cause(s: dict) -> str | None:
@@ -90,8 +93,8 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
 def table(results: dict[tuple[str, str], list[dict]]) -> str:
     """The Markdown table: per object and set, success, survey recall, failures by cause, pose error, wall time."""
     rows = ["| object | set | trials | success | survey recall | false instances | not found | pose refused "
-            "| grasp missed | dropped | other | pose error mm (mean / max) | median wall s |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "| grasp missed | dropped | other | of them index ties | pose error mm (mean / max) | median wall s |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for (obj, kind), rs in results.items():
         ok = [r for r in rs if r.get("cause") is None]
         gts = [r.get("ground_truth", {}) for r in rs]
@@ -101,10 +104,11 @@ def table(results: dict[tuple[str, str], list[dict]]) -> str:
         err = [g["pose_error_mm"] for r, g in zip(rs, gts) if "pose_error_mm" in g and r.get("cause") is None]
         wall = [r["wall_time_s"] for r in rs if "wall_time_s" in r]
         causes = [sum(r.get("cause") == c for r in rs) for c in CAUSES]
+        ties = sum(r.get("cause") == "other" and g.get("index_gap_m", 1.0) < TIE_M for r, g in zip(rs, gts))
         e = f"{np.mean(err):.1f} / {np.max(err):.1f}" if err else "-"
         rows.append(f"| {obj} | {kind} | {len(rs)} | {100 * len(ok) / max(len(rs), 1):.0f} % | "
                     f"{found / max(present, 1):.3f} | {false} | " + " | ".join(map(str, causes))
-                    + f" | {e} | {np.median(wall):.1f} |" if wall else " | - |")
+                    + f" | {ties} | {e} | " + (f"{np.median(wall):.1f} |" if wall else "- |"))
     return "\n".join(rows)
 
 
