@@ -53,11 +53,14 @@ class PBVSConfig:
     # rises straight up first, crosses at this height and comes straight down; None moves straight in joint space.
     clear_z: float | None = None
     # Where objects may stand, as a base-frame box (lo xyz, hi xyz): the workspace rectangle grown by half an
-    # object's footprint, from the table to the tallest thing on it (set by the pick). Servo views that keep the
-    # upper arm's elbow half (a capsule of `upper_arm_radius`) out of it are tried first: a low elbow-up pose near
-    # the base otherwise rests the upper arm on a tall object standing there (extinguishers pushed 2 cm).
+    # object's footprint, from the table to the tallest thing on it (set by the pick). Viewing poses (servo views,
+    # re-looks) that keep the arm out of it (the upper arm's elbow half, the forearm, the wrists, camera and tool)
+    # are tried first: a low pose near the base otherwise rests the upper arm, or puts the tool, on a tall object
+    # standing there (extinguishers pushed 2-3 cm).
     keepout: tuple[np.ndarray, np.ndarray] | None = None
     upper_arm_radius: float = 0.07
+    forearm_radius: float = 0.056
+    tool_radius: float = 0.045  # around each of CLEAR_FRAMES (the tool, the camera, the wrists)
     joint_speed: float = 1.0
     joint_accel: float = 2.0
     linear_speed: float = 0.15
@@ -65,14 +68,20 @@ class PBVSConfig:
     linear_accel: float = 0.5
 
 
-def upper_arm_axis(kin, q: np.ndarray, n: int = 8, start: float = 0.5) -> np.ndarray:
-    """(n, 3) base-frame points on the upper arm's axis (the URDF's upper_arm_link z axis) from `start` of its length
-    to the elbow. The shoulder half is left out: it rises from the shoulder's own height whatever the pose, over
-    the ring about the base that objects keep clear of; the elbow half is what comes down on them."""
-    T = kin.fk(q, "upper_arm_link")
-    elbow = kin.fk(q, "forearm_link")[:3, 3]
-    length = float(T[:3, 2] @ (elbow - T[:3, 3]))
+def link_axis(kin, q: np.ndarray, link: str, child: str, start: float, n: int = 8) -> np.ndarray:
+    """(n, 3) base-frame points on a UR link's axis (its URDF frame's z axis) from `start` of its length to where the
+    next joint (`child`'s origin) lies along it."""
+    T = kin.fk(q, link)
+    end = kin.fk(q, child)[:3, 3]
+    length = float(T[:3, 2] @ (end - T[:3, 3]))
     return T[:3, 3] + np.linspace(start * length, length, n)[:, None] * T[:3, 2][None]
+
+
+def upper_arm_axis(kin, q: np.ndarray, n: int = 8, start: float = 0.5) -> np.ndarray:
+    """(n, 3) points on the upper arm's axis from `start` of its length to the elbow. The shoulder half is left
+    out: it rises from the shoulder's own height whatever the pose, over the ring about the base that objects keep
+    clear of; the elbow half is what comes down on them."""
+    return link_axis(kin, q, "upper_arm_link", "forearm_link", start, n)
 
 
 def box_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -199,13 +208,19 @@ class PBVSPicker:
 
     def arm_clear(self, q: np.ndarray, keepout: bool = False) -> bool:
         """Whether the elbow stays high above the table (elbow-down solutions sweep the upper arm over objects) and,
-        with `keepout`, the upper arm's elbow half stays out of the objects' box (`PBVSConfig.keepout`)."""
+        with `keepout`, the arm stays out of the objects' box (`PBVSConfig.keepout`): the upper arm's elbow half,
+        the forearm and CLEAR_FRAMES, each with its radius (a viewing pose needs none of them down there)."""
         if self.kin.fk(q, "forearm_link")[2, 3] < self.cfg.elbow_min_z:
             return False
         if not keepout or self.cfg.keepout is None:
             return True
         lo, hi = (np.asarray(b, float) for b in self.cfg.keepout)
-        return bool(box_distance(upper_arm_axis(self.kin, q), lo, hi).min() >= self.cfg.upper_arm_radius)
+        cfg = self.cfg
+        tool = np.array([self.kin.fk(q, f)[:3, 3] for f in self.CLEAR_FRAMES])
+        return bool(box_distance(upper_arm_axis(self.kin, q), lo, hi).min() >= cfg.upper_arm_radius
+                    and box_distance(link_axis(self.kin, q, "forearm_link", "wrist_1_link", 0.0), lo, hi).min()
+                    >= cfg.forearm_radius
+                    and box_distance(tool, lo, hi).min() >= cfg.tool_radius)
 
     def ik(self, T: np.ndarray, frame: str, keepout: bool = False):
         """IK of `frame` to T from the current joints, then from the canonical configuration, both pulled toward

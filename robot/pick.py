@@ -277,7 +277,10 @@ class PickRun:
                 ws = setup.workspace
                 self.cfg.keepout = (np.array([ws.x[0] - grow, ws.y[0] - grow, float(table_z)]),
                                     np.array([ws.x[1] + grow, ws.y[1] + grow, top]))
-                self.cfg.upper_arm_radius = 1.3 * get_model(setup.robot_model).radius[1]  # + the elbow's housing
+                radius = get_model(setup.robot_model).radius
+                self.cfg.upper_arm_radius = 1.3 * radius[1]  # + the elbow's housing
+                self.cfg.forearm_radius = 1.3 * radius[2]
+                self.cfg.tool_radius = radius[3]
         self.n_detect = 0
         if setup.tool is not None and setup.perception.tool_mask is None:
             setup.perception.tool_mask = tool_mask(setup.tool, setup.perception.camera,
@@ -314,14 +317,14 @@ class PickRun:
         res = self.ctrl.solve_ik(q_can, T_base_camera, "camera", q_posture=q_can, max_steps=120)
         if not res.converged and res.pos_err > 0.02:
             return None
-        if not (res.converged and picker.arm_clear(res.q, keepout=True)):  # a solution keeping the upper arm out?
+        if not (res.converged and picker.arm_clear(res.q, keepout=True)):  # a solution keeping the arm out?
             full = picker.ik(T_base_camera, "camera", keepout=True)
             if full.converged and (picker.arm_clear(full.q, keepout=True) or not picker.arm_clear(res.q)):
                 res = full
         return res.q if res.converged and picker.arm_clear(res.q) else None
 
     def _keeps_out(self, q: np.ndarray) -> bool:
-        """Whether joints q keep the upper arm out of where objects stand (PBVSConfig.keepout)."""
+        """Whether joints q keep the arm out of where objects stand (PBVSConfig.keepout)."""
         return PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log).arm_clear(q, keepout=True)
 
     def _relook_poses(self, T_base_object: np.ndarray, T_object_view: np.ndarray | None) -> list[np.ndarray]:

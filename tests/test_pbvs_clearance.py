@@ -131,7 +131,9 @@ def test_the_upper_arm_keeps_out_of_where_objects_stand(setup):
     kept = PBVSPicker(arm, ctrl, card, PBVSConfig(keepout=box), log=lambda s: None)
     assert loose.arm_clear(np.array(Q_UPPER_ARM_LOW), keepout=True)  # no box: the elbow rule alone let it through
     assert kept.arm_clear(np.array(Q_UPPER_ARM_LOW)) and not kept.arm_clear(np.array(Q_UPPER_ARM_LOW), keepout=True)
-    assert kept.arm_clear(np.array(Q_GRASP), keepout=True)
+    assert kept.arm_clear(np.array(Q_GRASP)) and not kept.arm_clear(np.array(Q_GRASP), keepout=True)  # tool down there
+    q_view = kept.ik(look_down_pose(np.array([0.45, 0.0, 0.0]), 0.45, np.array([0.0, -1.0, 0.0])), "camera").q
+    assert kept.arm_clear(q_view, keepout=True)  # looking down from 45 cm: all of the arm above the box
     # the axis: on upper_arm_link's z axis, ending at the elbow joint's height
     P = upper_arm_axis(kin, np.array(Q_UPPER_ARM_LOW))
     T = kin.fk(np.array(Q_UPPER_ARM_LOW), "upper_arm_link")
