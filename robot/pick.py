@@ -272,7 +272,7 @@ class PickRun:
             tallest = setup.workspace.max_height if setup.workspace is not None else None
             top = float(table_z) + (1.5 * float(setup.card.size[2]) if tallest is None else tallest)
             self.cfg.clear_z = top + 0.05
-            if setup.workspace is not None:  # the upper arm keeps out of where objects stand (PBVSConfig.keepout)
+            if setup.workspace is not None:  # viewing poses keep the arm out of where objects stand (PBVSConfig.keepout)
                 grow = 0.5 * float(np.hypot(*setup.card.size[:2]))
                 ws = setup.workspace
                 self.cfg.keepout = (np.array([ws.x[0] - grow, ws.y[0] - grow, float(table_z)]),

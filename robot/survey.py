@@ -483,7 +483,7 @@ class Surveyor:
                  tries_per_spot: int = 2, log: Callable[[str], None] = lambda s: None,
                  keeps_out: Callable[[np.ndarray], bool] | None = None) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
-        #: joints -> whether the upper arm keeps out of where objects stand: re-look poses that do are tried first
+        #: joints -> whether the arm keeps out of where objects stand: re-look poses that do are tried first
         self.keeps_out = keeps_out
         self.camera, self.card, self.table_z = camera, card, float(table_z)
         self.valid = valid_region(camera, mask, border_px)
@@ -531,8 +531,8 @@ class Surveyor:
         return out
 
     def _reachable(self, poses: list[np.ndarray]):
-        """Joints of the reachable poses, lazily in order, those whose upper arm keeps out (`keeps_out`) first: a
-        re-look from near the base otherwise rests the upper arm on the tall object it looks at."""
+        """Joints of the reachable poses, lazily in order, those whose arm keeps out (`keeps_out`) first: a re-look
+        from near the base otherwise rests the upper arm, or puts the tool, on the tall object it looks at."""
         later = []
         for T in poses:
             q = self.reach(T)
