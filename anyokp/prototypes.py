@@ -127,7 +127,8 @@ class Prototypes:
         for k in ("rotations", "scales", "views", "view_poses"):
             if isinstance(meta.get(k), list) and len(meta[k]) == self.n_views:
                 meta[k] = [meta[k][v] for v in idx]
-        return Prototypes(self.names, self.keypoints, self.support_size, self.settings, edges=self.edges, meta=meta, **t)
+        return Prototypes(self.names, self.keypoints, self.support_size, self.settings, edges=self.edges, meta=meta,
+                          **t)
 
     def turned_at_most(self, degrees: float) -> list[int]:
         """Indices of the views turned in-plane by at most `degrees` (the real views and their near turns)."""

@@ -272,7 +272,7 @@ class PickRun:
             tallest = setup.workspace.max_height if setup.workspace is not None else None
             top = float(table_z) + (1.5 * float(setup.card.size[2]) if tallest is None else tallest)
             self.cfg.clear_z = top + 0.05
-            if setup.workspace is not None:  # viewing poses keep the arm out of where objects stand (PBVSConfig.keepout)
+            if setup.workspace is not None:  # viewing poses keep the arm out of where objects stand (cfg.keepout)
                 grow = 0.5 * float(np.hypot(*setup.card.size[:2]))
                 ws = setup.workspace
                 self.cfg.keepout = (np.array([ws.x[0] - grow, ws.y[0] - grow, float(table_z)]),
@@ -358,8 +358,8 @@ class PickRun:
             self.phase("survey", "")
             mover.move_joints_clear(q, 0.5, 1.0)
 
-        sv = Surveyor(lambda: self.observe(self.survey_reproj_px, survey=True), move_to, self._reach, self._relook_poses,
-                      perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,
+        sv = Surveyor(lambda: self.observe(self.survey_reproj_px, survey=True), move_to, self._reach,
+                      self._relook_poses, perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,
                       getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res

@@ -5,8 +5,8 @@ prediction in a new view is the card's 3D keypoints at the current estimate, pro
 instances are compared to it with the tracker's cost (median distance over shared keypoint identities,
 anyokp.track.pair_costs) under a gate: the target is the instance nearest its prediction, and when that instance
 has no valid pose from all its keypoints, the pose is fit to those near their prediction (within 5 % of the image
-width, after the median offset of all), and when that fails too the look returns nothing (the servo tries its next view) rather than a neighbouring
-duplicate's pose, which the old nearest-pose match would have taken.
+width, after the median offset of all), and when that fails too the look returns nothing (the servo tries its next
+view) rather than a neighbouring duplicate's pose, which the old nearest-pose match would have taken.
 """
 from __future__ import annotations
 
