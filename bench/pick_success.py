@@ -57,14 +57,15 @@ def trial_args(obj: str, t: int, seed: int, distractors: tuple[int, int], clutte
 
 
 def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors: tuple[int, int], clutter: bool,
-               log, card: str | None = None) -> list[dict]:
-    """One summary dict per trial (robot.pick's JSON summary, plus the policy asked for and the failure cause)."""
+               log, card: str | None = None, first: int = 0) -> list[dict]:
+    """One summary dict per trial (robot.pick's JSON summary, plus the policy asked for and the failure cause);
+    trials first .. first + trials - 1, so a run can be extended with the very trials a longer run would add."""
     from anyokp.cli_io import progress
     from robot.errors import RobotError
     from robot.pick import PickRun, setup_sim
 
     out = []
-    for t in progress(range(trials), desc=f"{obj}{' clutter' if clutter else ''}", unit="trial"):
+    for t in progress(range(first, first + trials), desc=f"{obj}{' clutter' if clutter else ''}", unit="trial"):
         seed = seed0 + t + (50000 if clutter else 0)
         args = trial_args(obj, t, seed, distractors, clutter, card)
         pol = str(np.random.default_rng(seed).integers(args.instances)) if policy == "random" else policy
@@ -132,6 +133,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="random: each trial picks a random valid left-to-right index")
     p.add_argument("--distractors", default="0", help="distractors per scene, N or LO-HI (cycling), e.g. 0-2")
     p.add_argument("--clutter-trials", type=int, default=0, help="extra trials per object with touching instances")
+    p.add_argument("--first-trial", type=int, default=0,
+                   help="start at this trial (seed0 + N), e.g. to extend a --trials 10 run to 30 with --trials 20 "
+                        "--first-trial 10")
+    p.add_argument("--first-clutter-trial", type=int, default=0, help="the same for the clutter trials")
     p.add_argument("--quiet", action="store_true", help="only the table")
     args = p.parse_args(argv)
     from anyokp import AnyOKP
@@ -146,9 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         print(f"error: --distractors '{args.distractors}': give N or LO-HI, e.g. 0-2", file=sys.stderr)
         return 2
-    if unknown or args.trials < 1 or args.clutter_trials < 0:
+    if unknown or args.trials < 1 or args.clutter_trials < 0 or min(args.first_trial, args.first_clutter_trial) < 0:
         print(f"error: unknown object(s) {unknown}: choose from {', '.join(OBJECTS)}" if unknown
-              else "error: --trials must be at least 1 and --clutter-trials at least 0", file=sys.stderr)
+              else "error: --trials must be at least 1, --clutter-trials and the first trials at least 0",
+              file=sys.stderr)
         return 2
     from anyokp.cli_io import log as stderr_log
 
@@ -159,16 +165,18 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         results: dict[tuple[str, str], list[dict]] = {}
         for o in objects:
-            results[(o, "2-4 inst")] = run_trials(okp, o, args.trials, args.seed0, policy, distractors, False, log)
+            results[(o, "2-4 inst")] = run_trials(okp, o, args.trials, args.seed0, policy, distractors, False, log,
+                                                  first=args.first_trial)
             if args.clutter_trials:
                 results[(o, "clutter")] = run_trials(okp, o, args.clutter_trials, args.seed0, policy, distractors,
-                                                     True, log)
+                                                     True, log, first=args.first_clutter_trial)
             log(table(results))  # the table so far: a long run that is stopped still leaves its numbers
     except (AnyOKPError, RobotError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    s0 = args.seed0 + args.first_trial
     print(f"Pick success in sim, backbone {args.backbone}, policy {policy}, {args.trials} trial(s) per object "
-          f"(seeds {args.seed0}..{args.seed0 + args.trials - 1}, 2-4 instances, {args.distractors} distractors)"
+          f"(seeds {s0}..{s0 + args.trials - 1}, 2-4 instances, {args.distractors} distractors)"
           + (f" + {args.clutter_trials} clutter trial(s) (2-3 instances in a touching row)" if args.clutter_trials
              else "") + f", {time.perf_counter() - t0:.0f} s\n")
     print(table(results))
