@@ -63,22 +63,14 @@ class Support:
     T_object_camera: np.ndarray  # the support camera in the object frame (the view the robot servos to)
 
 
-#: Azimuths (degrees, about the object's vertical axis) of the sim support views after the canonical one: the
-#: object's far side, which instances standing turned towards the robot show (a single view never learns it).
-SUPPORT_AZIMUTHS: tuple[float, ...] = (180.0,)
-#: A support view that shows fewer keypoints than this adds nothing a pose could use and is not learned.
-MIN_VIEW_KEYPOINTS = 3
-
-
-def render_support(name: str, width: int = 640, height: int = 480, azimuth_deg: float = 0.0) -> Support:
-    """Render a support view of an object (clean background) and its ground-truth keypoints: the canonical one, or
-    the same view turned by `azimuth_deg` about the object's vertical axis."""
+def render_support(name: str, width: int = 640, height: int = 480) -> Support:
+    """Render the canonical support view of an object (clean background) and its ground-truth keypoints."""
     from sim_scenes.render import Renderer, project_keypoints
     from sim_scenes.scene import SceneConfig, build_scene, support_camera_pose
 
     scene = build_scene(SceneConfig(object=name, n_instances=1, support=True, with_robot=False))
     scene.settle()
-    scene.set_survey_camera(turned_about_object(support_camera_pose(scene), scene.instance_pose(0), azimuth_deg))
+    scene.set_survey_camera(support_camera_pose(scene))
     with Renderer(scene, width, height) as r:
         rgb = r.rgb("survey")
         kp = project_keypoints(scene, "survey", width, height, renderer=r)[0]
@@ -87,44 +79,25 @@ def render_support(name: str, width: int = 640, height: int = 480, azimuth_deg: 
                    list(scene.object_model.keypoint_names), T_object_camera)
 
 
-def turned_about_object(T_world_camera: np.ndarray, T_world_object: np.ndarray, azimuth_deg: float) -> np.ndarray:
-    """The camera pose moved round the object's vertical (z) axis by azimuth_deg, still looking at the same spot."""
-    a = np.radians(azimuth_deg)
-    Rz = np.eye(4)
-    Rz[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
-    return T_world_object @ Rz @ np.linalg.inv(T_world_object) @ np.asarray(T_world_camera, float)
-
-
-def support_views(name: str) -> list[Support]:
-    """The canonical support view, then the SUPPORT_AZIMUTHS views that show at least MIN_VIEW_KEYPOINTS keypoints."""
-    views = [render_support(name)]
-    for az in SUPPORT_AZIMUTHS:
-        sup = render_support(name, azimuth_deg=az)
-        if int(sup.visible.sum()) >= MIN_VIEW_KEYPOINTS:
-            views.append(sup)
-    return views
-
-
 def learn_cached(okp, name: str, log=None):
-    """(Prototypes, canonical Support) of a sim object for this model's backbone, learned once and cached, keyed by
-    the support images, keypoints, model settings and turns. The views are `support_views` (the canonical one and
-    its far side), each turned by anyokp.views.SURVEY_ROTATIONS unless the model names its own rotations."""
+    """(Prototypes, Support) of a sim object for this model's backbone; prototypes learned once and cached, keyed by
+    the support image, keypoints, model settings and support views. The support is learned turned by
+    anyokp.views.SURVEY_ROTATIONS unless the model names its own rotations (objects lie turned on the table)."""
     import copy
 
     from anyokp import Prototypes
     from anyokp.cli_io import log as stderr_log
     from anyokp.fileio import atomic_write_image, atomic_write_json
-    from anyokp.views import SURVEY_ROTATIONS, SupportView, normalise_rotations
+    from anyokp.views import SURVEY_ROTATIONS, normalise_rotations
     from sim_scenes.objects import write_card
 
     log = log or stderr_log
     if len(okp.rotations) <= 1:
         okp = copy.copy(okp)  # the caller's model keeps its settings; detection reads the views from the prototypes
         okp.rotations = normalise_rotations(SURVEY_ROTATIONS)
-    sups = support_views(name)
-    sup = sups[0]
-    key = hashlib.sha1(b"".join(s.rgb.tobytes() + s.keypoints.tobytes() + s.visible.tobytes() for s in sups)
-                       + repr(okp.settings()).encode() + repr(okp.rotations).encode()).hexdigest()[:10]
+    sup = render_support(name)
+    key = hashlib.sha1(sup.rgb.tobytes() + sup.keypoints.tobytes() + repr(okp.settings()).encode()
+                       + repr(okp.rotations).encode()).hexdigest()[:10]
     stem = f"{name}_{okp.backbone.name}_{key}"
     d = cache_dir()
     path = d / f"{stem}.okp"
@@ -136,20 +109,14 @@ def learn_cached(okp, name: str, log=None):
             return protos, sup
         except Exception as e:  # a damaged cache entry is rebuilt
             log(f"prototypes: cache entry unusable ({e}); learning again")
-    # the canonical view names every keypoint (the card's order), as learn() always had it; the others only those
-    # they show
-    views = [SupportView(s.rgb, {n: s.keypoints[i] for i, n in enumerate(s.names) if s.visible[i] or k == 0},
-                         T_object_camera=s.T_object_camera) for k, s in enumerate(sups)]
-    protos = okp.learn_views(views)
+    protos = okp.learn(sup.rgb, sup.keypoints, names=sup.names)
     protos.save(path)
     atomic_write_image(d / f"{stem}_support.png", sup.rgb)
     atomic_write_json(d / f"{stem}_support.json", {"names": sup.names, "keypoints": sup.keypoints.tolist()})
     write_card(object_model(name), d / f"{name}.yaml", prototypes=path.name, support_image=f"{stem}_support.png",
                support_keypoints=f"{stem}_support.json")
-    shown = ", ".join(f"{int(s.visible.sum())}/{len(s.visible)}" for s in sups)
-    log(f"prototypes: learned from {len(sups)} support view(s) (canonical{', ' if len(sups) > 1 else ''}"
-        f"{', '.join(f'turned {a:g} deg' for a in SUPPORT_AZIMUTHS[:len(sups) - 1])}; keypoints visible {shown}), "
-        f"each turned in-plane by {', '.join(f'{a:g}' for a in okp.rotations)} deg -> {path}")
+    log(f"prototypes: learned from the support view ({int(sup.visible.sum())}/{len(sup.visible)} keypoints "
+        f"visible), turned by {', '.join(f'{a:g}' for a in okp.rotations)} deg -> {path}")
     return protos, sup
 
 
