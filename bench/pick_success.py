@@ -87,8 +87,16 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
             f"{gt.get('targets', '?')} (+{gt.get('survey_false', 0)} false), err {gt.get('pose_error_mm', float('nan')):.1f} mm, "
             f"{s.get('survey', {}).get('views', 0)} views {s.get('survey', {}).get('relooks', 0)} re-looks, "
             f"{s.get('survey', {}).get('posed_by_views', 0)} posed by the views together, "
-            f"{s.get('wall_time_s', 0):.1f} s wall" + ("" if s["cause"] is None else f" ({s['cause']}: {s.get('reason', '')})"))
+            f"{s.get('wall_time_s', 0):.1f} s wall" + ("" if s["cause"] is None else f" ({s['cause']}: {failure_text(s)})"))
     return out
+
+
+def failure_text(s: dict) -> str:
+    """The failed trial's reason for the log: the pick's own, or the knocked neighbour the pick could not see."""
+    moved = s.get("ground_truth", {}).get("others_moved_max_m", 0.0)
+    if s.get("success") and moved >= 0.02:
+        return f"the chosen instance was lifted, but another object moved {100 * moved:.1f} cm"
+    return s.get("reason", "")
 
 
 def table(results: dict[tuple[str, str], list[dict]]) -> str:
