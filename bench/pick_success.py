@@ -31,10 +31,14 @@ CAUSES = ("not found", "pose refused", "grasp missed", "dropped", "other")
 TIE_M = 0.01
 
 
+#: Another object moving this far (m) during a pick makes it a failure, whatever the pick itself reported.
+MOVED_M = 0.02
+
+
 def failure_cause(s: dict) -> str | None:
     """None for a success, else one of CAUSES, from a pick summary."""
     gt = s.get("ground_truth", {})
-    if s.get("success") and gt.get("others_moved_max_m", 0.0) < 0.02:
+    if s.get("success") and gt.get("others_moved_max_m", 0.0) < MOVED_M:
         return None
     reason = s.get("reason", "")
     if s.get("success"):
@@ -87,14 +91,15 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
             f"{gt.get('targets', '?')} (+{gt.get('survey_false', 0)} false), err {gt.get('pose_error_mm', float('nan')):.1f} mm, "
             f"{s.get('survey', {}).get('views', 0)} views {s.get('survey', {}).get('relooks', 0)} re-looks, "
             f"{s.get('survey', {}).get('posed_by_views', 0)} posed by the views together, "
-            f"{s.get('wall_time_s', 0):.1f} s wall" + ("" if s["cause"] is None else f" ({s['cause']}: {failure_text(s)})"))
+            f"{s.get('wall_time_s', 0):.1f} s wall"
+            + ("" if s["cause"] is None else f" ({s['cause']}: {failure_text(s)})"))
     return out
 
 
 def failure_text(s: dict) -> str:
     """The failed trial's reason for the log: the pick's own, or the knocked neighbour the pick could not see."""
     moved = s.get("ground_truth", {}).get("others_moved_max_m", 0.0)
-    if s.get("success") and moved >= 0.02:
+    if s.get("success") and moved >= MOVED_M:
         return f"the chosen instance was lifted, but another object moved {100 * moved:.1f} cm"
     return s.get("reason", "")
 

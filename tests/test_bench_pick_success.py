@@ -19,7 +19,8 @@ def test_causes_from_the_pick_summary():
     assert failure_cause({"success": True, "ground_truth": {"others_moved_max_m": 0.005}}) is None
     out = {"success": False, "reason": "instance index 2 is out of range: 2 instance(s) with a valid pose (use 0..1)"}
     assert failure_cause(out) == "not found" and failure_text(out) == out["reason"]
-    held = {"success": False, "reason": "the object was not held after the lift", "ground_truth": {"chosen_lift_m": 0.0}}
+    held = {"success": False, "reason": "the object was not held after the lift",
+            "ground_truth": {"chosen_lift_m": 0.0}}
     assert failure_cause(held) == "grasp missed"
     assert failure_cause({**held, "ground_truth": {"chosen_lift_m": 0.05}}) == "dropped"
     assert failure_cause({"success": False, "reason": "x", "detected": 3, "with_pose": 0}) == "pose refused"
