@@ -67,6 +67,15 @@ if numba is not None:
             return zeros[:n]
         return m[y * wq + x, lo:lo + n]
 
+    @numba.njit(inline="always", fastmath=True, boundscheck=False)
+    def _max(a, n):  # pragma: no cover - compiled
+        """max(a[:n]); a holds no NaN, so fastmath may vectorise the reduction (a plain compare-and-keep loop
+        cannot be, and took half of the search)."""
+        m = -np.inf
+        for j in range(n):
+            m = max(m, a[j])
+        return m
+
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
     def _pooled(g, hq, wq, views, mask, p):  # pragma: no cover - compiled
         """p = the pooled Gram: g box-filtered 3x3 over the query pixels (zero padded), then 3x3 over the support
@@ -156,10 +165,15 @@ if numba is not None:
                         acc[j] = acc[j] + u3[j] + u5[j] + u6[j] + u7[j] + u8[j]
                     inv_v, pen_v = inv[off:off + n], pen[off:off + n]
                     for j in range(n):
-                        val = acc[j] * inv_v[j] + pen_v[j]
-                        if val > b:
-                            b = val
-                            bi = base + (j // rw) * grid_w + j % rw
+                        acc[j] = acc[j] * inv_v[j] + pen_v[j]
+                    # a vectorised max first; the scan for its first index only when it beats the best so far
+                    m = _max(acc, n)
+                    if m > b:
+                        for j in range(n):
+                            if acc[j] == m:
+                                b = m
+                                bi = base + (j // rw) * grid_w + j % rw
+                                break
                 best[q] = b
                 arg[q] = bi
 

@@ -215,6 +215,9 @@ def searched_rect(box: tuple[int, int, int, int], height: int, width: int) -> tu
 #: (one view larger than this alone), bounding the two (query pixels x columns) float32 buffers (~50 MB each);
 #: one matmul for all 5 views of the bench was no faster than one per view (2.7 % slower, single thread).
 FUSED_COLUMNS = 3072
+#: The Gram's row length is padded to a multiple of this. MKL's (4096 x 64) @ (64 x N) on this Zen 3 ran at
+#: 43-56 GFLOP/s for N = 1295, 1300, 2345, 2348 and at 80-115 for N = 1296, 1312, 2352, 2368.
+GRAM_ALIGN = 16
 
 
 def _support_blocks(zs: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None
@@ -309,8 +312,11 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
         rows[:, 0] = np.cumsum([0] + [b[0].shape[1] for b in chunk[:-1]])
         layout = bpp_cpu.SearchLayout(rows, *(np.concatenate([b[k] for b in chunk]) for k in (2, 3, 4)),
                                       grid_width=zs.shape[-1])
+        # zero columns up to a multiple of GRAM_ALIGN (never searched): MKL's matmul runs 2x slower otherwise
+        pad = -cols % GRAM_ALIGN
+        s = torch.cat([b[0] for b in chunk] + ([chunk[0][0].new_zeros(D, pad)] if pad else []), dim=1)
+        cols += pad
         g, p = ws.get((nq, cols), zq.device, n=2)
-        s = torch.cat([b[0] for b in chunk], dim=1) if n > 1 else chunk[0][0]
         if factor is None:
             torch.mm(q, s, out=g)
         else:

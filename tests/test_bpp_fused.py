@@ -112,3 +112,33 @@ def test_coarse_channels_give_the_same_search():
     assert (i_c == i_plain).all() and (i_c == i_ref).all()
     torch.testing.assert_close(s_c, s_plain, atol=1e-5, rtol=0)
     assert (i_bad == i_plain).all() and torch.equal(s_bad, s_plain)
+
+
+def test_equal_scores_keep_the_first_support_pixel_and_view():
+    # a constant map: every support pixel 4 cells or more from the border has the same binned vector as an
+    # interior query pixel (cosine 1), so the first of them in row-major order, in the first view, must win
+    zq = torch.ones(8, 20, 20)
+    zs = torch.ones(2, 8, 20, 20)
+    with torch.inference_mode():
+        i, s = best_prototypes(zs, zq, True, None, torch.tensor([[0, 20, 0, 20], [0, 20, 0, 20]]))
+    interior = torch.zeros(20, 20, dtype=torch.bool)
+    interior[4:16, 4:16] = True
+    interior = interior.reshape(-1)
+    assert (i[interior] == 4 * 20 + 4).all()
+    torch.testing.assert_close(s[interior], torch.ones(int(interior.sum())), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("align", [1, 16, 64])
+def test_gram_padding_does_not_change_the_search(align, monkeypatch):
+    zq, zs, sq = maps(7)
+    boxes = torch.tensor(BOXES)
+    widths = []
+    orig = bpp_cpu.search
+    monkeypatch.setattr(bpp_cpu, "search", lambda g, *a, **k: widths.append(g.shape[1]) or orig(g, *a, **k))
+    monkeypatch.setattr(matching, "GRAM_ALIGN", align)
+    with torch.inference_mode():
+        i_ref, s_ref = best_prototypes_reference(zs, zq, True, boxes)
+        i, s = best_prototypes(zs, zq, True, sq, boxes)
+    assert all(w % align == 0 for w in widths)
+    assert (i == i_ref).all()
+    torch.testing.assert_close(s, s_ref, atol=1e-5, rtol=0)
