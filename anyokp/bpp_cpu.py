@@ -67,14 +67,23 @@ if numba is not None:
             return zeros[:n]
         return m[y * wq + x, lo:lo + n]
 
-    @numba.njit(inline="always", fastmath=True, boundscheck=False)
+    @numba.njit(inline="always", fastmath={"nnan"}, boundscheck=False)
     def _max(a, n):  # pragma: no cover - compiled
-        """max(a[:n]); a holds no NaN, so fastmath may vectorise the reduction (a plain compare-and-keep loop
-        cannot be, and took half of the search)."""
+        """max(a[:n]); a holds no NaN (but -inf), so the no-NaN flag lets the compiler vectorise the reduction (a
+        plain compare-and-keep loop cannot be, and took half of the search)."""
         m = -np.inf
         for j in range(n):
             m = max(m, a[j])
         return m
+
+    @numba.njit(inline="always", boundscheck=False)
+    def _column_sum(g, qy, qx, hq, wq, n, zeros, out):  # pragma: no cover - compiled
+        """out = g's rows of query pixels (qy - 1, qx), (qy, qx), (qy + 1, qx) summed (zero outside the map)."""
+        a = _row(g, qy - 1, qx, hq, wq, 0, n, zeros)
+        b = _row(g, qy, qx, hq, wq, 0, n, zeros)
+        c = _row(g, qy + 1, qx, hq, wq, 0, n, zeros)
+        for j in range(n):
+            out[j] = a[j] + b[j] + c[j]
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
     def _pooled(g, hq, wq, views, mask, p):  # pragma: no cover - compiled
@@ -85,19 +94,19 @@ if numba is not None:
         for qy in numba.prange(hq):
             acc = np.empty(n_col, np.float32)
             t = np.empty(n_col, np.float32)
+            # the 3x3 query box as a 3-row sum per query column, kept for the next two pixels (slot x % 3):
+            # 3 + 3 rows read per pixel instead of 9
+            sums = np.zeros((3, n_col), np.float32)
+            _column_sum(g, qy, 0, hq, wq, n_col, zeros, sums[0])
             for qx in range(wq):
-                # the 9 query neighbours in one pass (slices: loop indices stay non-negative, loads contiguous)
-                a0 = _row(g, qy - 1, qx - 1, hq, wq, 0, n_col, zeros)
-                a1 = _row(g, qy - 1, qx, hq, wq, 0, n_col, zeros)
-                a2 = _row(g, qy - 1, qx + 1, hq, wq, 0, n_col, zeros)
-                a3 = _row(g, qy, qx - 1, hq, wq, 0, n_col, zeros)
-                a4 = _row(g, qy, qx, hq, wq, 0, n_col, zeros)
-                a5 = _row(g, qy, qx + 1, hq, wq, 0, n_col, zeros)
-                a6 = _row(g, qy + 1, qx - 1, hq, wq, 0, n_col, zeros)
-                a7 = _row(g, qy + 1, qx, hq, wq, 0, n_col, zeros)
-                a8 = _row(g, qy + 1, qx + 1, hq, wq, 0, n_col, zeros)
+                ahead = sums[(qx + 1) % 3]
+                if qx + 1 < wq:
+                    _column_sum(g, qy, qx + 1, hq, wq, n_col, zeros, ahead)
+                else:
+                    ahead[:] = 0.0
+                behind, here = sums[(qx + 2) % 3], sums[qx % 3]
                 for j in range(n_col):
-                    acc[j] = a0[j] + a1[j] + a2[j] + a3[j] + a4[j] + a5[j] + a6[j] + a7[j] + a8[j]
+                    acc[j] = behind[j] + here[j] + ahead[j]
                 for v in range(views.shape[0]):
                     off, rh, rw = views[v, 0], views[v, 1], views[v, 2]
                     n = rh * rw
@@ -161,11 +170,9 @@ if numba is not None:
                         acc[j] = t0[j] + t1[j] + t2[j] + t3[j] + t4[j] + t5[j]
                     for j in range(n):
                         acc[j] = acc[j] + t6[j] + t7[j] + t8[j] + u0[j] + u1[j] + u2[j]
-                    for j in range(n):
-                        acc[j] = acc[j] + u3[j] + u5[j] + u6[j] + u7[j] + u8[j]
                     inv_v, pen_v = inv[off:off + n], pen[off:off + n]
-                    for j in range(n):
-                        acc[j] = acc[j] * inv_v[j] + pen_v[j]
+                    for j in range(n):  # the last five terms, the support norm and the ring's penalty
+                        acc[j] = (acc[j] + u3[j] + u5[j] + u6[j] + u7[j] + u8[j]) * inv_v[j] + pen_v[j]
                     # a vectorised max first; the scan for its first index only when it beats the best so far
                     m = _max(acc, n)
                     if m > b:

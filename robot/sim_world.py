@@ -81,13 +81,14 @@ def render_support(name: str, width: int = 640, height: int = 480) -> Support:
 
 def learn_cached(okp, name: str, log=None):
     """(Prototypes, Support) of a sim object for this model's backbone; prototypes learned once and cached, keyed by
-    the support image, keypoints, model settings and support views. The support is learned turned by
+    the support image, keypoints, model settings, support views and search margin. The support is learned turned by
     anyokp.views.SURVEY_ROTATIONS unless the model names its own rotations (objects lie turned on the table)."""
     import copy
 
     from anyokp import Prototypes
     from anyokp.cli_io import log as stderr_log
     from anyokp.fileio import atomic_write_image, atomic_write_json
+    from anyokp.pipeline import SEARCH_MARGIN
     from anyokp.views import SURVEY_ROTATIONS, normalise_rotations
     from sim_scenes.objects import write_card
 
@@ -97,7 +98,7 @@ def learn_cached(okp, name: str, log=None):
         okp.rotations = normalise_rotations(SURVEY_ROTATIONS)
     sup = render_support(name)
     key = hashlib.sha1(sup.rgb.tobytes() + sup.keypoints.tobytes() + repr(okp.settings()).encode()
-                       + repr(okp.rotations).encode()).hexdigest()[:10]
+                       + repr(okp.rotations).encode() + repr(SEARCH_MARGIN).encode()).hexdigest()[:10]
     stem = f"{name}_{okp.backbone.name}_{key}"
     d = cache_dir()
     path = d / f"{stem}.okp"
