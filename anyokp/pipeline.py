@@ -388,10 +388,10 @@ class AnyOKP:
         return torch.stack([a, b], 1).cpu().numpy(), phi.cpu().numpy().astype(np.float64)
 
 
-#: Background kept around the object in a support view's searched crop, as a fraction of the object's extent. 0.125
-#: against 0.25 before: the same instances on the sim tuning seed (one view and views 0, +-45) and the test photos,
-#: a third fewer searched cells (candidates before grouping: P_KP 0.506 -> 0.499 in sim, 0.66 -> 0.56 on the photos).
-SEARCH_MARGIN = 0.125
+#: Background kept around the object in a support view's searched crop, as a fraction of the object's extent.
+#: 0.125 searched a third fewer cells (5-view BPP -18 %) with the same sim tuning-seed and photo instances, but
+#: lost 2 more drill picks of 35 in bench/pick_success.py (a false instance, targets lost while servoing): not kept.
+SEARCH_MARGIN = 0.25
 
 
 def search_box(pidx: torch.Tensor, fg: np.ndarray | None, grid: int, binning: bool, margin: float = SEARCH_MARGIN

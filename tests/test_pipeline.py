@@ -143,12 +143,13 @@ def test_instance_threshold_keeps_exactly_the_instances_scoring_above_it(okp, pr
 def test_search_box_known_answers():
     from anyokp.pipeline import SEARCH_MARGIN, search_box
 
-    assert SEARCH_MARGIN == 0.125
+    assert SEARCH_MARGIN == 0.25
     pidx = torch.tensor([[20 * 64 + 10, -1], [30 * 64 + 41, -1]])  # keypoints at (y, x) = (20, 10) and (30, 41)
-    # extents 11 x 32 cells: grown by max(2, ceil(0.125 * extent)) = 2 and 4 cells, plus the binning ring of 4
-    assert search_box(pidx, None, 64, True) == (14, 37, 2, 50)
-    assert search_box(pidx, None, 64, False) == (18, 33, 6, 46)
+    # extents 11 x 32 cells: grown by max(2, ceil(0.25 * extent)) = 3 and 8 cells, plus the binning ring of 4
+    assert search_box(pidx, None, 64, True) == (13, 38, 0, 54)
+    assert search_box(pidx, None, 64, False) == (17, 34, 2, 50)
+    assert search_box(pidx, None, 64, True, margin=0.125) == (14, 37, 2, 50)
     fg = np.zeros((64, 64), bool)
     fg[50:60, 40:44] = True  # the foreground widens the box: 40 x 34 cells (y 20..59, x 10..43) -> grown by 5 + 4
-    assert search_box(pidx, fg, 64, True) == (11, 64, 1, 53)
+    assert search_box(pidx, fg, 64, True, margin=0.125) == (11, 64, 1, 53)
     assert search_box(torch.full((2, 2), -1), None, 64, True) == (0, 64, 0, 64)  # nothing to crop around
