@@ -314,7 +314,8 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
                                       grid_width=zs.shape[-1])
         # zero columns up to a multiple of GRAM_ALIGN (never searched): MKL's matmul runs 2x slower otherwise
         pad = -cols % GRAM_ALIGN
-        s = torch.cat([b[0] for b in chunk] + ([chunk[0][0].new_zeros(D, pad)] if pad else []), dim=1)
+        parts = [b[0] for b in chunk] + ([chunk[0][0].new_zeros(D, pad)] if pad else [])
+        s = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
         cols += pad
         g, p = ws.get((nq, cols), zq.device, n=2)
         if factor is None:
