@@ -47,6 +47,8 @@ def failure_cause(s: dict) -> str | None:
         return "pose refused"
     if "found" in reason and "no instance" in reason or "out of range" in reason or "not seen again" in reason:
         return "not found"
+    if "blocked" in reason and "short of the grasp" in reason:
+        return "grasp missed"  # the arm met something on the way down and backed off
     if "not held" in reason or "rose only" in reason or "lift reached only" in reason:
         return "grasp missed" if gt.get("chosen_lift_m", 0.0) < 0.01 else "dropped"
     return "other"

@@ -37,6 +37,11 @@ class PBVSConfig:
     canonical_q: tuple = (np.pi, -1.6, 1.6, -1.57, -1.57, 0.0)  # elbow up, tool down, over base +x (pan added)
     elbow_min_z: float = 0.30
     pregrasp_m: float = 0.12
+    # The descent stops where the TCP falls stop_lag_m behind its motion: it met something (the sim's position
+    # servo lags 2 mm at the approach speed in free motion). Stopped more than blocked_m short of the press pose
+    # with nothing held, it met something else than the target (whose card knows no other object): it backs off.
+    stop_lag_m: float = 0.006
+    blocked_m: float = 0.02
     push_m: float = 0.004
     lift_m: float = 0.15
     hold_s: float = 1.0
@@ -299,6 +304,11 @@ class PBVSPicker:
         T_tool0 = T_base_tcp @ np.linalg.inv(self.kin.frame_offset("tcp"))
         self.backend.move_linear(T_tool0, speed, self.cfg.linear_accel)
 
+    def move_tcp_guarded(self, T_base_tcp: np.ndarray, speed: float) -> bool:
+        """Straight-line move of the TCP that stops where the arm meets something (`PBVSConfig.stop_lag_m`)."""
+        T_tool0 = T_base_tcp @ np.linalg.inv(self.kin.frame_offset("tcp"))
+        return self.backend.move_linear_guarded(T_tool0, speed, self.cfg.linear_accel, self.cfg.stop_lag_m)
+
     def hold(self, seconds: float, dt: float = 0.02) -> None:
         """Keep the current joints for a while (servo in place for seconds / dt steps of dt each)."""
         q = self.backend.joint_positions()
@@ -372,7 +382,9 @@ class PBVSPicker:
         return T_est, steps
 
     def grasp_and_lift(self, T_base_object: np.ndarray) -> tuple[bool, float, str]:
-        """Approach along the grasp axis, grasp, lift straight up, hold; returns (held, lift in m, reason)."""
+        """Approach along the grasp axis, grasp, lift straight up, hold; returns (held, lift in m, reason). The
+        descent stops where the arm meets something (`PBVSConfig.stop_lag_m`) rather than push it aside: short of
+        the grasp by more than `blocked_m` it is on the target only if the suction holds there; else it backs off."""
         T_grasp = self.grasp_tcp_pose(T_base_object)
         approach = T_grasp[:3, 2]
         T_pre = T_grasp.copy()
@@ -382,8 +394,19 @@ class PBVSPicker:
         self.backend.gripper_open()
         self.on_phase("grasp", "approach")
         self.move_frame(T_pre, "tcp", "the pre-grasp pose")
-        self.move_tcp_linear(T_press, self.cfg.approach_speed)
-        self.backend.gripper_close()
+        self.move_tcp_guarded(T_press, self.cfg.approach_speed)
+        short = float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))
+        if short > self.cfg.blocked_m:
+            self.backend.gripper_close()
+            if not self.backend.gripper_grasped():
+                self.backend.gripper_open()
+                self.log(f"the approach stopped {100 * short:.1f} cm short of the grasp with nothing held: the arm "
+                         "rests on something there; backing off without pushing it")
+                self.move_tcp_linear(T_pre, self.cfg.approach_speed)
+                return False, 0.0, (f"the approach was blocked {100 * short:.1f} cm short of the grasp: something "
+                                    "stands where the arm must go (the arm stopped on it and backed off)")
+        else:
+            self.backend.gripper_close()
         z0 = self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3]
         T_up = T_press.copy()  # straight up from the commanded press pose (also meaningful in a dry run)
         T_up[2, 3] += self.cfg.lift_m

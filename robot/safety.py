@@ -252,6 +252,15 @@ class SafeBackend(RobotBackend):
         self._servo_q = None
         self.inner.move_linear(np.asarray(T_base_tool, float), speed, accel)
 
+    def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
+                            stop_lag_m: float = 0.01) -> bool:
+        """The guarded straight-line move after the same checks as move_linear."""
+        check_pose(T_base_tool, self.limits)
+        speed = _clamp(speed, self.limits.max_tcp_speed, "TCP speed (m/s)", self._warned)
+        accel = _clamp(accel, self.limits.max_tcp_accel, "TCP acceleration (m/s^2)", self._warned)
+        self._servo_q = None
+        return bool(self.inner.move_linear_guarded(np.asarray(T_base_tool, float), speed, accel, stop_lag_m))
+
     def servo_joints(self, q: np.ndarray, dt: float) -> None:
         """One servo step; the step is shortened so joint (and, with fk, TCP) speed stays within the limits."""
         q = check_joints(q, self.limits)
@@ -402,6 +411,12 @@ class DryRunBackend(RobotBackend):
         if self._sim:
             self._clock += float(np.linalg.norm(T[:3, 3] - self.tcp_pose()[:3, 3])) / max(float(speed), 1e-9)
             self._T = T
+
+    def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
+                            stop_lag_m: float = 0.01) -> bool:
+        """Recorded and printed as a straight-line move; a plan assumes it arrives."""
+        self.move_linear(T_base_tool, speed, accel)
+        return True
 
     def servo_joints(self, q: np.ndarray, dt: float) -> None:
         q = np.asarray(q, float).copy()

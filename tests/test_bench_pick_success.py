@@ -24,3 +24,9 @@ def test_causes_from_the_pick_summary():
     assert failure_cause(held) == "grasp missed"
     assert failure_cause({**held, "ground_truth": {"chosen_lift_m": 0.05}}) == "dropped"
     assert failure_cause({"success": False, "reason": "x", "detected": 3, "with_pose": 0}) == "pose refused"
+
+
+def test_a_blocked_approach_counts_as_a_missed_grasp():
+    s = {"success": False, "reason": "the approach was blocked 4.1 cm short of the grasp: something stands where the "
+         "arm must go (the arm stopped on it and backed off)", "detected": 3, "with_pose": 3}
+    assert failure_cause(s) == "grasp missed"

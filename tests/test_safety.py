@@ -276,3 +276,17 @@ def test_cli_template_then_check(tmp_path, capsys):
     assert main(["template", str(p)]) == 2  # never overwrites
     assert "already exists" in capsys.readouterr().err
     assert SafetyLimits.from_yaml(p).max_tcp_speed == SafetyLimits.default_ur5().max_tcp_speed
+
+
+def test_the_guarded_line_passes_the_same_checks_and_a_dry_run_records_it():
+    inner = Recorder()
+    be = SafeBackend(inner, limits(), fk=KIN.fk)
+    with pytest.raises(SafetyError):
+        be.move_linear_guarded(pose_at(0.5, 0, -0.1))  # under the workspace box: refused, nothing sent
+    assert inner.calls == []
+    T = pose_at(0.5, 0, 0.3)
+    assert not be.move_linear_guarded(T, speed=1.0, accel=0.2)  # the recorder moves nowhere: it did not arrive
+    assert inner.calls[-1][0] == "move_linear" and inner.calls[-1][2] == limits().max_tcp_speed
+    dry = DryRunBackend(fk=KIN.fk, q0=Q0, printer=lambda s: None)
+    assert dry.move_linear_guarded(T, 0.05, 0.2)
+    assert [c.kind for c in dry.commands] == ["move_linear"] and np.allclose(dry.tcp_pose(), T)

@@ -103,3 +103,21 @@ def test_suction_grasp_lifts_one_object(sim):
     sim.gripper_open()
     sim.servo_joints(sim.joint_positions(), 1.0)
     assert not sim.gripper_grasped() and sim.gt_instance_poses()[0][2, 3] < 0.05
+
+
+def test_guarded_linear_move_stops_on_what_it_meets_and_arrives_in_free_space(sim):
+    """Driven into the table, the guarded line stops and holds at the surface instead of pressing on; the same
+    move in free space arrives and says so."""
+    sim.move_joints(Q_OVER, 1.0, 2.0)
+    T_over = sim.kin.fk(sim.joint_positions(), "tool0")
+    T_free = T_over.copy()
+    T_free[2, 3] -= 0.05
+    assert sim.move_linear_guarded(T_free, 0.05, 0.5, 0.006)
+    assert np.linalg.norm(sim.tcp_pose()[:3, 3] - T_free[:3, 3]) < 0.006
+    tcp_len = float(np.linalg.norm(sim.kin.frame_offset("tcp")[:3, 3]))
+    T_down = T_free.copy()
+    T_down[2, 3] = tcp_len - 0.03  # the TCP 3 cm under the table top (base z = 0)
+    assert not sim.move_linear_guarded(T_down, 0.05, 0.5, 0.006)
+    z_tcp = sim.kin.fk(sim.joint_positions(), "tcp")[2, 3]
+    assert -0.01 < z_tcp < 0.02  # held at the table, not 3 cm into it
+    sim.move_joints(Q_OVER, 1.0, 2.0)

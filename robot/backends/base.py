@@ -44,6 +44,14 @@ class RobotBackend(ABC):
     def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
         """Blocking straight-line Cartesian move of tool0 to a pose (4x4), speed in m/s, accel in m/s^2."""
 
+    def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
+                            stop_lag_m: float = 0.01) -> bool:
+        """A straight-line move of tool0 that stops, and holds there, where the arm meets something (tool0 more
+        than stop_lag_m behind where the motion has it); True when it arrived. This default, for a backend that
+        cannot watch its lag, makes the whole move (the robot's own safety stops a collision) and reports arrival."""
+        self.move_linear(T_base_tool, speed, accel)
+        return float(np.linalg.norm(self.tcp_pose()[:3, 3] - np.asarray(T_base_tool, float)[:3, 3])) <= stop_lag_m
+
     @abstractmethod
     def servo_joints(self, q: np.ndarray, dt: float) -> None:
         """One step of streaming joint servoing toward q; returns after dt seconds (sim or real time)."""

@@ -80,14 +80,23 @@ class SimBackend(RobotBackend):
         if not self.kin.within_limits(q):
             raise RobotError(f"target joints are outside the {self.robot_model} joint limits: refusing the move")
 
-    def _run(self, traj: JointTrajectory, settle_s: float = 1.0) -> None:
+    def _run(self, traj: JointTrajectory, settle_s: float = 1.0, stop_lag_m: float | None = None) -> bool:
+        """Stream a trajectory, then settle at its end; with stop_lag_m, stop and hold where tool0 falls that far
+        behind where the streamed joints put it (False: stopped short)."""
         n = int(np.ceil(traj.duration / self.dt))
         for q in traj.sample(np.arange(1, n + 1) * self.dt):
             self._step(q)
+            if stop_lag_m is not None and np.linalg.norm(self.kin.fk(self.joint_positions(), "tool0")[:3, 3]
+                                                         - self.kin.fk(q, "tool0")[:3, 3]) > stop_lag_m:
+                q_hold = self.joint_positions()
+                for _ in range(int(round(0.2 / self.dt))):
+                    self._step(q_hold)
+                return False
         q_end = traj.q[-1]
         t_end = self.data.time + settle_s
         while self.data.time < t_end and np.abs(self.joint_positions() - q_end).max() > self.settle_tol:
             self._step(q_end)
+        return True
 
     def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
         """Trapezoidal joint move streamed to the actuators, then settle at the target."""
@@ -96,15 +105,26 @@ class SimBackend(RobotBackend):
         speed = min(speed, float(self.kin.velocity_limit.min()))
         self._run(joint_move(self.joint_positions(), q, speed, accel))
 
-    def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
-        """Straight tool0 line by IK of interpolated poses (1 cm apart), timed to the speed and joint limits."""
+    def _linear(self, T_base_tool: np.ndarray, speed: float, accel: float) -> JointTrajectory:
+        """The straight tool0 line by IK of interpolated poses (1 cm apart), timed to the speed and joint limits."""
         q0 = self.joint_positions()
         T0 = self.kin.fk(q0, "tool0")
         path = self.ctrl.linear_path(q0, T_base_tool, "tool0", step_m=0.01)
         dp, dr = pose_error(T0, T_base_tool)
         length = max(dp, 0.1 * dr, 1e-4)  # 0.1 m per radian: rotation-only moves still take time
-        traj = JointTrajectory(np.vstack([q0] + path), length, speed, accel, joint_vmax=0.5 * self.kin.velocity_limit)
-        self._run(traj)
+        return JointTrajectory(np.vstack([q0] + path), length, speed, accel, joint_vmax=0.5 * self.kin.velocity_limit)
+
+    def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
+        """Straight tool0 line (`_linear`), streamed to the actuators."""
+        self._run(self._linear(T_base_tool, speed, accel))
+
+    def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
+                            stop_lag_m: float = 0.01) -> bool:
+        """move_linear's line, stopped and held where tool0 falls stop_lag_m behind the streamed motion (the arm
+        rests on something), before it pushes what it met aside; True when it arrived."""
+        if not self._run(self._linear(T_base_tool, speed, accel), stop_lag_m=stop_lag_m):
+            return False
+        return float(np.linalg.norm(self.tcp_pose()[:3, 3] - np.asarray(T_base_tool, float)[:3, 3])) <= stop_lag_m
 
     def servo_joints(self, q: np.ndarray, dt: float) -> None:
         """Hold q as the actuator target for dt simulated seconds."""

@@ -1,0 +1,93 @@
+"""The grasp's descent stops where the arm meets something: on the target (the suction holds) it grasps and lifts;
+on anything else it backs off to the pre-grasp pose with nothing lifted and says the way was blocked (a fake arm
+whose guarded line stops at a given height, Pinocchio FK)."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from fakes.kinematic_arm import KinematicArm
+from robot.controller import Controller
+from robot.kinematics import URKinematics
+from robot.pbvs import PBVSConfig, PBVSPicker
+
+
+class StopArm(KinematicArm):
+    """Joint moves jump; linear moves solve IK; a guarded line stops where the TCP would pass below `stop_z`."""
+
+    def __init__(self, kin, ctrl, q, stop_z=None, holds=False):
+        self.kin, self.ctrl, self.q = kin, ctrl, np.array(q, float)
+        self.stop_z, self.holds, self.suction = stop_z, holds, False
+        self.log = []  # (kind, TCP z after the move)
+
+    def _go(self, T_tool0):
+        res = self.ctrl.solve_ik(self.q, T_tool0, "tool0", max_steps=600)
+        assert res.converged
+        self.q = res.q
+
+    def move_joints(self, q, speed=0.5, accel=1.0):
+        self.q = np.array(q, float)
+        self.log.append(("joint", self.kin.fk(self.q, "tcp")[2, 3]))
+
+    def move_linear(self, T, speed=0.1, accel=0.5):
+        self._go(T)
+        self.log.append(("linear", self.kin.fk(self.q, "tcp")[2, 3]))
+
+    def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
+        T = np.asarray(T, float)
+        tcp_offset = self.kin.frame_offset("tcp")
+        z_goal = (T @ tcp_offset)[2, 3]
+        stopped = self.stop_z is not None and z_goal < self.stop_z
+        if stopped:
+            T = T.copy()
+            T[2, 3] += self.stop_z - z_goal
+        self._go(T)
+        self.log.append(("guarded", self.kin.fk(self.q, "tcp")[2, 3]))
+        return not stopped
+
+    def gripper_open(self): self.suction = False
+    def gripper_close(self): self.suction = True
+    def gripper_grasped(self): return self.suction and self.holds
+    def camera_frame(self): return np.zeros((480, 640, 3), np.uint8)
+    def camera_info(self): ...
+
+
+@pytest.fixture(scope="module")
+def kin_ctrl():
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = 0.12
+    kin = URKinematics(T_tool0_tcp=T_tcp)
+    return kin, Controller(kin)
+
+
+def card():
+    grasp = np.diag([1.0, -1.0, -1.0, 1.0])  # TCP z into the object: down
+    grasp[2, 3] = 0.04
+    return SimpleNamespace(size=np.array([0.2, 0.07, 0.05]), grasp_pose=grasp)
+
+
+def object_at(x, y):
+    T = np.eye(4)
+    T[:3, 3] = [x, y, 0.0]
+    return T
+
+
+@pytest.mark.parametrize("stop_z, holds, ok", [(None, True, True),  # free way down: grasp and lift
+                                                (0.055, True, True),  # the target's top 1.5 cm higher than thought
+                                                (0.065, True, True),  # 2.9 cm short, but the suction holds there
+                                                (0.085, False, False)])  # the arm rests on something 4.5 cm up
+def test_the_descent_grasps_on_the_target_and_backs_off_elsewhere(kin_ctrl, stop_z, holds, ok):
+    kin, ctrl = kin_ctrl
+    arm = StopArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]), stop_z=stop_z, holds=holds)
+    cfg = PBVSConfig(free_yaw=False)
+    picker = PBVSPicker(arm, ctrl, card(), cfg, log=lambda s: None)
+    held, lifted, reason = picker.grasp_and_lift(object_at(0.45, 0.1))
+    kinds = [k for k, _ in arm.log]
+    assert held is ok
+    if ok:
+        assert kinds[-1] == "linear" and lifted > 0.1 and reason == ""
+        return
+    assert "blocked 4.9 cm short of the grasp" in reason and lifted == 0.0  # press pose 0.036 m, stopped at 0.085
+    assert kinds[-2:] == ["guarded", "linear"]  # stopped on the way down, then straight back up
+    assert arm.log[-1][1] == pytest.approx(0.04 + cfg.pregrasp_m, abs=2e-3)  # at the pre-grasp pose again
+    assert not arm.suction  # the suction let go before backing off
