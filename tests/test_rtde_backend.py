@@ -117,6 +117,25 @@ def test_fault_mid_move_raises_and_stops(fault, word):
     assert robot.names().count("stopScript") == 1
 
 
+def test_guarded_move_linear_stops_on_a_tool_contact_and_holds_there():
+    robot = FakeUR(q0=Q0, fk=KIN.fk, move_polls=40)
+    robot.contact_after_polls = 20  # after the 0.1 s grace (10 polls of 10 ms)
+    be, robot, _ = make(robot)
+    T = KIN.fk(Q0)
+    T[2, 3] -= 0.05
+    assert not be.move_linear_guarded(T, 0.05, 0.3)
+    names = robot.names()
+    assert names[names.index("moveL"):].count("toolContact") >= 10 and "stopL" in names
+    assert "stopScript" not in names  # a contact is a stop, not a fault: the script keeps running
+    assert np.allclose(be.tcp_pose(), KIN.fk(Q0))  # held where it touched (the fake had not moved yet)
+    robot.contact_after_polls = None
+    assert be.move_linear_guarded(T, 0.05, 0.3)  # no contact: it arrives, like move_linear
+    assert np.allclose(be.tcp_pose(), T, atol=1e-9)
+    robot.contact_after_polls = 0
+    robot.move_polls = 3
+    assert be.move_linear_guarded(KIN.fk(Q0), 0.05, 0.3)  # a contact within the grace time is the start's jolt
+
+
 def test_move_short_of_target_raises():
     be, robot, _ = make()
     robot.stall_moves = True

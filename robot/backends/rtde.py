@@ -115,6 +115,7 @@ class RTDEConfig:
     position_tolerance: float = 0.002     # m:   a finished moveL must be this close to its target
     stop_joint_accel: float = 2.0         # rad/s^2 for stopJ / servoStop
     stop_linear_accel: float = 1.0        # m/s^2 for stopL
+    contact_grace_s: float = 0.1          # a guarded moveL ignores toolContact this long after its start
     fk_check_tolerance: float = 0.01      # m: the model's FK must match the robot's flange pose at connect
     robot_model: str | None = None        # ur3 | ur3e | ur5 | ur5e | ur10 | ur10e (robot.ur_models); None: ur5
 
@@ -383,8 +384,10 @@ class RTDEBackend(RobotBackend):
         if self._servoing:
             self.servo_stop()
 
-    def _watch_move(self, kind: str, send: Callable[[], bool], error: Callable[[], float], tol: float) -> None:
-        """Send an asynchronous move and watch it to its end; any fault stops the arm and raises."""
+    def _watch_move(self, kind: str, send: Callable[[], bool], error: Callable[[], float], tol: float,
+                    stop_when: Callable[[], bool] | None = None) -> bool:
+        """Send an asynchronous move and watch it to its end; any fault stops the arm and raises. With
+        `stop_when` (checked after `contact_grace_s`), stopL where it turns true and return True (stopped short)."""
         c = self.rtde_c
         before = c.getAsyncOperationProgressEx().operationId()
         self._moving = kind
@@ -395,6 +398,11 @@ class RTDEBackend(RobotBackend):
             seen = False
             while True:
                 self._ready(kind, moving=True)
+                if stop_when is not None and self._clock() - t0 >= self.config.contact_grace_s and stop_when():
+                    c.stopL(self.config.stop_linear_accel, False)
+                    self._ready(kind, moving=True)
+                    self._moving = None
+                    return True
                 st = c.getAsyncOperationProgressEx()
                 seen = seen or st.isAsyncOperationRunning() or st.operationId() != before
                 if seen and not st.isAsyncOperationRunning():
@@ -417,6 +425,7 @@ class RTDEBackend(RobotBackend):
             self.stop()
             raise
         self._moving = None
+        return False
 
     def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
         """Blocking moveJ (joint-linear), watched to its end."""
@@ -440,6 +449,23 @@ class RTDEBackend(RobotBackend):
         self._watch_move("moveL", lambda: self.rtde_c.moveL(target, float(speed), float(accel), True),
                          lambda: float(np.linalg.norm(self.tcp_pose()[:3, 3] - T[:3, 3])),
                          self.config.position_tolerance)
+
+    def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
+                            stop_lag_m: float = 0.01) -> bool:
+        """moveL watched for a contact (the controller's toolContact, from any direction, judged from its joint
+        currents; stop_lag_m is the sim's measure and unused here): on one, stopL and hold there (False); else
+        the move must arrive as in move_linear (True)."""
+        T = np.asarray(T_base_tool, dtype=float)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise RobotError(f"moveL: target must be a finite 4x4 pose, got shape {T.shape}")
+        self._leave_servo()
+        self._ready("moveL")
+        target = pose_to_ur(T @ self.config.T_tool0_tcp)
+        stopped = self._watch_move("moveL", lambda: self.rtde_c.moveL(target, float(speed), float(accel), True),
+                                   lambda: float(np.linalg.norm(self.tcp_pose()[:3, 3] - T[:3, 3])),
+                                   self.config.position_tolerance,
+                                   stop_when=lambda: self.rtde_c.toolContact([0.0] * 6) > 0)
+        return not stopped
 
     def servo_joints(self, q: np.ndarray, dt: float) -> None:
         """One servoJ step (configured lookahead and gain), then wait out the period: waitPeriod when dt is the

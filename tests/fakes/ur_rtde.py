@@ -50,6 +50,7 @@ class FakeUR:
         self.refuse_connect = False
         self.refuse_moves = False
         self.stall_moves = False           # a move ends early (e.g. a collision the robot did not flag)
+        self.contact_after_polls: int | None = None  # toolContact reports a contact from this poll of a move on
         self.inputs: dict[int, bool] = {}
         self.outputs: dict[tuple[str, int], bool] = {}
         self.vacuum_follows: tuple[tuple[str, int], int] | None = None  # (output, input): vacuum when the output is on
@@ -195,6 +196,11 @@ class FakeControl(_Iface):
     def stopJ(self, a: float = 2.0, asynchronous: bool = False) -> None:
         self._rec("stopJ", a, asynchronous)
         self.robot.stop_motion()
+
+    def toolContact(self, direction) -> int:
+        self._rec("toolContact", list(direction))
+        r = self.robot
+        return int(r._motion is not None and r.contact_after_polls is not None and r._polls >= r.contact_after_polls)
 
     def stopL(self, a: float = 10.0, asynchronous: bool = False) -> None:
         self._rec("stopL", a, asynchronous)
