@@ -438,34 +438,30 @@ class RTDEBackend(RobotBackend):
         self._watch_move("moveJ", lambda: self.rtde_c.moveJ(target, float(speed), float(accel), True),
                          lambda: float(np.abs(self.joint_positions() - q).max()), self.config.joint_tolerance)
 
-    def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
-        """Blocking moveL of the TCP to T_base_tool @ T_tool0_tcp, watched to its end."""
+    def _move_l(self, T_base_tool: np.ndarray, speed: float, accel: float, guarded: bool) -> bool:
+        """moveL of the TCP to T_base_tool @ T_tool0_tcp, watched to its end; `guarded`: stopped (True) where the
+        controller's toolContact reports a contact."""
         T = np.asarray(T_base_tool, dtype=float)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise RobotError(f"moveL: target must be a finite 4x4 pose, got shape {T.shape}")
         self._leave_servo()
         self._ready("moveL")
         target = pose_to_ur(T @ self.config.T_tool0_tcp)
-        self._watch_move("moveL", lambda: self.rtde_c.moveL(target, float(speed), float(accel), True),
-                         lambda: float(np.linalg.norm(self.tcp_pose()[:3, 3] - T[:3, 3])),
-                         self.config.position_tolerance)
+        return self._watch_move("moveL", lambda: self.rtde_c.moveL(target, float(speed), float(accel), True),
+                                lambda: float(np.linalg.norm(self.tcp_pose()[:3, 3] - T[:3, 3])),
+                                self.config.position_tolerance,
+                                stop_when=(lambda: self.rtde_c.toolContact([0.0] * 6) > 0) if guarded else None)
+
+    def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
+        """Blocking moveL of the TCP to T_base_tool @ T_tool0_tcp, watched to its end."""
+        self._move_l(T_base_tool, speed, accel, guarded=False)
 
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:
         """moveL watched for a contact (the controller's toolContact, from any direction, judged from its joint
         currents; stop_lag_m is the sim's measure and unused here): on one, stopL and hold there (False); else
         the move must arrive as in move_linear (True)."""
-        T = np.asarray(T_base_tool, dtype=float)
-        if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise RobotError(f"moveL: target must be a finite 4x4 pose, got shape {T.shape}")
-        self._leave_servo()
-        self._ready("moveL")
-        target = pose_to_ur(T @ self.config.T_tool0_tcp)
-        stopped = self._watch_move("moveL", lambda: self.rtde_c.moveL(target, float(speed), float(accel), True),
-                                   lambda: float(np.linalg.norm(self.tcp_pose()[:3, 3] - T[:3, 3])),
-                                   self.config.position_tolerance,
-                                   stop_when=lambda: self.rtde_c.toolContact([0.0] * 6) > 0)
-        return not stopped
+        return not self._move_l(T_base_tool, speed, accel, guarded=True)
 
     def servo_joints(self, q: np.ndarray, dt: float) -> None:
         """One servoJ step (configured lookahead and gain), then wait out the period: waitPeriod when dt is the
