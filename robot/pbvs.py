@@ -11,7 +11,7 @@ from typing import Callable
 import numpy as np
 
 from .backends.base import RobotBackend
-from .controller import Controller, pose_error
+from .controller import Controller, interpolate_pose, pose_error
 from .errors import RobotError
 from .objects import ObjectCard
 
@@ -126,6 +126,13 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     T = np.eye(4)
     T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
     T[:3, 3] = eye
+    return T
+
+
+def _rot4(R: np.ndarray) -> np.ndarray:
+    """A 4x4 pose with rotation R and no translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
     return T
 
 
@@ -276,12 +283,57 @@ class PBVSPicker:
         T_over[2, 3] += max(0.0, z - goal_low)
         res = self.ik(T_over, "tool0")
         if res.converged and self.arm_clear(res.q):
-            self.backend.move_joints(res.q, speed, accel)
+            self._cross(res.q, T_over, z, speed, accel)
             if goal_low < z:
                 self.backend.move_linear(T_goal, self.cfg.linear_speed, self.cfg.linear_accel)
             return
         self.log(f"no pose {100 * (z - goal_low):.0f} cm above the goal is reachable: joint move from up here")
         self.backend.move_joints(q, speed, accel)
+
+    def arc_waypoints(self, T0: np.ndarray, T1: np.ndarray, step_deg: float = 15.0, step_m: float = 0.05
+                      ) -> list[np.ndarray]:
+        """tool0 poses from T0 to T1 around the base's z axis: azimuth, radius and height interpolated (cylindrical
+        coordinates, so the tool keeps out of the singular column over the base), the orientation carried round
+        with the azimuth and turned geodesically between the two; at most step_deg of azimuth, twice that of
+        turn and step_m of travel apart. Excludes T0, ends at T1."""
+        a0, a1 = np.arctan2(T0[1, 3], T0[0, 3]), np.arctan2(T1[1, 3], T1[0, 3])
+        da = (a1 - a0 + np.pi) % (2 * np.pi) - np.pi
+        r0, r1 = np.hypot(T0[0, 3], T0[1, 3]), np.hypot(T1[0, 3], T1[1, 3])
+        R1_local = rot_z(-da)[:3, :3] @ T1[:3, :3]  # T1's orientation as if at T0's azimuth
+        dp, dr = pose_error(T0, T1)
+        n = max(1, int(np.ceil(max(abs(np.degrees(da)) / step_deg, np.degrees(dr) / (2 * step_deg), dp / step_m))))
+        out = []
+        for k in range(1, n + 1):
+            t = k / n
+            a, r = a0 + t * da, (1 - t) * r0 + t * r1
+            T = np.eye(4)
+            T[:3, 3] = [r * np.cos(a), r * np.sin(a), (1 - t) * T0[2, 3] + t * T1[2, 3]]
+            T[:3, :3] = rot_z(t * da)[:3, :3] @ interpolate_pose(_rot4(T0[:3, :3]), _rot4(R1_local), t)[:3, :3]
+            out.append(T)
+        out[-1] = T1.copy()
+        return out
+
+    def _cross(self, q_over: np.ndarray, T_over: np.ndarray, z: float, speed: float, accel: float) -> None:
+        """The crossing between two poses at the clearance height z: a joint move where its path stays up there;
+        else (the joints' straight path can swing the tool far down between two high poses: 13 cm, onto a 22 cm
+        extinguisher, between two survey views either side of the base) joint moves through `arc_waypoints`, each
+        checked to stay up, when they all reach; else the direct joint move."""
+        q0 = self.backend.joint_positions()
+        if self.path_min_z(q0, q_over) >= z - 0.005:
+            self.backend.move_joints(q_over, speed, accel)
+            return
+        qs, q = [], q0
+        for T in self.arc_waypoints(self.kin.fk(q0, "tool0"), T_over):
+            res = self.ctrl.solve_ik(q, T, "tool0", q_posture=q, max_steps=400)
+            if not (res.converged and self.arm_clear(res.q) and self.path_min_z(q, res.q, 8) >= z - 0.005):
+                self.log("the crossing at the clearance height swings the tool low and no way round the base keeps "
+                         "it up: direct joint move")
+                self.backend.move_joints(q_over, speed, accel)
+                return
+            qs.append(res.q)
+            q = res.q
+        for q in qs:
+            self.backend.move_joints(q, speed, accel)
 
     def move_frame(self, T_base_frame: np.ndarray | list[np.ndarray], frame: str, what: str) -> np.ndarray:
         """Joint-space move putting `frame` at the first reachable pose (see `ik`); returns it.

@@ -160,3 +160,25 @@ def test_servo_views_that_keep_the_upper_arm_out_come_first(setup):
     assert len(seen) == 2
     np.testing.assert_allclose(seen[0], T_out[:3, 3], atol=2e-3)  # the view that keeps out first
     np.testing.assert_allclose(seen[1], T_in[:3, 3], atol=2e-3)
+
+
+def test_a_crossing_whose_joint_path_swings_low_goes_round_the_base():
+    """Two survey views either side of the base (the sim's paper-box plan, views 8 and 9): the straight joint path
+    between the poses above them swings the tool 13 cm under the clearance height; the crossing goes round the
+    base through waypoints instead, every move staying up there, and ends at the goal."""
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = 0.1
+    kin = URKinematics(T_tool0_tcp=T_tcp)
+    ctrl = Controller(kin)
+    q8 = np.array([1.3694, -2.1556, 2.2738, -0.8708, -1.1213, -2.7552])
+    q9 = np.array([4.1299, -1.9103, 2.4237, -2.4173, -2.4322, 1.143])
+    z = 0.28
+    arm = KinArm(kin, ctrl, q8)
+    picker = PBVSPicker(arm, ctrl, SimpleNamespace(size=np.array([0.16, 0.11, 0.08])), PBVSConfig(clear_z=z),
+                        log=lambda s: None)
+    assert picker.path_min_z(q8, q9) < z - 0.1  # the direct joint move dips far under the clearance height
+    picker.move_joints_clear(q9)
+    kinds = [k for k, _ in arm.moves]
+    assert kinds[0] == "linear" and kinds[-1] == "linear" and kinds.count("joint") >= 3  # up, round, down
+    assert min(low for k, low in arm.moves[1:-1]) >= z - 0.006
+    np.testing.assert_allclose(kin.fk(arm.q, "tcp")[:3, 3], kin.fk(q9, "tcp")[:3, 3], atol=2e-3)
