@@ -56,8 +56,7 @@ class Setup:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m robot.pick", description=__doc__.splitlines()[0])
     p.add_argument("--object", required=True, help="sim object name (drill, paper_box, ...) or, with rtde, a label")
-    p.add_argument("--instance", default="nearest", help="nearest | leftmost | highest-score | INDEX (0 = leftmost; "
-                   "instances one behind the other, within 2 cm across, count near to far)")
+    p.add_argument("--instance", default="nearest", help="nearest | leftmost | highest-score | INDEX (0 = leftmost)")
     p.add_argument("--backend", choices=("sim", "rtde"), default="sim")
     add_robot_model_arg(p)
     p.add_argument("--robot-ip", help="rtde: the robot's address")
