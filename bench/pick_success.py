@@ -25,13 +25,10 @@ if not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # runs from a checkout without `pip install -e .`
 
-from robot.select import COLUMN_M  # noqa: E402
-
 CAUSES = ("not found", "pose refused", "grasp missed", "dropped", "other")
-#: A wrong index between two instances standing within this of robot.select.COLUMN_M across is an index tie
-#: (whether they form one column, counted near to far, or two depends on the survey's mm errors; the pick warns,
-#: robot.pick.PickRun.TIE_M); still a failure, counted apart in the table.
-TIE_M = 0.006
+#: A wrong index between two instances standing this close across (one behind the other) is an index tie
+#: (robot.pick.PickRun.TIE_M: the pick warns about it); still a failure, counted apart in the table.
+TIE_M = 0.01
 
 
 #: Another object moving this far (m) during a pick makes it a failure, whatever the pick itself reported.
@@ -123,8 +120,7 @@ def table(results: dict[tuple[str, str], list[dict]]) -> str:
         err = [g["pose_error_mm"] for r, g in zip(rs, gts) if "pose_error_mm" in g and r.get("cause") is None]
         wall = [r["wall_time_s"] for r in rs if "wall_time_s" in r]
         causes = [sum(r.get("cause") == c for r in rs) for c in CAUSES]
-        ties = sum(r.get("cause") == "other" and abs(g.get("index_gap_m", 1.0) - COLUMN_M) < TIE_M
-                   for r, g in zip(rs, gts))
+        ties = sum(r.get("cause") == "other" and g.get("index_gap_m", 1.0) < TIE_M for r, g in zip(rs, gts))
         e = f"{np.mean(err):.1f} / {np.max(err):.1f}" if err else "-"
         rows.append(f"| {obj} | {kind} | {len(rs)} | {100 * len(ok) / max(len(rs), 1):.0f} % | "
                     f"{found / max(present, 1):.3f} | {false} | " + " | ".join(map(str, causes))

@@ -25,7 +25,7 @@ from .pbvs import PBVSConfig, PBVSPicker, TargetLost
 from .perceive import Observation, Perception
 from .target_track import TrackedTarget
 from .pose import PoseEstimate
-from .select import COLUMN_M, Candidate, base_order, left_to_right, parse_policy, select_instance
+from .select import Candidate, left_to_right, parse_policy, select_instance
 from .ur_models import add_robot_model_arg, get_model, resolve_robot_model
 from .survey import Surveyor, ToolGeometry, Workspace, plan_survey, tool_mask
 
@@ -369,7 +369,7 @@ class PickRun:
             c = f.cand
             T_rc = np.linalg.inv(T_ref) @ c.T_base_object
             out.append(Candidate(c.instance, PoseEstimate(T_rc, c.pose.reproj_error_px, c.pose.inliers),
-                                 c.T_base_object, order_xy=c.T_base_object[:2, 3].copy()))
+                                 c.T_base_object, order_u=-float(c.T_base_object[1, 3])))
         self.log(f"survey: {len(out)} instance(s) with a pose from {res.views} view(s) and {res.relooks} re-look(s), "
                  "left to right (base frame, seen from behind the robot):")
         for i, (f, c) in enumerate(zip(res.found, out)):
@@ -484,20 +484,20 @@ class PickRun:
         return (f"instance index {self.policy} may be off by one: something at ({p[0]:.2f}, {p[1]:.2f}) m, left of or "
                 "beside it, was detected but never posed from any view")
 
-    #: The survey's position error across (a few mm each): instances standing COLUMN_M +- this apart across may
-    #: count as one column (near to far) or as two (left to right) depending on it.
-    TIE_M = 0.006
+    #: Instances whose base y differ by less than this stand one behind the other for the left-to-right order: the
+    #: survey's position error (a few mm each) can swap them.
+    TIE_M = 0.01
 
     def _tie_warning(self, chosen, ordered: list) -> str | None:
-        """A warning when two instances next to each other across (base y) stand within TIE_M of COLUMN_M apart:
-        whether they form one column (counted near to far) or two (left to right), and so the index, is then a
-        tie."""
-        ys = sorted(float(c.T_base_object[1, 3]) for c in ordered)
-        for lo, hi in zip(ys, ys[1:]):
-            if abs(hi - lo - COLUMN_M) < self.TIE_M:
-                return (f"instance index {self.policy} may be off by one: two instances stand {1000 * (hi - lo):.0f} "
-                        f"mm apart across, near the {1000 * COLUMN_M:.0f} mm under which instances one behind the "
-                        "other count near to far; pick by position to be sure")
+        """A warning when the chosen instance and its neighbour in the left-to-right order stand within TIE_M of
+        each other across (one behind the other): which of them is 'left' is then a tie."""
+        i = next(k for k, c in enumerate(ordered) if c is chosen)
+        y = chosen.T_base_object[1, 3]
+        for j in (i - 1, i + 1):
+            if 0 <= j < len(ordered) and abs(ordered[j].T_base_object[1, 3] - y) < self.TIE_M:
+                gap = 1000 * abs(ordered[j].T_base_object[1, 3] - y)
+                return (f"instance index {self.policy} is a tie with index {j}: they stand {gap:.0f} mm apart across "
+                        f"(one behind the other), so either may be 'left'; pick by position to be sure")
         return None
 
     def _ground_truth(self, summary: dict, truth0, T_est: np.ndarray | None) -> None:
@@ -535,7 +535,7 @@ class PickRun:
                 hit += 1
         out = {"survey_found": hit, "survey_false": len(free)}
         if chosen is not None and chosen in targets:
-            ranked = [targets[k] for k in base_order(np.array([truth0[j][0][:2, 3] for j in targets]))]
+            ranked = sorted(targets, key=lambda j: -float(truth0[j][0][1, 3]))
             rank = ranked.index(chosen)
             out["chosen_left_to_right"] = rank
             if isinstance(self.policy, int) and rank != self.policy and summary["success"]:

@@ -1,9 +1,8 @@
 """Which detected instance to pick: nearest to the camera, leftmost in the image, highest score, or an index.
 
-Only instances with a valid pose are candidates; an index counts them left to right (0 = leftmost): by their
-base-frame position when the survey gives one (`order_xy`; `base_order`: left to right as seen from behind the
-robot, the same whichever view found the instance, a column of instances one behind the other counted near to
-far), else by the image column of the keypoint centroid.
+Only instances with a valid pose are candidates; an index counts them left to right (0 = leftmost): by `order_u`
+when set (the pick's survey sets it to -y in the base frame, i.e. left to right as seen from behind the robot, the
+same whichever view found the instance), else by the image column of the keypoint centroid.
 """
 from __future__ import annotations
 
@@ -18,25 +17,6 @@ from .pose import PoseEstimate
 
 POLICIES = ("nearest", "leftmost", "highest-score")
 
-#: Instances whose base y differ by less than this (chained) stand in one column, one behind the other: the index
-#: counts them near to far, since the survey's few-mm position errors would otherwise decide which is "left".
-COLUMN_M = 0.02
-
-
-def base_order(xy: np.ndarray, column_m: float = COLUMN_M) -> list[int]:
-    """Indices of base-frame positions (N, 2) left to right as seen from behind the robot looking along +x
-    (decreasing y); positions less than column_m apart across, chained, form a column counted near to far
-    (increasing x)."""
-    xy = np.asarray(xy, float).reshape(-1, 2)
-    out: list[int] = []
-    column: list[int] = []
-    for i in sorted(range(len(xy)), key=lambda k: -xy[k, 1]):
-        if column and xy[column[-1], 1] - xy[i, 1] >= column_m:
-            out += sorted(column, key=lambda k: xy[k, 0])
-            column = []
-        column.append(i)
-    return out + sorted(column, key=lambda k: xy[k, 0])
-
 
 @dataclass
 class Candidate:
@@ -45,7 +25,7 @@ class Candidate:
     instance: Instance
     pose: PoseEstimate
     T_base_object: np.ndarray | None = None
-    order_xy: np.ndarray | None = None  # base-frame xy to order by (`base_order`; the survey's); else the image column
+    order_u: float | None = None  # left-to-right key (the survey's: -y in the base frame; default: centroid column)
 
     @property
     def centroid_uv(self) -> np.ndarray:
@@ -54,8 +34,8 @@ class Candidate:
 
     @property
     def u(self) -> float:
-        """The image column of its keypoints (the order without base-frame positions)."""
-        return float(self.centroid_uv[0])
+        """The column this instance is ordered by."""
+        return float(self.centroid_uv[0]) if self.order_u is None else float(self.order_u)
 
 
 def parse_policy(text: str | int) -> str | int:
@@ -77,11 +57,8 @@ def parse_policy(text: str | int) -> str | int:
 
 
 def left_to_right(candidates: list[Candidate]) -> list[int]:
-    """Indices of the candidates with a valid pose, left to right: by `base_order` when all have `order_xy`,
-    else by image column (`Candidate.u`)."""
+    """Indices of the candidates with a valid pose, left to right (by `Candidate.u`)."""
     valid = [i for i, c in enumerate(candidates) if c.pose.ok and c.instance.keypoints]
-    if valid and all(candidates[i].order_xy is not None for i in valid):
-        return [valid[k] for k in base_order(np.array([candidates[i].order_xy for i in valid]))]
     return sorted(valid, key=lambda i: candidates[i].u)
 
 

@@ -22,7 +22,7 @@ from .errors import RobotError
 from .multiview_pose import MultiViewPose, Sighting, fit_instances, viewpoints
 from .pbvs import look_at
 from .pose import MIN_POINTS, PoseEstimate
-from .select import Candidate, base_order
+from .select import Candidate
 
 Reach = Callable[[np.ndarray], "np.ndarray | None"]  # T_base_camera -> joints that put the camera there, or None
 
@@ -418,9 +418,8 @@ def drop_overlapping(found: list[Found], size: np.ndarray, max_overlap: float = 
 
 
 def order_left_to_right(found: list[Found]) -> list[Found]:
-    """Left to right as seen from behind the robot looking along base +x (robot.select.base_order: decreasing base
-    y, a column of instances one behind the other near to far)."""
-    return [found[k] for k in base_order(np.array([f.cand.T_base_object[:2, 3] for f in found]).reshape(-1, 2))]
+    """Left to right as seen from behind the robot looking along base +x: decreasing base y (ties by x)."""
+    return sorted(found, key=lambda f: (-float(f.cand.T_base_object[1, 3]), float(f.cand.T_base_object[0, 3])))
 
 
 # --- the survey itself ---------------------------------------------------------------------------------------------

@@ -45,14 +45,3 @@ def test_no_valid_pose():
         select_instance([CANDS[3]], "nearest")
     with pytest.raises(RobotError, match="no instance"):
         select_instance([], "leftmost")
-
-
-def test_base_order_counts_columns_near_to_far():
-    from robot.select import COLUMN_M, base_order
-
-    xy = np.array([[0.5, -0.2], [0.4, 0.1], [0.6, 0.1 - 0.5 * COLUMN_M], [0.3, 0.1 - 0.9 * COLUMN_M],
-                   [0.5, 0.3]])
-    assert base_order(xy) == [4, 3, 1, 2, 0]  # left first; the chained column at y ~ 0.1 near to far
-    assert base_order(xy[[0, 4]]) == [1, 0] and base_order(np.zeros((0, 2))) == []
-    cands = [Candidate(c.instance, c.pose, order_xy=p) for c, p in zip(CANDS[:3], xy[:3])]
-    assert left_to_right(cands) == [k for k in base_order(xy[:3]) if cands[k].pose.ok]

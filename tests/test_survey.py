@@ -312,10 +312,8 @@ def test_a_spot_never_posed_is_unresolved_and_warns_an_index_pick_to_its_right()
     assert PickRun._index_warning(run, left, res) is None  # nothing unposed to its left: the count holds
 
 
-def test_instances_one_behind_the_other_count_near_to_far_and_the_column_edge_warns():
-    """Drill seed 1020's four drills: three stand within 17 mm across, 30 cm apart along x. They form one column,
-    counted near to far, so the survey's mm errors across no longer swap them; only an instance near the 2 cm edge
-    of a column gets the warning."""
+def test_an_index_whose_neighbour_stands_behind_it_is_a_tie():
+    """Two drills 3 mm apart across (one behind the other): the survey's mm errors can swap them, so the pick warns."""
     from types import SimpleNamespace
 
     from robot.pick import PickRun
@@ -323,18 +321,13 @@ def test_instances_one_behind_the_other_count_near_to_far_and_the_column_edge_wa
     def at(x, y):
         T = np.eye(4)
         T[:2, 3] = x, y
-        return SimpleNamespace(cand=SimpleNamespace(T_base_object=T), T_base_object=T)
+        return SimpleNamespace(T_base_object=T)
 
-    drills = [at(0.46, 0.013), at(0.63, -0.004), at(0.45, 0.24), at(0.32, -0.001)]
-    ordered = order_left_to_right(drills)
-    assert [round(f.T_base_object[0, 3], 2) for f in ordered] == [0.45, 0.32, 0.46, 0.63]
-    jittered = order_left_to_right([at(0.46, 0.009), at(0.63, 0.004), at(0.45, 0.244), at(0.32, -0.004)])
-    assert [round(f.T_base_object[0, 3], 2) for f in jittered] == [0.45, 0.32, 0.46, 0.63]  # 5 mm errors: same
-    run = SimpleNamespace(policy=2, TIE_M=PickRun.TIE_M)
-    assert PickRun._tie_warning(run, ordered[2], ordered) is None  # inside the column: near to far holds
-    edge = [at(0.45, 0.10), at(0.50, 0.081)]  # 19 mm across: one column or two is a tie
+    ordered = [at(0.45, 0.24), at(0.46, 0.013), at(0.32, -0.001), at(0.63, -0.004)]
+    run = SimpleNamespace(policy=3, TIE_M=PickRun.TIE_M)
+    assert "instance index 3 is a tie with index 2: they stand 3 mm apart" in PickRun._tie_warning(run, ordered[3], ordered)
     run.policy = 1
-    assert "may be off by one: two instances stand 19 mm apart across" in PickRun._tie_warning(run, edge[1], edge)
+    assert PickRun._tie_warning(run, ordered[1], ordered) is None  # 14 mm from the next: the order holds
 
 
 def test_merge_joins_a_long_objects_estimates_along_its_length_but_not_touching_neighbours():
