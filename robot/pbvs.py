@@ -448,17 +448,14 @@ class PBVSPicker:
         self.move_frame(T_pre, "tcp", "the pre-grasp pose")
         self.move_tcp_guarded(T_press, self.cfg.approach_speed)
         short = float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))
-        if short > self.cfg.blocked_m:
-            self.backend.gripper_close()
-            if not self.backend.gripper_grasped():
-                self.backend.gripper_open()
-                self.log(f"the approach stopped {100 * short:.1f} cm short of the grasp with nothing held: the arm "
-                         "rests on something there; backing off without pushing it")
-                self.move_tcp_linear(T_pre, self.cfg.approach_speed)
-                return False, 0.0, (f"the approach was blocked {100 * short:.1f} cm short of the grasp: something "
-                                    "stands where the arm must go (the arm stopped on it and backed off)")
-        else:
-            self.backend.gripper_close()
+        self.backend.gripper_close()
+        if short > self.cfg.blocked_m and not self.backend.gripper_grasped():
+            self.backend.gripper_open()
+            self.log(f"the approach stopped {100 * short:.1f} cm short of the grasp with nothing held: the arm rests "
+                     "on something there; backing off without pushing it")
+            self.move_tcp_linear(T_pre, self.cfg.approach_speed)
+            return False, 0.0, (f"the approach was blocked {100 * short:.1f} cm short of the grasp: something stands "
+                                "where the arm must go (the arm stopped on it and backed off)")
         z0 = self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3]
         T_up = T_press.copy()  # straight up from the commanded press pose (also meaningful in a dry run)
         T_up[2, 3] += self.cfg.lift_m
