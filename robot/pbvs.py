@@ -42,6 +42,10 @@ class PBVSConfig:
     # with nothing held, it met something else than the target (whose card knows no other object): it backs off.
     stop_lag_m: float = 0.006
     blocked_m: float = 0.02
+    # Stopped there, the descent goes on once more and may nudge what it met, up to this lag (a bounded push: the
+    # sim's servo force at 3 cm; a real UR's toolContact stops it again at once): a wrist grazing a neighbour still
+    # gets down, an arm resting on a 22 cm extinguisher does not and backs off.
+    nudge_lag_m: float = 0.03
     push_m: float = 0.004
     lift_m: float = 0.15
     hold_s: float = 1.0
@@ -356,10 +360,11 @@ class PBVSPicker:
         T_tool0 = T_base_tcp @ np.linalg.inv(self.kin.frame_offset("tcp"))
         self.backend.move_linear(T_tool0, speed, self.cfg.linear_accel)
 
-    def move_tcp_guarded(self, T_base_tcp: np.ndarray, speed: float) -> bool:
+    def move_tcp_guarded(self, T_base_tcp: np.ndarray, speed: float, stop_lag_m: float | None = None) -> bool:
         """Straight-line move of the TCP that stops where the arm meets something (`PBVSConfig.stop_lag_m`)."""
         T_tool0 = T_base_tcp @ np.linalg.inv(self.kin.frame_offset("tcp"))
-        return self.backend.move_linear_guarded(T_tool0, speed, self.cfg.linear_accel, self.cfg.stop_lag_m)
+        lag = self.cfg.stop_lag_m if stop_lag_m is None else stop_lag_m
+        return self.backend.move_linear_guarded(T_tool0, speed, self.cfg.linear_accel, lag)
 
     def hold(self, seconds: float, dt: float = 0.02) -> None:
         """Keep the current joints for a while (servo in place for seconds / dt steps of dt each)."""
@@ -435,8 +440,9 @@ class PBVSPicker:
 
     def grasp_and_lift(self, T_base_object: np.ndarray) -> tuple[bool, float, str]:
         """Approach along the grasp axis, grasp, lift straight up, hold; returns (held, lift in m, reason). The
-        descent stops where the arm meets something (`PBVSConfig.stop_lag_m`) rather than push it aside: short of
-        the grasp by more than `blocked_m` it is on the target only if the suction holds there; else it backs off."""
+        descent stops where the arm meets something (`PBVSConfig.stop_lag_m`), goes on once with a bounded push
+        (`nudge_lag_m`), and still more than `blocked_m` short of the grasp with the suction holding nothing, backs
+        off rather than push what it rests on aside."""
         T_grasp = self.grasp_tcp_pose(T_base_object)
         approach = T_grasp[:3, 2]
         T_pre = T_grasp.copy()
@@ -446,8 +452,14 @@ class PBVSPicker:
         self.backend.gripper_open()
         self.on_phase("grasp", "approach")
         self.move_frame(T_pre, "tcp", "the pre-grasp pose")
-        self.move_tcp_guarded(T_press, self.cfg.approach_speed)
-        short = float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))
+        def short_of_press() -> float:
+            return float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))
+
+        if not self.move_tcp_guarded(T_press, self.cfg.approach_speed) and short_of_press() > self.cfg.blocked_m:
+            self.log(f"the approach met something {100 * short_of_press():.1f} cm short of the grasp: going on with "
+                     "a bounded push")
+            self.move_tcp_guarded(T_press, self.cfg.approach_speed, self.cfg.nudge_lag_m)
+        short = short_of_press()
         self.backend.gripper_close()
         if short > self.cfg.blocked_m and not self.backend.gripper_grasped():
             self.backend.gripper_open()

@@ -1,5 +1,5 @@
 """The grasp's descent stops where the arm meets something: on the target (the suction holds) it grasps and lifts;
-on anything else it backs off to the pre-grasp pose with nothing lifted and says the way was blocked (a fake arm
+on anything else, once a bounded push gets no further, it backs off to the pre-grasp pose with nothing lifted and says the way was blocked (a fake arm
 whose guarded line stops at a given height, Pinocchio FK)."""
 from types import SimpleNamespace
 
@@ -88,6 +88,6 @@ def test_the_descent_grasps_on_the_target_and_backs_off_elsewhere(kin_ctrl, stop
         assert kinds[-1] == "linear" and lifted > 0.1 and reason == ""
         return
     assert "blocked 4.9 cm short of the grasp" in reason and lifted == 0.0  # press pose 0.036 m, stopped at 0.085
-    assert kinds[-2:] == ["guarded", "linear"]  # stopped on the way down, then straight back up
+    assert kinds[-3:] == ["guarded", "guarded", "linear"]  # stopped, a bounded push stopped too, straight back up
     assert arm.log[-1][1] == pytest.approx(0.04 + cfg.pregrasp_m, abs=2e-3)  # at the pre-grasp pose again
     assert not arm.suction  # the suction let go before backing off
