@@ -244,21 +244,23 @@ class SafeBackend(RobotBackend):
         self._servo_q = None
         self.inner.move_joints(q, speed, accel)
 
-    def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
-        """Straight-line move after the box check of the target (the box is convex, so the line stays inside)."""
+    def _line(self, T_base_tool: np.ndarray, speed: float, accel: float) -> tuple[float, float]:
+        """The box check of a straight line's target (the box is convex, so the line stays inside) and its speeds
+        clamped to the limits."""
         check_pose(T_base_tool, self.limits)
         speed = _clamp(speed, self.limits.max_tcp_speed, "TCP speed (m/s)", self._warned)
         accel = _clamp(accel, self.limits.max_tcp_accel, "TCP acceleration (m/s^2)", self._warned)
         self._servo_q = None
-        self.inner.move_linear(np.asarray(T_base_tool, float), speed, accel)
+        return speed, accel
+
+    def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
+        """Straight-line move after the box check of the target and the speed limits (`_line`)."""
+        self.inner.move_linear(np.asarray(T_base_tool, float), *self._line(T_base_tool, speed, accel))
 
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:
         """The guarded straight-line move after the same checks as move_linear."""
-        check_pose(T_base_tool, self.limits)
-        speed = _clamp(speed, self.limits.max_tcp_speed, "TCP speed (m/s)", self._warned)
-        accel = _clamp(accel, self.limits.max_tcp_accel, "TCP acceleration (m/s^2)", self._warned)
-        self._servo_q = None
+        speed, accel = self._line(T_base_tool, speed, accel)
         return bool(self.inner.move_linear_guarded(np.asarray(T_base_tool, float), speed, accel, stop_lag_m))
 
     def servo_joints(self, q: np.ndarray, dt: float) -> None:
