@@ -63,14 +63,21 @@ class Support:
     T_object_camera: np.ndarray  # the support camera in the object frame (the view the robot servos to)
 
 
-def render_support(name: str, width: int = 640, height: int = 480) -> Support:
-    """Render the canonical support view of an object (clean background) and its ground-truth keypoints."""
+#: Azimuths (degrees, about the object's z, from the canonical support view) of the side views the sim pick also
+#: learns: a survey sees the objects from every side, and one view's prototypes carry 30-45 deg at best.
+SIDE_VIEW_AZIMUTHS: tuple[float, ...] = (90.0, -90.0)
+
+
+def render_support(name: str, width: int = 640, height: int = 480, azimuth_offset: float = 0.0) -> Support:
+    """Render the canonical support view of an object (clean background) and its ground-truth keypoints; with
+    `azimuth_offset`, the same view turned by that many degrees about the object's vertical axis."""
     from sim_scenes.render import Renderer, project_keypoints
-    from sim_scenes.scene import SceneConfig, build_scene, support_camera_pose
+    from sim_scenes.scene import SceneConfig, build_scene, support_pose, support_view
 
     scene = build_scene(SceneConfig(object=name, n_instances=1, support=True, with_robot=False))
     scene.settle()
-    scene.set_survey_camera(support_camera_pose(scene))
+    az, el = support_view(scene.object_model)
+    scene.set_survey_camera(support_pose(scene, az + azimuth_offset, el))
     with Renderer(scene, width, height) as r:
         rgb = r.rgb("survey")
         kp = project_keypoints(scene, "survey", width, height, renderer=r)[0]
@@ -79,17 +86,19 @@ def render_support(name: str, width: int = 640, height: int = 480) -> Support:
                    list(scene.object_model.keypoint_names), T_object_camera)
 
 
-def learn_cached(okp, name: str, log=None):
+def learn_cached(okp, name: str, log=None, side_views: tuple[float, ...] = SIDE_VIEW_AZIMUTHS):
     """(Prototypes, Support) of a sim object for this model's backbone; prototypes learned once and cached, keyed by
-    the support image, keypoints, model settings, support views and search margin. The support is learned turned by
-    anyokp.views.SURVEY_ROTATIONS unless the model names its own rotations (objects lie turned on the table)."""
+    the support images, keypoints, model settings, support views and search margin. The canonical support view is
+    learned with the views turned about the object's axis by `side_views` (each with the keypoints it shows), all
+    turned in-plane by anyokp.views.SURVEY_ROTATIONS unless the model names its own rotations (objects lie turned on
+    the table). The returned Support is the canonical view (the one the robot servos to)."""
     import copy
 
     from anyokp import Prototypes
     from anyokp.cli_io import log as stderr_log
     from anyokp.fileio import atomic_write_image, atomic_write_json
     from anyokp.pipeline import SEARCH_MARGIN
-    from anyokp.views import SURVEY_ROTATIONS, normalise_rotations
+    from anyokp.views import SURVEY_ROTATIONS, SupportView, normalise_rotations
     from sim_scenes.objects import write_card
 
     log = log or stderr_log
@@ -97,8 +106,13 @@ def learn_cached(okp, name: str, log=None):
         okp = copy.copy(okp)  # the caller's model keeps its settings; detection reads the views from the prototypes
         okp.rotations = normalise_rotations(SURVEY_ROTATIONS)
     sup = render_support(name)
-    key = hashlib.sha1(sup.rgb.tobytes() + sup.keypoints.tobytes() + repr(okp.settings()).encode()
-                       + repr(okp.rotations).encode() + repr(SEARCH_MARGIN).encode()).hexdigest()[:10]
+    sides = [render_support(name, azimuth_offset=a) for a in side_views]
+    views = [SupportView(sup.rgb, sup.keypoints, sup.names)]
+    views += [SupportView(s.rgb, {n: s.keypoints[i] for i, n in enumerate(s.names) if s.visible[i]})
+              for s in sides if s.visible.sum() >= 2]
+    key = hashlib.sha1(b"".join(v.rgb.tobytes() + repr(v.keypoints).encode() for v in views)
+                       + repr(okp.settings()).encode() + repr(okp.rotations).encode()
+                       + repr(SEARCH_MARGIN).encode()).hexdigest()[:10]
     stem = f"{name}_{okp.backbone.name}_{key}"
     d = cache_dir()
     path = d / f"{stem}.okp"
@@ -110,14 +124,14 @@ def learn_cached(okp, name: str, log=None):
             return protos, sup
         except Exception as e:  # a damaged cache entry is rebuilt
             log(f"prototypes: cache entry unusable ({e}); learning again")
-    protos = okp.learn(sup.rgb, sup.keypoints, names=sup.names)
+    protos = okp.learn_views(views)
     protos.save(path)
     atomic_write_image(d / f"{stem}_support.png", sup.rgb)
     atomic_write_json(d / f"{stem}_support.json", {"names": sup.names, "keypoints": sup.keypoints.tolist()})
     write_card(object_model(name), d / f"{name}.yaml", prototypes=path.name, support_image=f"{stem}_support.png",
                support_keypoints=f"{stem}_support.json")
     log(f"prototypes: learned from the support view ({int(sup.visible.sum())}/{len(sup.visible)} keypoints "
-        f"visible), turned by {', '.join(f'{a:g}' for a in okp.rotations)} deg -> {path}")
+        f"visible) and {len(views) - 1} side view(s) at {', '.join(f'{a:g}' for a in side_views)} deg, turned by {', '.join(f'{a:g}' for a in okp.rotations)} deg -> {path}")
     return protos, sup
 
 

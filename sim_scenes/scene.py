@@ -720,7 +720,7 @@ def _search_support_view(obj: Any) -> tuple[float, float]:
                 az = float(az) % 360.0
                 if (az, el) in scores:
                     continue
-                scene.set_survey_camera(_support_pose(scene, az, el))
+                scene.set_survey_camera(support_pose(scene, az, el))
                 kps = project_keypoints(scene, "survey", w, h, renderer=r, window=0)[0]
                 uv = kps["uv"][kps["visible"]]
                 spread = 0.0
@@ -743,7 +743,8 @@ def _yaw_of(T: np.ndarray) -> float:
     return math.atan2(T[1, 0], T[0, 0])
 
 
-def _support_pose(scene: "Scene", az_obj_deg: float, el_deg: float, fill: float = 0.75) -> np.ndarray:
+def support_pose(scene: "Scene", az_obj_deg: float, el_deg: float, fill: float = 0.75) -> np.ndarray:
+    """OpenCV camera pose (world) looking at instance 0 from azimuth `az_obj_deg` (object frame) and `el_deg`."""
     obj = scene.object_model
     T_obj = scene.instance_pose(0)
     centre = T_obj[:3, 3] + np.array([0.0, 0.0, 0.5 * float(np.asarray(obj.size, float)[2])])
@@ -757,7 +758,7 @@ def support_camera_pose(scene: "Scene", fill: float = 0.75) -> np.ndarray:
     `fill`: the fraction of the image height the object's bounding sphere spans (the view's direction is the same).
     """
     az, el = support_view(scene.object_model)
-    return _support_pose(scene, az, el, fill)
+    return support_pose(scene, az, el, fill)
 
 
 def support_distance(obj_model: Any, fill: float = 0.75) -> float:
