@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +35,8 @@ class ObjectCard:
     support_keypoints: Path | None = None
     path: Path | None = None
     view_pose: np.ndarray | None = None  # 4x4 camera pose in the object frame the servo looks from (the support view)
+    #: other 4x4 TCP poses at grasp (object frame), in the order to try them when the way down to the grasp is blocked
+    grasp_alternatives: list[np.ndarray] = field(default_factory=list)
 
 
 def read_mapping(path: Path, what: str) -> dict:
@@ -121,10 +123,18 @@ def card_from_dict(data: dict, folder: Path, where: str = "object card") -> Obje
     if mass is not None and (not isinstance(mass, (int, float)) or mass <= 0):
         raise RobotError(f"{where}: 'mass' must be a positive number of kg")
     view = pose_from_dict(data["view_pose"], "view_pose", where) if data.get("view_pose") is not None else None
+    alts = data.get("grasp_alternatives") or []
+    if not isinstance(alts, list):
+        raise RobotError(f"{where}: 'grasp_alternatives' must be a list of poses like 'grasp'")
+    alternatives = [pose_from_dict(a, f"grasp_alternatives[{i}]", where) for i, a in enumerate(alts)]
+    for i, T in enumerate(alternatives):
+        if float(T[:3, 2] @ grasp[:3, 2]) < np.cos(np.radians(30)):
+            raise RobotError(f"{where}: 'grasp_alternatives[{i}]' approaches more than 30 deg off the grasp's "
+                             "approach axis: give poses on the same face, z into the object")
     return ObjectCard(str(data["name"]), list(names), kp, grasp, axis / np.linalg.norm(axis), size,
                       None if mass is None else float(mass), _opt_path(data, "prototypes", folder),
                       _opt_path(data, "support_image", folder), _opt_path(data, "support_keypoints", folder),
-                      view_pose=view)
+                      view_pose=view, grasp_alternatives=alternatives)
 
 
 def load_card(path: str | os.PathLike, need_prototypes: bool = False) -> ObjectCard:

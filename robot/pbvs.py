@@ -203,9 +203,10 @@ class PBVSPicker:
             out.append(look_at(eye, centre))
         return out
 
-    def grasp_tcp_pose(self, T_base_object: np.ndarray) -> np.ndarray:
-        """TCP pose at grasp in the base frame; with free_yaw, rotated about the approach axis to the current yaw."""
-        T = T_base_object @ self.card.grasp_pose
+    def grasp_tcp_pose(self, T_base_object: np.ndarray, grasp_pose: np.ndarray | None = None) -> np.ndarray:
+        """TCP pose at grasp in the base frame (the card's grasp, or `grasp_pose` in the object frame); with
+        free_yaw, rotated about the approach axis to the current yaw."""
+        T = T_base_object @ (self.card.grasp_pose if grasp_pose is None else grasp_pose)
         if self.cfg.free_yaw:
             x_now = self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 0]
             z = T[:3, 2]
@@ -442,32 +443,21 @@ class PBVSPicker:
         """Approach along the grasp axis, grasp, lift straight up, hold; returns (held, lift in m, reason). The
         descent stops where the arm meets something (`PBVSConfig.stop_lag_m`), goes on once with a bounded push
         (`nudge_lag_m`), and still more than `blocked_m` short of the grasp with the suction holding nothing, backs
-        off rather than push what it rests on aside."""
-        T_grasp = self.grasp_tcp_pose(T_base_object)
-        approach = T_grasp[:3, 2]
-        T_pre = T_grasp.copy()
-        T_pre[:3, 3] -= approach * self.cfg.pregrasp_m
-        T_press = T_grasp.copy()
-        T_press[:3, 3] += approach * self.cfg.push_m
-        self.backend.gripper_open()
-        self.on_phase("grasp", "approach")
-        self.move_frame(T_pre, "tcp", "the pre-grasp pose")
-        def short_of_press() -> float:
-            return float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))
-
-        if not self.move_tcp_guarded(T_press, self.cfg.approach_speed) and short_of_press() > self.cfg.blocked_m:
-            self.log(f"the approach met something {100 * short_of_press():.1f} cm short of the grasp: going on with "
-                     "a bounded push")
-            self.move_tcp_guarded(T_press, self.cfg.approach_speed, self.cfg.nudge_lag_m)
-        short = short_of_press()
-        self.backend.gripper_close()
-        if short > self.cfg.blocked_m and not self.backend.gripper_grasped():
-            self.backend.gripper_open()
-            self.log(f"the approach stopped {100 * short:.1f} cm short of the grasp with nothing held: the arm rests "
-                     "on something there; backing off without pushing it")
-            self.move_tcp_linear(T_pre, self.cfg.approach_speed)
-            return False, 0.0, (f"the approach was blocked {100 * short:.1f} cm short of the grasp: something stands "
-                                "where the arm must go (the arm stopped on it and backed off)")
+        off rather than push what it rests on aside, then tries the card's grasp alternatives (farthest from the
+        base first: what stops the arm stands under its forearm, between the base and the grasp)."""
+        grasps = [self.card.grasp_pose] + sorted(
+            getattr(self.card, "grasp_alternatives", []) or [],
+            key=lambda G: -float(np.linalg.norm((T_base_object @ G)[:2, 3])))
+        for i, G in enumerate(grasps):
+            if i:
+                d = np.linalg.norm(G[:3, 3] - self.card.grasp_pose[:3, 3])
+                self.log(f"trying the card's grasp alternative {i} of {len(grasps) - 1}, {100 * d:.1f} cm from the "
+                         "grasp on the same face")
+            T_press, blocked = self._descend(T_base_object, G, push=i == 0)
+            if blocked is None:
+                break
+            if i == len(grasps) - 1:
+                return False, 0.0, blocked
         z0 = self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3]
         T_up = T_press.copy()  # straight up from the commanded press pose (also meaningful in a dry run)
         T_up[2, 3] += self.cfg.lift_m
@@ -481,6 +471,41 @@ class PBVSPicker:
         if lifted < 0.1:
             return False, lifted, f"the lift reached only {100 * lifted:.1f} cm"
         return True, lifted, ""
+
+    def _descend(self, T_base_object: np.ndarray, grasp_pose: np.ndarray, push: bool = True
+                 ) -> tuple[np.ndarray, str | None]:
+        """Down to one grasp pose (object frame) through its pre-grasp, guarded, suction on: (the commanded press
+        pose, None) when it got there or the suction holds, else (it, why) after backing off to the pre-grasp.
+        `push`: after a first stop, go on once with the bounded push (an alternative does not: what stopped the
+        first descent was pushed once already)."""
+        T_grasp = self.grasp_tcp_pose(T_base_object, grasp_pose)
+        approach = T_grasp[:3, 2]
+        T_pre = T_grasp.copy()
+        T_pre[:3, 3] -= approach * self.cfg.pregrasp_m
+        T_press = T_grasp.copy()
+        T_press[:3, 3] += approach * self.cfg.push_m
+        self.backend.gripper_open()
+        self.on_phase("grasp", "approach")
+        self.move_frame(T_pre, "tcp", "the pre-grasp pose")
+
+        def short_of_press() -> float:
+            return float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))
+
+        if (not self.move_tcp_guarded(T_press, self.cfg.approach_speed) and short_of_press() > self.cfg.blocked_m
+                and push):
+            self.log(f"the approach met something {100 * short_of_press():.1f} cm short of the grasp: going on with "
+                     "a bounded push")
+            self.move_tcp_guarded(T_press, self.cfg.approach_speed, self.cfg.nudge_lag_m)
+        short = short_of_press()
+        self.backend.gripper_close()
+        if short > self.cfg.blocked_m and not self.backend.gripper_grasped():
+            self.backend.gripper_open()
+            self.log(f"the approach stopped {100 * short:.1f} cm short of the grasp with nothing held: the arm rests "
+                     "on something there; backing off without pushing it")
+            self.move_tcp_linear(T_pre, self.cfg.approach_speed)
+            return T_press, (f"the approach was blocked {100 * short:.1f} cm short of the grasp: something stands "
+                             "where the arm must go (the arm stopped on it and backed off)")
+        return T_press, None
 
     def pick(self, T_base_object: np.ndarray, perceive: Perceive) -> PickOutcome:
         """Refine the estimate by servoing, then grasp and lift; RobotError for unreachable or lost targets."""

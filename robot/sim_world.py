@@ -49,7 +49,8 @@ def card_from_model(model) -> ObjectCard:
     """The robot's card for a sim object model (same fields as the YAML card)."""
     return ObjectCard(model.name, list(model.keypoint_names), np.asarray(model.keypoints_3d, float),
                       np.asarray(model.grasp_pose, float), np.asarray(model.approach_axis, float),
-                      np.asarray(model.size, float), float(model.mass))
+                      np.asarray(model.size, float), float(model.mass),
+                      grasp_alternatives=[np.asarray(T, float) for T in model.grasp_alternatives])
 
 
 @dataclass

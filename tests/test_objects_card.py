@@ -43,6 +43,9 @@ def test_valid_card(tmp_path):
     ({"approach_axis": [0, 0, -2]}, "unit vector"),
     ({"keypoints_3d": [[0, 0]] * 5}, "shape"),
     ({"size": [0.1, -0.1, 0.1]}, "positive"),
+    ({"grasp_alternatives": {"position": [0, 0, 0.2]}}, "must be a list of poses"),
+    ({"grasp_alternatives": [{"position": [0, 0, 0.2]}]}, r"grasp_alternatives\[0\]' needs 'position'"),
+    ({"grasp_alternatives": [{"position": [0, 0, 0.2], "quaternion": [0, 0, 0, 1]}]}, "30 deg off"),
 ])
 def test_invalid_cards(tmp_path, change, match):
     card = dict(CARD, **change)
@@ -50,6 +53,29 @@ def test_invalid_cards(tmp_path, change, match):
         del card["grasp"]
     with pytest.raises(RobotError, match=match):
         load_card(_write(tmp_path, card))
+
+
+def test_grasp_alternatives_load_in_order(tmp_path):
+    alts = [{"position": [0.05, 0.0, 0.2], "quaternion": [1.0, 0.0, 0.0, 0.0]},
+            {"matrix": [[1, 0, 0, -0.04], [0, -1, 0, 0], [0, 0, -1, 0.2], [0, 0, 0, 1]]}]
+    c = load_card(_write(tmp_path, dict(CARD, grasp_alternatives=alts)))
+    assert [round(float(T[0, 3]), 3) for T in c.grasp_alternatives] == [0.05, -0.04]
+    assert load_card(_write(tmp_path, CARD)).grasp_alternatives == []
+
+
+def test_sim_cards_carry_the_grasp_faces_far_ends(tmp_path):
+    """The sim's cards list the grasp face's far ends (>= 2 cm from the grasp, farthest first) and load them back."""
+    from robot.sim_world import object_model
+    from sim_scenes.objects import write_card
+
+    m = object_model("screwdriver")
+    c = load_card(write_card(m, tmp_path / "screwdriver.yaml"))
+    assert len(c.grasp_alternatives) == len(m.grasp_alternatives) >= 1
+    for T, T_model in zip(c.grasp_alternatives, m.grasp_alternatives):
+        np.testing.assert_allclose(T, T_model, atol=1e-9)
+        assert np.linalg.norm(T[:3, 3] - c.grasp_pose[:3, 3]) >= 0.02 and np.allclose(T[:3, :3], c.grasp_pose[:3, :3])
+    d = [np.linalg.norm(T[:3, 3] - c.grasp_pose[:3, 3]) for T in c.grasp_alternatives]
+    assert d == sorted(d, reverse=True)
 
 
 def test_missing_prototypes_when_needed(tmp_path):

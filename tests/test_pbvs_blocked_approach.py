@@ -15,9 +15,11 @@ from robot.pbvs import PBVSConfig, PBVSPicker
 class StopArm(KinematicArm):
     """Joint moves jump; linear moves solve IK; a guarded line stops where the TCP would pass below `stop_z`."""
 
-    def __init__(self, kin, ctrl, q, stop_z=None, holds=False):
+    def __init__(self, kin, ctrl, q, stop_z=None, holds=False, blocked_near=None):
         self.kin, self.ctrl, self.q = kin, ctrl, np.array(q, float)
         self.stop_z, self.holds, self.suction = stop_z, holds, False
+        self.blocked_near = blocked_near  # (x, y): only descents ending within 2 cm of it are stopped
+        self.stopped = False
         self.log = []  # (kind, TCP z after the move)
 
     def _go(self, T_tool0):
@@ -37,17 +39,21 @@ class StopArm(KinematicArm):
         T = np.asarray(T, float)
         tcp_offset = self.kin.frame_offset("tcp")
         z_goal = (T @ tcp_offset)[2, 3]
-        stopped = self.stop_z is not None and z_goal < self.stop_z
+        xy_goal = (T @ tcp_offset)[:2, 3]
+        stopped = self.stop_z is not None and z_goal < self.stop_z and (
+            self.blocked_near is None or np.linalg.norm(xy_goal - np.asarray(self.blocked_near)) < 0.02)
         if stopped:
             T = T.copy()
             T[2, 3] += self.stop_z - z_goal
         self._go(T)
         self.log.append(("guarded", self.kin.fk(self.q, "tcp")[2, 3]))
+        self.stopped = stopped
         return not stopped
 
     def gripper_open(self): self.suction = False
     def gripper_close(self): self.suction = True
-    def gripper_grasped(self): return self.suction and self.holds
+    def gripper_grasped(self):  # with blocked_near, the pad holds only where it got down to the object
+        return self.suction and self.holds and not (self.blocked_near is not None and self.stopped)
     def camera_frame(self): return np.zeros((480, 640, 3), np.uint8)
     def camera_info(self): ...
 
@@ -60,10 +66,15 @@ def kin_ctrl():
     return kin, Controller(kin)
 
 
-def card():
+def card(alternatives_x=()):
     grasp = np.diag([1.0, -1.0, -1.0, 1.0])  # TCP z into the object: down
     grasp[2, 3] = 0.04
-    return SimpleNamespace(size=np.array([0.2, 0.07, 0.05]), grasp_pose=grasp)
+    alts = []
+    for x in alternatives_x:
+        a = grasp.copy()
+        a[0, 3] = x
+        alts.append(a)
+    return SimpleNamespace(size=np.array([0.2, 0.07, 0.05]), grasp_pose=grasp, grasp_alternatives=alts)
 
 
 def object_at(x, y):
@@ -91,3 +102,30 @@ def test_the_descent_grasps_on_the_target_and_backs_off_elsewhere(kin_ctrl, stop
     assert kinds[-3:] == ["guarded", "guarded", "linear"]  # stopped, a bounded push stopped too, straight back up
     assert arm.log[-1][1] == pytest.approx(0.04 + cfg.pregrasp_m, abs=2e-3)  # at the pre-grasp pose again
     assert not arm.suction  # the suction let go before backing off
+
+
+def test_a_blocked_descent_tries_the_cards_alternatives_farthest_from_the_base_first(kin_ctrl):
+    """Blocked over the grasp (x 0.45), the pick backs off and goes down at the card's alternative farthest from the
+    base (x 0.51, before 0.41), without the bounded push, and grasps there."""
+    kin, ctrl = kin_ctrl
+    arm = StopArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]), stop_z=0.085, holds=True,
+                  blocked_near=(0.45, 0.1))
+    logs = []
+    picker = PBVSPicker(arm, ctrl, card(alternatives_x=(-0.04, 0.06)), PBVSConfig(free_yaw=False), log=logs.append)
+    held, lifted, reason = picker.grasp_and_lift(object_at(0.45, 0.1))
+    assert held and lifted > 0.1 and reason == ""
+    kinds = [k for k, _ in arm.log]
+    assert kinds.count("guarded") == 3  # stopped, pushed once, then the alternative's single descent
+    assert any("alternative 1 of 2, 6.0 cm" in m for m in logs)
+    np.testing.assert_allclose(kin.fk(arm.q, "tcp")[:2, 3], [0.51, 0.1], atol=2e-3)
+
+
+def test_when_every_grasp_is_blocked_the_pick_backs_off_with_the_reason(kin_ctrl):
+    kin, ctrl = kin_ctrl
+    arm = StopArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]), stop_z=0.085, holds=False)
+    picker = PBVSPicker(arm, ctrl, card(alternatives_x=(0.06,)), PBVSConfig(free_yaw=False), log=lambda s: None)
+    held, lifted, reason = picker.grasp_and_lift(object_at(0.45, 0.1))
+    assert not held and lifted == 0.0 and "blocked 4.9 cm short" in reason
+    kinds = [k for k, _ in arm.log]
+    assert kinds.count("guarded") == 3 and kinds[-1] == "linear"  # one push in all; back at the pre-grasp height
+    assert not arm.suction

@@ -13,13 +13,16 @@ from .model import ObjectModel
 def card_dict(obj: ObjectModel, prototypes: str | None = None, support_image: str | None = None,
               support_keypoints: str | None = None) -> dict:
     """The card as plain Python data, numbers at full float precision (so a round trip is exact)."""
-    R = obj.grasp_pose[:3, :3]
+    def pose(T) -> dict:
+        return {"position": [float(c) for c in T[:3, 3]],
+                "quaternion": [float(c) for c in Rotation.from_matrix(T[:3, :3]).as_quat()]}
+
     return {
         "name": obj.name,
         "keypoint_names": list(obj.keypoint_names),
         "keypoints_3d": [[float(c) for c in p] for p in obj.keypoints_3d],
-        "grasp": {"position": [float(c) for c in obj.grasp_pose[:3, 3]],
-                  "quaternion": [float(c) for c in Rotation.from_matrix(R).as_quat()]},
+        "grasp": pose(obj.grasp_pose),
+        **({"grasp_alternatives": [pose(T) for T in obj.grasp_alternatives]} if obj.grasp_alternatives else {}),
         "approach_axis": [float(c) for c in obj.approach_axis],
         "size": [float(c) for c in obj.size],
         "mass": float(obj.mass),

@@ -20,6 +20,7 @@ KINDS = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYL
 FRICTION = (1.0, 0.005, 0.0001)   # sliding, torsional, rolling: a rubbery table contact, so objects do not slide away
 PAD_HALF = 0.015                  # half side of the 3x3 cm suction pad: the grasp point keeps it on the face
 TEXTURE_RES = 2000.0              # texels per metre on the object's surfaces (0.5 mm)
+ALT_GRASP_MIN_M = 0.02             # a grasp alternative lies at least this far from the grasp on its face
 GRASP_R = np.diag([1.0, -1.0, -1.0])  # TCP axes in the object frame: z down into the object, x along the object's x
 
 
@@ -126,6 +127,9 @@ class ObjectModel:
     materials: tuple[Material, ...] = field(repr=False, default=())
     painter: Painter | None = field(repr=False, default=None)
     com: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(3))
+    #: other TCP poses on the grasp face (its far ends, >= ALT_GRASP_MIN_M from the grasp), farthest first: where
+    #: the pick may try when something stops the arm on the way down to the grasp
+    grasp_alternatives: tuple[np.ndarray, ...] = field(repr=False, default=())
     _painted: dict | None = field(repr=False, default=None)
 
     def part(self, name: str) -> Part:
@@ -224,8 +228,16 @@ def assemble(name: str, parts: list[Part], materials: list[Material], keypoints:
     grasp = np.eye(4)
     grasp[:3, :3] = GRASP_R
     grasp[:3, 3] = np.round([xy[0], xy[1], gp.pos[2] + gp.size[2]], 6)
+    lo_xy, hi_xy = np.asarray(gp.pos[:2]) - half_xy + PAD_HALF, np.asarray(gp.pos[:2]) + half_xy - PAD_HALF
+    ends = [np.array([x, xy[1]]) for x in (lo_xy[0], hi_xy[0])] + [np.array([xy[0], y]) for y in (lo_xy[1], hi_xy[1])]
+    ends = sorted((e for e in ends if np.linalg.norm(e - xy) >= ALT_GRASP_MIN_M), key=lambda e: -np.linalg.norm(e - xy))
+    alternatives = []
+    for e in ends:
+        a = grasp.copy()
+        a[:2, 3] = np.round(e, 6)
+        alternatives.append(a)
     return ObjectModel(name=name, keypoint_names=[k for k, _ in keypoints],
                        keypoints_3d=np.round([np.asarray(v, float) + shift for _, v in keypoints], 6),
                        grasp_pose=grasp, approach_axis=grasp[:3, 2].copy(), size=np.round(hi - lo, 6),
                        footprint_radius=footprint, mass=round(float(masses.sum()), 6), parts=tuple(parts),
-                       materials=tuple(materials), painter=painter, com=com)
+                       materials=tuple(materials), painter=painter, com=com, grasp_alternatives=tuple(alternatives))
