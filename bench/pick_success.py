@@ -91,7 +91,8 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
         log(f"{obj}{' clutter' if clutter else ''} seed {seed} ({args.instances} inst, {args.distractors} distr, "
             f"policy {pol}): {'ok ' if s['cause'] is None else 'FAIL'} found {gt.get('survey_found', '?')}/"
             f"{gt.get('targets', '?')} (+{gt.get('survey_false', 0)} false), err {gt.get('pose_error_mm', float('nan')):.1f} mm, "
-            f"{s.get('survey', {}).get('views', 0)} views {s.get('survey', {}).get('relooks', 0)} re-looks, "
+            f"{s.get('survey', {}).get('views', 0)} views {s.get('survey', {}).get('relooks', 0)} re-looks "
+            f"({s.get('survey', {}).get('blocked', 0)} blocked on the way down), "
             f"{s.get('survey', {}).get('posed_by_views', 0)} posed by the views together, "
             f"{s.get('wall_time_s', 0):.1f} s wall"
             + ("" if s["cause"] is None else f" ({s['cause']}: {failure_text(s)})"))

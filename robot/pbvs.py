@@ -19,6 +19,10 @@ class TargetLost(RobotError):
     """The target was not re-detected near its estimate (likely a false detection in the first look)."""
 
 
+class WayBlocked(RobotError):
+    """The guarded way down to a pose met something; the arm went back up without reaching it."""
+
+
 Perceive = Callable[[], list[np.ndarray]]  # T_base_object (4x4) of every instance with a valid pose in view now
 
 
@@ -74,6 +78,9 @@ class PBVSConfig:
     joint_accel: float = 2.0
     linear_speed: float = 0.15
     approach_speed: float = 0.05
+    #: the guarded way down to a viewing pose: faster, the sim's position servos lag 6 mm (stop_lag_m) in free
+    #: motion in some view configurations, which reads as contact
+    view_descent_speed: float = 0.08
     linear_accel: float = 0.5
 
 
@@ -267,16 +274,18 @@ class PBVSPicker:
         qs = np.asarray(q0, float)[None] + np.linspace(0.0, 1.0, n)[:, None] * (np.asarray(q1, float) - q0)[None]
         return min(self.lowest(q) for q in qs)
 
-    def move_joints_clear(self, q: np.ndarray, speed: float | None = None, accel: float | None = None) -> None:
+    def move_joints_clear(self, q: np.ndarray, speed: float | None = None, accel: float | None = None) -> bool:
         """Joint move to q that never sweeps the tool below `clear_z` through the objects: when the straight joint
-        path would dip below it, rise straight up, cross over the goal at that height, and come straight down."""
+        path would dip below it, rise straight up, cross over the goal at that height, and come straight down,
+        guarded. False when that way down met something (a tall neighbour under a low viewing pose): the arm is
+        back up at the crossing height and q was not reached; True otherwise."""
         speed = self.cfg.joint_speed if speed is None else speed
         accel = self.cfg.joint_accel if accel is None else accel
         q0 = self.backend.joint_positions()
         z = self.cfg.clear_z
         if z is None or self.path_min_z(q0, q) >= z:
             self.backend.move_joints(q, speed, accel)
-            return
+            return True
         T_now, T_goal = self.kin.fk(q0, "tool0"), self.kin.fk(q, "tool0")
         low = self.lowest(q0)
         if low < z:
@@ -289,11 +298,16 @@ class PBVSPicker:
         res = self.ik(T_over, "tool0")
         if res.converged and self.arm_clear(res.q):
             self._cross(res.q, T_over, z, speed, accel)
-            if goal_low < z:
-                self.backend.move_linear(T_goal, self.cfg.linear_speed, self.cfg.linear_accel)
-            return
+            if goal_low < z and not self.backend.move_linear_guarded(T_goal, self.cfg.view_descent_speed,
+                                                                    self.cfg.linear_accel, self.cfg.stop_lag_m):
+                dz = self.kin.fk(self.backend.joint_positions(), "tool0")[2, 3] - T_goal[2, 3]
+                self.log(f"the way down met something {100 * dz:.1f} cm above the goal: back up, that pose is skipped")
+                self.backend.move_linear(T_over, self.cfg.linear_speed, self.cfg.linear_accel)
+                return False
+            return True
         self.log(f"no pose {100 * (z - goal_low):.0f} cm above the goal is reachable: joint move from up here")
         self.backend.move_joints(q, speed, accel)
+        return True
 
     def arc_waypoints(self, T0: np.ndarray, T1: np.ndarray, step_deg: float = 15.0, step_m: float = 0.05
                       ) -> list[np.ndarray]:
@@ -345,13 +359,18 @@ class PBVSPicker:
 
         RobotError when none is reachable."""
         poses = T_base_frame if isinstance(T_base_frame, list) else [T_base_frame]
-        best = None
+        best, blocked = None, 0
         for T in poses:
             res = self.ik(T, frame)
             if res.converged and self.arm_clear(res.q):
-                self.move_joints_clear(res.q)
-                return T
+                if self.move_joints_clear(res.q):
+                    return T
+                blocked += 1
+                continue
             best = res if best is None or res.pos_err < best.pos_err else best
+        if blocked:
+            raise WayBlocked(f"{what}: the way down to it is blocked: something stands there (the arm stopped on it "
+                             "and went back up)")
         raise RobotError(f"{what} is unreachable ({1000 * best.pos_err:.0f} mm, {np.degrees(best.rot_err):.0f} deg "
                          "from the closest reachable pose, or only with the elbow down): move the object closer to "
                          "the robot")
@@ -390,7 +409,8 @@ class PBVSPicker:
         around = getattr(perceive, "around", None)  # a tracked target (robot.target_track) sees only itself
 
         def look_from(q: np.ndarray) -> np.ndarray | None:
-            self.move_joints_clear(q)
+            if not self.move_joints_clear(q):
+                return None
             return self._match(around(T_est) if around is not None else perceive(), T_est)
 
         for T_view in self.view_poses(T_est):
@@ -486,7 +506,10 @@ class PBVSPicker:
         T_press[:3, 3] += approach * self.cfg.push_m
         self.backend.gripper_open()
         self.on_phase("grasp", "approach")
-        self.move_frame(T_pre, "tcp", "the pre-grasp pose")
+        try:
+            self.move_frame(T_pre, "tcp", "the pre-grasp pose")
+        except WayBlocked as e:
+            return T_press, str(e)
 
         def short_of_press() -> float:
             return float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))

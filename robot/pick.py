@@ -354,9 +354,9 @@ class PickRun:
 
         mover = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
 
-        def move_to(q: np.ndarray) -> None:
+        def move_to(q: np.ndarray) -> bool:
             self.phase("survey", "")
-            mover.move_joints_clear(q, 0.5, 1.0)
+            return mover.move_joints_clear(q, 0.5, 1.0)
 
         sv = Surveyor(lambda: self.observe(self.survey_reproj_px, survey=True), move_to, self._reach,
                       self._relook_poses, perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,
@@ -413,7 +413,7 @@ class PickRun:
                                      "reproj_px": round(float(cands[j].pose.reproj_error_px), 2),
                                      "pose_base": _pose_json(cands[j].T_base_object)} for i, j in enumerate(order)]
             res = self.survey_result
-            summary["survey"] = {"views": res.views, "relooks": res.relooks,
+            summary["survey"] = {"views": res.views, "relooks": res.relooks, "blocked": res.blocked,
                                  "covered": round(self.plan.covered, 4) if self.plan is not None else None,
                                  "unresolved_base": [np.round(p, 3).tolist() for p in res.unresolved],
                                  "posed_by_views": sum(f.multiview for f in res.found)}

@@ -435,6 +435,7 @@ class SurveyResult:
     # base-frame (x, y, z) of spots where something was detected but never posed, re-looks included: an index
     # counted left to right is uncertain past them
     unresolved: list[np.ndarray] = field(default_factory=list)
+    blocked: int = 0  # views and re-looks skipped because the guarded way down to them met something
 
 
 def distinct_poses(poses: list[np.ndarray]) -> list[np.ndarray]:
@@ -476,7 +477,7 @@ class Surveyor:
     keypoints, refused pose) from the support viewpoint, and once more from the next reachable view when that still
     gives no pose there; merge everything in the base frame."""
 
-    def __init__(self, observe: Callable[[], "object"], move_to: Callable[[np.ndarray], None], reach: Reach,
+    def __init__(self, observe: Callable[[], "object"], move_to: Callable[[np.ndarray], bool | None], reach: Reach,
                  relook_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]], camera: CameraInfo,
                  mask: np.ndarray | None, card, table_z: float, T_object_view: np.ndarray | None = None,
                  view_poses: list[np.ndarray] | None = None, border_px: int = 12, max_relooks: int = 8,
@@ -550,14 +551,18 @@ class Surveyor:
         pending: list = []
         n_det = 0
         views = list(survey_joints)
-        k = 0
+        k = blocked = 0
         while k < len(views):
-            self.move_to(views[k])
+            reached = self.move_to(views[k]) is not False
             k += 1
-            self.log(f"observing from survey view {k}/{len(views)}")
-            partial, n = self._look(k, found, False)
-            pending += [p + (views[k - 1],) for p in partial]
-            n_det += n
+            if reached:
+                self.log(f"observing from survey view {k}/{len(views)}")
+                partial, n = self._look(k, found, False)
+                pending += [p + (views[k - 1],) for p in partial]
+                n_det += n
+            else:
+                self.log(f"survey view {k}/{len(views)} skipped: the way down to it is blocked")
+                blocked += 1
             if k == len(views) and not found and not pending and extra_joints and len(views) == len(survey_joints):
                 self.log("nothing seen: looking from the extra views too")
                 views += list(extra_joints)
@@ -594,7 +599,11 @@ class Surveyor:
                          + (f"from its support view: {why}" if not attempt else "from another view: still no pose there"))
                 if relooks > 1:
                     self.move_to(q_seen)
-                self.move_to(q)
+                if self.move_to(q) is False:
+                    self.log(f"re-look {relooks} skipped: the way down to it is blocked")
+                    blocked += 1
+                    q_high = q_seen
+                    continue
                 _, n = self._look(n_views + relooks, found, True)
                 n_det += n
                 q_high = q_seen
@@ -612,4 +621,5 @@ class Surveyor:
         unresolved = [p for p in unresolved
                       if not any(np.linalg.norm(f.cand.T_base_object[:2, 3] - p[:2]) < self.radius
                                  or on_footprint(p, f.cand.T_base_object, self.size) for f in found)]
-        return SurveyResult(order_left_to_right(found), n_det, n_views, relooks, unresolved=unresolved)
+        return SurveyResult(order_left_to_right(found), n_det, n_views, relooks, unresolved=unresolved,
+                            blocked=blocked)

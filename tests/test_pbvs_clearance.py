@@ -182,3 +182,40 @@ def test_a_crossing_whose_joint_path_swings_low_goes_round_the_base():
     assert kinds[0] == "linear" and kinds[-1] == "linear" and kinds.count("joint") >= 3  # up, round, down
     assert min(low for k, low in arm.moves[1:-1]) >= z - 0.006
     np.testing.assert_allclose(kin.fk(arm.q, "tcp")[:3, 3], kin.fk(q9, "tcp")[:3, 3], atol=2e-3)
+
+
+class BlockedDownArm(KinArm):
+    """KinArm whose guarded straight lines stop where the TCP would pass below `stop_z` (something stands there)."""
+
+    def __init__(self, kin, ctrl, q, stop_z):
+        super().__init__(kin, ctrl, q)
+        self.stop_z = stop_z
+
+    def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
+        T = np.asarray(T, float).copy()
+        z_tcp = (T @ self.kin.frame_offset("tcp"))[2, 3]
+        stopped = z_tcp < self.stop_z
+        if stopped:
+            T[2, 3] += self.stop_z - z_tcp
+        self.move_linear(T, speed, accel)
+        self.moves[-1] = ("guarded", self.moves[-1][1])
+        return not stopped
+
+
+def test_a_way_down_that_meets_something_goes_back_up_and_says_so(setup):
+    """The straight way down to a low viewing pose is guarded: stopped by something on the way, the arm goes back up
+    to the crossing height and reports the pose unreached (the survey then skips that view)."""
+    kin, ctrl, card = setup
+    z = TABLE_Z + 1.5 * card.size[2] + 0.05
+    arm = BlockedDownArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]), stop_z=0.2)
+    logs = []
+    picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=z), log=logs.append)
+    qa, qb = low_q(picker, 0.45, 0.25), low_q(picker, 0.45, -0.25)
+    arm.q, arm.moves = qa, []
+    assert picker.move_joints_clear(qb) is False
+    assert [k for k, _ in arm.moves] == ["linear", "joint", "guarded", "linear"]  # up, across, down (stopped), up
+    assert kin.fk(arm.q, "tcp")[2, 3] >= z - 2e-3  # back at the clearance height
+    assert any("the way down met something" in m for m in logs)
+    arm.stop_z, arm.q = -1.0, qa  # nothing in the way: it arrives
+    assert picker.move_joints_clear(qb) is True
+    np.testing.assert_allclose(kin.fk(arm.q, "tcp")[:3, 3], kin.fk(qb, "tcp")[:3, 3], atol=2e-3)

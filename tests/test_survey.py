@@ -244,6 +244,39 @@ def test_surveyor_relooks_once_at_a_partial_detection_and_goes_back_up():
     assert all(f.relooked for f in res.found)
 
 
+def test_a_relook_whose_way_down_is_blocked_is_skipped_and_the_next_view_tried():
+    """The re-look's support view cannot be reached (the guarded way down met something): it is skipped, counted
+    as blocked, and the next reachable view finds the instance whole."""
+    from types import SimpleNamespace
+
+    from robot.survey import Surveyor
+
+    T_bc = _down(0.5, 0.0, 0.5)
+    T_a, T_b = np.eye(4), np.eye(4)
+    T_a[:3, 3] = [0.5, 0.05, 0.0]
+    T_b[:3, 3] = [0.45, -0.1, 0.0]
+    whole = {0: (300.0, 200.0), 1: (340, 200), 2: (340, 260), 3: (300, 260)}
+    looks = iter([
+        [Candidate(Instance(keypoints={0: (3.0, 240.0), 1: (40.0, 250.0)}, score=0.4),
+                   PoseEstimate(None, float("inf"), [], "only 2 keypoints"), None)],
+        [_cand(whole, T_a), _cand(whole, T_b)],
+    ])
+    moves, logs = [], []
+
+    def move_to(q):
+        moves.append(q[0])
+        return len(moves) != 2  # the first re-look's pose (the second move): blocked on the way down
+
+    sv = Surveyor(lambda: SimpleNamespace(candidates=next(looks), T_base_camera=T_bc), move_to,
+                  lambda T: np.full(6, 8.0 + len(moves)), lambda T_bo, T_ov: [T_bc, _down(0.5, 0.05, 0.45)], CAM, None,
+                  SimpleNamespace(size=np.array([0.1, 0.06, 0.05]), keypoints_3d=np.zeros((4, 3))), 0.0, log=logs.append)
+    res = sv.run([np.zeros(6)])
+    assert res.blocked == 1 and res.relooks == 2 and len(res.found) == 2
+    assert len(moves) == 5 and moves[0] == moves[2] == moves[4] == 0.0  # view, blocked re-look, back to the
+    assert moves[1] != moves[3]  # view, the next re-look pose (another one), back up
+    assert any("re-look 1 skipped: the way down to it is blocked" in m for m in logs)
+
+
 def test_surveyor_relooks_a_second_time_from_another_view_when_the_first_gives_no_pose():
     """The support view's re-look sees the instance again without a pose (another duplicate's keypoints mixed in):
     one more re-look from the next reachable view finds it whole; then the spot is done."""
