@@ -51,9 +51,15 @@ class Perception:
         self.okp, self.card = okp, card
         #: the survey detects with every support view; the close looks, from the support viewpoint, with the views
         #: turned by at most SERVO_TURN_DEG (a survey sees objects at any yaw, a servo view sees its target upright)
+        #: and, where the prototypes name them (meta "servo_sources", e.g. the sim's side views left out), only the
+        #: real views taken from that viewpoint
         self.survey_protos = self.protos = protos
         if hasattr(protos, "turned_at_most"):
             near = protos.turned_at_most(SERVO_TURN_DEG)
+            sources = getattr(protos, "meta", {}).get("servo_sources")
+            if sources is not None:
+                views = protos.meta.get("views") or [{}] * protos.n_views
+                near = [v for v in near if views[v].get("source", 0) in set(sources)] or near
             if len(near) < protos.n_views:
                 self.protos = protos.select_views(near)
         self.camera = camera

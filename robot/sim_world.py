@@ -92,7 +92,8 @@ def learn_cached(okp, name: str, log=None, side_views: tuple[float, ...] = SIDE_
     the support images, keypoints, model settings, support views and search margin. The canonical support view is
     learned with the views turned about the object's axis by `side_views` (each with the keypoints it shows), all
     turned in-plane by anyokp.views.SURVEY_ROTATIONS unless the model names its own rotations (objects lie turned on
-    the table). The returned Support is the canonical view (the one the robot servos to)."""
+    the table). The returned Support is the canonical view (the one the robot servos to); the servo's close looks
+    detect with its views only (meta "servo_sources", robot.perceive.Perception)."""
     import copy
 
     from anyokp import Prototypes
@@ -113,7 +114,7 @@ def learn_cached(okp, name: str, log=None, side_views: tuple[float, ...] = SIDE_
               for s in sides if s.visible.sum() >= 2]
     key = hashlib.sha1(b"".join(v.rgb.tobytes() + repr(v.keypoints).encode() for v in views)
                        + repr(okp.settings()).encode() + repr(okp.rotations).encode()
-                       + repr(SEARCH_MARGIN).encode()).hexdigest()[:10]
+                       + repr(SEARCH_MARGIN).encode() + b"servo_sources=[0]").hexdigest()[:10]
     stem = f"{name}_{okp.backbone.name}_{key}"
     d = cache_dir()
     path = d / f"{stem}.okp"
@@ -126,6 +127,7 @@ def learn_cached(okp, name: str, log=None, side_views: tuple[float, ...] = SIDE_
         except Exception as e:  # a damaged cache entry is rebuilt
             log(f"prototypes: cache entry unusable ({e}); learning again")
     protos = okp.learn_views(views)
+    protos.meta["servo_sources"] = [0]  # the servo looks from the canonical view: the side views serve the survey
     protos.save(path)
     atomic_write_image(d / f"{stem}_support.png", sup.rgb)
     atomic_write_json(d / f"{stem}_support.json", {"names": sup.names, "keypoints": sup.keypoints.tolist()})

@@ -25,7 +25,17 @@ def test_learn_cached_learns_the_side_views_with_their_own_keypoints(sim_pick_ok
     # the canonical view is the one returned (the pick servoes to it), and a second call reads the cache
     np.testing.assert_allclose(sup.T_object_camera, render_support("hammer").T_object_camera)
     again, _ = learn_cached(sim_pick_okp, "hammer", logs.append)
-    assert again.n_views == protos.n_views and "cached" in logs[-1]
+    assert again.n_views == protos.n_views and "cached" in logs[-1] and again.meta["servo_sources"] == [0]
+    # the survey detects with every view; the servo, which looks from the canonical view, with its turns <= 45 deg
+    from types import SimpleNamespace
+
+    from robot.perceive import Perception
+
+    card = SimpleNamespace(keypoint_names=protos.names, keypoints_3d=np.zeros((len(protos.names), 3)))
+    p = Perception(None, again, card, SimpleNamespace(width=640, height=480), np.eye(4))
+    assert p.survey_protos.n_views == protos.n_views
+    assert p.protos.n_views == 3 and sorted(p.protos.rotations) == [-45.0, 0.0, 45.0]
+    assert {v["source"] for v in p.protos.meta["views"]} == {0}
 
 
 @pytest.mark.slow
