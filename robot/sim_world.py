@@ -64,21 +64,24 @@ class Support:
     T_object_camera: np.ndarray  # the support camera in the object frame (the view the robot servos to)
 
 
-#: Azimuths (degrees, about the object's z, from the canonical support view) of the side views the sim pick also
-#: learns: a survey sees the objects from every side, and one view's prototypes carry 30-45 deg at best.
-SIDE_VIEW_AZIMUTHS: tuple[float, ...] = (90.0, -90.0)
+#: The other views of the object the sim pick also learns, as (azimuth from the canonical support view about the
+#: object's z, elevation; None: the canonical view's), degrees: a survey sees the objects from every side and from
+#: higher up (55-75 deg), and one view's prototypes carry 30-45 deg at best.
+SIDE_VIEWS: tuple[tuple[float, float | None], ...] = ((90.0, None), (-90.0, None), (0.0, 72.0))
 
 
-def render_support(name: str, width: int = 640, height: int = 480, azimuth_offset: float = 0.0) -> Support:
+def render_support(name: str, width: int = 640, height: int = 480, azimuth_offset: float = 0.0,
+                   elevation: float | None = None) -> Support:
     """Render the canonical support view of an object (clean background) and its ground-truth keypoints; with
-    `azimuth_offset`, the same view turned by that many degrees about the object's vertical axis."""
+    `azimuth_offset` / `elevation`, the view turned by that many degrees about the object's vertical axis / from
+    that elevation (degrees) at the same distance."""
     from sim_scenes.render import Renderer, project_keypoints
     from sim_scenes.scene import SceneConfig, build_scene, support_pose, support_view
 
     scene = build_scene(SceneConfig(object=name, n_instances=1, support=True, with_robot=False))
     scene.settle()
     az, el = support_view(scene.object_model)
-    scene.set_survey_camera(support_pose(scene, az + azimuth_offset, el))
+    scene.set_survey_camera(support_pose(scene, az + azimuth_offset, el if elevation is None else elevation))
     with Renderer(scene, width, height) as r:
         rgb = r.rgb("survey")
         kp = project_keypoints(scene, "survey", width, height, renderer=r)[0]
@@ -87,10 +90,10 @@ def render_support(name: str, width: int = 640, height: int = 480, azimuth_offse
                    list(scene.object_model.keypoint_names), T_object_camera)
 
 
-def learn_cached(okp, name: str, log=None, side_views: tuple[float, ...] = SIDE_VIEW_AZIMUTHS):
+def learn_cached(okp, name: str, log=None, side_views: tuple[tuple[float, float | None], ...] = SIDE_VIEWS):
     """(Prototypes, Support) of a sim object for this model's backbone; prototypes learned once and cached, keyed by
     the support images, keypoints, model settings, support views and search margin. The canonical support view is
-    learned with the views turned about the object's axis by `side_views` (each with the keypoints it shows), all
+    learned with the other views `side_views` (each with the keypoints it shows; see SIDE_VIEWS), all
     turned in-plane by anyokp.views.SURVEY_ROTATIONS unless the model names its own rotations (objects lie turned on
     the table). The returned Support is the canonical view (the one the robot servos to); the servo's close looks
     detect with its views only (meta "servo_sources", robot.perceive.Perception)."""
@@ -108,7 +111,7 @@ def learn_cached(okp, name: str, log=None, side_views: tuple[float, ...] = SIDE_
         okp = copy.copy(okp)  # the caller's model keeps its settings; detection reads the views from the prototypes
         okp.rotations = normalise_rotations(SURVEY_ROTATIONS)
     sup = render_support(name)
-    sides = [render_support(name, azimuth_offset=a) for a in side_views]
+    sides = [render_support(name, azimuth_offset=a, elevation=el) for a, el in side_views]
     views = [SupportView(sup.rgb, sup.keypoints, sup.names)]
     views += [SupportView(s.rgb, {n: s.keypoints[i] for i, n in enumerate(s.names) if s.visible[i]})
               for s in sides if s.visible.sum() >= 2]
@@ -134,7 +137,8 @@ def learn_cached(okp, name: str, log=None, side_views: tuple[float, ...] = SIDE_
     write_card(object_model(name), d / f"{name}.yaml", prototypes=path.name, support_image=f"{stem}_support.png",
                support_keypoints=f"{stem}_support.json")
     log(f"prototypes: learned from the support view ({int(sup.visible.sum())}/{len(sup.visible)} keypoints "
-        f"visible) and {len(views) - 1} side view(s) at {', '.join(f'{a:g}' for a in side_views)} deg, turned by {', '.join(f'{a:g}' for a in okp.rotations)} deg -> {path}")
+        f"visible) and {len(views) - 1} other view(s) (azimuth/elevation "
+        f"{', '.join(f'{a:+g}/' + ('same' if el is None else f'{el:g}') for a, el in side_views)} deg), turned by {', '.join(f'{a:g}' for a in okp.rotations)} deg -> {path}")
     return protos, sup
 
 

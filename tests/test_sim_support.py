@@ -7,19 +7,19 @@ from anyokp.views import SURVEY_ROTATIONS
 
 @pytest.mark.slow
 def test_learn_cached_learns_the_side_views_with_their_own_keypoints(sim_pick_okp):
-    from robot.sim_world import SIDE_VIEW_AZIMUTHS, learn_cached, render_support
+    from robot.sim_world import SIDE_VIEWS, learn_cached, render_support
 
     logs = []
     protos, sup = learn_cached(sim_pick_okp, "hammer", logs.append)
     n_rot = len(SURVEY_ROTATIONS)
-    assert protos.meta["n_real_views"] == 1 + len(SIDE_VIEW_AZIMUTHS)
+    assert protos.meta["n_real_views"] == 1 + len(SIDE_VIEWS)
     assert protos.n_views == protos.meta["n_real_views"] * n_rot
     sources = [v["source"] for v in protos.meta["views"]]
     assert sources == [s for s in range(protos.meta["n_real_views"]) for _ in range(n_rot)]
     # each side view has prototypes for exactly the keypoints the renderer finds visible in it
     presence = protos.presence()
-    for i, az in enumerate(SIDE_VIEW_AZIMUTHS, start=1):
-        side = render_support("hammer", azimuth_offset=az)
+    for i, (az, el) in enumerate(SIDE_VIEWS, start=1):
+        side = render_support("hammer", azimuth_offset=az, elevation=el)
         assert not np.allclose(side.T_object_camera, sup.T_object_camera)
         np.testing.assert_array_equal(presence[i * n_rot], side.visible)
     # the canonical view is the one returned (the pick servoes to it), and a second call reads the cache
