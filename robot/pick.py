@@ -56,7 +56,8 @@ class Setup:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m robot.pick", description=__doc__.splitlines()[0])
     p.add_argument("--object", required=True, help="sim object name (drill, paper_box, ...) or, with rtde, a label")
-    p.add_argument("--instance", default="nearest", help="nearest | leftmost | highest-score | INDEX (0 = leftmost)")
+    p.add_argument("--instance", default="nearest", help="nearest | leftmost | highest-score | INDEX (0 = leftmost) | "
+                   "at:X,Y (the instance nearest that base-frame point, metres)")
     p.add_argument("--backend", choices=("sim", "rtde"), default="sim")
     add_robot_model_arg(p)
     p.add_argument("--robot-ip", help="rtde: the robot's address")
@@ -440,7 +441,7 @@ class PickRun:
                     outcome = picker.pick(chosen_T, TrackedTarget(self.observe, self.s.perception, log=self.log))
                     break
                 except TargetLost as e:
-                    if isinstance(self.policy, int) or len(remaining) == 1:
+                    if isinstance(self.policy, (int, tuple)) or len(remaining) == 1:
                         raise
                     self.log(f"{e}; it was a false detection: choosing again among the other instances")
                     remaining.pop(idx)
@@ -497,7 +498,8 @@ class PickRun:
             if 0 <= j < len(ordered) and abs(ordered[j].T_base_object[1, 3] - y) < self.TIE_M:
                 gap = 1000 * abs(ordered[j].T_base_object[1, 3] - y)
                 return (f"instance index {self.policy} is a tie with index {j}: they stand {gap:.0f} mm apart across "
-                        f"(one behind the other), so either may be 'left'; pick by position to be sure")
+                        "(one behind the other), so either may be 'left'; to be sure, pick by position: "
+                        "--instance at:X,Y with X,Y one of the positions listed above")
         return None
 
     def _ground_truth(self, summary: dict, truth0, T_est: np.ndarray | None) -> None:

@@ -38,19 +38,35 @@ class Candidate:
         return float(self.centroid_uv[0]) if self.order_u is None else float(self.order_u)
 
 
-def parse_policy(text: str | int) -> str | int:
-    """'nearest' | 'leftmost' | 'highest-score' | a non-negative integer index; anything else is a RobotError."""
+#: `at:X,Y` picks the instance whose base-frame position is nearest (X, Y), if one stands within this (metres)
+AT_RADIUS_M = 0.05
+
+
+def parse_policy(text: str | int | tuple) -> str | int | tuple[float, float]:
+    """'nearest' | 'leftmost' | 'highest-score' | a non-negative integer index | 'at:X,Y' (base frame, metres: the
+    instance nearest that point, e.g. one of the survey's printed positions); anything else is a RobotError."""
+    if isinstance(text, tuple):
+        return (float(text[0]), float(text[1]))
     if isinstance(text, (int, np.integer)):
         idx = int(text)
     else:
         t = str(text).strip().lower()
         if t in POLICIES:
             return t
+        if t.startswith("at:"):
+            try:
+                x, y = (float(v) for v in t[3:].split(","))
+            except ValueError:
+                raise RobotError(f"instance policy '{text}': write at:X,Y with the position in the base frame in "
+                                 "metres, e.g. at:0.45,-0.12") from None
+            if not (np.isfinite(x) and np.isfinite(y)):
+                raise RobotError(f"instance policy '{text}': X and Y must be finite numbers of metres")
+            return (x, y)
         try:
             idx = int(t)
         except ValueError:
-            raise RobotError(f"unknown instance policy '{text}': use one of {', '.join(POLICIES)} or an index "
-                             "(0 = leftmost)") from None
+            raise RobotError(f"unknown instance policy '{text}': use one of {', '.join(POLICIES)}, an index "
+                             "(0 = leftmost) or at:X,Y (base frame, m)") from None
     if idx < 0:
         raise RobotError(f"instance index {idx} is negative: use 0 for the leftmost instance")
     return idx
@@ -68,6 +84,17 @@ def select_instance(candidates: list[Candidate], policy: str | int) -> int:
     order = left_to_right(candidates)
     if not order:
         raise RobotError(f"no instance with a valid pose among {len(candidates)} detected: nothing to pick")
+    if isinstance(policy, tuple):
+        posed = [i for i in order if candidates[i].T_base_object is not None]
+        if not posed:
+            raise RobotError("at:X,Y needs base-frame poses: none of the instances has one")
+        d = {i: float(np.hypot(*(candidates[i].T_base_object[:2, 3] - np.asarray(policy)))) for i in posed}
+        best = min(posed, key=d.get)
+        if d[best] > AT_RADIUS_M:
+            p = candidates[best].T_base_object[:2, 3]
+            raise RobotError(f"no instance within {100 * AT_RADIUS_M:.0f} cm of ({policy[0]:.3f}, {policy[1]:.3f}) m:"
+                             f" the nearest stands at ({p[0]:.3f}, {p[1]:.3f}) m, {100 * d[best]:.1f} cm away")
+        return best
     if isinstance(policy, int):
         if policy >= len(order):
             raise RobotError(f"instance index {policy} is out of range: {len(order)} instance(s) with a valid pose "

@@ -45,3 +45,28 @@ def test_no_valid_pose():
         select_instance([CANDS[3]], "nearest")
     with pytest.raises(RobotError, match="no instance"):
         select_instance([], "leftmost")
+
+
+def _posed(x: float, y: float, u: float) -> Candidate:
+    c = _cand(u, 0.5, 0.6)
+    T = np.eye(4)
+    T[:3, 3] = (x, y, 0.0)
+    c.T_base_object = T
+    return c
+
+
+def test_at_picks_the_instance_nearest_a_base_frame_point():
+    """at:X,Y chooses by position, whatever the order: the one tie-free way to name one of two instances standing
+    one behind the other; a point with no instance within 5 cm is refused, naming the nearest."""
+    cands = [_posed(0.40, 0.101, 300), _posed(0.62, 0.098, 310), _posed(0.50, -0.15, 500)]
+    assert parse_policy("at:0.62,0.1") == (0.62, 0.1)
+    assert select_instance(cands, "at:0.62,0.1") == 1 and select_instance(cands, "AT:0.41, 0.10") == 0
+    assert select_instance(cands, (0.5, -0.16)) == 2
+    with pytest.raises(RobotError, match=r"no instance within 5 cm of \(0.700, 0.300\) m: the nearest stands at "
+                                         r"\(0.620, 0.098\) m"):
+        select_instance(cands, "at:0.7,0.3")
+    for bad in ("at:0.5", "at:x,y", "at:0.5,0.1,0.2", "at:nan,0"):
+        with pytest.raises(RobotError, match="at:X,Y|finite"):
+            parse_policy(bad)
+    with pytest.raises(RobotError, match="base-frame poses"):
+        select_instance(CANDS, "at:0.5,0.0")
