@@ -214,6 +214,22 @@ def test_clutter_places_a_touching_row(obj, seed, distractors):
     assert not np.allclose(xy, [plain.instance_pose(i)[:2, 3] for i in range(3)], atol=0.01)
 
 
+def _border_then_whole(empty_looks: int):
+    """A camera pose over the table, and the looks a test surveyor sees: an instance cut by the image border (no
+    pose), `empty_looks` empty frames, then two whole instances at base y 0.05 and -0.1; and a small test card."""
+    from types import SimpleNamespace
+
+    T_bc = _down(0.5, 0.0, 0.5)
+    T_a, T_b = np.eye(4), np.eye(4)
+    T_a[:3, 3] = [0.5, 0.05, 0.0]
+    T_b[:3, 3] = [0.45, -0.1, 0.0]
+    whole = {0: (300.0, 200.0), 1: (340, 200), 2: (340, 260), 3: (300, 260)}
+    looks = iter([[Candidate(Instance(keypoints={0: (3.0, 240.0), 1: (40.0, 250.0)}, score=0.4),
+                             PoseEstimate(None, float("inf"), [], "only 2 keypoints"), None)]]
+                 + [[] for _ in range(empty_looks)] + [[_cand(whole, T_a), _cand(whole, T_b)]])
+    return T_bc, looks, SimpleNamespace(size=np.array([0.1, 0.06, 0.05]), keypoints_3d=np.zeros((4, 3)))
+
+
 def test_surveyor_relooks_once_at_a_partial_detection_and_goes_back_up():
     """Survey view 1 sees an instance cut by the image border (no pose), view 2 sees nothing: one re-look from its
     support view finds it whole; the arm returns to a survey view afterwards; instances come out left to right."""
@@ -221,21 +237,10 @@ def test_surveyor_relooks_once_at_a_partial_detection_and_goes_back_up():
 
     from robot.survey import Surveyor
 
-    T_bc = _down(0.5, 0.0, 0.5)
-    T_a, T_b = np.eye(4), np.eye(4)
-    T_a[:3, 3] = [0.5, 0.05, 0.0]
-    T_b[:3, 3] = [0.45, -0.1, 0.0]
-    whole = {0: (300.0, 200.0), 1: (340, 200), 2: (340, 260), 3: (300, 260)}
-    looks = iter([
-        [Candidate(Instance(keypoints={0: (3.0, 240.0), 1: (40.0, 250.0)}, score=0.4),
-                   PoseEstimate(None, float("inf"), [], "only 2 keypoints"), None)],
-        [],
-        [_cand(whole, T_a), _cand(whole, T_b)],
-    ])
+    T_bc, looks, card = _border_then_whole(1)
     moves = []
     sv = Surveyor(lambda: SimpleNamespace(candidates=next(looks), T_base_camera=T_bc), moves.append,
-                  lambda T: np.full(6, 9.0), lambda T_bo, T_ov: [T_bc], CAM, None,
-                  SimpleNamespace(size=np.array([0.1, 0.06, 0.05]), keypoints_3d=np.zeros((4, 3))), 0.0)
+                  lambda T: np.full(6, 9.0), lambda T_bo, T_ov: [T_bc], CAM, None, card, 0.0)
     q1, q2 = np.zeros(6), np.ones(6)
     res = sv.run([q1, q2])
     assert res.views == 2 and res.relooks == 1 and res.detections == 3
@@ -251,16 +256,7 @@ def test_a_relook_whose_way_down_is_blocked_is_skipped_and_the_next_view_tried()
 
     from robot.survey import Surveyor
 
-    T_bc = _down(0.5, 0.0, 0.5)
-    T_a, T_b = np.eye(4), np.eye(4)
-    T_a[:3, 3] = [0.5, 0.05, 0.0]
-    T_b[:3, 3] = [0.45, -0.1, 0.0]
-    whole = {0: (300.0, 200.0), 1: (340, 200), 2: (340, 260), 3: (300, 260)}
-    looks = iter([
-        [Candidate(Instance(keypoints={0: (3.0, 240.0), 1: (40.0, 250.0)}, score=0.4),
-                   PoseEstimate(None, float("inf"), [], "only 2 keypoints"), None)],
-        [_cand(whole, T_a), _cand(whole, T_b)],
-    ])
+    T_bc, looks, card = _border_then_whole(0)
     moves, logs = [], []
 
     def move_to(q):
@@ -269,7 +265,7 @@ def test_a_relook_whose_way_down_is_blocked_is_skipped_and_the_next_view_tried()
 
     sv = Surveyor(lambda: SimpleNamespace(candidates=next(looks), T_base_camera=T_bc), move_to,
                   lambda T: np.full(6, 8.0 + len(moves)), lambda T_bo, T_ov: [T_bc, _down(0.5, 0.05, 0.45)], CAM, None,
-                  SimpleNamespace(size=np.array([0.1, 0.06, 0.05]), keypoints_3d=np.zeros((4, 3))), 0.0, log=logs.append)
+                  card, 0.0, log=logs.append)
     res = sv.run([np.zeros(6)])
     assert res.blocked == 1 and res.relooks == 2 and len(res.found) == 2
     assert len(moves) == 5 and moves[0] == moves[2] == moves[4] == 0.0  # view, blocked re-look, back to the
