@@ -78,8 +78,8 @@ class PBVSConfig:
     joint_accel: float = 2.0
     linear_speed: float = 0.15
     approach_speed: float = 0.05
-    #: the guarded way down to a viewing pose: faster, the sim's position servos lag 6 mm (stop_lag_m) in free
-    #: motion in some view configurations, which reads as contact
+    #: the guarded way down to a viewing pose: slower than linear_speed (at 15 cm/s the sim's position servos lag
+    #: over stop_lag_m in free motion in some re-look configurations, which reads as contact), faster than approach
     view_descent_speed: float = 0.08
     linear_accel: float = 0.5
 
