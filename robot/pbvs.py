@@ -13,6 +13,7 @@ import numpy as np
 from .backends.base import RobotBackend
 from .controller import Controller, interpolate_pose, pose_error
 from .errors import RobotError
+from .footprint import same_instance
 from .objects import ObjectCard
 
 class TargetLost(RobotError):
@@ -395,11 +396,19 @@ class PBVSPicker:
 
     # --- the loop ----------------------------------------------------------------------------------------------
     def _match(self, seen: list[np.ndarray], T_prev: np.ndarray) -> np.ndarray | None:
+        """The pose in view nearest the estimate, when it is the same object by the survey's rule
+        (robot.footprint.same_instance) and within `match_radius_m`: a touching neighbour is not the target."""
         if not seen:
             return None
         d = [np.linalg.norm(T[:3, 3] - T_prev[:3, 3]) for T in seen]
         i = int(np.argmin(d))
-        return seen[i] if d[i] <= self.cfg.match_radius_m else None
+        if d[i] > self.cfg.match_radius_m:
+            return None
+        if not same_instance(seen[i], T_prev, self.card.size):
+            self.log(f"  the pose in view stands {100 * d[i]:.1f} cm from the target's estimate, its footprint "
+                     "beside the target's: a neighbour, not the target")
+            return None
+        return seen[i]
 
     def _look(self, T_est: np.ndarray, perceive: Perceive) -> np.ndarray:
         """Move to the best reachable view of the estimate and re-detect it there; when it is not seen, try the next

@@ -81,6 +81,13 @@ class Perception:
         if (w, h) != (self.camera.width, self.camera.height):
             raise RobotError(f"camera frames are {w}x{h} but the camera file is for {self.camera.width}x"
                              f"{self.camera.height}: calibrate at the streaming resolution")
+        return self.detect_frame(rgb, T_base_camera, limit, survey)
+
+    def detect_frame(self, rgb: np.ndarray, T_base_camera: np.ndarray, max_reproj_px: float | None = None,
+                     survey: bool = False) -> Observation:
+        """Detect and pose the instances of a frame taken from T_base_camera (observe's work after the grab; the
+        servo re-detects a close look's frame with every support view when its own views missed the target)."""
+        limit = self.max_reproj_px if max_reproj_px is None else float(max_reproj_px)
         det = self.okp.detect(rgb, self.survey_protos if survey else self.protos)
         if self.tool_mask is not None:
             det.instances = drop_masked(det.instances, self.tool_mask)

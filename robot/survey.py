@@ -19,6 +19,7 @@ from anyokp.types import Instance
 
 from .backends.base import CameraInfo
 from .errors import RobotError
+from .footprint import footprint_overlap, merge_radius, on_footprint
 from .multiview_pose import MultiViewPose, Sighting, fit_instances, viewpoints
 from .pbvs import look_at
 from .pose import MIN_POINTS, PoseEstimate
@@ -347,34 +348,6 @@ class Found:
     def quality(self) -> tuple:
         return (self.cand.T_base_object is not None, not self.partial, len(self.cand.instance.keypoints),
                 -float(self.cand.pose.reproj_error_px), float(self.cand.instance.score))
-
-
-def merge_radius(size: np.ndarray) -> float:
-    """Two estimates closer than this (m) are one instance: under half the footprint's short side, so touching
-    neighbours stay apart."""
-    return max(0.02, 0.45 * float(min(size[0], size[1])))
-
-
-def footprint_overlap(T_a: np.ndarray, T_b: np.ndarray, size: np.ndarray) -> float:
-    """Shared area of two estimates' table footprints (size[0] x size[1] about each pose, base-frame x-y) over
-    one footprint's area: ~1 for two estimates of one object, ~0 for neighbours (solid objects cannot overlap)."""
-    import cv2
-
-    def rect(T):
-        yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
-        return ((float(T[0, 3]), float(T[1, 3])), (float(size[0]), float(size[1])), float(yaw))
-
-    kind, pts = cv2.rotatedRectangleIntersection(rect(T_a), rect(T_b))
-    if kind == cv2.INTERSECT_NONE or pts is None or len(pts) < 3:
-        return 0.0
-    return float(cv2.contourArea(cv2.convexHull(pts.astype(np.float32)))) / max(float(size[0] * size[1]), 1e-12)
-
-
-def on_footprint(p: np.ndarray, T_base_object: np.ndarray, size: np.ndarray, margin: float = 0.01) -> bool:
-    """Whether base-frame point p lies over an estimate's table footprint (size[0] x size[1], plus `margin`): a
-    spot of mixed keypoints there is that instance's, whatever its centroid says."""
-    d = np.asarray(T_base_object, float)[:2, :2].T @ (np.asarray(p, float)[:2] - T_base_object[:2, 3])
-    return bool(np.all(np.abs(d) <= 0.5 * np.asarray(size, float)[:2] + margin))
 
 
 def merge(found: list[Found], new: Found, radius: float, size: np.ndarray | None = None,

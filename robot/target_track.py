@@ -7,6 +7,12 @@ anyokp.track.pair_costs) under a gate: the target is the instance nearest its pr
 has no valid pose from all its keypoints, the pose is fit to those near their prediction (within 5 % of the image
 width, after the median offset of all), and when that fails too the look returns nothing (the servo tries its next
 view) rather than a neighbouring duplicate's pose, which the old nearest-pose match would have taken.
+
+A target in a touching row may come out of grouping mixed with its neighbours in every close look, as in the survey
+(drill 1026: 0.3 mm off after the survey's views together, then lost from four servo views). The keypoints detected
+near its prediction in the looks that do not pose it are kept, with the camera pose of each look, and once two looks
+hold them they are posed together (robot.multiview_pose, upright on the table), the fit standing only when it is the
+same object as the estimate (robot.footprint.same_instance).
 """
 from __future__ import annotations
 
@@ -17,6 +23,8 @@ import numpy as np
 
 from anyokp.track import instance_array, pair_costs
 
+from .footprint import same_instance
+from .multiview_pose import Sighting, fit_instances
 from .perceive import Observation, Perception
 
 
@@ -31,6 +39,11 @@ class TrackedTarget:
         self.keypoint_gate = float(keypoint_gate)
         self.log = log or (lambda _msg: None)
         self.last_instance: int | None = None  # detection id of the target in the last look, None when not seen
+        #: keypoints within `together_gate` (fraction of the image width) of their prediction, from the looks that
+        #: did not pose the target, for posing it from those looks together
+        self.together_gate = 0.10
+        self.sightings: list[Sighting] = []
+        self.looks = 0
 
     def __call__(self) -> list[np.ndarray]:
         return self.observe().valid_poses()
@@ -46,24 +59,49 @@ class TrackedTarget:
         return uv
 
     def around(self, T_base_object: np.ndarray) -> list[np.ndarray]:
-        """Look once; the base-frame pose of the instance that continues the target's track ([] when none does)."""
+        """Look once; the base-frame pose of the instance that continues the target's track, else the pose these
+        looks give together ([] when neither does)."""
         obs = self.observe()
         self.last_instance = None
-        if not obs.candidates:
-            return []
-        pred = self.predict(obs, T_base_object)
+        self.looks += 1
+        T = self._tracked(obs, T_base_object) if obs.candidates else None
+        p = self.perception
+        if T is None and getattr(p, "survey_protos", None) is not None and p.survey_protos is not p.protos:
+            # the close looks detect with the support view's own turns (Perception.protos); the target missed there
+            # may stand out with every view (drill 1026: a touching row, posed 2 mm off in one of four looks so)
+            self.log("  target track: not in the close look's detection; detecting the frame with every support view")
+            obs = p.detect_frame(obs.rgb, obs.T_base_camera, survey=True)
+            T = self._tracked(obs, T_base_object) if obs.candidates else None
+        if T is not None:
+            return [T]
+        return self._looks_together(obs, self.predict(obs, T_base_object), T_base_object) if obs.candidates else []
+
+    def _tracked(self, obs: Observation, T_base_object: np.ndarray) -> np.ndarray | None:
+        """The pose of the instance nearest the prediction (or of its keypoints near it), None when it has none or
+        when that pose is a neighbour's (robot.footprint.same_instance: its footprint beside the estimate's)."""
+        T = self._nearest_pose(obs, self.predict(obs, T_base_object))
+        size = getattr(self.perception.card, "size", None)
+        if T is not None and size is not None and not same_instance(T, T_base_object, size):
+            d = np.linalg.norm(T[:2, 3] - T_base_object[:2, 3])
+            self.log(f"  target track: that pose stands {100 * d:.1f} cm from the estimate, its footprint beside the "
+                     "estimate's: a neighbour's")
+            return None
+        return T
+
+    def _nearest_pose(self, obs: Observation, pred: np.ndarray) -> np.ndarray | None:
+        """The pose of the instance whose keypoints lie nearest the prediction, within the gate (None if none)."""
         det = np.stack([instance_array(c.instance, len(pred)) for c in obs.candidates])
         cost = pair_costs(pred[None], det)[0]
         i = int(np.argmin(cost))
         gate = self.gate * self.perception.camera.width
         if not cost[i] <= gate:
             self.log(f"  target track: no instance within {gate:.0f} px of its prediction")
-            return []
+            return None
         c = obs.candidates[i]
         self.last_instance = c.instance.id
         self.log(f"  target track: instance {c.instance.id}, {cost[i]:.0f} px from its prediction")
         if c.T_base_object is not None:
-            return [c.T_base_object]
+            return c.T_base_object
         # no pose from all its keypoints (a neighbour's or a look-alike's mixed in): the ones that agree with the
         # prediction, once shifted by the median offset of all (the estimate so far may be a centimetre off)
         ks = [k for k in c.instance.keypoints if np.isfinite(pred[k]).all()]
@@ -76,5 +114,28 @@ class TrackedTarget:
             if T is not None:
                 self.log(f"  target track: posed from the {len(near)} of its {len(c.instance.keypoints)} keypoints "
                          "near the prediction")
-                return [T]
-        return []
+                return T
+        return None
+
+    def _looks_together(self, obs: Observation, pred: np.ndarray, T_base_object: np.ndarray) -> list[np.ndarray]:
+        """Keep this look's keypoints near the prediction; the pose the looks kept so far give together when it is
+        the target's (upright on a known table only: the servo's poses are fit there), else []."""
+        p = self.perception
+        gate = self.together_gate * p.camera.width
+        ok = np.isfinite(pred).all(axis=1)
+        for c in obs.candidates:
+            near = {k: uv for k, uv in c.instance.keypoints.items()
+                    if k < len(pred) and ok[k] and np.hypot(*(np.asarray(uv, float) - pred[k])) <= gate}
+            if near:
+                self.sightings.append(Sighting(near, obs.T_base_camera, self.looks, float(c.instance.score)))
+        if getattr(p, "table_z", None) is None or not getattr(p, "upright", True):
+            return []
+        fits = [m for m in fit_instances(self.sightings, np.asarray(p.card.keypoints_3d, float), p.camera.K,
+                                         p.camera.dist, p.table_z)
+                if same_instance(m.T_base_object, T_base_object, p.card.size)]
+        if not fits:
+            return []
+        m = min(fits, key=lambda m: float(np.linalg.norm(m.T_base_object[:2, 3] - T_base_object[:2, 3])))
+        self.log(f"  target track: posed by {len(set(m.views))} looks together (keypoints {m.keypoint_ids}, reproj "
+                 f"{m.rms_px:.1f} px)")
+        return [m.T_base_object]

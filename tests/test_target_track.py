@@ -87,3 +87,72 @@ def test_target_with_a_neighbours_keypoints_mixed_in_is_posed_from_those_near_it
     np.testing.assert_allclose(got[0][:3, 3], A[:3, 3], atol=1e-4)
     tt.keypoint_gate = 0.1  # 64 px: the neighbour's keypoints pass the gate, and there is no pose again
     assert tt.around(pose_at(0.015, -0.015)) == []
+
+
+def test_target_mixed_with_its_neighbours_in_every_look_is_posed_by_two_looks_together():
+    """No look poses the target (each one's keypoints come mixed with a neighbour's, as in a touching row): its
+    keypoints near the prediction from two looks, from two camera poses, fit it together; one look alone does not."""
+    import cv2
+
+    from robot.pbvs import look_at
+    from robot.perceive import Perception
+
+    kp3d = np.array([[0.05, 0, 0.02], [-0.05, 0, 0.02], [0, 0.03, 0.04], [0, -0.03, 0.0], [0.03, 0.02, 0.0]])
+    names = [f"k{i}" for i in range(len(kp3d))]
+    card = SimpleNamespace(keypoint_names=names, keypoints_3d=kp3d, size=np.array([0.12, 0.07, 0.05]))
+    perception = Perception(None, SimpleNamespace(names=names), card, CAM, np.eye(4), upright=True, table_z=0.0)
+    A = pose_at(0.01, -0.02)
+    A[:2, :2] = [[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]]
+    looks = [look_at(np.array([0.0, -0.25, 0.35]), A[:3, 3]), look_at(np.array([0.2, 0.1, 0.3]), A[:3, 3])]
+
+    def obs_from(T_base_camera):
+        T_co = np.linalg.inv(T_base_camera) @ A
+        uv = cv2.projectPoints(kp3d, cv2.Rodrigues(T_co[:3, :3])[0], T_co[:3, 3], K, np.zeros(5))[0].reshape(-1, 2)
+        inst = Instance({k: (float(u), float(v)) for k, (u, v) in enumerate(uv)}, 1.0)
+        return Observation(np.zeros((480, 640, 3), np.uint8), None,
+                           [Candidate(inst, PoseEstimate(None, 30.0, reason="mixed"), None)], T_base_camera)
+
+    frames = iter([obs_from(T) for T in looks])
+    tt = TrackedTarget(lambda: next(frames), perception)
+    tt._nearest_pose = lambda obs, pred: None  # no look poses it by itself
+    est = A.copy()
+    est[:3, 3] += [0.008, -0.005, 0.0]  # the survey's estimate: a centimetre off
+    assert tt.around(est) == []  # one camera pose: not enough
+    got = tt.around(est)
+    assert len(got) == 1
+    np.testing.assert_allclose(got[0][:3, 3], A[:3, 3], atol=1e-5)
+    np.testing.assert_allclose(got[0][:3, :3], A[:3, :3], atol=1e-5)
+
+
+def test_the_servo_does_not_take_a_touching_neighbours_pose_for_its_target():
+    """A pose 7.8 cm across from the estimate (inside the 8 cm match radius) whose footprint lies beside the
+    target's is a neighbour; one 4 cm along a long object's length, its footprint mostly shared, is the target."""
+    from robot.pbvs import PBVSPicker
+
+    picker = PBVSPicker.__new__(PBVSPicker)
+    picker.cfg = PBVSConfig()
+    picker.card = SimpleNamespace(size=np.array([0.226, 0.076, 0.217]))
+    picker.log = lambda _msg: None
+    est = pose_at(0.5, 0.0)
+    assert picker._match([pose_at(0.5, 0.078)], est) is None
+    along = pose_at(0.54, 0.0)
+    assert picker._match([pose_at(0.5, 0.078), along], est) is along
+
+
+def test_a_target_the_close_views_miss_is_sought_in_the_same_frame_with_every_support_view():
+    A, B = pose_at(0.0, 0.0), pose_at(0.06, 0.01)
+    close = Observation(np.zeros((480, 640, 3), np.uint8), None, [seen(B)], T_BASE_CAMERA)  # only the neighbour
+    every = Observation(close.rgb, None, [seen(B), seen(A)], T_BASE_CAMERA)
+    asked = []
+
+    def detect_frame(rgb, T_base_camera, max_reproj_px=None, survey=False):
+        asked.append((rgb is close.rgb, survey))
+        return every if survey else close
+
+    card = SimpleNamespace(keypoints_3d=KP3D, size=np.array([0.12, 0.05, 0.04]))  # B's footprint: beside A's
+    perception = SimpleNamespace(camera=CAM, card=card, protos="servo",
+                                 survey_protos="all", detect_frame=detect_frame)
+    tt = TrackedTarget(lambda: close, perception)
+    got = tt.around(pose_at(0.005, 0.0))
+    assert asked == [(True, True)]  # the same frame, with every view, once
+    assert len(got) == 1 and np.allclose(got[0], A)
