@@ -373,20 +373,24 @@ def merge(found: list[Found], new: Found, radius: float, size: np.ndarray | None
 
 def drop_overlapping(found: list[Found], size: np.ndarray, max_overlap: float = 0.3,
                      log: Callable[[str], None] = lambda s: None) -> list[Found]:
-    """Solid objects cannot overlap: of two estimates whose footprints share more than `max_overlap` of their area
-    (but were not merged as one), keep the better supported one (more views, then the lower reprojection error),
-    typically a false instance made of two touching neighbours' keypoints."""
+    """Solid objects cannot overlap: an estimate whose footprint shares more than `max_overlap` of its area with
+    the better supported ones kept before it (more views, then the lower reprojection error; the shares with each
+    summed, so one wedged between two neighbours counts both) is dropped, typically a false instance made of two
+    touching neighbours' keypoints (screwdriver 1029: one view's estimate 26 % over one neighbour, 28 % over the
+    other, shifting every index after it)."""
     ranked = sorted(found, key=lambda f: (-len(f.views), float(f.cand.pose.reproj_error_px)))
     kept: list[Found] = []
     for f in ranked:
-        clash = next((k for k in kept if footprint_overlap(k.cand.T_base_object, f.cand.T_base_object, size)
-                      > max_overlap), None)
-        if clash is None:
+        shares = [(footprint_overlap(k.cand.T_base_object, f.cand.T_base_object, size), k) for k in kept]
+        shares = [(a, k) for a, k in shares if a > 0.0]
+        if sum(a for a, _ in shares) <= max_overlap:
             kept.append(f)
         else:
-            p, q = f.cand.T_base_object[:2, 3], clash.cand.T_base_object[:2, 3]
+            p = f.cand.T_base_object[:2, 3]
+            over = ", ".join(f"{100 * a:.0f} % the one at ({k.cand.T_base_object[0, 3]:.2f}, "
+                             f"{k.cand.T_base_object[1, 3]:.2f}) m ({len(k.views)} view(s))" for a, k in shares)
             log(f"dropped the estimate at ({p[0]:.2f}, {p[1]:.2f}) m ({len(f.views)} view(s)): its footprint overlaps "
-                f"the one at ({q[0]:.2f}, {q[1]:.2f}) m ({len(clash.views)} view(s))")
+                f"{over}")
     return [f for f in found if any(f is k for k in kept)]
 
 

@@ -397,3 +397,26 @@ def test_an_estimate_overlapping_a_better_supported_one_is_dropped():
     assert drop_overlapping([a, b, c], size, log=logged.append) == [a, c]
     assert "dropped the estimate at (0.49, -0.04) m (1 view(s))" in logged[0]
     assert drop_overlapping([a, c], size) == [a, c]
+
+
+def test_an_estimate_wedged_between_two_better_supported_ones_is_dropped():
+    """Screwdriver 1029's survey: a one-view estimate between two real screwdrivers 7.8 cm apart shares 26 % of its
+    footprint with one and 28 % with the other (each under the 30 % limit, together over it): no 4.6 cm wide
+    screwdriver fits in the 3.2 cm between them, so it goes; the others stay."""
+    from robot.survey import Found, drop_overlapping
+
+    size = np.array([0.24, 0.046, 0.042])
+
+    def est(x, y, yaw, views, reproj):
+        T = np.eye(4)
+        c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+        T[:2, :2] = [[c, -s], [s, c]]
+        T[:2, 3] = [x, y]
+        return Found(Candidate(Instance({0: (1.0, 1.0)}, 0.6), PoseEstimate(np.eye(4), reproj, [0], ""), T),
+                     views, "")
+    a, b, c = (est(0.602, 0.005, -74.4, [2, 3, 5, 11, 12], 2.9), est(0.565, -0.005, -59.8, [10], 18.2),
+               est(0.526, -0.017, -79.9, [2, 3, 5, 8, 9, 11], 3.6))
+    far = est(0.372, -0.006, -115.9, [5, 6, 7], 4.0)
+    logged = []
+    assert drop_overlapping([a, b, c, far], size, log=logged.append) == [a, c, far]
+    assert "(0.56, -0.01) m (1 view(s))" in logged[0] and "26 %" in logged[0] and "28 %" in logged[0]
