@@ -9,10 +9,11 @@ width, after the median offset of all), and when that fails too the look returns
 view) rather than a neighbouring duplicate's pose, which the old nearest-pose match would have taken.
 
 A target in a touching row may come out of grouping mixed with its neighbours in every close look, as in the survey
-(drill 1026: 0.3 mm off after the survey's views together, then lost from four servo views). The keypoints detected
-near its prediction in the looks that do not pose it are kept, with the camera pose of each look, and once two looks
-hold them they are posed together (robot.multiview_pose, upright on the table), the fit standing only when it is the
-same object as the estimate (robot.footprint.same_instance).
+(drill 1026: 0.3 mm off after the survey's views together, then lost from four servo views). A look that misses it
+with the servo's own support views (Perception.protos) detects the same frame again with every view; the keypoints
+detected near its prediction in the looks that do not pose it are kept, with the camera pose of each look, and once
+two looks hold them they are posed together (robot.multiview_pose, upright on the table), the fit standing only when
+it is the same object as the estimate (robot.footprint.same_instance).
 """
 from __future__ import annotations
 
