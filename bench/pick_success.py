@@ -5,8 +5,10 @@
 
 Each trial builds a query scene with 2-4 instances (cycling) from its seed and runs the same episode as
 `python -m robot.pick` (survey, choose, PBVS, grasp, lift, verify against ground truth). With `--index-policy
-random` each trial asks for a random valid left-to-right index (0 .. instances - 1, drawn from the seed), so every
-instance must be found; `--clutter-trials N` adds N trials per object with the instances in a touching row. A
+random` each trial asks for a random valid left-to-right index (0 .. instances - 1, drawn from the seed; an instance
+another lies across is not valid), so every instance must be found; `--clutter-trials N` adds N trials per object
+with the instances in a touching row, or, for an object that allows it (the hammer), 2 of them one across the
+other's grip (sim_scenes.scene.SceneConfig.clutter). A
 trial succeeds when the pick is verified, the right instance rose and every other one moved less than 2 cm.
 Survey instance recall = target instances found with a pose / target instances present.
 """
@@ -74,12 +76,15 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
     for t in progress(range(first, first + trials), desc=f"{obj}{' clutter' if clutter else ''}", unit="trial"):
         seed = seed0 + t + (50000 if clutter else 0)
         args = trial_args(obj, t, seed, distractors, clutter, card)
-        pol = str(np.random.default_rng(seed).integers(args.instances)) if policy == "random" else policy
+        pol = policy
         try:
             setup = setup_sim(args, okp, lambda s: None)
         except RobotError as e:
             out.append({"success": False, "reason": f"setup: {e}", "cause": "other", "policy_asked": pol})
             continue
+        if policy == "random":
+            valid = valid_indices(setup.truth(), setup.card.size)
+            pol = str(valid[int(np.random.default_rng(seed).integers(len(valid)))])
         try:
             s = PickRun(setup, pol, 3, lambda s: None).run()
         finally:
@@ -97,6 +102,19 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
             f"{s.get('wall_time_s', 0):.1f} s wall"
             + ("" if s["cause"] is None else f" ({s['cause']}: {failure_text(s)})"))
     return out
+
+
+def valid_indices(truth: list[tuple[np.ndarray, bool]], size: np.ndarray) -> list[int]:
+    """The left-to-right indices (ground truth, base frame -y) of the target instances that nothing lies across: an
+    instance under another one (whose origin stands over 1 cm higher, footprints overlapping) is no valid pick; the
+    pick refuses it. Without such a pile, every index 0 .. targets - 1."""
+    from robot.footprint import footprint_overlap
+
+    poses = [T for T, _ in truth]
+    targets = sorted((i for i, (_, is_t) in enumerate(truth) if is_t), key=lambda i: -float(poses[i][1, 3]))
+    return [k for k, i in enumerate(targets)
+            if not any(j != i and poses[j][2, 3] > poses[i][2, 3] + 0.01
+                       and footprint_overlap(poses[j], poses[i], size) > 0.02 for j in range(len(poses)))]
 
 
 def failure_text(s: dict) -> str:
@@ -193,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     s0 = args.seed0 + args.first_trial
     print(f"Pick success in sim, backbone {args.backbone}, policy {policy}, {args.trials} trial(s) per object "
           f"(seeds {s0}..{s0 + args.trials - 1}, 2-4 instances, {args.distractors} distractors)"
-          + (f" + {args.clutter_trials} clutter trial(s) (2-3 instances in a touching row)" if args.clutter_trials
+          + (f" + {args.clutter_trials} clutter trial(s) (2-3 instances in a touching row, or one across another where "
+             "the object allows it)" if args.clutter_trials
              else "") + f", {time.perf_counter() - t0:.0f} s\n")
     print(table(results))
     return 0

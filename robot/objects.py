@@ -37,6 +37,9 @@ class ObjectCard:
     view_pose: np.ndarray | None = None  # 4x4 camera pose in the object frame the servo looks from (the support view)
     #: other 4x4 TCP poses at grasp (object frame), in the order to try them when the way down to the grasp is blocked
     grasp_alternatives: list[np.ndarray] = field(default_factory=list)
+    #: how far (deg) the object may lean when it lies across another one (a hammer over another's handle): its
+    #: poses may then be leaning 6-DoF ones above the table; 0 (the default): it always stands upright on the table
+    max_lean_deg: float = 0.0
 
 
 def read_mapping(path: Path, what: str) -> dict:
@@ -131,10 +134,14 @@ def card_from_dict(data: dict, folder: Path, where: str = "object card") -> Obje
         if float(T[:3, 2] @ grasp[:3, 2]) < np.cos(np.radians(30)):
             raise RobotError(f"{where}: 'grasp_alternatives[{i}]' approaches more than 30 deg off the grasp's "
                              "approach axis: give poses on the same face, z into the object")
+    lean = data.get("max_lean_deg", 0.0)
+    if isinstance(lean, bool) or not isinstance(lean, (int, float)) or not 0.0 <= lean <= 45.0:
+        raise RobotError(f"{where}: 'max_lean_deg' must be a number of degrees from 0 (always upright on the table) "
+                         "to 45")
     return ObjectCard(str(data["name"]), list(names), kp, grasp, axis / np.linalg.norm(axis), size,
                       None if mass is None else float(mass), _opt_path(data, "prototypes", folder),
                       _opt_path(data, "support_image", folder), _opt_path(data, "support_keypoints", folder),
-                      view_pose=view, grasp_alternatives=alternatives)
+                      view_pose=view, grasp_alternatives=alternatives, max_lean_deg=float(lean))
 
 
 def load_card(path: str | os.PathLike, need_prototypes: bool = False) -> ObjectCard:

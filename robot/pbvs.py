@@ -13,7 +13,7 @@ import numpy as np
 from .backends.base import RobotBackend
 from .controller import Controller, interpolate_pose, pose_error
 from .errors import RobotError
-from .footprint import same_instance
+from .footprint import crossing, may_cross, same_instance
 from .objects import ObjectCard
 
 class TargetLost(RobotError):
@@ -400,11 +400,14 @@ class PBVSPicker:
         (robot.footprint.same_instance) and within `match_radius_m`: a touching neighbour is not the target."""
         if not seen:
             return None
+        crossable = may_cross(self.card)
+        if crossable:  # one lying across the target may stand nearer than the target's own pose
+            seen = [T for T in seen if not crossing(T, T_prev)] or seen
         d = [np.linalg.norm(T[:3, 3] - T_prev[:3, 3]) for T in seen]
         i = int(np.argmin(d))
         if d[i] > self.cfg.match_radius_m:
             return None
-        if not same_instance(seen[i], T_prev, self.card.size):
+        if not same_instance(seen[i], T_prev, self.card.size, may_cross=crossable):
             self.log(f"  the pose in view stands {100 * d[i]:.1f} cm from the target's estimate, its footprint "
                      "beside the target's: a neighbour, not the target")
             return None

@@ -102,7 +102,8 @@ class Perception:
         est = estimate_pose(keypoints, self.card.keypoints_3d, self.camera.K, self.camera.dist,
                             max_reproj_px=limit, ransac_px=1.5 * limit,
                             T_support_camera=T_base_camera if self.upright else None,
-                            support_z=self.table_z if self.upright else None, support_tol_m=self.table_tol_m)
+                            support_z=self.table_z if self.upright else None, support_tol_m=self.table_tol_m,
+                            max_lean_deg=self.card.max_lean_deg, object_size=self.card.size)
         return est, (T_base_camera @ est.T_camera_object if est.ok else None)
 
 

@@ -24,7 +24,7 @@ from .objects import ObjectCard, load_camera_file, load_card, load_handeye_file,
 from .pbvs import PBVSConfig, PBVSPicker, TargetLost
 from .perceive import Observation, Perception
 from .target_track import TrackedTarget
-from .pose import PoseEstimate
+from .pose import PoseEstimate, lean_deg
 from .select import Candidate, left_to_right, parse_policy, select_instance
 from .ur_models import add_robot_model_arg, get_model, resolve_robot_model
 from .survey import Surveyor, ToolGeometry, Workspace, plan_survey, tool_mask
@@ -234,7 +234,9 @@ def parse_workspace(text: str) -> Workspace:
 
 def _fmt_pose(T: np.ndarray) -> str:
     yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
-    return f"xyz=({T[0, 3]:.3f}, {T[1, 3]:.3f}, {T[2, 3]:.3f}) m yaw={yaw:.1f} deg"
+    lean = lean_deg(T)
+    return (f"xyz=({T[0, 3]:.3f}, {T[1, 3]:.3f}, {T[2, 3]:.3f}) m yaw={yaw:.1f} deg"
+            + (f" leaning {lean:.0f} deg" if lean >= 1.0 else ""))
 
 
 def _pose_json(T: np.ndarray | None):
@@ -371,13 +373,16 @@ class PickRun:
             T_rc = np.linalg.inv(T_ref) @ c.T_base_object
             out.append(Candidate(c.instance, PoseEstimate(T_rc, c.pose.reproj_error_px, c.pose.inliers),
                                  c.T_base_object, order_u=-float(c.T_base_object[1, 3])))
+        for f, c in zip(res.found, out):
+            c.covered_by = next((o for g, o in zip(res.found, out) if g is f.covered_by), None)
         self.log(f"survey: {len(out)} instance(s) with a pose from {res.views} view(s) and {res.relooks} re-look(s), "
                  "left to right (base frame, seen from behind the robot):")
         for i, (f, c) in enumerate(zip(res.found, out)):
             self.log(f"  [{i}] {_fmt_pose(c.T_base_object)}, score {c.instance.score:.2f}, "
                      f"{len(c.instance.keypoints)} keypoints, reproj {c.pose.reproj_error_px:.1f} px, "
                      f"views {','.join(map(str, f.views))}" + (f" ({f.partial})" if f.partial else "")
-                     + (" (posed by the views together)" if f.multiview else ""))
+                     + (" (posed by the views together)" if f.multiview else "")
+                     + (f" (under [{res.found.index(f.covered_by)}], which lies across it)" if f.covered_by else ""))
         return out, res.detections
 
     def _safe_retreat(self) -> None:
@@ -412,7 +417,11 @@ class PickRun:
                                      "score": round(float(cands[j].instance.score), 4),
                                      "keypoints": len(cands[j].instance.keypoints),
                                      "reproj_px": round(float(cands[j].pose.reproj_error_px), 2),
-                                     "pose_base": _pose_json(cands[j].T_base_object)} for i, j in enumerate(order)]
+                                     "pose_base": _pose_json(cands[j].T_base_object),
+                                     "leaning_deg": round(lean_deg(cands[j].T_base_object), 1),
+                                     "under": (None if cands[j].covered_by is None else
+                                               next((k for k, m in enumerate(order) if cands[m] is cands[j].covered_by), None))}
+                                    for i, j in enumerate(order)]
             res = self.survey_result
             summary["survey"] = {"views": res.views, "relooks": res.relooks, "blocked": res.blocked,
                                  "covered": round(self.plan.covered, 4) if self.plan is not None else None,

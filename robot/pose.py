@@ -15,6 +15,9 @@ import numpy as np
 from .errors import RobotError
 
 MIN_POINTS = 4
+MIN_LEAN_DEG = 4.0   # a leaning pose that leans less is the upright one with noise
+MIN_LEAN_POINTS = 5  # a leaning pose is fit to no fewer keypoints
+UPRIGHT_OK_PX = 2.0  # an upright fit within this many pixels is not questioned by a leaning one
 
 
 @dataclass
@@ -117,10 +120,90 @@ def fit_upright(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarra
     return T, np.linalg.norm(best.fun.reshape(-1, 2), axis=1)
 
 
+def lean_deg(T_support_object: np.ndarray) -> float:
+    """How far an object's z axis leans from the support's (degrees): 0 for one standing upright on it."""
+    return float(np.degrees(np.arccos(np.clip(np.asarray(T_support_object, float)[2, 2], -1.0, 1.0))))
+
+
+def fit_leaning(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray, T_support_camera: np.ndarray,
+               T_camera_upright: np.ndarray, support_z: float | None = None, size: np.ndarray | None = None,
+               lean_starts: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """PnP of a leaning object started from an upright fit (the lean about the object's x and y axes starts at 0
+    and, with `lean_starts` > 1, also at 10 deg toward each of the object's four sides): the local optimum near
+    upright, for an object that lies across another, not the mirror flips a free 6-DoF PnP finds on few
+    near-planar points. With `support_z` and `size` the object rests on the support at the lowest corner of its
+    bottom (size[0] x size[1] about the origin), which fixes its height (5 DoF); else 6 DoF.
+    Returns (T_camera_object, per-point errors in px)."""
+    from scipy.optimize import least_squares
+
+    T_cs = np.linalg.inv(T_support_camera)
+    T0 = T_support_camera @ T_camera_upright
+    yaw0 = float(np.arctan2(T0[1, 0], T0[0, 0]))
+    uv = cv2.undistortPoints(img.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+    f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
+    rests = support_z is not None and size is not None
+    if rests:
+        sx, sy = 0.5 * float(size[0]), 0.5 * float(size[1])
+        corners = np.array([[sx, sy, 0.0], [sx, -sy, 0.0], [-sx, sy, 0.0], [-sx, -sy, 0.0]])
+
+    def pose(p):
+        if rests:
+            p = np.r_[p[:2], 0.0, p[2:]]
+        cy, sy_ = np.cos(p[3]), np.sin(p[3])
+        Rz = np.array([[cy, -sy_, 0.0], [sy_, cy, 0.0], [0.0, 0.0, 1.0]])
+        T = np.eye(4)
+        T[:3, :3] = Rz @ cv2.Rodrigues(np.array([p[4], p[5], 0.0]))[0]
+        T[:3, 3] = p[:3]
+        if rests:
+            T[2, 3] = support_z - float((corners @ T[2, :3]).min())
+        return T
+
+    def residual(p):
+        T = T_cs @ pose(p)
+        X = obj @ T[:3, :3].T + T[:3, 3]
+        depth = np.where(np.abs(X[:, 2]) < 1e-6, 1e-6, X[:, 2])
+        return (X[:, :2] / depth[:, None] * f + c - uv).ravel()
+
+    leans = [(0.0, 0.0)] + [(a * np.cos(t), a * np.sin(t)) for a in [np.radians(10.0)]
+                            for t in np.linspace(0, 2 * np.pi, 4, endpoint=False)][:max(0, lean_starts - 1)]
+    best = None
+    t0, scale = (T0[:2, 3], [0.05] * 2) if rests else (T0[:3, 3], [0.05] * 3)
+    for rx, ry in leans:
+        sol = least_squares(residual, np.r_[t0, yaw0, rx, ry], method="lm" if 2 * len(obj) >= len(t0) + 3 else "trf",
+                            x_scale=scale + [0.5, 0.2, 0.2])
+        if best is None or sol.cost < best.cost:
+            best = sol
+    return T_cs @ pose(best.x), np.linalg.norm(best.fun.reshape(-1, 2), axis=1)
+
+
+def _lying_across(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray, T_support_camera: np.ndarray,
+                  T_upright: np.ndarray, support_z: float | None, size: np.ndarray | None, max_lean_deg: float,
+                  max_reproj_px: float):
+    """(rms, subset, T_camera_object) of a leaning pose (robot.pose.fit_leaning) over all points, then leaving one
+    out (at least MIN_LEAN_POINTS: with 4 its 5 DoF fit a neighbour's mixed-in keypoints as readily as the object's
+    own), when one leans between MIN_LEAN_DEG and max_lean_deg, reprojects within max_reproj_px and stands no lower
+    than the support; None otherwise."""
+    n = len(obj)
+    for drop in range(0, min(1, n - MIN_LEAN_POINTS) + 1):
+        fits = []
+        for sub in combinations(range(n), n - drop):
+            sub = np.array(sub)
+            T, err = fit_leaning(obj[sub], img[sub], K, dist, T_support_camera, T_upright, support_z, size,
+                                 lean_starts=5)
+            fits.append((float(np.sqrt(np.mean(err ** 2))), sub, T))
+        rms, sub, T = min(fits, key=lambda f: f[0])
+        T_s = T_support_camera @ T
+        low_ok = support_z is None or T_s[2, 3] >= support_z - 0.01
+        if rms <= max_reproj_px and MIN_LEAN_DEG <= lean_deg(T_s) <= max_lean_deg and low_ok:
+            return rms, sub, T
+    return None
+
+
 def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np.ndarray, K: np.ndarray,
                   dist: np.ndarray | None = None, max_reproj_px: float = 4.0, ransac_px: float = 6.0,
                   max_depth_m: float = 5.0, T_support_camera: np.ndarray | None = None,
-                  support_z: float | None = None, support_tol_m: float = 0.03) -> PoseEstimate:
+                  support_z: float | None = None, support_tol_m: float = 0.03,
+                  max_lean_deg: float = 0.0, object_size: np.ndarray | None = None) -> PoseEstimate:
     """Pose of the object in the camera frame from keypoint id -> (u, v) and the (N, 3) model keypoints.
 
     Uses SQPNP (or EPnP inside RANSAC for 6+ points), rejects outliers, refines with solvePnPRefineLM and refuses
@@ -129,7 +212,10 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
     in a frame whose z is up, e.g. the robot base) the object is taken to stand upright on a horizontal surface
     and the pose is refit with 4 DoF (`fit_upright`), which is far steadier with few noisy keypoints. With
     `support_z` too (the surface's height in that frame) a 4-DoF pose more than support_tol_m off the surface is
-    refused, and an accepted one is refit with its height fixed to the surface (3 DoF).
+    refused, and an accepted one is refit with its height fixed to the surface (3 DoF). With `max_lean_deg` (an
+    object that may lie across another, leaning) a leaning pose (`fit_leaning`: resting on the surface at a corner
+    of its bottom when `object_size` is given) replaces the upright one where the upright one is refused or explains the
+    keypoints clearly worse (twice the leaning one's error plus a pixel).
     """
     P = np.asarray(keypoints_3d, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
@@ -186,6 +272,7 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
             if r <= max_reproj_px:
                 break
         rms, subset, T = best_up
+        T_free, refused = T, ""
         if support_z is not None:
             z_fit = float((T_support_camera @ T)[2, 3])
             off = abs(z_fit - support_z) > support_tol_m
@@ -196,14 +283,20 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
                 found = _on_surface(obj, img, K, dist, np.asarray(T_support_camera, float), T_full, support_z,
                                     0.5 * max_reproj_px)
                 if found is None and off:
-                    return PoseEstimate(None, rms, [ids[i] for i in subset],
-                                        f"the pose is {100 * (z_fit - support_z):+.0f} cm off the support surface")
+                    refused = f"the pose is {100 * (z_fit - support_z):+.0f} cm off the support surface"
                 if found is not None:
                     rms, subset, T = found
             else:
                 T, err = fit_upright(obj[subset], img[subset], K, dist, np.asarray(T_support_camera, float), T,
                                      yaw_starts=1, z=support_z)
                 rms = float(np.sqrt(np.mean(err ** 2)))
+        if max_lean_deg > 0 and (refused or rms > max_reproj_px or rms > UPRIGHT_OK_PX):
+            lean = _lying_across(obj, img, K, dist, np.asarray(T_support_camera, float), T_free, support_z,
+                                 object_size, max_lean_deg, max_reproj_px)
+            if lean is not None and (refused or rms > max_reproj_px or rms >= 2.0 * lean[0] + 1.0):
+                (rms, subset, T), refused = lean, ""
+        if refused:
+            return PoseEstimate(None, rms, [ids[i] for i in subset], refused)
     inliers = [ids[i] for i in subset]
     depths = (T[:3, :3] @ obj[subset].T).T[:, 2] + T[2, 3]
     if (depths <= 0).any():

@@ -26,6 +26,8 @@ class Candidate:
     pose: PoseEstimate
     T_base_object: np.ndarray | None = None
     order_u: float | None = None  # left-to-right key (the survey's: -y in the base frame; default: centroid column)
+    #: the instance lying across this one (the survey saw it leaning over it): this one cannot be picked first
+    covered_by: "Candidate | None" = None
 
     @property
     def centroid_uv(self) -> np.ndarray:
@@ -78,8 +80,22 @@ def left_to_right(candidates: list[Candidate]) -> list[int]:
     return sorted(valid, key=lambda i: candidates[i].u)
 
 
+def _refuse_covered(candidates: list[Candidate], order: list[int], i: int, asked: str) -> int:
+    """i, unless another instance lies across it: then a RobotError naming the one to pick first."""
+    top = candidates[i].covered_by
+    if top is None:
+        return i
+    j = next((k for k in order if candidates[k] is top), None)
+    name = f"instance {order.index(j)}" if j is not None else "another instance"
+    p = top.T_base_object[:2, 3] if top.T_base_object is not None else (np.nan, np.nan)
+    raise RobotError(f"{asked} lies under {name} (at ({p[0]:.3f}, {p[1]:.3f}) m), which lies across it: lifting it "
+                     f"would drag that one along; pick {name} first")
+
+
 def select_instance(candidates: list[Candidate], policy: str | int) -> int:
-    """Index into `candidates` of the instance to pick under `policy`; RobotError when none qualifies."""
+    """Index into `candidates` of the instance to pick under `policy`; RobotError when none qualifies. An instance
+    another lies across (`covered_by`) is refused when asked for by index or position and passed over by the
+    other policies."""
     policy = parse_policy(policy)
     order = left_to_right(candidates)
     if not order:
@@ -94,12 +110,14 @@ def select_instance(candidates: list[Candidate], policy: str | int) -> int:
             p = candidates[best].T_base_object[:2, 3]
             raise RobotError(f"no instance within {100 * AT_RADIUS_M:.0f} cm of ({policy[0]:.3f}, {policy[1]:.3f}) m:"
                              f" the nearest stands at ({p[0]:.3f}, {p[1]:.3f}) m, {100 * d[best]:.1f} cm away")
-        return best
+        return _refuse_covered(candidates, order, best, f"the instance at ({policy[0]:.3f}, {policy[1]:.3f}) m")
     if isinstance(policy, int):
         if policy >= len(order):
             raise RobotError(f"instance index {policy} is out of range: {len(order)} instance(s) with a valid pose "
                              f"(use 0..{len(order) - 1})")
-        return order[policy]
+        return _refuse_covered(candidates, order, order[policy], f"instance {policy}")
+    free = [i for i in order if candidates[i].covered_by is None]
+    order = free or order  # a cycle of instances each under another cannot happen: fall back to all
     if policy == "leftmost":
         return order[0]
     if policy == "highest-score":

@@ -47,10 +47,13 @@ def object_model(name: str):
 
 def card_from_model(model) -> ObjectCard:
     """The robot's card for a sim object model (same fields as the YAML card)."""
+    from sim_scenes.objects.card import LEAN_DEG
+
     return ObjectCard(model.name, list(model.keypoint_names), np.asarray(model.keypoints_3d, float),
                       np.asarray(model.grasp_pose, float), np.asarray(model.approach_axis, float),
                       np.asarray(model.size, float), float(model.mass),
-                      grasp_alternatives=[np.asarray(T, float) for T in model.grasp_alternatives])
+                      grasp_alternatives=[np.asarray(T, float) for T in model.grasp_alternatives],
+                      max_lean_deg=LEAN_DEG if getattr(model, "crossing_x", None) is not None else 0.0)
 
 
 @dataclass

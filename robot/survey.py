@@ -19,10 +19,10 @@ from anyokp.types import Instance
 
 from .backends.base import CameraInfo
 from .errors import RobotError
-from .footprint import footprint_overlap, merge_radius, on_footprint
+from .footprint import crossing, footprint_overlap, may_cross, merge_radius, on_footprint, same_instance
 from .multiview_pose import MultiViewPose, Sighting, fit_instances, viewpoints
 from .pbvs import look_at
-from .pose import MIN_POINTS, PoseEstimate
+from .pose import MIN_LEAN_DEG, MIN_POINTS, PoseEstimate, lean_deg
 from .select import Candidate
 
 Reach = Callable[[np.ndarray], "np.ndarray | None"]  # T_base_camera -> joints that put the camera there, or None
@@ -344,6 +344,8 @@ class Found:
     partial: str
     relooked: bool = False
     multiview: bool = False  # posed by several views together (robot.multiview_pose), no single view posed it
+    #: the instance lying across this one (seen leaning over it from close): this one cannot be lifted first
+    covered_by: "Found | None" = None
 
     def quality(self) -> tuple:
         return (self.cand.T_base_object is not None, not self.partial, len(self.cand.instance.keypoints),
@@ -351,15 +353,18 @@ class Found:
 
 
 def merge(found: list[Found], new: Found, radius: float, size: np.ndarray | None = None,
-          min_overlap: float = 0.5) -> Found:
+          min_overlap: float = 0.5, may_cross: bool = False) -> Found:
     """Add a posed observation, or replace the estimate it duplicates when it is better; returns the kept entry.
     Duplicates: centres within `radius`, or (with `size`) footprints sharing more than `min_overlap` of their area
-    (a long object's two estimates can lie farther apart than the radius along its length)."""
+    (a long object's two estimates can lie farther apart than the radius along its length); with `may_cross`
+    never two whose axes cross (robot.footprint.crossing: one may lie across the other)."""
     p = new.cand.T_base_object[:3, 3]
     d = np.array([np.linalg.norm(f.cand.T_base_object[:3, 3] - p) for f in found])
     if size is not None and len(d):
         ov = np.array([footprint_overlap(f.cand.T_base_object, new.cand.T_base_object, size) for f in found])
         d = np.where(ov > min_overlap, np.minimum(d, 0.0), d)
+    if may_cross and len(d):
+        d = np.where([crossing(f.cand.T_base_object, new.cand.T_base_object) for f in found], np.inf, d)
     if not len(d) or d.min() >= radius:
         found.append(new)
         return new
@@ -377,11 +382,13 @@ def drop_overlapping(found: list[Found], size: np.ndarray, max_overlap: float = 
     the better supported ones kept before it (more views, then the lower reprojection error; the shares with each
     summed, so one wedged between two neighbours counts both) is dropped, typically a false instance made of two
     touching neighbours' keypoints (screwdriver 1029: one view's estimate 26 % over one neighbour, 28 % over the
-    other, shifting every index after it)."""
+    other, shifting every index after it). An estimate and the one seen lying across it (`Found.covered_by`) do not
+    count each other."""
     ranked = sorted(found, key=lambda f: (-len(f.views), float(f.cand.pose.reproj_error_px)))
     kept: list[Found] = []
     for f in ranked:
-        shares = [(footprint_overlap(k.cand.T_base_object, f.cand.T_base_object, size), k) for k in kept]
+        shares = [(footprint_overlap(k.cand.T_base_object, f.cand.T_base_object, size), k) for k in kept
+                  if k.covered_by is not f and f.covered_by is not k]  # one lies across the other: both stand
         shares = [(a, k) for a, k in shares if a > 0.0]
         if sum(a for a, _ in shares) <= max_overlap:
             kept.append(f)
@@ -392,6 +399,12 @@ def drop_overlapping(found: list[Found], size: np.ndarray, max_overlap: float = 
             log(f"dropped the estimate at ({p[0]:.2f}, {p[1]:.2f}) m ({len(f.views)} view(s)): its footprint overlaps "
                 f"{over}")
     return [f for f in found if any(f is k for k in kept)]
+
+
+def lies_across(T_base_object: np.ndarray, table_z: float) -> bool:
+    """Whether a pose leans (at least robot.pose.MIN_LEAN_DEG) with its origin above the table: it lies across
+    something."""
+    return lean_deg(T_base_object) >= MIN_LEAN_DEG and float(T_base_object[2, 3]) > table_z + 0.005
 
 
 def order_left_to_right(found: list[Found]) -> list[Found]:
@@ -469,6 +482,8 @@ class Surveyor:
         self.max_relooks, self.tries_per_spot, self.log = max_relooks, tries_per_spot, log
         self.size = np.asarray(card.size, float)
         self.radius = merge_radius(self.size)
+        #: the object may lie across another (its card's max_lean_deg): crossing estimates are two objects
+        self.may_cross = may_cross(card)
         self.sightings: list[Sighting] = []  # every view's keypoints that no pose explains, for the multi-view fit
         self._first_relook = 1 << 30
 
@@ -481,7 +496,7 @@ class Surveyor:
         for c in obs.candidates:
             why = partial_reason(c, self.valid, self.card.keypoints_3d, obs.T_base_camera, self.camera.K, self.size)
             if c.T_base_object is not None:
-                merge(found, Found(c, [view_id], why, relooked), self.radius, self.size)
+                merge(found, Found(c, [view_id], why, relooked), self.radius, self.size, may_cross=self.may_cross)
             if why:
                 spot = spot_on_table(c, obs.T_base_camera, self.camera, self.table_z + 0.5 * float(self.size[2]))
                 if spot is not None:
@@ -507,6 +522,60 @@ class Surveyor:
                      f"{p[1]:.3f}) m, yaw {yaw:.1f} deg, keypoints {m.keypoint_ids}, reproj {m.rms_px:.1f} px")
             out.append(multiview_found(m, self.sightings, self._first_relook))
         return out
+
+    def _settle_crossings(self, found: list[Found], first_id: int, q_high: np.ndarray | None) -> tuple[int, int]:
+        """For each pair of estimates that cross over each other, a close look at each from its support viewpoint
+        (both are usually in view): where one of them is seen leaning (lying across the other,
+        robot.pose.fit_leaning) and the other is seen, never leaning, the first takes its leaning pose and the other
+        its upright one and is `covered_by` the first; else the pair is left to the overlap rule (`drop_overlapping`:
+        two crossing estimates of one object). Returns (looks, looks skipped because the way down was blocked)."""
+        pairs = [(a, b) for i, a in enumerate(found) for b in found[i + 1:]
+                 if crossing(a.cand.T_base_object, b.cand.T_base_object)
+                 and footprint_overlap(a.cand.T_base_object, b.cand.T_base_object, self.size) > 0.02]
+        looks = blocked = 0
+        for a, b in pairs:
+            seen: dict[int, list[Candidate]] = {id(a): [], id(b): []}
+            for f in (a, b):
+                T_f = f.cand.T_base_object
+                T_ov = (self.T_object_view if self.T_object_view is not None or not self.view_poses
+                        else np.asarray(self.view_poses[0], float))
+                q = next(self._reachable(distinct_poses(self.relook_poses(T_f, T_ov))), None)
+                if q is None:
+                    continue
+                if q_high is not None:
+                    self.move_to(q_high)
+                looks += 1
+                p = T_f[:3, 3]
+                self.log(f"crossing look {looks} at ({p[0]:.2f}, {p[1]:.2f}) m: which of the two crossing there lies "
+                         "on the other?")
+                if self.move_to(q) is False:
+                    self.log(f"crossing look {looks} skipped: the way down to it is blocked")
+                    blocked += 1
+                    continue
+                obs = self.observe()
+                for g in (a, b):
+                    T_g = g.cand.T_base_object
+                    mine = [c for c in obs.candidates if c.T_base_object is not None
+                            and same_instance(c.T_base_object, T_g, self.size, may_cross=True)]
+                    if mine:
+                        seen[id(g)].append(min(mine, key=lambda c: float(np.linalg.norm(c.T_base_object[:2, 3]
+                                                                                         - T_g[:2, 3]))))
+            lean = {k: [c for c in v if lies_across(c.T_base_object, self.table_z)] for k, v in seen.items()}
+            flat = {k: [c for c in v if not lies_across(c.T_base_object, self.table_z)] for k, v in seen.items()}
+            top = next((f for f, g in ((a, b), (b, a)) if lean[id(f)] and not lean[id(g)] and flat[id(g)]), None)
+            if top is None:
+                self.log(f"the estimates at ({a.cand.T_base_object[0, 3]:.2f}, {a.cand.T_base_object[1, 3]:.2f}) and "
+                         f"({b.cand.T_base_object[0, 3]:.2f}, {b.cand.T_base_object[1, 3]:.2f}) m cross, and no look "
+                         "sees one lying across the other: the overlap rule decides")
+                continue
+            low = b if top is a else a
+            best = lambda cs: min(cs, key=lambda c: float(c.pose.reproj_error_px))  # noqa: E731
+            top.cand, low.cand = best(lean[id(top)]), best(flat[id(low)])
+            low.covered_by = top
+            t, lo = top.cand.T_base_object[:3, 3], low.cand.T_base_object[:3, 3]
+            self.log(f"the instance at ({t[0]:.2f}, {t[1]:.2f}) m lies across the one at ({lo[0]:.2f}, {lo[1]:.2f}) m "
+                     f"(leaning {lean_deg(top.cand.T_base_object):.0f} deg): that one is covered")
+        return looks, blocked
 
     def _reachable(self, poses: list[np.ndarray]):
         """Joints of the reachable poses, lazily in order, those whose arm keeps out (`keeps_out`) first: a re-look
@@ -590,6 +659,10 @@ class Surveyor:
             if not any(not f.partial and np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius
                        for f in found):
                 unresolved.append(spot)
+        if self.may_cross:
+            n, b = self._settle_crossings(found, n_views + relooks, q_high)
+            relooks, blocked = relooks + n, blocked + b
+            q_high = q_high if not n else (views[-1] if views else None)
         if relooks and q_high is not None:
             self.move_to(q_high)
         found = drop_overlapping(found, self.size, log=self.log)

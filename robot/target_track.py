@@ -24,7 +24,7 @@ import numpy as np
 
 from anyokp.track import instance_array, pair_costs
 
-from .footprint import same_instance
+from .footprint import may_cross, same_instance
 from .multiview_pose import Sighting, fit_instances
 from .perceive import Observation, Perception
 
@@ -82,7 +82,8 @@ class TrackedTarget:
         when that pose is a neighbour's (robot.footprint.same_instance: its footprint beside the estimate's)."""
         T = self._nearest_pose(obs, self.predict(obs, T_base_object))
         size = getattr(self.perception.card, "size", None)
-        if T is not None and size is not None and not same_instance(T, T_base_object, size):
+        if T is not None and size is not None and not same_instance(T, T_base_object, size,
+                                                                    may_cross=may_cross(self.perception.card)):
             d = np.linalg.norm(T[:2, 3] - T_base_object[:2, 3])
             self.log(f"  target track: that pose stands {100 * d:.1f} cm from the estimate, its footprint beside the "
                      "estimate's: a neighbour's")
@@ -133,7 +134,8 @@ class TrackedTarget:
             return []
         fits = [m for m in fit_instances(self.sightings, np.asarray(p.card.keypoints_3d, float), p.camera.K,
                                          p.camera.dist, p.table_z)
-                if same_instance(m.T_base_object, T_base_object, p.card.size)]
+                if same_instance(m.T_base_object, T_base_object, p.card.size,
+                                 may_cross=may_cross(p.card))]
         if not fits:
             return []
         m = min(fits, key=lambda m: float(np.linalg.norm(m.T_base_object[:2, 3] - T_base_object[:2, 3])))

@@ -43,6 +43,7 @@ PAD_HALF = np.array([0.015, 0.015, 0.01])
 TCP_OFFSET = STEM_LENGTH + 2 * PAD_HALF[2]  # pad face along tool0 z
 SUCTION_GAP = 0.004
 SUCTION_GAIN = 50.0  # N, about 10x the weight of the heaviest (0.5 kg) object
+NOSLIP_ITERATIONS = 5  # no-slip solver passes where an object rests on another (see build_scene)
 
 # Wrist camera: 640x480 with fx = fy = 500 px (65.2 deg horizontal field of view), on a bracket 8.5 cm to the
 # side of the tool axis at the flange plane, tilted 17 deg toward the axis so that both the pad's lower edge
@@ -97,7 +98,9 @@ class SceneConfig:
     planes: list[TexturedPlane] = field(default_factory=list)
     randomize_appearance: bool = True
     asset_dir: Path | None = None  # where texture PNGs go (default: a per-process cache dir)
-    clutter: bool = False  # instances in a row, touching or nearly touching (1-8 mm)
+    # instances in a row, touching or nearly touching (1-8 mm); where the object allows (ObjectModel.crossing_x) the
+    # last of them lies across the first one's handle instead, where it fits
+    clutter: bool = False
     robot_model: str = "ur5"  # a name in robot.ur_models.MODELS (ur3, ur3e, ur5, ur5e, ur10, ur10e)
 
 
@@ -629,12 +632,34 @@ def _beside(rng: np.random.Generator, rect: np.ndarray, xy_prev: np.ndarray, yaw
     return None
 
 
+def _across(rng: np.random.Generator, rect: np.ndarray, xy0: np.ndarray, yaw0: float, cross_x: float,
+            others: list[np.ndarray], lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Clutter: (xy, yaw, corners) of an instance lying across the one at (xy0, yaw0), the two bars at object-frame
+    x = cross_x crossing at 90-110 deg either way (so that its +x end, a hammer's head, leans away from the lower one's
+    +x end); None when every such pose leaves the workspace or overlaps `others` (the footprints other than the one
+    it lies on)."""
+    p = xy0 + cross_x * np.array([math.cos(yaw0), math.sin(yaw0)])
+    for _ in range(24):
+        yaw = yaw0 + float(rng.choice([-1.0, 1.0])) * math.radians(rng.uniform(90.0, 110.0))
+        xy = p - cross_x * np.array([math.cos(yaw), math.sin(yaw)])
+        if np.any(xy < lo) or np.any(xy > hi):
+            continue
+        c = _corners(rect, xy, yaw, 0.0005)
+        if not any(_overlap(c, q) for q in others):
+            return xy, yaw, c
+    return None
+
+
 def _place(rng: np.random.Generator, rects: list[np.ndarray], yaws: list[float], n_targets: int,
-           T_world_base: np.ndarray, clutter: bool = False, layout: SimLayout | None = None) -> list[np.ndarray | None]:
+           T_world_base: np.ndarray, clutter: bool = False, layout: SimLayout | None = None,
+           crossing: tuple[float, float] | None = None) -> tuple[list[np.ndarray | None], int | None]:
     """Non-overlapping table poses (world) for objects with the given footprints and base-frame yaws, packed
     around a random centre: targets inside the layout's workspace, distractors also in a 10 cm band around it,
-    none on the robot's base or where its shoulder sweeps. With `clutter` the targets stand in a row, each touching or nearly touching the one
-    before. Targets that cannot fit raise; a distractor that cannot fit gets None (left out)."""
+    none on the robot's base or where its shoulder sweeps. With `clutter` the targets stand in a row, each touching
+    or nearly touching the one before; with `crossing` too ((x, drop height): ObjectModel.crossing_x and where to
+    let it fall from) the last target lies across the first one's bar instead, where it fits (its yaw is drawn
+    here, `yaws` has it turned). Targets that cannot fit raise; a distractor that cannot fit gets None (left out).
+    Returns the poses and the index of the one lying across (None when none does)."""
     layout = layout or sim_layout()
     lo = np.array([layout.workspace_x[0], layout.workspace_y[0]])
     hi = np.array([layout.workspace_x[1], layout.workspace_y[1]])
@@ -645,9 +670,19 @@ def _place(rng: np.random.Generator, rects: list[np.ndarray], yaws: list[float],
         centre = lo + (hi - lo) * (0.3 + 0.4 * rng.random(2))
         placed: list[np.ndarray] = [base]
         xys: list[np.ndarray | None] = []
+        yaws = list(yaws)
+        across = None
         for k, (rect, yaw) in enumerate(zip(rects, yaws)):
             band = 0.0 if k < n_targets else 0.10
             spread, found = 0.05, None
+            if clutter and crossing is not None and 0 < k == n_targets - 1:
+                on = _across(rng, rect, xys[0], yaws[0], crossing[0], placed[:1] + placed[2:], lo, hi)
+                if on is not None:
+                    across = k
+                    xys.append(on[0])
+                    yaws[k] = on[1]
+                    placed.append(on[2])
+                    continue
             if clutter and 0 < k < n_targets:  # beside the last one, else beside an earlier one (the row's other end)
                 found = next((f for j in range(k - 1, -1, -1)
                               for f in [_beside(rng, rect, xys[j], yaws[j], yaw, placed, lo, hi)] if f is not None), None)
@@ -673,14 +708,14 @@ def _place(rng: np.random.Generator, rects: list[np.ndarray], yaws: list[float],
             xys.append(None if found is None else found[0])
         else:
             poses: list[np.ndarray | None] = []
-            for xy, yaw in zip(xys, yaws):
+            for k, (xy, yaw) in enumerate(zip(xys, yaws)):
                 if xy is None:
                     poses.append(None)
                     continue
                 T = T_world_base @ make_pose(rot_z(yaw), [xy[0], xy[1], 0.0])
-                T[2, 3] = 0.002  # just above the table: settling drops it into rest
+                T[2, 3] = crossing[1] if k == across else 0.002  # above the table: settling drops it into rest
                 poses.append(T)
-            return poses
+            return poses, across
     raise AnyOKPError(f"cannot place {n_targets} instances without overlap in the workspace: use fewer instances")
 
 
@@ -831,11 +866,18 @@ def build_scene(config: SceneConfig) -> Scene:
                 yaws[1:] = [yaws[0] + math.radians(rng.uniform(-8.0, 8.0)) for _ in range(n_t - 1)]
             yaws += [rng.uniform(-math.pi, math.pi) for _ in distractor_models]
             try:
-                poses = _place(rng, rects, yaws, n_t, T_world_base, clutter=config.clutter, layout=layout)
+                cx = getattr(obj, "crossing_x", None)
+                crossing = None if cx is None else (cx, float(obj.size[2]))
+                poses, across = _place(rng, rects, yaws, n_t, T_world_base, clutter=config.clutter, layout=layout,
+                                       crossing=crossing)
                 break
             except AnyOKPError:  # turn the row (a new yaw draw) and try again
                 if attempt == tries - 1:
                     raise
+        if across is not None:
+            # MuJoCo's soft contacts let an object resting on another's edge creep (a hammer across another's
+            # grip: 8 mm in 30 s, 3 cm over a pick); the no-slip pass holds it (0.0 mm in 30 s)
+            spec.option.noslip_iterations = NOSLIP_ITERATIONS
         for k in range(n_t):
             obj.add_to(spec, spec.worldbody, f"{obj.name}_{k}", asset_dir, poses[k], None)
             instances.append((f"{obj.name}_{k}", obj.name, True))

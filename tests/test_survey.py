@@ -197,21 +197,31 @@ def test_drop_masked_keypoints():
     assert out == [a, c] and set(a.keypoints) == {1, 2} and a.edges == [(1, 2)] and set(a.keypoint_scores) == {1, 2}
 
 
-@pytest.mark.parametrize("obj, seed, distractors", [("drill", 3, 0), ("hammer", 3, 0), ("hammer", 51001, 1)])
+@pytest.mark.parametrize("obj, seed, distractors", [("drill", 3, 0), ("paper_box", 4, 1), ("hammer", 3, 0),
+                                                    ("hammer", 51001, 1)])
 def test_clutter_places_a_touching_row(obj, seed, distractors):
-    """--clutter: 3 instances in a row, neighbours 0-1 cm apart (footprints), none inside another after settling.
+    """--clutter: 3 instances in a row, neighbours 0-1 cm apart (footprints), none inside another after settling;
+    the hammer (an object another can lie across) has 2 in the row and the third across the first one's grip.
     Hammer seed 51001: the row first drawn runs across the workspace's short side and cannot fit; it is turned."""
+    from robot.footprint import footprint_overlap
+    from robot.pose import lean_deg
     from sim_scenes.scene import SceneConfig, build_scene, footprint_rect
 
     scene = build_scene(SceneConfig(object=obj, n_instances=3, seed=seed, clutter=True, distractors=distractors))
     scene.settle()
     assert not [p for p in scene.penetrations() if p[2] > 0.002]
-    xy = np.array([scene.instance_pose(i)[:2, 3] for i in range(3)])
+    row = 2 if scene.object_model.crossing_x is not None else 3
+    xy = np.array([scene.instance_pose(i)[:2, 3] for i in range(row)])
     width = float(np.diff(footprint_rect(scene.object_model)[:, 1])[0])
-    nearest = [min(np.linalg.norm(xy[i] - xy[j]) for j in range(3) if j != i) for i in range(3)]
+    nearest = [min(np.linalg.norm(xy[i] - xy[j]) for j in range(row) if j != i) for i in range(row)]
     assert all(width - 0.002 < d < width + 0.045 for d in nearest), (nearest, width)
+    if row == 2:
+        T_top, T_low = scene.instance_pose(2), scene.instance_pose(0)
+        assert 8.0 < lean_deg(T_top) < 20.0 and T_top[2, 3] > 0.015 and scene.model.opt.noslip_iterations > 0
+        assert footprint_overlap(T_top, T_low, scene.object_model.size) > 0.05
     plain = build_scene(SceneConfig(object=obj, n_instances=3, seed=seed, distractors=distractors))
-    assert not np.allclose(xy, [plain.instance_pose(i)[:2, 3] for i in range(3)], atol=0.01)
+    assert not np.allclose(xy, [plain.instance_pose(i)[:2, 3] for i in range(row)], atol=0.01)
+    assert plain.model.opt.noslip_iterations == 0
 
 
 def _border_then_whole(empty_looks: int):

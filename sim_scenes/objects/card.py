@@ -9,6 +9,8 @@ from anyokp.fileio import atomic_write_yaml
 
 from .model import ObjectModel
 
+LEAN_DEG = 30.0  # an object another can lie across leans as far as this in the clutter scenes (a hammer: 10-15)
+
 
 def card_dict(obj: ObjectModel, prototypes: str | None = None, support_image: str | None = None,
               support_keypoints: str | None = None) -> dict:
@@ -26,6 +28,7 @@ def card_dict(obj: ObjectModel, prototypes: str | None = None, support_image: st
         "approach_axis": [float(c) for c in obj.approach_axis],
         "size": [float(c) for c in obj.size],
         "mass": float(obj.mass),
+        **({"max_lean_deg": LEAN_DEG} if obj.crossing_x is not None else {}),
         "prototypes": prototypes,
         "support_image": support_image,
         "support_keypoints": support_keypoints,

@@ -32,7 +32,8 @@ def build() -> ObjectModel:
     keypoints = [("claw_tip", claw.world((0.0, -0.022, 0.005))), ("face", (HX, HYH + 0.015, HZH)),
                  ("head_logo", (HX + 0.006, 0.032, 2 * HZH)), ("grip_top", (-0.055, 0.006, 0.036)),
                  ("handle_end", (-0.121, -0.007, 0.036))]
-    return assemble("hammer", parts, materials, keypoints, "head", paint)
+    # another hammer laid across the grip (its own grip crossing there) rests on it and on its own head, leaning
+    return assemble("hammer", parts, materials, keypoints, "head", paint, crossing_x=-0.07)
 
 
 def paint(obj: ObjectModel) -> dict:

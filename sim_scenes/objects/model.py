@@ -130,6 +130,10 @@ class ObjectModel:
     #: other TCP poses on the grasp face (its far ends, >= ALT_GRASP_MIN_M from the grasp), farthest first: where
     #: the pick may try when something stops the arm on the way down to the grasp
     grasp_alternatives: tuple[np.ndarray, ...] = field(repr=False, default=())
+    #: object-frame x of a bar along x (a handle) that another instance of the object can lie across and rest on,
+    #: its own such bar crossing there (the sim's clutter scenes); None where the object does not allow it (it
+    #: stands upright, or one laid across it rolls off)
+    crossing_x: float | None = None
     _painted: dict | None = field(repr=False, default=None)
 
     def part(self, name: str) -> Part:
@@ -196,11 +200,13 @@ class ObjectModel:
 
 
 def assemble(name: str, parts: list[Part], materials: list[Material], keypoints: list[tuple[str, np.ndarray]],
-             grasp_part: str, painter: Painter, grasp_xy: tuple[float, float] | None = None) -> ObjectModel:
+             grasp_part: str, painter: Painter, grasp_xy: tuple[float, float] | None = None,
+             crossing_x: float | None = None) -> ObjectModel:
     """Build an ObjectModel: shift everything so the origin is the bottom centre, derive size, mass, COM and grasp.
 
     The grasp is the pad centre on the top face of box `grasp_part`, over the centre of mass (or at `grasp_xy`, in
     the same authoring frame as the parts), kept far enough inside the face that the whole 3x3 cm pad touches it.
+    `crossing_x` (authoring frame too) is where another instance may lie across this one (ObjectModel.crossing_x).
     """
     if not 4 <= len(keypoints) <= 8:
         raise AnyOKPError(f"object '{name}' has {len(keypoints)} keypoints: give 4 to 8")
@@ -240,4 +246,5 @@ def assemble(name: str, parts: list[Part], materials: list[Material], keypoints:
                        keypoints_3d=np.round([np.asarray(v, float) + shift for _, v in keypoints], 6),
                        grasp_pose=grasp, approach_axis=grasp[:3, 2].copy(), size=np.round(hi - lo, 6),
                        footprint_radius=footprint, mass=round(float(masses.sum()), 6), parts=tuple(parts),
-                       materials=tuple(materials), painter=painter, com=com, grasp_alternatives=tuple(alternatives))
+                       materials=tuple(materials), painter=painter, com=com, grasp_alternatives=tuple(alternatives),
+                       crossing_x=None if crossing_x is None else round(float(crossing_x + shift[0]), 6))
