@@ -18,15 +18,18 @@ def merge_radius(size: np.ndarray) -> float:
     return max(0.02, 0.45 * float(min(size[0], size[1])))
 
 
+def table_rect(T: np.ndarray, size: np.ndarray) -> tuple:
+    """An estimate's table footprint (size[0] x size[1] about its base-frame pose) as an OpenCV rotated rectangle:
+    (centre, size, angle in degrees)."""
+    yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+    return ((float(T[0, 3]), float(T[1, 3])), (float(size[0]), float(size[1])), float(yaw))
+
+
 def footprint_overlap(T_a: np.ndarray, T_b: np.ndarray, size: np.ndarray) -> float:
     """Shared area of two estimates' table footprints (size[0] x size[1] about each pose, base-frame x-y) over
     one footprint's area: ~1 for two estimates of one object, ~0 for neighbours (solid objects cannot overlap)."""
 
-    def rect(T):
-        yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
-        return ((float(T[0, 3]), float(T[1, 3])), (float(size[0]), float(size[1])), float(yaw))
-
-    kind, pts = cv2.rotatedRectangleIntersection(rect(T_a), rect(T_b))
+    kind, pts = cv2.rotatedRectangleIntersection(table_rect(T_a, size), table_rect(T_b, size))
     if kind == cv2.INTERSECT_NONE or pts is None or len(pts) < 3:
         return 0.0
     return float(cv2.contourArea(cv2.convexHull(pts.astype(np.float32)))) / max(float(size[0] * size[1]), 1e-12)

@@ -21,13 +21,14 @@ from .controller import Controller, pose_error
 from .errors import RobotError
 from .kinematics import URKinematics, build_kinematics
 from .objects import ObjectCard, load_camera_file, load_card, load_handeye_file, read_mapping
-from .pbvs import PBVSConfig, PBVSPicker, TargetLost
+from .pbvs import PBVSConfig, PBVSPicker, TargetLost, look_at
 from .perceive import Observation, Perception
 from .target_track import TrackedTarget
 from .pose import PoseEstimate, lean_deg
+from .footprint import may_cross
 from .select import Candidate, left_to_right, parse_policy, select_instance
 from .ur_models import add_robot_model_arg, get_model, resolve_robot_model
-from .survey import Surveyor, ToolGeometry, Workspace, plan_survey, tool_mask
+from .survey import Surveyor, ToolGeometry, Workspace, lies_across, plan_survey, tool_mask
 
 Truth = Callable[[], list[tuple[np.ndarray, bool]]]
 
@@ -269,8 +270,9 @@ class PickRun:
             self.cfg.elbow_min_z = float(setup.elbow_min_z)
         if setup.view_candidates is not None:
             self.cfg.view_candidates = tuple(setup.view_candidates)
-        table_z = setup.perception.table_z if setup.perception.table_z is not None else (
-            setup.workspace.table_z if setup.workspace is not None else None)
+        self.table_z = setup.perception.table_z if setup.perception.table_z is not None else (
+            setup.workspace.table_z if setup.workspace is not None else None)  # base frame; None when unknown
+        table_z = self.table_z
         if table_z is not None:  # joint moves keep the tool above the objects (PBVSConfig.clear_z)
             tallest = setup.workspace.max_height if setup.workspace is not None else None
             top = float(table_z) + (1.5 * float(setup.card.size[2]) if tallest is None else tallest)
@@ -330,10 +332,24 @@ class PickRun:
         """Whether joints q keep the arm out of where objects stand (PBVSConfig.keepout)."""
         return PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log).arm_clear(q, keepout=True)
 
-    def _relook_poses(self, T_base_object: np.ndarray, T_object_view: np.ndarray | None) -> list[np.ndarray]:
-        """Camera poses to re-look at an instance from, best first: its support view, then PBVS's variants."""
+    def _crossing_poses(self, T_base_object: np.ndarray, T_object_view: np.ndarray | None) -> list[np.ndarray]:
+        """Camera poses for a crossing look (robot.survey.Surveyor._settle_crossings): every re-look pose, then
+        from the robot's side at 60 and 75 deg (the support viewpoint of an instance turned away from the robot
+        may be out of reach in all its variants)."""
+        picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
+        centre = T_base_object[:3, 3] + np.array([0.0, 0.0, 0.5 * float(self.s.card.size[2])])
+        toward = -centre[:2] / max(float(np.linalg.norm(centre[:2])), 1e-9)
+        d = picker.view_distance()
+        side = [look_at(centre + d * np.array([np.cos(e) * toward[0], np.cos(e) * toward[1], np.sin(e)]), centre)
+                for e in np.radians([60.0, 75.0])]
+        return self._relook_poses(T_base_object, T_object_view, None) + side
+
+    def _relook_poses(self, T_base_object: np.ndarray, T_object_view: np.ndarray | None,
+                      n: int | None = 6) -> list[np.ndarray]:
+        """Camera poses to re-look at an instance from, best first: its support view, then (the first n of) PBVS's
+        variants."""
         cfg = replace(self.cfg, T_object_view=T_object_view)
-        return PBVSPicker(self.s.backend, self.ctrl, self.s.card, cfg, self.log).view_poses(T_base_object)[:6]
+        return PBVSPicker(self.s.backend, self.ctrl, self.s.card, cfg, self.log).view_poses(T_base_object)[:n]
 
     def survey_joints(self) -> list[np.ndarray]:
         """The survey views: planned over the setup's workspace (robot.survey) when it has one, else its fixed
@@ -352,8 +368,7 @@ class PickRun:
         merged in the base frame and ordered left to right there. Returns (candidates with a pose, detections)."""
         views = self.survey_joints()
         perc = self.s.perception
-        table_z = perc.table_z if perc.table_z is not None else (self.s.workspace.table_z if self.s.workspace
-                                                                  else None)
+        table_z = self.table_z
 
         mover = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
 
@@ -363,7 +378,8 @@ class PickRun:
 
         sv = Surveyor(lambda: self.observe(self.survey_reproj_px, survey=True), move_to, self._reach,
                       self._relook_poses, perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,
-                      getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out)
+                      getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out,
+                      crossing_poses=self._crossing_poses)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res
         T_ref = self.kin.fk(self.s.observe_joints[0], "camera")
@@ -446,8 +462,11 @@ class PickRun:
                                                                              if c is chosen)),
                                      "score": round(float(chosen.instance.score), 4), "pose_base": _pose_json(chosen_T)}
                 self.log(f"chosen: instance {chosen.instance.id} ({self.policy}), {_fmt_pose(chosen_T)}")
+                perc = self.s.perception
+                if may_cross(self.s.card) and self.table_z is not None:  # the servo fits its target as the survey
+                    perc.target_leans = lies_across(chosen_T, self.table_z)  # saw it: leaning or upright
                 try:
-                    outcome = picker.pick(chosen_T, TrackedTarget(self.observe, self.s.perception, log=self.log))
+                    outcome = picker.pick(chosen_T, TrackedTarget(self.observe, perc, log=self.log))
                     break
                 except TargetLost as e:
                     if isinstance(self.policy, (int, tuple)) or len(remaining) == 1:

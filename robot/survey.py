@@ -19,7 +19,8 @@ from anyokp.types import Instance
 
 from .backends.base import CameraInfo
 from .errors import RobotError
-from .footprint import crossing, footprint_overlap, may_cross, merge_radius, on_footprint, same_instance
+from .footprint import (crossing, footprint_overlap, may_cross, merge_radius, on_footprint, same_instance,
+                        table_rect)
 from .multiview_pose import MultiViewPose, Sighting, fit_instances, viewpoints
 from .pbvs import look_at
 from .pose import MIN_LEAN_DEG, MIN_POINTS, PoseEstimate, lean_deg
@@ -346,6 +347,13 @@ class Found:
     multiview: bool = False  # posed by several views together (robot.multiview_pose), no single view posed it
     #: the instance lying across this one (seen leaning over it from close): this one cannot be lifted first
     covered_by: "Found | None" = None
+    #: every posed observation of it merged into this one (survey views, re-looks, crossing looks): which of two
+    #: crossing instances lies on the other is read from them
+    observations: list[Candidate] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.observations and self.cand.T_base_object is not None:
+            self.observations = [self.cand]
 
     def quality(self) -> tuple:
         return (self.cand.T_base_object is not None, not self.partial, len(self.cand.instance.keypoints),
@@ -370,6 +378,7 @@ def merge(found: list[Found], new: Found, radius: float, size: np.ndarray | None
         return new
     f = found[int(np.argmin(d))]
     f.views = sorted(set(f.views + new.views))
+    f.observations += new.observations
     if new.quality() > f.quality():
         f.cand, f.partial = new.cand, new.partial
     f.relooked = f.relooked or new.relooked
@@ -472,8 +481,13 @@ class Surveyor:
                  mask: np.ndarray | None, card, table_z: float, T_object_view: np.ndarray | None = None,
                  view_poses: list[np.ndarray] | None = None, border_px: int = 12, max_relooks: int = 8,
                  tries_per_spot: int = 2, log: Callable[[str], None] = lambda s: None,
-                 keeps_out: Callable[[np.ndarray], bool] | None = None) -> None:
+                 keeps_out: Callable[[np.ndarray], bool] | None = None,
+                 crossing_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]] | None = None,
+                 crossing_tries: int = 2) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
+        #: the crossing looks: the views to take them from, and how many per instance at most
+        self.crossing_poses = crossing_poses or relook_poses
+        self.crossing_tries = crossing_tries
         #: joints -> whether the arm keeps out of where objects stand: re-look poses that do are tried first
         self.keeps_out = keeps_out
         self.camera, self.card, self.table_z = camera, card, float(table_z)
@@ -524,58 +538,92 @@ class Surveyor:
         return out
 
     def _settle_crossings(self, found: list[Found], first_id: int, q_high: np.ndarray | None) -> tuple[int, int]:
-        """For each pair of estimates that cross over each other, a close look at each from its support viewpoint
-        (both are usually in view): where one of them is seen leaning (lying across the other,
-        robot.pose.fit_leaning) and the other is seen, never leaning, the first takes its leaning pose and the other
-        its upright one and is `covered_by` the first; else the pair is left to the overlap rule (`drop_overlapping`:
-        two crossing estimates of one object). Returns (looks, looks skipped because the way down was blocked)."""
+        """For each pair of estimates that cross over each other, close looks at each from its support viewpoint
+        and, until the pair is told apart, from the next reachable views (`crossing_tries` per instance; both are
+        usually in view). Where one of them is seen lying across the other (leaning, robot.pose.fit_leaning, and
+        raised over it, `_leaning`) in some look (survey views, re-looks, these) and the other is seen, and never so,
+        the first takes its best leaning pose, the other its best pose, and the other is `covered_by` the first;
+        else the pair is left to the overlap rule (`drop_overlapping`: two crossing estimates of one object).
+        Returns (looks, looks skipped because the way down was blocked)."""
         pairs = [(a, b) for i, a in enumerate(found) for b in found[i + 1:]
                  if crossing(a.cand.T_base_object, b.cand.T_base_object)
                  and footprint_overlap(a.cand.T_base_object, b.cand.T_base_object, self.size) > 0.02]
         looks = blocked = 0
+        T_ov = (self.T_object_view if self.T_object_view is not None or not self.view_poses
+                else np.asarray(self.view_poses[0], float))
         for a, b in pairs:
-            seen: dict[int, list[Candidate]] = {id(a): [], id(b): []}
-            for f in (a, b):
-                T_f = f.cand.T_base_object
-                T_ov = (self.T_object_view if self.T_object_view is not None or not self.view_poses
-                        else np.asarray(self.view_poses[0], float))
-                q = next(self._reachable(distinct_poses(self.relook_poses(T_f, T_ov))), None)
-                if q is None:
-                    continue
-                if q_high is not None:
-                    self.move_to(q_high)
-                looks += 1
-                p = T_f[:3, 3]
-                self.log(f"crossing look {looks} at ({p[0]:.2f}, {p[1]:.2f}) m: which of the two crossing there lies "
-                         "on the other?")
-                if self.move_to(q) is False:
-                    self.log(f"crossing look {looks} skipped: the way down to it is blocked")
-                    blocked += 1
-                    continue
-                obs = self.observe()
-                for g in (a, b):
-                    T_g = g.cand.T_base_object
-                    mine = [c for c in obs.candidates if c.T_base_object is not None
-                            and same_instance(c.T_base_object, T_g, self.size, may_cross=True)]
-                    if mine:
-                        seen[id(g)].append(min(mine, key=lambda c: float(np.linalg.norm(c.T_base_object[:2, 3]
-                                                                                         - T_g[:2, 3]))))
-            lean = {k: [c for c in v if lies_across(c.T_base_object, self.table_z)] for k, v in seen.items()}
-            flat = {k: [c for c in v if not lies_across(c.T_base_object, self.table_z)] for k, v in seen.items()}
-            top = next((f for f, g in ((a, b), (b, a)) if lean[id(f)] and not lean[id(g)] and flat[id(g)]), None)
+            views = {id(f): self._reachable(distinct_poses(self.crossing_poses(f.cand.T_base_object, T_ov)))
+                     for f in (a, b)}
+            for _ in range(self.crossing_tries):
+                for f in (a, b):
+                    if self._on_top(a, b) is not None:
+                        break
+                    T_f = f.cand.T_base_object
+                    q = next(views[id(f)], None)
+                    if q is None:
+                        continue
+                    if q_high is not None:
+                        self.move_to(q_high)
+                    looks += 1
+                    self.log(f"crossing look {looks} at ({T_f[0, 3]:.2f}, {T_f[1, 3]:.2f}) m: which of the two "
+                             "crossing there lies on the other?")
+                    if self.move_to(q) is False:
+                        self.log(f"crossing look {looks} skipped: the way down to it is blocked")
+                        blocked += 1
+                        continue
+                    obs = self.observe()
+                    for g in (a, b):
+                        T_g = g.cand.T_base_object
+                        mine = [c for c in obs.candidates if c.T_base_object is not None
+                                and same_instance(c.T_base_object, T_g, self.size, may_cross=True)]
+                        if mine:
+                            g.observations.append(min(mine, key=lambda c: float(np.linalg.norm(
+                                c.T_base_object[:2, 3] - T_g[:2, 3]))))
+            top = self._on_top(a, b)
             if top is None:
+                lean_a, lean_b = (bool(self._leaning(f, g)) for f, g in ((a, b), (b, a)))
                 self.log(f"the estimates at ({a.cand.T_base_object[0, 3]:.2f}, {a.cand.T_base_object[1, 3]:.2f}) and "
-                         f"({b.cand.T_base_object[0, 3]:.2f}, {b.cand.T_base_object[1, 3]:.2f}) m cross, and no look "
-                         "sees one lying across the other: the overlap rule decides")
+                         f"({b.cand.T_base_object[0, 3]:.2f}, {b.cand.T_base_object[1, 3]:.2f}) m cross, and "
+                         + ("both are" if lean_a and lean_b else "neither is")
+                         + " seen lying across the other: the overlap rule decides")
                 continue
             low = b if top is a else a
+            lean = self._leaning(top, low)
             best = lambda cs: min(cs, key=lambda c: float(c.pose.reproj_error_px))  # noqa: E731
-            top.cand, low.cand = best(lean[id(top)]), best(flat[id(low)])
+            top.cand, low.cand = best(lean), best(low.observations)
             low.covered_by = top
             t, lo = top.cand.T_base_object[:3, 3], low.cand.T_base_object[:3, 3]
             self.log(f"the instance at ({t[0]:.2f}, {t[1]:.2f}) m lies across the one at ({lo[0]:.2f}, {lo[1]:.2f}) m "
-                     f"(leaning {lean_deg(top.cand.T_base_object):.0f} deg): that one is covered")
+                     f"(seen leaning {lean_deg(top.cand.T_base_object):.0f} deg over it in {len(lean)} of "
+                     f"{len(top.observations)} looks, the other never in {len(low.observations)}): that one is "
+                     "covered")
         return looks, blocked
+
+    def _on_top(self, a: Found, b: Found) -> Found | None:
+        """Of two crossing estimates, the one some look saw lying across the other (`_leaning`) while the other was
+        seen and never so; None when the looks so far do not tell."""
+        lean = {id(f): bool(self._leaning(f, g)) for f, g in ((a, b), (b, a))}
+        return next((f for f, g in ((a, b), (b, a)) if lean[id(f)] and not lean[id(g)] and g.observations), None)
+
+    def _leaning(self, f: Found, other: Found) -> list[Candidate]:
+        """f's observations that lie across `other`: leaning (`lies_across`) with the bottom raised, where the two
+        footprints overlap, by at least 30 % of the object's height above the table (it rests on the other there;
+        a lower one's false lean from a neighbour's mixed-in keypoints does not)."""
+        out = []
+        for c in f.observations:
+            T = c.T_base_object
+            if not lies_across(T, self.table_z):
+                continue
+            kind, pts = cv2.rotatedRectangleIntersection(*(table_rect(X, self.size) for X in
+                                                           (T, other.cand.T_base_object)))
+            if kind == cv2.INTERSECT_NONE or pts is None or len(pts) < 3:
+                continue
+            p = pts.reshape(-1, 2).mean(axis=0)
+            n, o = T[:3, 2], T[:3, 3]
+            z = o[2] - (n[0] * (p[0] - o[0]) + n[1] * (p[1] - o[1])) / n[2]  # its bottom plane over p
+            if z - self.table_z >= 0.3 * float(self.size[2]):
+                out.append(c)
+        return out
 
     def _reachable(self, poses: list[np.ndarray]):
         """Joints of the reachable poses, lazily in order, those whose arm keeps out (`keeps_out`) first: a re-look

@@ -46,6 +46,9 @@ def test_valid_card(tmp_path):
     ({"grasp_alternatives": {"position": [0, 0, 0.2]}}, "must be a list of poses"),
     ({"grasp_alternatives": [{"position": [0, 0, 0.2]}]}, r"grasp_alternatives\[0\]' needs 'position'"),
     ({"grasp_alternatives": [{"position": [0, 0, 0.2], "quaternion": [0, 0, 0, 1]}]}, "30 deg off"),
+    ({"max_lean_deg": 60}, "'max_lean_deg' must be a number of degrees from 0"),
+    ({"max_lean_deg": "yes"}, "'max_lean_deg' must be a number"),
+    ({"max_lean_deg": True}, "'max_lean_deg' must be a number"),
 ])
 def test_invalid_cards(tmp_path, change, match):
     card = dict(CARD, **change)
@@ -117,3 +120,15 @@ def test_handeye_both_forms(tmp_path):
     p.write_text(yaml.safe_dump({"T_flange_camera": bad.tolist()}))
     with pytest.raises(RobotError, match="rigid"):
         load_handeye_file(p)
+
+
+def test_max_lean_deg_defaults_to_upright_and_loads(tmp_path):
+    """A card without max_lean_deg is an object that always stands upright (0); the sim's hammer, which another can
+    lie across, says 30, the others 0."""
+    from sim_scenes.objects import OBJECTS, card_dict
+
+    assert load_card(_write(tmp_path, CARD)).max_lean_deg == 0.0
+    assert load_card(_write(tmp_path, dict(CARD, max_lean_deg=25))).max_lean_deg == 25.0
+    leans = {n: card_dict(m).get("max_lean_deg", 0.0) for n, m in OBJECTS.items()}
+    assert leans.pop("hammer") == 30.0 and set(leans.values()) == {0.0}
+    assert load_card(_write(tmp_path, card_dict(OBJECTS["hammer"]), "hammer.yaml")).max_lean_deg == 30.0

@@ -179,3 +179,83 @@ def test_two_wrong_keypoints_of_six_are_left_out_on_the_support():
         assert sorted(est.inliers) == sorted(set(range(6)) - set(wrong))
         T = T_base_cam @ est.T_camera_object
         assert np.linalg.norm(T[:3, 3] - T_base_obj[:3, 3]) < 0.005
+
+
+def _hammer_lying_across(pitch_deg: float = 11.8):
+    """The sim hammer's keypoints and size, a pose of it leaning `pitch_deg` with its head (+x) down on the table
+    (as one lying across another's grip rests), and cameras 35 cm from it at 50-65 deg elevation (base frame)."""
+    from robot.pbvs import look_at
+    from sim_scenes.objects import get_object
+
+    m = get_object("hammer")
+    yaw, pitch = np.radians(28.4), np.radians(pitch_deg)
+    Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    Ry = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0], [-np.sin(pitch), 0, np.cos(pitch)]])
+    T_bo = np.eye(4)
+    T_bo[:3, :3] = Rz @ Ry
+    corners = np.array([[sx * m.size[0] / 2, sy * m.size[1] / 2, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
+    T_bo[:3, 3] = [0.6, -0.1, -float((corners @ T_bo[2, :3]).min())]  # resting on the table at its lowest corner
+    cams = []
+    for el, az in ((50, 0), (65, 90), (55, 200), (60, 300)):
+        e, a = np.radians(el), np.radians(az)
+        eye = T_bo[:3, 3] + 0.35 * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+        cams.append(look_at(eye, T_bo[:3, 3]))
+    return np.asarray(m.keypoints_3d, float), np.asarray(m.size, float), T_bo, cams
+
+
+def test_an_object_lying_across_another_gets_its_leaning_pose():
+    """A hammer leaning 12 deg across another's grip, 1 px noise: with max_lean_deg the pose leans as it does
+    (within 2 deg) and stands within 5 mm; without it (an object that always stands upright) the best upright pose
+    is all there is, off by a centimetre or more, or refused."""
+    from robot.pose import lean_deg
+
+    P5, size, T_bo, cams = _hammer_lying_across()
+    rng = np.random.default_rng(3)
+    for T_bc in cams:
+        uv = _project(np.linalg.inv(T_bc) @ T_bo, P5)
+        for _ in range(2):
+            kp = {k: tuple(uv[k] + rng.normal(0, 1.0, 2)) for k in range(5)}
+            est = estimate_pose(kp, P5, K, max_reproj_px=8, T_support_camera=T_bc, support_z=0.0,
+                                max_lean_deg=30, object_size=size)
+            T = T_bc @ est.T_camera_object
+            assert np.linalg.norm(T[:3, 3] - T_bo[:3, 3]) < 0.005 and abs(lean_deg(T) - 11.8) < 2.0
+            upright = estimate_pose(kp, P5, K, max_reproj_px=8, T_support_camera=T_bc, support_z=0.0)
+            if upright.ok:
+                Tu = T_bc @ upright.T_camera_object
+                assert lean_deg(Tu) < 1e-6 and np.linalg.norm(Tu[:3, 3] - T_bo[:3, 3]) > 0.01
+
+
+def test_an_upright_object_stays_upright_when_it_may_lean():
+    """The same hammer standing on the table: with lean allowed, 1 px noise never makes it lean (the leaning fit
+    must explain the keypoints clearly better), and 4 keypoints never give a leaning pose."""
+    from robot.pose import lean_deg
+
+    P5, size, T_lean, cams = _hammer_lying_across()
+    yaw = np.arctan2(T_lean[1, 0], T_lean[0, 0])
+    T_bo = np.eye(4)
+    T_bo[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]  # the same yaw, upright
+    T_bo[:2, 3] = T_lean[:2, 3]
+    rng = np.random.default_rng(4)
+    for T_bc in cams:
+        uv = _project(np.linalg.inv(T_bc) @ T_bo, P5)
+        for _ in range(3):
+            kp = {k: tuple(uv[k] + rng.normal(0, 1.0, 2)) for k in range(5)}
+            est = estimate_pose(kp, P5, K, max_reproj_px=8, T_support_camera=T_bc, support_z=0.0,
+                                max_lean_deg=30, object_size=size)
+            assert est.ok and lean_deg(T_bc @ est.T_camera_object) < 1e-6
+    uv = _project(np.linalg.inv(cams[0]) @ T_lean, P5)
+    four = estimate_pose({k: tuple(uv[k]) for k in range(4)}, P5, K, max_reproj_px=8, T_support_camera=cams[0],
+                         support_z=0.0, max_lean_deg=30, object_size=size)
+    assert not four.ok or lean_deg(cams[0] @ four.T_camera_object) < 1e-6
+
+
+def test_fit_leaning_recovers_an_exact_leaning_pose():
+    """Exact projections of the leaning hammer: the 5-DoF fit resting on the table recovers it to 1e-6 m."""
+    from robot.pose import fit_leaning, fit_upright
+
+    P5, size, T_bo, cams = _hammer_lying_across(15.0)
+    T_bc = cams[1]
+    uv = _project(np.linalg.inv(T_bc) @ T_bo, P5)
+    T_up, _ = fit_upright(P5, uv, K, np.zeros(5), T_bc, np.linalg.inv(T_bc) @ T_bo)
+    T, err = fit_leaning(P5, uv, K, np.zeros(5), T_bc, T_up, 0.0, size, lean_starts=5)
+    assert err.max() < 1e-4 and np.abs(T_bc @ T - T_bo).max() < 1e-6

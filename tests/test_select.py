@@ -70,3 +70,19 @@ def test_at_picks_the_instance_nearest_a_base_frame_point():
             parse_policy(bad)
     with pytest.raises(RobotError, match="base-frame poses"):
         select_instance(CANDS, "at:0.5,0.0")
+
+
+def test_an_instance_another_lies_across_is_refused_by_index_and_passed_over_otherwise():
+    """Instance 1 (left to right) lies under instance 0: asked for by index or position it is refused, naming the
+    one to pick first; nearest, leftmost and highest-score choose among the others."""
+    low, top, other = _posed(0.45, 0.0, 200), _posed(0.50, 0.05, 100), _posed(0.40, -0.1, 300)
+    low.pose.T_camera_object[2, 3], low.instance.score = 0.2, 0.99  # nearest and best scored: still passed over
+    low.covered_by = top
+    cands = [low, top, other]
+    with pytest.raises(RobotError, match=r"instance 1 lies under instance 0 \(at \(0.500, 0.050\) m\).*pick instance 0 first"):
+        select_instance(cands, 1)
+    with pytest.raises(RobotError, match="lies under instance 0"):
+        select_instance(cands, "at:0.45,0.0")
+    assert select_instance(cands, 0) == 1 and select_instance(cands, 2) == 2
+    assert select_instance(cands, "nearest") != 0 and select_instance(cands, "highest-score") != 0
+    assert select_instance([low, other], "leftmost") == 1

@@ -430,3 +430,89 @@ def test_an_estimate_wedged_between_two_better_supported_ones_is_dropped():
     logged = []
     assert drop_overlapping([a, b, c, far], size, log=logged.append) == [a, c, far]
     assert "(0.56, -0.01) m (1 view(s))" in logged[0] and "26 %" in logged[0] and "28 %" in logged[0]
+
+
+def _yawed(x, y, yaw_deg, z=0.0, lean_deg=0.0):
+    """A base-frame pose at (x, y, z) turned yaw_deg, leaning lean_deg about its own y axis."""
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    cp, sp = np.cos(np.radians(lean_deg)), np.sin(np.radians(lean_deg))
+    T = np.eye(4)
+    T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    T[:3, 3] = x, y, z
+    return T
+
+
+HAMMER_SIZE = np.array([0.248, 0.176, 0.04])
+
+
+def test_crossing_estimates_of_an_object_that_may_lie_across_stay_two():
+    """Two hammer estimates 6 cm apart whose axes cross at 90 deg: for an object that always stands upright they are
+    one (centres within the merge radius) and the overlap rule keeps one; for one that may lie across another they
+    are two, and both stand once one is known to lie across the other."""
+    from robot.footprint import crossing, same_instance
+    from robot.survey import drop_overlapping
+
+    T_a, T_b = _yawed(0.5, 0.0, 30.0), _yawed(0.55, -0.03, 120.0, z=0.025, lean_deg=12.0)
+    assert crossing(T_a, T_b) and not crossing(T_a, _yawed(0.5, 0.1, 30.0 + 170.0))
+    assert same_instance(T_a, T_b, HAMMER_SIZE) and not same_instance(T_a, T_b, HAMMER_SIZE, may_cross=True)
+    r = merge_radius(HAMMER_SIZE)
+
+    def found(T, views):
+        c = Candidate(Instance({k: (100.0 + k, 100.0) for k in range(5)}, 0.6), PoseEstimate(np.eye(4), 2.0,
+                                                                                       list(range(5))), T)
+        return Found(c, views, "")
+    one = []
+    merge(one, found(T_a, [1, 2]), r, HAMMER_SIZE)
+    merge(one, found(T_b, [3]), r, HAMMER_SIZE)
+    two = []
+    merge(two, found(T_a, [1, 2]), r, HAMMER_SIZE, may_cross=True)
+    merge(two, found(T_b, [3]), r, HAMMER_SIZE, may_cross=True)
+    assert len(one) == 1 and len(two) == 2
+    assert drop_overlapping(list(two), HAMMER_SIZE) == [two[0]]
+    two[0].covered_by = two[1]
+    assert drop_overlapping(list(two), HAMMER_SIZE) == two
+
+
+def _crossing_surveyor(*looks_after: list):
+    """A surveyor whose one survey view sees two crossing hammers, both upright, then whose close looks see
+    `looks_after` in turn (lists of base-frame poses; its looks alternate between the two, two views each)."""
+    from types import SimpleNamespace
+
+    from robot.survey import Surveyor
+
+    T_bc = _down(0.5, 0.0, 0.5)
+    whole = {0: (300.0, 200.0), 1: (340, 200), 2: (340, 260), 3: (300, 260), 4: (320, 230)}
+    looks = iter([[_cand(whole, T) for T in [_yawed(0.5, 0.0, 30.0), _yawed(0.55, -0.03, 120.0)]]]
+                 + [[_cand(whole, T) for T in look] for look in looks_after])
+    card = SimpleNamespace(size=HAMMER_SIZE, keypoints_3d=np.zeros((5, 3)), max_lean_deg=30.0)
+    logged = []
+    sv = Surveyor(lambda: SimpleNamespace(candidates=next(looks), T_base_camera=T_bc), lambda q: None,
+                  lambda T: np.full(6, 9.0), lambda T_bo, T_ov: [T_bc, _down(0.5, 0.01, 0.45)], CAM, None, card, 0.0,
+                  log=logged.append)
+    return sv.run([np.zeros(6)]), logged
+
+
+def test_a_close_look_tells_which_of_two_crossing_instances_lies_on_the_other():
+    """The survey view poses two crossing hammers upright; the close look at the first sees it leaning 12 deg, raised
+    over the second, and the second upright: the first lies across the second, takes its leaning pose, and the
+    second is covered. A lean whose bottom is not raised where it overlaps the other is no lying across."""
+    lean_a = _yawed(0.505, 0.002, 31.0, z=0.025, lean_deg=12.0)
+    res, logged = _crossing_surveyor([lean_a, _yawed(0.551, -0.031, 121.0)], [_yawed(0.549, -0.029, 119.0)])
+    assert len(res.found) == 2 and res.relooks == 1  # told apart by the first look: the second is not taken
+    top, low = sorted(res.found, key=lambda f: f.covered_by is not None)
+    assert top.covered_by is None and low.covered_by is top
+    assert np.allclose(top.cand.T_base_object, lean_a) and low.cand.T_base_object[2, 3] == 0.0
+    assert any("lies across the one at (0.55, -0.03) m (seen leaning 12 deg over it in 1 of 2 looks, the other never "
+               "in 2)" in line for line in logged)
+    # a false lean (a neighbour's keypoints mixed in) whose bottom is 6 mm up where it overlaps the other: no rest
+    res, logged = _crossing_surveyor([_yawed(0.5, 0.0, 30.0, z=0.006, lean_deg=8.0), _yawed(0.551, -0.031, 121.0)],
+                                     *[[_yawed(0.549, -0.029, 119.0)]] * 3)
+    assert len(res.found) == 1 and any("neither is seen lying across" in line for line in logged)
+
+
+def test_crossing_estimates_no_close_look_sees_lying_across_are_left_to_the_overlap_rule():
+    """Neither close look sees a leaning pose (two crossing estimates of one upright hammer, one of them wrong), from
+    the support views nor from the next ones (two per instance): the overlap rule keeps one of them."""
+    res, logged = _crossing_surveyor(*[[_yawed(0.5, 0.0, 30.0)]] * 4)
+    assert len(res.found) == 1 and res.found[0].covered_by is None and res.relooks == 4
+    assert any("neither is seen lying across the other" in line for line in logged)

@@ -52,3 +52,19 @@ def test_clutter_pick_takes_exactly_one(okp):
     assert gt["survey_found"] == 3, log
     assert gt["chosen_left_to_right"] == 1 and gt["chosen_lift_m"] >= 0.10
     assert gt["others_moved_max_m"] < 0.02
+
+
+@pytest.mark.slow
+def test_clutter_pick_of_a_hammer_lying_across_another(okp):
+    """Two hammers, one lying across the other's grip (hammer clutter seed 50000): the survey lists both, the one
+    on top leaning and the other under it; `--instance 1` (the one on top, left to right) lifts it and the one
+    underneath moves < 2 cm."""
+    s, lines = _pick(okp, "hammer", 2, 50000, "1", clutter=True)
+    log = "\n".join(lines)
+    assert s["success"], f"{s.get('reason')}\n{log}"
+    gt = s["ground_truth"]
+    assert gt["survey_found"] == 2 and gt["survey_false"] == 0, log
+    low, top = s["instances"]
+    assert top["leaning_deg"] >= 5.0 and top["under"] is None and low["under"] == 1, log
+    assert gt["chosen_left_to_right"] == 1 and gt["chosen_lift_m"] >= 0.10 and gt["others_moved_max_m"] < 0.02
+    assert any("which lies across it" in line for line in lines)
