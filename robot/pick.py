@@ -376,10 +376,17 @@ class PickRun:
             self.phase("survey", "")
             return mover.move_joints_clear(q, 0.5, 1.0)
 
+        def observe_leaning() -> Observation:  # a crossing look: leaning poses preferred wherever one fits
+            perc.target_leans = True
+            try:
+                return self.observe(self.survey_reproj_px, survey=True)
+            finally:
+                perc.target_leans = None
+
         sv = Surveyor(lambda: self.observe(self.survey_reproj_px, survey=True), move_to, self._reach,
                       self._relook_poses, perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,
                       getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out,
-                      crossing_poses=self._crossing_poses)
+                      crossing_poses=self._crossing_poses, observe_leaning=observe_leaning)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res
         T_ref = self.kin.fk(self.s.observe_joints[0], "camera")
@@ -435,8 +442,9 @@ class PickRun:
                                      "reproj_px": round(float(cands[j].pose.reproj_error_px), 2),
                                      "pose_base": _pose_json(cands[j].T_base_object),
                                      "leaning_deg": round(lean_deg(cands[j].T_base_object), 1),
-                                     "under": (None if cands[j].covered_by is None else
-                                               next((k for k, m in enumerate(order) if cands[m] is cands[j].covered_by), None))}
+                                     "under": next((k for k, m in enumerate(order)
+                                                    if cands[j].covered_by is not None
+                                                    and cands[m] is cands[j].covered_by), None)}
                                     for i, j in enumerate(order)]
             res = self.survey_result
             summary["survey"] = {"views": res.views, "relooks": res.relooks, "blocked": res.blocked,

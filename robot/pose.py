@@ -216,9 +216,10 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
     `support_z` too (the surface's height in that frame) a 4-DoF pose more than support_tol_m off the surface is
     refused, and an accepted one is refit with its height fixed to the surface (3 DoF). With `max_lean_deg` (an
     object that may lie across another, leaning) a leaning pose (`fit_leaning`: resting on the surface at a corner
-    of its bottom when `object_size` is given) replaces the upright one where the upright one is refused or explains the
-    keypoints clearly worse (twice the leaning one's error plus a pixel); with `prefer_lean` (the object is known
-    to lie across another: the servo's target the survey saw so) wherever one fits within PREFERRED_LEAN_PX.
+    of its bottom when `object_size` is given) replaces the upright one where the upright one is refused or
+    explains the keypoints clearly worse (twice the leaning one's error plus a pixel); with `prefer_lean` (the
+    object is known to lie across another: the servo's target the survey saw so) wherever one fits within
+    PREFERRED_LEAN_PX.
     """
     P = np.asarray(keypoints_3d, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
@@ -293,7 +294,7 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
                 T, err = fit_upright(obj[subset], img[subset], K, dist, np.asarray(T_support_camera, float), T,
                                      yaw_starts=1, z=support_z)
                 rms = float(np.sqrt(np.mean(err ** 2)))
-        if max_lean_deg > 0 and (prefer_lean or refused or rms > max_reproj_px or rms > UPRIGHT_OK_PX):
+        if max_lean_deg > 0 and (prefer_lean or refused or rms > min(max_reproj_px, UPRIGHT_OK_PX)):
             lean = _lying_across(obj, img, K, dist, np.asarray(T_support_camera, float), T_free, support_z,
                                  object_size, max_lean_deg,
                                  min(max_reproj_px, PREFERRED_LEAN_PX) if prefer_lean else max_reproj_px)

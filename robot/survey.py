@@ -483,11 +483,14 @@ class Surveyor:
                  tries_per_spot: int = 2, log: Callable[[str], None] = lambda s: None,
                  keeps_out: Callable[[np.ndarray], bool] | None = None,
                  crossing_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]] | None = None,
-                 crossing_tries: int = 2) -> None:
+                 crossing_tries: int = 2, observe_leaning: Callable[[], "object"] | None = None) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
-        #: the crossing looks: the views to take them from, and how many per instance at most
+        #: the crossing looks: the views to take them from, how many per instance at most, and their observation
+        #: (leaning poses preferred wherever one fits, Perception.target_leans: a leaning hammer's keypoints are
+        #: found 5-10 px off from close, where the leaning fit is not twice as good as the upright one)
         self.crossing_poses = crossing_poses or relook_poses
         self.crossing_tries = crossing_tries
+        self.observe_leaning = observe_leaning or observe
         #: joints -> whether the arm keeps out of where objects stand: re-look poses that do are tried first
         self.keeps_out = keeps_out
         self.camera, self.card, self.table_z = camera, card, float(table_z)
@@ -571,7 +574,7 @@ class Surveyor:
                         self.log(f"crossing look {looks} skipped: the way down to it is blocked")
                         blocked += 1
                         continue
-                    obs = self.observe()
+                    obs = self.observe_leaning()
                     for g in (a, b):
                         T_g = g.cand.T_base_object
                         mine = [c for c in obs.candidates if c.T_base_object is not None
@@ -606,9 +609,10 @@ class Surveyor:
         return next((f for f, g in ((a, b), (b, a)) if lean[id(f)] and not lean[id(g)] and g.observations), None)
 
     def _leaning(self, f: Found, other: Found) -> list[Candidate]:
-        """f's observations that lie across `other`: leaning (`lies_across`) with the bottom raised, where the two
-        footprints overlap, by at least 30 % of the object's height above the table (it rests on the other there;
-        a lower one's false lean from a neighbour's mixed-in keypoints does not)."""
+        """f's observations that lie across `other`: leaning (`lies_across`) with the bottom raised, at the centre of
+        where the two footprints overlap, by at least half the object's height above the table (it rests on the
+        other there: the sim's hammers 3.5-4.4 cm, 0.9-1.1 x their height; a lower one's false lean from a
+        neighbour's mixed-in keypoints is not raised so)."""
         out = []
         for c in f.observations:
             T = c.T_base_object
@@ -621,7 +625,7 @@ class Surveyor:
             p = pts.reshape(-1, 2).mean(axis=0)
             n, o = T[:3, 2], T[:3, 3]
             z = o[2] - (n[0] * (p[0] - o[0]) + n[1] * (p[1] - o[1])) / n[2]  # its bottom plane over p
-            if z - self.table_z >= 0.3 * float(self.size[2]):
+            if z - self.table_z >= 0.5 * float(self.size[2]):
                 out.append(c)
         return out
 

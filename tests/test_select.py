@@ -79,7 +79,8 @@ def test_an_instance_another_lies_across_is_refused_by_index_and_passed_over_oth
     low.pose.T_camera_object[2, 3], low.instance.score = 0.2, 0.99  # nearest and best scored: still passed over
     low.covered_by = top
     cands = [low, top, other]
-    with pytest.raises(RobotError, match=r"instance 1 lies under instance 0 \(at \(0.500, 0.050\) m\).*pick instance 0 first"):
+    with pytest.raises(RobotError,
+                       match=r"instance 1 lies under instance 0 \(at \(0.500, 0.050\) m\).*pick instance 0 first"):
         select_instance(cands, 1)
     with pytest.raises(RobotError, match="lies under instance 0"):
         select_instance(cands, "at:0.45,0.0")

@@ -496,7 +496,7 @@ def test_a_close_look_tells_which_of_two_crossing_instances_lies_on_the_other():
     """The survey view poses two crossing hammers upright; the close look at the first sees it leaning 12 deg, raised
     over the second, and the second upright: the first lies across the second, takes its leaning pose, and the
     second is covered. A lean whose bottom is not raised where it overlaps the other is no lying across."""
-    lean_a = _yawed(0.505, 0.002, 31.0, z=0.025, lean_deg=12.0)
+    lean_a = _yawed(0.505, 0.002, 31.0, z=0.03, lean_deg=12.0)
     res, logged = _crossing_surveyor([lean_a, _yawed(0.551, -0.031, 121.0)], [_yawed(0.549, -0.029, 119.0)])
     assert len(res.found) == 2 and res.relooks == 1  # told apart by the first look: the second is not taken
     top, low = sorted(res.found, key=lambda f: f.covered_by is not None)
