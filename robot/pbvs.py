@@ -62,6 +62,7 @@ class PBVSConfig:
     view_candidates: tuple = ((None, 1.0, 0), (60, 1.0, 0), (None, 1.0, 20), (None, 1.0, -20), (60, 1.0, 20),
                               (60, 1.0, -20), (70, 1.0, 0), (60, 1.0, 40), (60, 1.0, -40), (70, 1.0, 30),
                               (70, 1.0, -30), (80, 1.0, 0), (70, 1.3, 0), (80, 1.3, 0))
+    side_view_elevations: tuple = (60.0, 75.0)  # then from the robot's side, at the support view's distance
     # Base-frame height the tool keeps on joint moves that would sweep it lower (set by the pick: the table top +
     # the tallest thing on it (the workspace's max_height, else 1.5 x the object's height) + 5 cm): such a move
     # rises straight up first, crosses at this height and comes straight down; None moves straight in joint space.
@@ -192,8 +193,8 @@ class PBVSPicker:
 
     def view_poses(self, T_base_object: np.ndarray) -> list[np.ndarray]:
         """Camera poses (base frame) to view the target from, best first: the support view relative to the object,
-        then steeper and swung variants (see `PBVSConfig.view_candidates`), or straight above the object when no
-        support view is known."""
+        then steeper and swung variants (see `PBVSConfig.view_candidates`), then from the robot's side
+        (`side_view_elevations`); or straight above the object when no support view is known."""
         centre = T_base_object[:3, :3] @ np.array([0.0, 0.0, 0.5 * self.card.size[2]]) + T_base_object[:3, 3]
         if self.cfg.T_object_view is None:
             x_now = self.kin.fk(self.backend.joint_positions(), "camera")[:3, 0]
@@ -209,6 +210,13 @@ class PBVSPicker:
             az = az0 + np.radians(daz)
             eye = centre + zoom * d0 * np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)])
             out.append(look_at(eye, centre))
+        # last, from the robot's side: an instance turned away from the robot may have every variant of its
+        # support view out of reach (hammer clutter 51009: the one lying across, 17 cm right of the base axis)
+        az = float(np.arctan2(-centre[1], -centre[0]))
+        for el in self.cfg.side_view_elevations:
+            e = np.radians(el)
+            out.append(look_at(centre + d0 * np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)]),
+                               centre))
         return out
 
     def grasp_tcp_pose(self, T_base_object: np.ndarray, grasp_pose: np.ndarray | None = None) -> np.ndarray:

@@ -69,10 +69,11 @@ class Perception:
         self.table_z, self.table_tol_m = table_z, table_tol_m
         #: (H, W) bool pixels where the robot's own tool shows (robot.survey.tool_mask): keypoints there are dropped
         self.tool_mask: np.ndarray | None = None
-        #: for a card whose object may lie across another: None decides each pose by its fit (the survey); while
-        #: servoing to a target the survey saw lying across another True prefers leaning poses, and to one it saw
-        #: upright False fits upright poses only
-        self.target_leans: bool | None = None
+        #: for a card whose object may lie across another (robot.pose.estimate_pose's `lean`): "auto" decides each
+        #: pose by its fit (the survey), "prefer" takes a leaning one wherever one fits (its crossing looks),
+        #: "require" only leaning poses (the servo to a target the survey saw lying across another), "never"
+        #: upright poses only (the servo to one it saw upright)
+        self.lean = "auto"
 
     def observe(self, backend: RobotBackend, max_reproj_px: float | None = None, survey: bool = False) -> Observation:
         """Grab a frame, detect, and estimate the pose of every detected instance (reprojection limit overridable:
@@ -107,9 +108,10 @@ class Perception:
                             max_reproj_px=limit, ransac_px=1.5 * limit,
                             T_support_camera=T_base_camera if self.upright else None,
                             support_z=self.table_z if self.upright else None, support_tol_m=self.table_tol_m,
-                            max_lean_deg=0.0 if self.target_leans is False else
+                            max_lean_deg=0.0 if self.lean == "never" else
                             float(getattr(self.card, "max_lean_deg", 0.0) or 0.0),
-                            object_size=getattr(self.card, "size", None), prefer_lean=bool(self.target_leans))
+                            object_size=getattr(self.card, "size", None),
+                            lean="auto" if self.lean == "never" else self.lean)
         return est, (T_base_camera @ est.T_camera_object if est.ok else None)
 
 

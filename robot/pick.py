@@ -21,7 +21,7 @@ from .controller import Controller, pose_error
 from .errors import RobotError
 from .kinematics import URKinematics, build_kinematics
 from .objects import ObjectCard, load_camera_file, load_card, load_handeye_file, read_mapping
-from .pbvs import PBVSConfig, PBVSPicker, TargetLost, look_at
+from .pbvs import PBVSConfig, PBVSPicker, TargetLost
 from .perceive import Observation, Perception
 from .target_track import TrackedTarget
 from .pose import PoseEstimate, lean_deg
@@ -332,22 +332,10 @@ class PickRun:
         """Whether joints q keep the arm out of where objects stand (PBVSConfig.keepout)."""
         return PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log).arm_clear(q, keepout=True)
 
-    def _crossing_poses(self, T_base_object: np.ndarray, T_object_view: np.ndarray | None) -> list[np.ndarray]:
-        """Camera poses for a crossing look (robot.survey.Surveyor._settle_crossings): every re-look pose, then
-        from the robot's side at 60 and 75 deg (the support viewpoint of an instance turned away from the robot
-        may be out of reach in all its variants)."""
-        picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
-        centre = T_base_object[:3, 3] + np.array([0.0, 0.0, 0.5 * float(self.s.card.size[2])])
-        toward = -centre[:2] / max(float(np.linalg.norm(centre[:2])), 1e-9)
-        d = picker.view_distance()
-        side = [look_at(centre + d * np.array([np.cos(e) * toward[0], np.cos(e) * toward[1], np.sin(e)]), centre)
-                for e in np.radians([60.0, 75.0])]
-        return self._relook_poses(T_base_object, T_object_view, None) + side
-
     def _relook_poses(self, T_base_object: np.ndarray, T_object_view: np.ndarray | None,
                       n: int | None = 6) -> list[np.ndarray]:
         """Camera poses to re-look at an instance from, best first: its support view, then (the first n of) PBVS's
-        variants."""
+        variants (all of them: the support view's, then from the robot's side)."""
         cfg = replace(self.cfg, T_object_view=T_object_view)
         return PBVSPicker(self.s.backend, self.ctrl, self.s.card, cfg, self.log).view_poses(T_base_object)[:n]
 
@@ -377,16 +365,17 @@ class PickRun:
             return mover.move_joints_clear(q, 0.5, 1.0)
 
         def observe_leaning() -> Observation:  # a crossing look: leaning poses preferred wherever one fits
-            perc.target_leans = True
+            perc.lean = "prefer"
             try:
                 return self.observe(self.survey_reproj_px, survey=True)
             finally:
-                perc.target_leans = None
+                perc.lean = "auto"
 
         sv = Surveyor(lambda: self.observe(self.survey_reproj_px, survey=True), move_to, self._reach,
                       self._relook_poses, perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,
                       getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out,
-                      crossing_poses=self._crossing_poses, observe_leaning=observe_leaning)
+                      crossing_poses=lambda T_bo, T_ov: self._relook_poses(T_bo, T_ov, None),
+                      observe_leaning=observe_leaning)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res
         T_ref = self.kin.fk(self.s.observe_joints[0], "camera")
@@ -472,7 +461,7 @@ class PickRun:
                 self.log(f"chosen: instance {chosen.instance.id} ({self.policy}), {_fmt_pose(chosen_T)}")
                 perc = self.s.perception
                 if may_cross(self.s.card) and self.table_z is not None:  # the servo fits its target as the survey
-                    perc.target_leans = lies_across(chosen_T, self.table_z)  # saw it: leaning or upright
+                    perc.lean = "require" if lies_across(chosen_T, self.table_z) else "never"  # saw it
                 try:
                     outcome = picker.pick(chosen_T, TrackedTarget(self.observe, perc, log=self.log))
                     break
@@ -481,6 +470,8 @@ class PickRun:
                         raise
                     self.log(f"{e}; it was a false detection: choosing again among the other instances")
                     remaining.pop(idx)
+                finally:
+                    perc.lean = "auto"
             summary["servo_iterations"] = len(outcome.steps)
             summary["servo_updates_mm"] = [round(1000 * st.delta_m, 2) for st in outcome.steps]
             summary["estimate_base"] = _pose_json(outcome.T_base_object)

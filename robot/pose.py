@@ -205,7 +205,7 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
                   max_depth_m: float = 5.0, T_support_camera: np.ndarray | None = None,
                   support_z: float | None = None, support_tol_m: float = 0.03,
                   max_lean_deg: float = 0.0, object_size: np.ndarray | None = None,
-                  prefer_lean: bool = False) -> PoseEstimate:
+                  lean: str = "auto") -> PoseEstimate:
     """Pose of the object in the camera frame from keypoint id -> (u, v) and the (N, 3) model keypoints.
 
     Uses SQPNP (or EPnP inside RANSAC for 6+ points), rejects outliers, refines with solvePnPRefineLM and refuses
@@ -217,9 +217,10 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
     refused, and an accepted one is refit with its height fixed to the surface (3 DoF). With `max_lean_deg` (an
     object that may lie across another, leaning) a leaning pose (`fit_leaning`: resting on the surface at a corner
     of its bottom when `object_size` is given) replaces the upright one where the upright one is refused or
-    explains the keypoints clearly worse (twice the leaning one's error plus a pixel); with `prefer_lean` (the
-    object is known to lie across another: the servo's target the survey saw so) wherever one fits within
-    PREFERRED_LEAN_PX.
+    explains the keypoints clearly worse (twice the leaning one's error plus a pixel) (`lean` "auto"); with `lean`
+    "prefer" wherever one fits within PREFERRED_LEAN_PX (is either of two crossing instances leaning?), and with
+    "require" only such a leaning pose stands (a target seen lying across another: an upright fit of it is
+    centimetres off).
     """
     P = np.asarray(keypoints_3d, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
@@ -294,12 +295,17 @@ def estimate_pose(keypoints: Mapping[int, tuple[float, float]], keypoints_3d: np
                 T, err = fit_upright(obj[subset], img[subset], K, dist, np.asarray(T_support_camera, float), T,
                                      yaw_starts=1, z=support_z)
                 rms = float(np.sqrt(np.mean(err ** 2)))
-        if max_lean_deg > 0 and (prefer_lean or refused or rms > min(max_reproj_px, UPRIGHT_OK_PX)):
-            lean = _lying_across(obj, img, K, dist, np.asarray(T_support_camera, float), T_free, support_z,
-                                 object_size, max_lean_deg,
-                                 min(max_reproj_px, PREFERRED_LEAN_PX) if prefer_lean else max_reproj_px)
-            if lean is not None and (prefer_lean or refused or rms > max_reproj_px or rms >= 2.0 * lean[0] + 1.0):
-                (rms, subset, T), refused = lean, ""
+        if lean not in ("auto", "prefer", "require"):
+            raise RobotError(f"lean '{lean}': use auto, prefer or require")
+        eager = lean != "auto"
+        if max_lean_deg > 0 and (eager or refused or rms > min(max_reproj_px, UPRIGHT_OK_PX)):
+            fit = _lying_across(obj, img, K, dist, np.asarray(T_support_camera, float), T_free, support_z,
+                                object_size, max_lean_deg,
+                                min(max_reproj_px, PREFERRED_LEAN_PX) if eager else max_reproj_px)
+            if fit is not None and (eager or refused or rms > max_reproj_px or rms >= 2.0 * fit[0] + 1.0):
+                (rms, subset, T), refused = fit, ""
+            elif lean == "require":
+                refused = f"no leaning pose fits within {min(max_reproj_px, PREFERRED_LEAN_PX):.0f} px"
         if refused:
             return PoseEstimate(None, rms, [ids[i] for i in subset], refused)
     inliers = [ids[i] for i in subset]

@@ -486,7 +486,7 @@ class Surveyor:
                  crossing_tries: int = 2, observe_leaning: Callable[[], "object"] | None = None) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
         #: the crossing looks: the views to take them from, how many per instance at most, and their observation
-        #: (leaning poses preferred wherever one fits, Perception.target_leans: a leaning hammer's keypoints are
+        #: (leaning poses preferred wherever one fits, Perception.lean: a leaning hammer's keypoints are
         #: found 5-10 px off from close, where the leaning fit is not twice as good as the upright one)
         self.crossing_poses = crossing_poses or relook_poses
         self.crossing_tries = crossing_tries

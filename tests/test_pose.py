@@ -259,3 +259,26 @@ def test_fit_leaning_recovers_an_exact_leaning_pose():
     T_up, _ = fit_upright(P5, uv, K, np.zeros(5), T_bc, np.linalg.inv(T_bc) @ T_bo)
     T, err = fit_leaning(P5, uv, K, np.zeros(5), T_bc, T_up, 0.0, size, lean_starts=5)
     assert err.max() < 1e-4 and np.abs(T_bc @ T - T_bo).max() < 1e-6
+
+
+def test_lean_modes_prefer_and_require():
+    """lean="prefer" takes a leaning pose wherever one fits (the hammer lying across: 12 deg from noisy keypoints)
+    and an upright one otherwise; "require" refuses an object no leaning pose fits (one standing upright)."""
+    from robot.pose import lean_deg
+
+    P5, size, T_lean, cams = _hammer_lying_across()
+    yaw = np.arctan2(T_lean[1, 0], T_lean[0, 0])
+    T_up = np.eye(4)
+    T_up[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T_up[:2, 3] = T_lean[:2, 3]
+    rng = np.random.default_rng(6)
+    T_bc = cams[0]
+    kw = dict(max_reproj_px=14, T_support_camera=T_bc, support_z=0.0, max_lean_deg=30, object_size=size)
+    leaning = {k: tuple(v) for k, v in enumerate(_project(np.linalg.inv(T_bc) @ T_lean, P5) + rng.normal(0, 1, (5, 2)))}
+    upright = {k: tuple(v) for k, v in enumerate(_project(np.linalg.inv(T_bc) @ T_up, P5) + rng.normal(0, 1, (5, 2)))}
+    assert abs(lean_deg(T_bc @ estimate_pose(leaning, P5, K, lean="prefer", **kw).T_camera_object) - 11.8) < 2
+    assert lean_deg(T_bc @ estimate_pose(upright, P5, K, lean="prefer", **kw).T_camera_object) < 1e-6
+    refused = estimate_pose(upright, P5, K, lean="require", **kw)
+    assert not refused.ok and "no leaning pose fits" in refused.reason
+    with pytest.raises(RobotError, match="use auto, prefer or require"):
+        estimate_pose(upright, P5, K, lean="always", **kw)
