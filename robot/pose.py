@@ -127,21 +127,32 @@ def lean_deg(T_support_object: np.ndarray) -> float:
 
 
 def fit_leaning(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray, T_support_camera: np.ndarray,
-               T_camera_upright: np.ndarray, support_z: float | None = None, size: np.ndarray | None = None,
-               lean_starts: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                T_camera_upright: np.ndarray, support_z: float | None = None, size: np.ndarray | None = None,
+                lean_starts: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """PnP of a leaning object started from an upright fit (the lean about the object's x and y axes starts at 0
     and, with `lean_starts` > 1, also at 10 deg toward each of the object's four sides): the local optimum near
     upright, for an object that lies across another, not the mirror flips a free 6-DoF PnP finds on few
     near-planar points. With `support_z` and `size` the object rests on the support at the lowest corner of its
     bottom (size[0] x size[1] about the origin), which fixes its height (5 DoF); else 6 DoF.
     Returns (T_camera_object, per-point errors in px)."""
+    T, err = fit_leaning_looks([(obj, img, T_support_camera)], K, dist, T_support_camera @ T_camera_upright,
+                               support_z, size, lean_starts)
+    return np.linalg.inv(T_support_camera) @ T, err
+
+
+def fit_leaning_looks(looks: list[tuple[np.ndarray, np.ndarray, np.ndarray]], K: np.ndarray, dist: np.ndarray,
+                      T_support_init: np.ndarray, support_z: float | None = None, size: np.ndarray | None = None,
+                      lean_starts: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """`fit_leaning` over several looks at one still object, each (3D keypoints, their pixels, T_support_camera):
+    one leaning pose in the support frame (started from T_support_init's position and yaw) that explains them all.
+    Returns (T_support_object, per-point errors in px over the looks in order)."""
     from scipy.optimize import least_squares
 
-    T_cs = np.linalg.inv(T_support_camera)
-    T0 = T_support_camera @ T_camera_upright
-    yaw0 = float(np.arctan2(T0[1, 0], T0[0, 0]))
-    uv = cv2.undistortPoints(img.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+    yaw0 = float(np.arctan2(T_support_init[1, 0], T_support_init[0, 0]))
     f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
+    prepared = [(np.asarray(o, float), cv2.undistortPoints(np.asarray(i, float).reshape(-1, 1, 2), K, dist,
+                                                            P=K).reshape(-1, 2), np.linalg.inv(T_sc))
+                for o, i, T_sc in looks]
     rests = support_z is not None and size is not None
     if rests:
         sx, sy = 0.5 * float(size[0]), 0.5 * float(size[1])
@@ -160,21 +171,26 @@ def fit_leaning(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarra
         return T
 
     def residual(p):
-        T = T_cs @ pose(p)
-        X = obj @ T[:3, :3].T + T[:3, 3]
-        depth = np.where(np.abs(X[:, 2]) < 1e-6, 1e-6, X[:, 2])
-        return (X[:, :2] / depth[:, None] * f + c - uv).ravel()
+        T_so = pose(p)
+        out = []
+        for obj, uv, T_cs in prepared:
+            T = T_cs @ T_so
+            X = obj @ T[:3, :3].T + T[:3, 3]
+            depth = np.where(np.abs(X[:, 2]) < 1e-6, 1e-6, X[:, 2])
+            out.append((X[:, :2] / depth[:, None] * f + c - uv).ravel())
+        return np.concatenate(out)
 
     leans = [(0.0, 0.0)] + [(a * np.cos(t), a * np.sin(t)) for a in [np.radians(10.0)]
                             for t in np.linspace(0, 2 * np.pi, 4, endpoint=False)][:max(0, lean_starts - 1)]
+    n_res = 2 * sum(len(o) for o, _, _ in prepared)
+    t0, scale = (T_support_init[:2, 3], [0.05] * 2) if rests else (T_support_init[:3, 3], [0.05] * 3)
     best = None
-    t0, scale = (T0[:2, 3], [0.05] * 2) if rests else (T0[:3, 3], [0.05] * 3)
     for rx, ry in leans:
-        sol = least_squares(residual, np.r_[t0, yaw0, rx, ry], method="lm" if 2 * len(obj) >= len(t0) + 3 else "trf",
+        sol = least_squares(residual, np.r_[t0, yaw0, rx, ry], method="lm" if n_res >= len(t0) + 3 else "trf",
                             x_scale=scale + [0.5, 0.2, 0.2])
         if best is None or sol.cost < best.cost:
             best = sol
-    return T_cs @ pose(best.x), np.linalg.norm(best.fun.reshape(-1, 2), axis=1)
+    return pose(best.x), np.linalg.norm(best.fun.reshape(-1, 2), axis=1)
 
 
 def _lying_across(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray, T_support_camera: np.ndarray,

@@ -26,6 +26,7 @@ from anyokp.track import instance_array, pair_costs
 
 from .footprint import may_cross, same_instance
 from .multiview_pose import Sighting, fit_instances
+from .pose import MIN_LEAN_DEG, PREFERRED_LEAN_PX, fit_leaning_looks, lean_deg
 from .perceive import Observation, Perception
 
 
@@ -45,6 +46,10 @@ class TrackedTarget:
         self.together_gate = 0.10
         self.sightings: list[Sighting] = []
         self.looks = 0
+        #: a target seen lying across another (Perception.lean "require"): each look's leaning-fit keypoints and
+        #: camera pose, posed together once two looks hold them (one look's keypoints are 5-10 px off)
+        self.leaning_looks: list[tuple[dict, np.ndarray]] = []
+        self._last_inliers: dict = {}
 
     def __call__(self) -> list[np.ndarray]:
         return self.observe().valid_poses()
@@ -63,7 +68,7 @@ class TrackedTarget:
         """Look once; the base-frame pose of the instance that continues the target's track, else the pose these
         looks give together ([] when neither does)."""
         obs = self.observe()
-        self.last_instance = None
+        self.last_instance, self._last_inliers = None, {}
         self.looks += 1
         T = self._tracked(obs, T_base_object) if obs.candidates else None
         p = self.perception
@@ -74,8 +79,27 @@ class TrackedTarget:
             obs = p.detect_frame(obs.rgb, obs.T_base_camera, survey=True)
             T = self._tracked(obs, T_base_object) if obs.candidates else None
         if T is not None:
-            return [T]
+            return [self._leaning_together(obs, T)]
         return self._looks_together(obs, self.predict(obs, T_base_object), T_base_object) if obs.candidates else []
+
+    def _leaning_together(self, obs: Observation, T: np.ndarray) -> np.ndarray:
+        """T, or for a target lying across another (Perception.lean "require") the leaning pose all its looks so far
+        give together (robot.pose.fit_leaning_looks), when it fits them within PREFERRED_LEAN_PX and leans."""
+        p = self.perception
+        if getattr(p, "lean", "auto") != "require" or not self._last_inliers:
+            return T
+        self.leaning_looks.append((dict(self._last_inliers), obs.T_base_camera))
+        if len(self.leaning_looks) < 2:
+            return T
+        P = np.asarray(p.card.keypoints_3d, float)
+        looks = [(P[sorted(k)], np.array([k[i] for i in sorted(k)], float), T_bc) for k, T_bc in self.leaning_looks]
+        T_fused, err = fit_leaning_looks(looks, p.camera.K, p.camera.dist, T, p.table_z, p.card.size, lean_starts=5)
+        rms = float(np.sqrt(np.mean(err ** 2)))
+        if rms > PREFERRED_LEAN_PX or not MIN_LEAN_DEG <= lean_deg(T_fused) <= p.card.max_lean_deg:
+            return T
+        self.log(f"  target track: posed leaning from {len(looks)} looks together ({lean_deg(T_fused):.0f} deg, "
+                 f"reproj {rms:.1f} px)")
+        return T_fused
 
     def _tracked(self, obs: Observation, T_base_object: np.ndarray) -> np.ndarray | None:
         """The pose of the instance nearest the prediction (or of its keypoints near it), None when it has none or
@@ -101,6 +125,8 @@ class TrackedTarget:
             return None
         c = obs.candidates[i]
         self.last_instance = c.instance.id
+        self._last_inliers = {k: c.instance.keypoints[k] for k in c.pose.inliers if k in c.instance.keypoints} \
+            if c.T_base_object is not None else {}
         self.log(f"  target track: instance {c.instance.id}, {cost[i]:.0f} px from its prediction")
         if c.T_base_object is not None:
             return c.T_base_object

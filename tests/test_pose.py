@@ -282,3 +282,28 @@ def test_lean_modes_prefer_and_require():
     assert not refused.ok and "no leaning pose fits" in refused.reason
     with pytest.raises(RobotError, match="use auto, prefer or require"):
         estimate_pose(upright, P5, K, lean="always", **kw)
+
+
+def test_leaning_looks_together_recover_the_pose_better_than_one():
+    """The leaning hammer seen from three camera poses with 3 px noise: the pose the looks give together
+    (fit_leaning_looks, as the servo's track fuses its looks at a target lying across another) stands closer than
+    the mean single look's, and exact projections give it to 1e-6 m."""
+    from robot.pose import fit_leaning, fit_leaning_looks, fit_upright
+
+    P5, size, T_bo, cams = _hammer_lying_across()
+    rng = np.random.default_rng(8)
+    T0 = T_bo.copy()
+    T0[:3, :3] = np.eye(3)
+    exact = [(P5, _project(np.linalg.inv(T_bc) @ T_bo, P5), T_bc) for T_bc in cams[:3]]
+    T, err = fit_leaning_looks(exact, K, np.zeros(5), T0, 0.0, size, lean_starts=5)
+    assert np.abs(T - T_bo).max() < 1e-6 and err.max() < 1e-4
+    together, single = [], []
+    for _ in range(4):
+        looks = [(P5, uv + rng.normal(0, 3.0, uv.shape), T_bc) for _, uv, T_bc in exact]
+        T, _ = fit_leaning_looks(looks, K, np.zeros(5), T0, 0.0, size, lean_starts=5)
+        together.append(np.linalg.norm(T[:3, 3] - T_bo[:3, 3]))
+        for obj, uv, T_bc in looks:
+            T_up, _ = fit_upright(obj, uv, K, np.zeros(5), T_bc, np.linalg.inv(T_bc) @ T0)
+            T1, _ = fit_leaning(obj, uv, K, np.zeros(5), T_bc, T_up, 0.0, size, lean_starts=5)
+            single.append(np.linalg.norm((T_bc @ T1)[:3, 3] - T_bo[:3, 3]))
+    assert np.mean(together) < np.mean(single)
