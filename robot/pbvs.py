@@ -541,6 +541,13 @@ class PBVSPicker:
             self.move_tcp_guarded(T_press, self.cfg.approach_speed, self.cfg.nudge_lag_m)
         short = short_of_press()
         self.backend.gripper_close()
+        if push and self.cfg.push_m < short <= self.cfg.blocked_m and not self.backend.gripper_grasped():
+            # stopped a little short, nothing held: the sim's servos lag past stop_lag_m on some tilted approaches
+            # (hammer clutter 51002: 1.0 cm above the face of one lying across another, no contact)
+            self.log(f"the approach stopped {100 * short:.1f} cm short of the grasp with nothing held: going on with "
+                     "a bounded push, suction on")
+            self.move_tcp_guarded(T_press, self.cfg.approach_speed, self.cfg.nudge_lag_m)
+            short = short_of_press()
         if short > self.cfg.blocked_m and not self.backend.gripper_grasped():
             self.backend.gripper_open()
             self.log(f"the approach stopped {100 * short:.1f} cm short of the grasp with nothing held: the arm rests "

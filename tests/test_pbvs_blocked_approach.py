@@ -129,3 +129,25 @@ def test_when_every_grasp_is_blocked_the_pick_backs_off_with_the_reason(kin_ctrl
     kinds = [k for k, _ in arm.log]
     assert kinds.count("guarded") == 3 and kinds[-1] == "linear"  # one push in all; back at the pre-grasp height
     assert not arm.suction
+
+
+class LagStopArm(StopArm):
+    """The first guarded descent stops 1 cm above the press pose with nothing touched (the sim's servos lagging
+    past the stop threshold on a tilted approach); later ones get down."""
+
+    def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
+        reached = super().move_linear_guarded(T, speed, accel, stop_lag_m)
+        self.stop_z = None
+        return reached
+
+
+def test_a_descent_stopped_a_little_short_with_nothing_held_goes_on_once(kin_ctrl):
+    kin, ctrl = kin_ctrl
+    arm = LagStopArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]), stop_z=0.046, holds=True,
+                     blocked_near=(0.45, 0.1))
+    logs = []
+    picker = PBVSPicker(arm, ctrl, card(), PBVSConfig(free_yaw=False), log=logs.append)
+    held, lifted, reason = picker.grasp_and_lift(object_at(0.45, 0.1))
+    assert held and lifted > 0.1 and reason == ""
+    assert [k for k, _ in arm.log].count("guarded") == 2
+    assert any("stopped 1.0 cm short of the grasp with nothing held: going on with a bounded push" in m for m in logs)
