@@ -203,6 +203,24 @@ def _hammer_lying_across(pitch_deg: float = 11.8):
     return np.asarray(m.keypoints_3d, float), np.asarray(m.size, float), T_bo, cams
 
 
+def _noisy_looks(T_bo, cams, P5, seed, draws, px=1.0):
+    """(camera pose, keypoints {id: (u, v)}) of `draws` noisy looks at T_bo from each camera."""
+    rng = np.random.default_rng(seed)
+    for T_bc in cams:
+        uv = _project(np.linalg.inv(T_bc) @ T_bo, P5)
+        for _ in range(draws):
+            yield T_bc, {k: tuple(uv[k] + rng.normal(0, px, 2)) for k in range(len(P5))}
+
+
+def _standing(T_lean):
+    """The pose at the same place and yaw, upright on the table."""
+    yaw = np.arctan2(T_lean[1, 0], T_lean[0, 0])
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T[:2, 3] = T_lean[:2, 3]
+    return T
+
+
 def test_an_object_lying_across_another_gets_its_leaning_pose():
     """A hammer leaning 12 deg across another's grip, 1 px noise: with max_lean_deg the pose leans as it does
     (within 2 deg) and stands within 5 mm; without it (an object that always stands upright) the best upright pose
@@ -210,19 +228,15 @@ def test_an_object_lying_across_another_gets_its_leaning_pose():
     from robot.pose import lean_deg
 
     P5, size, T_bo, cams = _hammer_lying_across()
-    rng = np.random.default_rng(3)
-    for T_bc in cams:
-        uv = _project(np.linalg.inv(T_bc) @ T_bo, P5)
-        for _ in range(2):
-            kp = {k: tuple(uv[k] + rng.normal(0, 1.0, 2)) for k in range(5)}
-            est = estimate_pose(kp, P5, K, max_reproj_px=8, T_support_camera=T_bc, support_z=0.0,
-                                max_lean_deg=30, object_size=size)
-            T = T_bc @ est.T_camera_object
-            assert np.linalg.norm(T[:3, 3] - T_bo[:3, 3]) < 0.005 and abs(lean_deg(T) - 11.8) < 2.0
-            upright = estimate_pose(kp, P5, K, max_reproj_px=8, T_support_camera=T_bc, support_z=0.0)
-            if upright.ok:
-                Tu = T_bc @ upright.T_camera_object
-                assert lean_deg(Tu) < 1e-6 and np.linalg.norm(Tu[:3, 3] - T_bo[:3, 3]) > 0.01
+    for T_bc, kp in _noisy_looks(T_bo, cams, P5, 3, 2):
+        est = estimate_pose(kp, P5, K, max_reproj_px=8, T_support_camera=T_bc, support_z=0.0, max_lean_deg=30,
+                            object_size=size)
+        T = T_bc @ est.T_camera_object
+        assert np.linalg.norm(T[:3, 3] - T_bo[:3, 3]) < 0.005 and abs(lean_deg(T) - 11.8) < 2.0
+        upright = estimate_pose(kp, P5, K, max_reproj_px=8, T_support_camera=T_bc, support_z=0.0)
+        if upright.ok:
+            Tu = T_bc @ upright.T_camera_object
+            assert lean_deg(Tu) < 1e-6 and np.linalg.norm(Tu[:3, 3] - T_bo[:3, 3]) > 0.01
 
 
 def test_an_upright_object_stays_upright_when_it_may_lean():
@@ -231,18 +245,10 @@ def test_an_upright_object_stays_upright_when_it_may_lean():
     from robot.pose import lean_deg
 
     P5, size, T_lean, cams = _hammer_lying_across()
-    yaw = np.arctan2(T_lean[1, 0], T_lean[0, 0])
-    T_bo = np.eye(4)
-    T_bo[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]  # the same yaw, upright
-    T_bo[:2, 3] = T_lean[:2, 3]
-    rng = np.random.default_rng(4)
-    for T_bc in cams:
-        uv = _project(np.linalg.inv(T_bc) @ T_bo, P5)
-        for _ in range(3):
-            kp = {k: tuple(uv[k] + rng.normal(0, 1.0, 2)) for k in range(5)}
-            est = estimate_pose(kp, P5, K, max_reproj_px=8, T_support_camera=T_bc, support_z=0.0,
-                                max_lean_deg=30, object_size=size)
-            assert est.ok and lean_deg(T_bc @ est.T_camera_object) < 1e-6
+    for T_bc, kp in _noisy_looks(_standing(T_lean), cams, P5, 4, 3):
+        est = estimate_pose(kp, P5, K, max_reproj_px=8, T_support_camera=T_bc, support_z=0.0, max_lean_deg=30,
+                            object_size=size)
+        assert est.ok and lean_deg(T_bc @ est.T_camera_object) < 1e-6
     uv = _project(np.linalg.inv(cams[0]) @ T_lean, P5)
     four = estimate_pose({k: tuple(uv[k]) for k in range(4)}, P5, K, max_reproj_px=8, T_support_camera=cams[0],
                          support_z=0.0, max_lean_deg=30, object_size=size)
@@ -267,15 +273,10 @@ def test_lean_modes_prefer_and_require():
     from robot.pose import lean_deg
 
     P5, size, T_lean, cams = _hammer_lying_across()
-    yaw = np.arctan2(T_lean[1, 0], T_lean[0, 0])
-    T_up = np.eye(4)
-    T_up[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-    T_up[:2, 3] = T_lean[:2, 3]
-    rng = np.random.default_rng(6)
     T_bc = cams[0]
     kw = dict(max_reproj_px=14, T_support_camera=T_bc, support_z=0.0, max_lean_deg=30, object_size=size)
-    leaning = {k: tuple(v) for k, v in enumerate(_project(np.linalg.inv(T_bc) @ T_lean, P5) + rng.normal(0, 1, (5, 2)))}
-    upright = {k: tuple(v) for k, v in enumerate(_project(np.linalg.inv(T_bc) @ T_up, P5) + rng.normal(0, 1, (5, 2)))}
+    (_, leaning), = _noisy_looks(T_lean, cams[:1], P5, 6, 1)
+    (_, upright), = _noisy_looks(_standing(T_lean), cams[:1], P5, 7, 1)
     assert abs(lean_deg(T_bc @ estimate_pose(leaning, P5, K, lean="prefer", **kw).T_camera_object) - 11.8) < 2
     assert lean_deg(T_bc @ estimate_pose(upright, P5, K, lean="prefer", **kw).T_camera_object) < 1e-6
     refused = estimate_pose(upright, P5, K, lean="require", **kw)
