@@ -540,7 +540,7 @@ class Surveyor:
             out.append(multiview_found(m, self.sightings, self._first_relook))
         return out
 
-    def _settle_crossings(self, found: list[Found], first_id: int, q_high: np.ndarray | None) -> tuple[int, int]:
+    def _settle_crossings(self, found: list[Found], q_high: np.ndarray | None) -> tuple[int, int]:
         """For each pair of estimates that cross over each other, close looks at each from its support viewpoint
         and, until the pair is told apart, from the next reachable views (`crossing_tries` per instance; both are
         usually in view). Where one of them is seen lying across the other (leaning, robot.pose.fit_leaning, and
@@ -712,7 +712,7 @@ class Surveyor:
                        for f in found):
                 unresolved.append(spot)
         if self.may_cross:
-            n, b = self._settle_crossings(found, n_views + relooks, q_high)
+            n, b = self._settle_crossings(found, q_high)
             relooks, blocked = relooks + n, blocked + b
             q_high = q_high if not n else (views[-1] if views else None)
         if relooks and q_high is not None:
