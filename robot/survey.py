@@ -345,7 +345,7 @@ class Found:
     partial: str
     relooked: bool = False
     multiview: bool = False  # posed by several views together (robot.multiview_pose), no single view posed it
-    #: the instance lying across this one (seen leaning over it from close): this one cannot be lifted first
+    #: the instance lying across this one (robot.survey.Surveyor._settle_crossings): this one cannot be lifted first
     covered_by: "Found | None" = None
     #: every posed observation of it merged into this one (survey views, re-looks, crossing looks): which of two
     #: crossing instances lies on the other is read from them
@@ -545,7 +545,7 @@ class Surveyor:
         and, until the pair is told apart, from the next reachable views (`crossing_tries` per instance; both are
         usually in view). Where one of them is seen lying across the other (leaning, robot.pose.fit_leaning, and
         raised over it, `_leaning`) in some look (survey views, re-looks, these) and the other is seen, and never so,
-        the first takes its best leaning pose, the other its best pose, and the other is `covered_by` the first;
+        the first takes its best leaning pose, the other its best upright one, and the other is `covered_by` the first;
         else the pair is left to the overlap rule (`drop_overlapping`: two crossing estimates of one object).
         Returns (looks, looks skipped because the way down was blocked)."""
         pairs = [(a, b) for i, a in enumerate(found) for b in found[i + 1:]
@@ -593,7 +593,8 @@ class Surveyor:
             low = b if top is a else a
             lean = self._leaning(top, low)
             best = lambda cs: min(cs, key=lambda c: float(c.pose.reproj_error_px))  # noqa: E731
-            top.cand, low.cand = best(lean), best(low.observations)
+            flat = [c for c in low.observations if not lies_across(c.T_base_object, self.table_z)]
+            top.cand, low.cand = best(lean), best(flat or low.observations)  # the lower one stands on the table
             low.covered_by = top
             t, lo = top.cand.T_base_object[:3, 3], low.cand.T_base_object[:3, 3]
             self.log(f"the instance at ({t[0]:.2f}, {t[1]:.2f}) m lies across the one at ({lo[0]:.2f}, {lo[1]:.2f}) m "
