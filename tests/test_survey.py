@@ -389,18 +389,19 @@ def test_merge_joins_a_long_objects_estimates_along_its_length_but_not_touching_
     assert len(found) == 3
 
 
+def _screwdriver_estimate(x, y, yaw, views, reproj):
+    """A survey entry at base (x, y) turned yaw deg, seen in `views` with that reprojection error."""
+    return Found(Candidate(Instance({0: (1.0, 1.0)}, 0.6), PoseEstimate(np.eye(4), reproj, [0], ""),
+                           _yawed(x, y, yaw)), views, "")
+
+
 def test_an_estimate_overlapping_a_better_supported_one_is_dropped():
     """Between two touching screwdrivers (footprints apart) a one-view estimate straddles them, sharing ~48 % of
     its footprint with one: solid objects cannot overlap, so the one-view estimate goes; the neighbours stay."""
     from robot.survey import Found, drop_overlapping
 
     size = np.array([0.24, 0.046, 0.042])
-    def est(x, y, yaw, views, reproj):
-        T = np.eye(4)
-        c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
-        T[:2, :2] = [[c, -s], [s, c]]
-        T[:2, 3] = [x, y]
-        return Found(Candidate(Instance({0: (1.0, 1.0)}, 0.6), PoseEstimate(np.eye(4), reproj, [0], ""), T), views, "")
+    est = _screwdriver_estimate
     a, b, c = (est(0.521, -0.015, -75.9, [2, 3, 5], 2.0), est(0.487, -0.040, -85.6, [8], 14.5),
                est(0.466, -0.054, -74.1, [2, 3, 6], 3.4))
     logged = []
@@ -416,14 +417,7 @@ def test_an_estimate_wedged_between_two_better_supported_ones_is_dropped():
     from robot.survey import Found, drop_overlapping
 
     size = np.array([0.24, 0.046, 0.042])
-
-    def est(x, y, yaw, views, reproj):
-        T = np.eye(4)
-        c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
-        T[:2, :2] = [[c, -s], [s, c]]
-        T[:2, 3] = [x, y]
-        return Found(Candidate(Instance({0: (1.0, 1.0)}, 0.6), PoseEstimate(np.eye(4), reproj, [0], ""), T),
-                     views, "")
+    est = _screwdriver_estimate
     a, b, c = (est(0.602, 0.005, -74.4, [2, 3, 5, 11, 12], 2.9), est(0.565, -0.005, -59.8, [10], 18.2),
                est(0.526, -0.017, -79.9, [2, 3, 5, 8, 9, 11], 3.6))
     far = est(0.372, -0.006, -115.9, [5, 6, 7], 4.0)
