@@ -19,13 +19,13 @@ import numpy as np
 from .backends.base import CameraInfo, RobotBackend
 from .controller import Controller, pose_error
 from .errors import RobotError
+from .footprint import may_cross
 from .kinematics import URKinematics, build_kinematics
 from .objects import ObjectCard, load_camera_file, load_card, load_handeye_file, read_mapping
 from .pbvs import PBVSConfig, PBVSPicker, TargetLost
 from .perceive import Observation, Perception
 from .target_track import TrackedTarget
 from .pose import PoseEstimate, lean_deg
-from .footprint import may_cross
 from .select import Candidate, left_to_right, parse_policy, select_instance
 from .ur_models import add_robot_model_arg, get_model, resolve_robot_model
 from .survey import Surveyor, ToolGeometry, Workspace, lies_across, plan_survey, tool_mask
