@@ -341,11 +341,10 @@ class AnyOKP:
         timings["edges"] = t4 - t3
         cands_np = cands.cpu().numpy().astype(np.float64)
         ident = cands_np[:, 0].astype(int)
-        presence = protos.presence()
         # the paper's max(2, N-1) up to 4, of the keypoints one view can show (views of several sides show fewer)
-        mk = self.min_keypoints if self.min_keypoints is not None else \
-            default_min_keypoints(protos.max_covisible(presence))
-        groups = group_candidates(ident, cands_np[:, 3], pairs, phi, self.edge_threshold(protos.n_views), mk, presence)
+        mk = self.min_keypoints if self.min_keypoints is not None else default_min_keypoints(protos.max_covisible())
+        groups = group_candidates(ident, cands_np[:, 3], pairs, phi, self.edge_threshold(protos.n_views), mk,
+                                  protos.covisibility())
         uv = lb.to_image(cands_np[:, 1:3]) if len(cands_np) else np.zeros((0, 2))
         instances = []
         for grp in groups:

@@ -18,6 +18,11 @@ from .enhance import ADJACENT, SPACING, pool3
 from .errors import AnyOKPError
 from .fileio import atomic_write_bytes
 
+#: Views whose cameras looked from within this many degrees of each other pool their keypoint labels for the
+#: view-consistency rule (`Prototypes.covisibility`). Measured on the sim tuning seed 101 with two-placement onboarded
+#: cards: 5, 10, 15, 30 and 90 deg gave the same scores (R_KP 0.794 -> 0.816, P_KP 0.944 -> 0.936); 15 is the
+#: smallest that pools every onboarded view with a neighbour, while a box's front and back (180 deg apart) stay apart.
+COVISIBLE_DEG = 15.0
 FORMAT_VERSION = 2  # 2: a leading view axis (support rotations); version 1 files load as one view
 #: The keypoint pixel and its 4 adjacent pixels: the prototypes of one identity.
 PROTOTYPE_OFFSETS: tuple[tuple[int, int], ...] = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))
@@ -89,6 +94,27 @@ class Prototypes:
     def presence(self) -> np.ndarray:
         """(V, K) bool: which keypoints each support view has a prototype of (the view-consistency rule's input)."""
         return (self.prototype_index >= 0).any(dim=2).cpu().numpy()
+
+    def covisibility(self, within_deg: float = COVISIBLE_DEG) -> np.ndarray:
+        """(V, K) bool, the view-consistency rule's input: the keypoints each view labels, pooled with those of the
+        views whose camera looked from within `within_deg` of its direction (views with a known pose only).
+
+        A view's labels are a subset of what it shows (onboarding labels a keypoint only where its patch matches), so
+        two views from one direction, each labelling what it matched, together say better what that side shows."""
+        pres = self.presence()
+        poses = self.meta.get("view_poses") or []
+        posed = [v for v, T in enumerate(poses) if T is not None]
+        if within_deg <= 0 or len(posed) < 2 or len(poses) != self.n_views:
+            return pres
+        c = np.asarray([np.asarray(poses[v], np.float64)[:3, 3] for v in posed])
+        norm = np.linalg.norm(c, axis=1)
+        ok = norm > 1e-9  # a camera at the object's origin has no direction
+        idx = np.asarray(posed)[ok]
+        d = c[ok] / norm[ok, None]
+        near = d @ d.T >= np.cos(np.radians(within_deg)) - 1e-9
+        out = pres.copy()
+        out[idx] = (near.astype(np.int64) @ pres[idx].astype(np.int64)) > 0
+        return out
 
     def max_covisible(self, presence: np.ndarray | None = None) -> int:
         """The most keypoints one support view shows: what an instance seen from one viewpoint can have at best (all

@@ -222,14 +222,15 @@ def _mean_of(cats: dict, table: str, key: str) -> dict:
 def onboarded_prototypes(on: AnyOKP, folder: Path, cat, truth: bool = False):
     """(prototypes, kept) from a robot.onboard folder of this category: its multi-view .okp, or the same view images
     relearned by `on`: with `truth` from the simulator's true keypoints of the onboarded names (the upper bound),
-    else from the onboarding's own keypoints when `on` has another backbone than the .okp (a backbone's row)."""
+    else from the onboarding's own keypoints when `on` has another backbone or other rotations than the .okp."""
     from anyokp import Prototypes
 
     d = Path(folder) / cat.name
     if not (d / "prototypes.okp").is_file():
         raise AnyOKPError(f"no onboarded prototypes for '{cat.name}' in '{folder}': run bench/onboarding.py --out {folder}")
     protos = Prototypes.load(d / "prototypes.okp")
-    if truth or protos.backbone != on.backbone.name:
+    rotated = set(on.rotations) != set(protos.rotations)  # --rotations on top of the onboarded views
+    if truth or protos.backbone != on.backbone.name or rotated:
         protos = relearn_onboarded(on, d, protos, truth)
     kept = np.array([cat.keypoint_names.index(n) for n in protos.names])
     return protos, kept

@@ -94,3 +94,43 @@ def test_view_consistency_is_a_no_op_when_one_view_shows_everything():
     pairs = np.array([[0, 1], [1, 2]])
     groups = group_candidates(ident, np.ones(3), pairs, np.full(2, 0.9), 0.3, 2, presence)
     assert [sorted(g.vertices) for g in groups] == [[0, 1, 2]]
+
+
+def _posed_prototypes(presence: np.ndarray, azimuths_deg: list) -> "Prototypes":
+    """Prototypes with only what covisibility() reads: which keypoints each view labels, and each camera's pose."""
+    from anyokp import Prototypes
+
+    V, K = presence.shape
+    index = torch.where(torch.as_tensor(presence)[..., None], torch.zeros(V, K, 5, dtype=torch.long), -1)
+    poses = []
+    for a in azimuths_deg:
+        if a is None:
+            poses.append(None)
+            continue
+        T = np.eye(4)
+        T[:3, 3] = 0.5 * np.array([np.cos(np.radians(a)), np.sin(np.radians(a)), 1.0])
+        poses.append(T.tolist())
+    return Prototypes([f"k{k}" for k in range(K)], np.zeros((K, 2)), (64, 64), {}, torch.zeros(V, 1, 4, 4),
+                      torch.zeros(V, 4, 4), index, torch.zeros(V, K, 5, 1), torch.zeros(0, 2, dtype=torch.long),
+                      torch.zeros(V, 0, 8, 1), meta={"view_poses": poses})
+
+
+def test_views_from_one_direction_pool_their_labels_and_opposite_sides_stay_apart():
+    # views 0 and 1 look from 8 deg apart, each labelling part of the front (2 missed in one, 3 in the other);
+    # view 2 looks at the back from 180 deg away
+    presence = np.array([[1, 1, 1, 0, 0], [1, 1, 0, 1, 0], [0, 0, 0, 1, 1]], bool)
+    p = _posed_prototypes(presence, [0.0, 8.0, 180.0])
+    assert p.covisibility().astype(int).tolist() == [[1, 1, 1, 1, 0], [1, 1, 1, 1, 0], [0, 0, 0, 1, 1]]
+    assert p.covisibility(within_deg=5.0).tolist() == presence.tolist()
+    assert p.max_covisible() == 3  # an instance's keypoint count still comes from the labels
+    # a chain 0-1-2-3 holds the front's four keypoints: pooled, no view splits it; by the labels alone it is split
+    ident, pairs = np.arange(4), np.array([[0, 1], [1, 2], [2, 3]])
+    kw = dict(score=np.ones(4), pairs=pairs, phi=np.full(3, 0.9), tau_e=0.3, min_keypoints=2)
+    assert [sorted(g.vertices) for g in group_candidates(ident, presence=p.covisibility()[:, :4], **kw)] == [[0, 1, 2, 3]]
+    assert all(len(g.vertices) < 4 for g in group_candidates(ident, presence=presence[:, :4], **kw))
+
+
+def test_covisibility_without_camera_poses_is_the_labels():
+    presence = np.array([[1, 1, 0], [0, 1, 1]], bool)
+    assert _posed_prototypes(presence, [None, None]).covisibility().tolist() == presence.tolist()
+    assert _posed_prototypes(presence, [0.0, None]).covisibility().tolist() == presence.tolist()
