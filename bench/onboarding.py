@@ -1,7 +1,7 @@
 """CAD-free onboarding in sim, per object: keypoints_3d error against the true 3D keypoints after a rigid alignment,
 and pick success with the onboarded card + prototypes next to the exact card, on the same seeds.
 
-    python bench/onboarding.py [--objects drill hammer] [--views 6] [--placements 2] [--scales 1,0.75] [--working-views 6] [--trials 20] [--seed0 1000]
+    python bench/onboarding.py [--objects drill hammer] [--views 6] [--placements 2] [--scales 1,0.75] [--rotations 0,-45,45] [--working-views 6] [--trials 20] [--seed0 1000]
                                [--out DIR] [--scene-seeds 0 23 41] [--no-picks] [--cards both|exact|onboarded] [--reuse]
 
 Each --scene-seeds value onboards the object once more in that scene (its yaw and appearance); picks use the first.
@@ -65,6 +65,8 @@ def main() -> int:
                     help="robot.onboard --working-views: support views more at 1.35x the cap's distance, lower")
     ap.add_argument("--scales", default=None,
                     help="robot.onboard --scales: also learn every view scaled by these factors, e.g. 1,0.75")
+    ap.add_argument("--rotations", default=None,
+                    help="robot.onboard --rotations: also learn every view turned in-plane, e.g. 0,-45,45")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seed0", type=int, default=1000)
     ap.add_argument("--scene-seeds", type=int, nargs="+", default=[0],
@@ -126,6 +128,7 @@ def bench_one(args, okp, root: Path, obj: str, scene_seed: int, picks: bool, onb
                           str(js), "--drop-unconfirmed", "--seed", str(scene_seed), "--placements", str(args.placements),
                           *([] if args.max_turn is None else ["--max-turn", str(args.max_turn)]),
                           *([] if args.scales is None else ["--scales", args.scales]),
+                          *([] if args.rotations is None else ["--rotations", args.rotations]),
                           *([] if args.working_views is None else ["--working-views", str(args.working_views)])])
         sys.stderr.write(buf.getvalue())
         err.write_text(buf.getvalue())

@@ -61,7 +61,9 @@ class OnboardConfig:
     triangulate_px: float = 4.0  # a view whose observation is off by more is rejected at the final triangulation
     min_angle_deg: float = 5.0  # rays of a keypoint must be at least this far apart
     min_view_keypoints: int = 3  # a view with fewer consistent detections adds nothing
-    rotations: tuple[float, ...] = ()  # in-plane rotations learned on top of every view (anyokp.views)
+    #: in-plane rotations learned on top of every view of the final prototypes (anyokp.views; () keeps the model's own):
+    #: the views are taken with the camera upright, but the object may lie turned in a later image
+    rotations: tuple[float, ...] = ()
     scales: tuple[float, ...] = (1.0,)  # scaled copies of every view in the final prototypes (not while surveying)
     patch_px: int = 10  # half-size of the patch a detection is refined with
     search_px: int = 12  # how far (px) refinement may move a detection
@@ -425,7 +427,7 @@ class Onboarder:
         """The placements in the first one's base frame (each registered on the keypoints it shares with those
         before), the object frame, and the final support views (every placed keypoint's projection in every view
         that sees it), learned into the multi-view prototypes."""
-        from anyokp.views import SupportView, normalise_scales
+        from anyokp.views import SupportView, normalise_rotations, normalise_scales
 
         visited, points, seen, report, dropped, skipped = [], {}, {}, {}, [], []
         for pl in placements:
@@ -470,11 +472,14 @@ class Onboarder:
         support = [SupportView(v.rgb, v.keypoints, T_object_camera=np.linalg.inv(T_base_object) @ v.T_base_camera,
                                unlabelled=self.unlabelled_spots(v, points))
                    for v in final]
-        as_surveyed, self.okp.scales = self.okp.scales, normalise_scales(self.cfg.scales)
-        try:  # the views were taken at one distance: scaled copies serve queries from farther away, not the survey
+        as_surveyed = self.okp.scales, self.okp.rotations
+        self.okp.scales = normalise_scales(self.cfg.scales)
+        if self.cfg.rotations:
+            self.okp.rotations = normalise_rotations(self.cfg.rotations)
+        try:  # the views were taken at one distance, camera upright: the copies serve later images, not the survey
             protos = self.okp.learn_views(support)
         finally:
-            self.okp.scales = as_surveyed
+            self.okp.scales, self.okp.rotations = as_surveyed
         if list(protos.names) != order:  # learn_views orders names by first appearance: keep one order everywhere
             idx = [order.index(n) for n in protos.names]
             kp3, order = kp3[idx], list(protos.names)
@@ -960,7 +965,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "by + (straight down onto them); default: over the keypoints' "
                                                  "centroid at the highest keypoint")
     p.add_argument("--mass", type=float, default=None, help="the object's mass in kg (for the card)")
-    p.add_argument("--rotations", default=None, help="also learn every view turned by these angles, e.g. 0,-45,45")
+    p.add_argument("--rotations", default=None,
+                   help="also learn every view turned in-plane by these angles, e.g. 0,-45,45 (the final prototypes "
+                        "only; each copy costs detect time)")
     p.add_argument("--scales", default=None,
                    help="also learn every view scaled by these factors, e.g. 1,0.75 for a camera that will see the "
                         "object from ~1.3x farther than the onboarding views (each copy costs detect time)")
@@ -1028,14 +1035,13 @@ def main(argv: list[str] | None = None) -> int:
         from anyokp.views import parse_rotations, parse_scales
 
         okp = AnyOKP(backbone=args.backbone)  # timm before any GL context (DESIGN.md sim facts)
-        if args.rotations:
-            okp.rotations = parse_rotations(args.rotations)
+        rotations = parse_rotations(args.rotations) if args.rotations else ()
         scales = parse_scales(args.scales) if args.scales else (1.0,)
         setup = setup_sim(args, log) if args.backend == "sim" else setup_rtde(args, log)
         if args.working_views < 0:
             raise RobotError(f"--working-views {args.working_views}: give 0 or more")
         cfg = OnboardConfig(views=args.views, drop_unconfirmed=args.drop_unconfirmed, placements=args.placements,
-                            scales=scales, working_views=args.working_views)
+                            scales=scales, rotations=rotations, working_views=args.working_views)
         result = Onboarder(setup, okp, cfg, log, args.dry_run).run()
         if args.dry_run:
             emit_result({"object": args.object, **result}, args.json)

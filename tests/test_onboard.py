@@ -164,7 +164,8 @@ def test_a_second_placement_is_registered_by_a_turn_on_the_table():
 def test_a_second_placement_adds_the_far_side_in_the_first_ones_frame(tmp_path):
     out = tmp_path / "drill"
     assert main(["--object", "drill", "--out", str(out), "--views", "5", "--placements", "2", "--drop-unconfirmed",
-                 "--scales", "1,0.75", "--working-views", "1", "--json", str(tmp_path / "s.json")]) == 0
+                 "--scales", "1,0.75", "--rotations", "0,45", "--working-views", "1", "--json",
+                 str(tmp_path / "s.json")]) == 0
     s = json.loads((tmp_path / "s.json").read_text())
     reg = s["placements"][1]
     assert len(reg["shared"]) >= 2 and max(reg["residual_mm"][n] for n in reg["shared"]) < 2.0
@@ -180,8 +181,10 @@ def test_a_second_placement_adds_the_far_side_in_the_first_ones_frame(tmp_path):
     from anyokp.matching import EXCLUDED_SQ_NORM
 
     p = Prototypes.load(out / "prototypes.okp")
-    assert p.n_views == 2 * len(views) and p.scales == [1.0, 0.75] * len(views)  # each view and its 0.75 copy
-    excluded = [(p.support_sq_norms[2 * i] == EXCLUDED_SQ_NORM).any().item() for i in range(len(views))]
+    # each view, its 0.75 copy and both turned by 45 deg (rotations and scales: the final prototypes only)
+    assert p.n_views == 4 * len(views) and p.scales == [1.0, 0.75] * 2 * len(views)
+    assert p.rotations == [0.0, 0.0, 45.0, 45.0] * len(views)
+    excluded = [(p.support_sq_norms[4 * i] == EXCLUDED_SQ_NORM).any().item() for i in range(len(views))]
     assert any(excluded) and all(e <= bool(v["unlabelled"]) for e, v in zip(excluded, views))
 
 
