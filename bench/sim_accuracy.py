@@ -229,7 +229,7 @@ def onboarded_prototypes(on: AnyOKP, folder: Path, cat, truth: bool = False):
     if not (d / "prototypes.okp").is_file():
         raise AnyOKPError(f"no onboarded prototypes for '{cat.name}' in '{folder}': run bench/onboarding.py --out {folder}")
     protos = Prototypes.load(d / "prototypes.okp")
-    rotated = set(on.rotations) != set(protos.rotations)  # --rotations on top of the onboarded views
+    rotated = tuple(on.rotations) != (0.0,) and set(on.rotations) != set(protos.rotations)  # --rotations asked
     if truth or protos.backbone != on.backbone.name or rotated:
         protos = relearn_onboarded(on, d, protos, truth)
     kept = np.array([cat.keypoint_names.index(n) for n in protos.names])
@@ -237,9 +237,10 @@ def onboarded_prototypes(on: AnyOKP, folder: Path, cat, truth: bool = False):
 
 
 def relearn_onboarded(on: AnyOKP, d: Path, protos, truth: bool):
-    """The onboarded views learned again by `on`, at the .okp's scales, with their camera poses and unlabelled spots:
-    their keypoints are the onboarding's (or with `truth` the simulator's true ones, views with >= 2 of them)."""
-    from anyokp.views import SupportView, normalise_scales
+    """The onboarded views learned again by `on`, at the .okp's scales (and rotations, unless `on` has its own), with
+    their camera poses and unlabelled spots: their keypoints are the onboarding's (or with `truth` the simulator's
+    true ones, views with >= 2 of them)."""
+    from anyokp.views import SupportView, normalise_rotations, normalise_scales
 
     poses = {m["source"]: T for m, T in zip(protos.meta["views"], protos.meta.get("view_poses") or [None] * protos.n_views)}
     views = []
@@ -250,11 +251,14 @@ def relearn_onboarded(on: AnyOKP, d: Path, protos, truth: bool):
         if len(kps) >= 2:
             views.append(SupportView(load_rgb(j.with_suffix(".png")), kps, T_object_camera=poses.get(i),
                                      unlabelled=None if truth else raw.get("unlabelled")))
-    as_given, on.scales = on.scales, normalise_scales(protos.scales)
+    as_given = on.scales, on.rotations
+    on.scales = normalise_scales(protos.scales)
+    if tuple(on.rotations) == (0.0,):  # no --rotations: the .okp's own
+        on.rotations = normalise_rotations(protos.rotations)
     try:
         return on.learn_views(views)
     finally:
-        on.scales = as_given
+        on.scales, on.rotations = as_given
 
 
 def _run_category(cat, frames: int | None, on: AnyOKP, off: AnyOKP, sift, viz: Path | None, bar,
@@ -299,6 +303,7 @@ def _run_category(cat, frames: int | None, on: AnyOKP, off: AnyOKP, sift, viz: P
         "table1": {"binning": mean_metrics(rows["t1_on"]), "no_binning": mean_metrics(rows["t1_off"])},
         "table2": {"anyokp": mean_metrics(rows["anyokp"])},
         "card_kp": len(kept_on), "covisible": p_on.max_covisible(), "table2_strict": mean_metrics(rows["anyokp_strict"]),
+        "support_views": p_on.n_views, "support_rotations": sorted(set(p_on.rotations)),
         "seconds_per_frame": {"anyokp": float(np.mean(secs["anyokp"]))},
         "per_frame": {"anyokp": [{k: r[k] for k in SCORES} for r in rows["anyokp"]]},
     }
@@ -373,6 +378,10 @@ def format_tables(res: dict) -> str:
         head = "| *Mean* | / | / |" if i == 0 else "| | | |"
         lines.append(f"{head} {label[m]} | *{_f(t['R_KP'])}* | *{_f(t['P_KP'])}* | *{_f(t['R_INS'])}* | "
                      f"*{_f(t['P_INS'])}* | {res['seconds_per_frame'][m]:.2f} |")
+    if any(c.get("support_views", 1) > len(s.get("rotations", [0.0])) * len(s.get("scales", [1.0])) for c in cats.values()):
+        lines += ["", "Support views per category (real views x rotations x scales, as learned): " + ", ".join(
+            f"{n.replace('_', ' ')} {c['support_views']}" for n, c in cats.items()) + "; rotations " + ", ".join(
+            f"{a:g}" for a in sorted({a for c in cats.values() for a in c.get("support_rotations", [0.0])})) + " deg"]
     fewer = [n for n, c in cats.items() if c.get("covisible", c["n_kp"]) < c.get("card_kp", c["n_kp"])]
     if fewer and "table2_strict" in res:  # support views of several sides: tau from what one view can show
         t = res["table2_strict"]

@@ -186,6 +186,18 @@ def test_a_second_placement_adds_the_far_side_in_the_first_ones_frame(tmp_path):
     assert p.rotations == [0.0, 0.0, 45.0, 45.0] * len(views)
     excluded = [(p.support_sq_norms[4 * i] == EXCLUDED_SQ_NORM).any().item() for i in range(len(views))]
     assert any(excluded) and all(e <= bool(v["unlabelled"]) for e, v in zip(excluded, views))
+    # the accuracy bench takes the .okp as it is, or relearns its views at the rotations asked (scales kept)
+    from types import SimpleNamespace
+
+    from anyokp import AnyOKP
+    from bench.sim_accuracy import onboarded_prototypes
+    from robot.sim_world import object_model
+
+    cat = SimpleNamespace(name="drill", keypoint_names=list(object_model("drill").keypoint_names))
+    same, kept = onboarded_prototypes(AnyOKP("effnet_lite0"), tmp_path, cat)
+    assert same.n_views == p.n_views and [cat.keypoint_names[i] for i in kept] == p.names
+    turned, _ = onboarded_prototypes(AnyOKP("effnet_lite0", rotations=(0, -30)), tmp_path, cat)
+    assert sorted(set(turned.rotations)) == [-30.0, 0.0] and sorted(set(turned.scales)) == [0.75, 1.0]
 
 
 def test_a_later_placement_that_cannot_be_used_stops_or_with_drop_unconfirmed_is_left_out():
