@@ -19,9 +19,9 @@ from .errors import AnyOKPError
 from .fileio import atomic_write_bytes
 
 #: Views whose cameras looked from within this many degrees of each other pool their keypoint labels for the
-#: view-consistency rule (`Prototypes.covisibility`). Measured on the sim tuning seed 101 with two-placement onboarded
-#: cards: 5, 10, 15, 30 and 90 deg gave the same scores (R_KP 0.794 -> 0.816, P_KP 0.944 -> 0.936); 15 is the
-#: smallest that pools every onboarded view with a neighbour, while a box's front and back (180 deg apart) stay apart.
+#: view-consistency rule (`Prototypes.covisibility`). On the sim tuning seed 101 with two-placement onboarded cards,
+#: 5 to 90 deg gave scores within 0.002 (R_KP 0.794 -> 0.816, P_KP 0.944 -> 0.936): 15 keeps the pooling to views of
+#: one side, while a box's front and back (180 deg apart) stay apart.
 COVISIBLE_DEG = 15.0
 FORMAT_VERSION = 2  # 2: a leading view axis (support rotations); version 1 files load as one view
 #: The keypoint pixel and its 4 adjacent pixels: the prototypes of one identity.
