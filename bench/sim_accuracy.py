@@ -229,11 +229,16 @@ def onboarded_prototypes(on: AnyOKP, folder: Path, cat, truth: bool = False):
     if not (d / "prototypes.okp").is_file():
         raise AnyOKPError(f"no onboarded prototypes for '{cat.name}' in '{folder}': run bench/onboarding.py --out {folder}")
     protos = Prototypes.load(d / "prototypes.okp")
-    rotated = tuple(on.rotations) != (0.0,) and set(on.rotations) != set(protos.rotations)  # --rotations asked
+    rotated = _rotations_asked(on) and set(on.rotations) != set(protos.rotations)
     if truth or protos.backbone != on.backbone.name or rotated:
         protos = relearn_onboarded(on, d, protos, truth)
     kept = np.array([cat.keypoint_names.index(n) for n in protos.names])
     return protos, kept
+
+
+def _rotations_asked(on: AnyOKP) -> bool:
+    """Whether the model was given rotations (--rotations) beyond the view as taken."""
+    return tuple(on.rotations) != (0.0,)
 
 
 def relearn_onboarded(on: AnyOKP, d: Path, protos, truth: bool):
@@ -253,7 +258,7 @@ def relearn_onboarded(on: AnyOKP, d: Path, protos, truth: bool):
                                      unlabelled=None if truth else raw.get("unlabelled")))
     as_given = on.scales, on.rotations
     on.scales = normalise_scales(protos.scales)
-    if tuple(on.rotations) == (0.0,):  # no --rotations: the .okp's own
+    if not _rotations_asked(on):  # the .okp's own
         on.rotations = normalise_rotations(protos.rotations)
     try:
         return on.learn_views(views)
