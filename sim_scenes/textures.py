@@ -6,7 +6,9 @@ material refers to the file.
 """
 from __future__ import annotations
 
+import atexit
 import hashlib
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -23,10 +25,12 @@ _DEFAULT_ASSET_DIR: Path | None = None
 
 
 def default_asset_dir() -> Path:
-    """A per-process cache folder for texture PNGs (created on first use)."""
+    """A per-process cache folder for texture PNGs (created on first use, removed when the process exits: a
+    compiled model holds its textures, so the files are needed only while scenes are built)."""
     global _DEFAULT_ASSET_DIR
     if _DEFAULT_ASSET_DIR is None or not _DEFAULT_ASSET_DIR.is_dir():
         _DEFAULT_ASSET_DIR = Path(tempfile.mkdtemp(prefix="sim_scenes_assets_"))
+        atexit.register(shutil.rmtree, _DEFAULT_ASSET_DIR, True)
     return _DEFAULT_ASSET_DIR
 
 
