@@ -32,7 +32,9 @@ from anyokp.fileio import atomic_write_image, atomic_write_json, swap_dir_into_p
 from . import scene as S
 from .render import Renderer, project_keypoints
 
-FORMAT_VERSION = 2  # 2: support rendered at SUPPORT_FILL (the query scale) instead of 75 % of the image
+#: 2: support rendered at SUPPORT_FILL (the query scale) instead of 75 % of the image; 3: a keypoint is visible only
+#: where a pixel sees it (render.visibility), not up to 3 cm behind its own object's surface (the back of a box)
+FORMAT_VERSION = 3
 MIN_DISTANCE, MAX_DISTANCE = 0.35, 0.6
 
 

@@ -79,13 +79,19 @@ def project_points(points_world: np.ndarray, T_world_camera: np.ndarray, K: np.n
     return uv, z
 
 
+#: How far (m) the surface a pixel shows may lie from a keypoint's depth for that pixel to see the keypoint: the
+#: depth's change across a pixel on a steep face and keypoints 1-2 mm under a round surface (a hose's bend).
+SEEN_TOL_M = 0.006
+
+
 def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray | None = None,
-               instance: int | None = None, tol: float = 0.012, self_tol: float = 0.03, window: int = 1,
-               znear: float = 0.01) -> np.ndarray:
-    """(N,) bool: in the image, in front of the camera and not hidden. Not hidden means some pixel within
-    `window` of the point sees no surface nearer than the point's depth minus `tol`, or (given the instance
-    segmentation) sees the point's own instance at most `self_tol` nearer: keypoints that sit just inside the
-    object's own surface (a trigger, a handle's centre line) stay visible, ones behind other bodies do not."""
+               instance: int | None = None, seen_tol: float = SEEN_TOL_M, window: int = 1,
+               znear: float = 0.01, under_surface: np.ndarray | None = None) -> np.ndarray:
+    """(N,) bool: in the image, in front of the camera and seen: some pixel within `window` shows a surface (given
+    the segmentation, instance `instance`'s own) within `seen_tol` of the point's depth, plus `under_surface` (N,)
+    for points inside the body (a ball's centre; m under its surface). So a mark, corner or tip on the surface is
+    visible where a person could mark it in the image: not behind another body, nor on a face turned away from
+    the camera (a looser "hidden by at most 3 cm of its own object" rule counted the back of a box as visible)."""
     h, w = depth.shape
     inside = (z > znear) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
     ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
@@ -94,11 +100,11 @@ def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray
     uu = np.clip(ui[:, None, None] + offs[None, None, :], 0, w - 1)
     vv = np.clip(vi[:, None, None] + offs[None, :, None], 0, h - 1)
     d = depth[vv, uu].reshape(len(z), -1)
-    clear = (d >= (z - tol)[:, None]).any(axis=1)
+    tol = seen_tol + (0.0 if under_surface is None else np.maximum(np.asarray(under_surface, float), 0.0))
+    seen = np.abs(d - z[:, None]) <= np.broadcast_to(tol, z.shape)[:, None]
     if seg is not None and instance is not None:
-        own = seg[vv, uu].reshape(len(z), -1) == instance
-        clear |= (own & (d >= (z - self_tol)[:, None])).any(axis=1)
-    return inside & clear
+        seen &= seg[vv, uu].reshape(len(z), -1) == instance
+    return inside & seen.any(axis=1)
 
 
 def on_visible_surface(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: float = 0.003) -> np.ndarray:
@@ -131,8 +137,7 @@ def incidence_deg(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, r: int = 2) 
 
 
 def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int = 480,
-                      renderer: Renderer | None = None, tol: float = 0.012, self_tol: float = 0.03,
-                      window: int = 1) -> list[dict]:
+                      renderer: Renderer | None = None, seen_tol: float = SEEN_TOL_M, window: int = 1) -> list[dict]:
     """Ground-truth keypoints of every target instance seen from a camera:
     [{"instance": i, "uv": (K, 2), "visible": (K,) bool, "depth": (K,)}, ...]."""
     own = renderer is None
@@ -150,5 +155,7 @@ def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int =
     out = []
     for i in scene.target_indices():
         uv, z = project_points(scene.keypoints_world(i), T, K)
-        out.append({"instance": i, "uv": uv, "visible": visibility(uv, z, depth, seg, i, tol, self_tol, window), "depth": z})
+        under = np.maximum(-scene.instance_object(i).keypoint_surface_distance(), 0.0)
+        out.append({"instance": i, "uv": uv, "depth": z,
+                    "visible": visibility(uv, z, depth, seg, i, seen_tol, window, under_surface=under)})
     return out

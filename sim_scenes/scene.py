@@ -394,12 +394,15 @@ class Scene:
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
 
+    def instance_object(self, i: int):
+        """The object model of instance i."""
+        name = self.instances[i].object
+        return self.object_model if name == self.object_model.name else _resolve_object(name)
+
     def keypoints_world(self, i: int) -> np.ndarray:
         """(K, 3) world coordinates of instance i's keypoints (its category's 3D keypoints)."""
-        name = self.instances[i].object
-        model = self.object_model if name == self.object_model.name else _resolve_object(name)
         T = self.instance_pose(i)
-        return np.asarray(model.keypoints_3d, float) @ T[:3, :3].T + T[:3, 3]
+        return np.asarray(self.instance_object(i).keypoints_3d, float) @ T[:3, :3].T + T[:3, 3]
 
     def penetrations(self) -> list[tuple[int, int, float]]:
         """Contacts between two different instances deeper than zero: (instance a, instance b, depth in m)."""

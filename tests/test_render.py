@@ -37,6 +37,9 @@ class Ball:
                    pos=[0, 0, self.radius], rgba=[0.9, 0.1, 0.1, 1], mass=self.mass)
         return b
 
+    def keypoint_surface_distance(self):
+        return np.array([0.0, -self.radius])  # the top on the surface, the centre one radius inside
+
 
 @pytest.fixture(scope="module")
 def ball_scene():
@@ -133,16 +136,23 @@ def test_out_of_frame_and_behind_camera_are_invisible(ball_scene):
 
 def test_visibility_rules_on_synthetic_depth():
     depth = np.full((10, 10), 2.0, np.float32)
-    depth[:, :5] = 1.0  # a near surface on the left half
+    depth[:, :5] = 1.0  # instance 3's surface on the left half, the table (no instance) behind
     seg = np.full((10, 10), -1, np.int32)
     seg[:, :5] = 3
-    uv = np.array([[1.0, 5.0], [8.0, 5.0], [1.0, 5.0], [12.0, 5.0], [8.0, 5.0]])
-    z = np.array([1.5, 1.5, 1.02, 1.5, -1.0])
-    vis = visibility(uv, z, depth, window=0)
-    assert vis.tolist() == [False, True, False, False, False]
-    # on instance 3's own surface and only 2 cm behind it: visible; 50 cm behind: still hidden
-    vis_own = visibility(uv, z, depth, seg, 3, window=0)
-    assert vis_own.tolist() == [False, True, True, False, False]
+    uv = np.array([[1.0, 5.0], [8.0, 5.0], [1.0, 5.0], [1.0, 5.0], [12.0, 5.0], [8.0, 5.0]])
+    z = np.array([1.5, 2.0, 1.003, 1.02, 1.0, -1.0])
+    # 0: 50 cm behind the near surface; 1: on the table; 2: on the near surface; 3: 2 cm behind it (a mark on a
+    # face turned away); 4: out of frame; 5: behind the camera
+    assert visibility(uv, z, depth, window=0).tolist() == [False, True, True, False, False, False]
+    # with the segmentation only instance 3's own pixels see its points: the table point is not its own
+    assert visibility(uv, z, depth, seg, 3, window=0).tolist() == [False, False, True, False, False, False]
+    # a point 3 cm inside the body (a ball's centre) is seen through its own 2 cm in front
+    under = np.array([0.0, 0.0, 0.0, 0.03, 0.0, 0.0])
+    assert visibility(uv, z, depth, seg, 3, window=0, under_surface=under).tolist() == [
+        False, False, True, True, False, False]
+    # `window` 1: a point at the near surface's depth just past its edge is seen from the edge pixel, not 2 px past
+    assert visibility(np.array([[5.0, 5.0]]), np.array([1.0]), depth, seg, 3, window=1).tolist() == [True]
+    assert visibility(np.array([[6.0, 5.0]]), np.array([1.0]), depth, seg, 3, window=1).tolist() == [False]
 
 
 def test_clickable_points_lie_on_the_visible_surface_and_incidence_follows_the_tilt():

@@ -84,6 +84,27 @@ class Part:
             return a * s[1] + s[0]
         return a * s[1] + s[0] * np.sqrt(np.clip(1 - a ** 2, 0, 1))  # cylinder
 
+    def signed_distance(self, p: np.ndarray) -> np.ndarray:
+        """(N,) signed distance (m) of object-frame points (N, 3) to this part's surface: < 0 inside (the
+        ellipsoid's is the usual first-order estimate, exact on its axes)."""
+        q = (np.asarray(p, float).reshape(-1, 3) - np.asarray(self.pos, float)) @ self.R  # the part's frame
+        s = np.asarray(self.size, float)
+        if self.kind == "box":
+            d = np.abs(q) - s
+            return np.linalg.norm(np.maximum(d, 0.0), axis=1) + np.minimum(d.max(axis=1), 0.0)
+        if self.kind == "sphere":
+            return np.linalg.norm(q, axis=1) - s[0]
+        if self.kind == "ellipsoid":
+            k0 = np.linalg.norm(q / s, axis=1)
+            k1 = np.linalg.norm(q / s ** 2, axis=1)
+            return np.where(k1 > 0, k0 * (k0 - 1.0) / np.maximum(k1, 1e-12), -s.min())
+        radial = np.linalg.norm(q[:, :2], axis=1)
+        if self.kind == "capsule":
+            z = np.clip(q[:, 2], -s[1], s[1])
+            return np.sqrt(radial ** 2 + (q[:, 2] - z) ** 2) - s[0]
+        d = np.stack([radial - s[0], np.abs(q[:, 2]) - s[1]], axis=1)  # cylinder
+        return np.linalg.norm(np.maximum(d, 0.0), axis=1) + np.minimum(d.max(axis=1), 0.0)
+
     def face_canvases(self, color, res: float = TEXTURE_RES) -> dict[str, FaceCanvas]:
         """Six natural face canvases of a box part, filled with `color`."""
         if self.kind != "box":
@@ -148,6 +169,11 @@ class ObjectModel:
         if name not in self.keypoint_names:
             raise AnyOKPError(f"object '{self.name}' has no keypoint '{name}': it has {', '.join(self.keypoint_names)}")
         return self.keypoints_3d[self.keypoint_names.index(name)]
+
+    def keypoint_surface_distance(self) -> np.ndarray:
+        """(K,) signed distance (m) of each keypoint to the object's surface (the union of its parts; < 0 inside):
+        ~0 for a mark or corner on the surface, clearly < 0 for one inside the body (a handle's centre line)."""
+        return np.min([part.signed_distance(self.keypoints_3d) for part in self.parts], axis=0)
 
     def texture_images(self) -> dict[str, np.ndarray | list[np.ndarray]]:
         """Material name -> its texture (six cube faces or one wrap image), painted once per process."""
