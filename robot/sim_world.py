@@ -87,7 +87,9 @@ def render_support(name: str, width: int = 640, height: int = 480, azimuth_offse
     scene.set_survey_camera(support_pose(scene, az + azimuth_offset, el if elevation is None else elevation))
     with Renderer(scene, width, height) as r:
         rgb = r.rgb("survey")
-        kp = project_keypoints(scene, "survey", width, height, renderer=r)[0]
+        # the built-in cards' labels (render.lenient_visibility): also projections hidden a little behind the
+        # object's own surface, which hold still for the pick's nearby viewpoints
+        kp = project_keypoints(scene, "survey", width, height, renderer=r, strict=False)[0]
     T_object_camera = np.linalg.inv(scene.instance_pose(0)) @ scene.camera_pose("survey")
     return Support(rgb, np.asarray(kp["uv"], float), np.asarray(kp["visible"], bool),
                    list(scene.object_model.keypoint_names), T_object_camera)

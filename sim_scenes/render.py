@@ -107,6 +107,29 @@ def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray
     return inside & seen.any(axis=1)
 
 
+def lenient_visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray | None = None,
+                       instance: int | None = None, tol: float = 0.012, self_tol: float = 0.03, window: int = 1,
+                       znear: float = 0.01) -> np.ndarray:
+    """(N,) bool, the rule before `visibility`: in the image, in front of the camera and some pixel within `window`
+    sees no surface nearer than the point's depth minus `tol`, or sees the point's own instance at most `self_tol`
+    nearer. It also admits marks on faces turned away from the camera; it stays only for what was built on it: the
+    canonical support view each scene seed's layout is turned by, and the sim pick's built-in support labels
+    (`project_keypoints(strict=False)`)."""
+    h, w = depth.shape
+    inside = (z > znear) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
+    offs = np.arange(-window, window + 1)
+    uu = np.clip(ui[:, None, None] + offs[None, None, :], 0, w - 1)
+    vv = np.clip(vi[:, None, None] + offs[None, :, None], 0, h - 1)
+    d = depth[vv, uu].reshape(len(z), -1)
+    clear = (d >= (z - tol)[:, None]).any(axis=1)
+    if seg is not None and instance is not None:
+        own = seg[vv, uu].reshape(len(z), -1) == instance
+        clear |= (own & (d >= (z - self_tol)[:, None])).any(axis=1)
+    return inside & clear
+
+
 def on_visible_surface(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: float = 0.003) -> np.ndarray:
     """(N,) bool: the pixel under each point shows the point itself (rendered depth within `tol` of its own): what a
     user sees and can click. `visibility` also admits points a little behind the object's own surface (a handle's
@@ -137,9 +160,11 @@ def incidence_deg(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, r: int = 2) 
 
 
 def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int = 480,
-                      renderer: Renderer | None = None, seen_tol: float = SEEN_TOL_M, window: int = 1) -> list[dict]:
+                      renderer: Renderer | None = None, seen_tol: float = SEEN_TOL_M, window: int = 1,
+                      strict: bool = True) -> list[dict]:
     """Ground-truth keypoints of every target instance seen from a camera:
-    [{"instance": i, "uv": (K, 2), "visible": (K,) bool, "depth": (K,)}, ...]."""
+    [{"instance": i, "uv": (K, 2), "visible": (K,) bool, "depth": (K,)}, ...]; `visible` by `visibility`, or with
+    strict=False by `lenient_visibility` (only for the canonical support view and the sim pick's own support)."""
     own = renderer is None
     r = Renderer(scene, width, height) if own else renderer
     if (r.width, r.height) != (width, height):
@@ -155,7 +180,10 @@ def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int =
     out = []
     for i in scene.target_indices():
         uv, z = project_points(scene.keypoints_world(i), T, K)
-        under = np.maximum(-scene.instance_object(i).keypoint_surface_distance(), 0.0)
-        out.append({"instance": i, "uv": uv, "depth": z,
-                    "visible": visibility(uv, z, depth, seg, i, seen_tol, window, under_surface=under)})
+        if strict:
+            under = np.maximum(-scene.instance_object(i).keypoint_surface_distance(), 0.0)
+            vis = visibility(uv, z, depth, seg, i, seen_tol, window, under_surface=under)
+        else:
+            vis = lenient_visibility(uv, z, depth, seg, i, window=window)
+        out.append({"instance": i, "uv": uv, "visible": vis, "depth": z})
     return out

@@ -759,7 +759,9 @@ def _search_support_view(obj: Any) -> tuple[float, float]:
                 if (az, el) in scores:
                     continue
                 scene.set_survey_camera(support_pose(scene, az, el))
-                kps = project_keypoints(scene, "survey", w, h, renderer=r, window=0)[0]
+                # the rule the seeds' layouts were made with (render.lenient_visibility): objects in every scene face
+                # the robot as they face this view, so a stricter count here would turn every seed's scene
+                kps = project_keypoints(scene, "survey", w, h, renderer=r, window=0, strict=False)[0]
                 uv = kps["uv"][kps["visible"]]
                 spread = 0.0
                 if len(uv) > 1:
