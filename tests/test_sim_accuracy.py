@@ -166,7 +166,9 @@ def test_small_benchmark_scores_and_baseline(small_dataset, tmp_path, capsys):
     assert all(sift[k] is not None for k in ("R_KP", "R_INS")), sift
     assert sift["R_KP"] <= mean["R_KP"] and sift["R_INS"] <= mean["R_INS"], (sift, mean)
     assert _average(sift) <= _average(mean), (sift, mean)
-    assert {c["n_kp"] for c in res["categories"].values()} == {5} and res["seconds_per_frame"]["sift"] > 0
+    # each category scores the keypoints its support image shows (a user clicks only those)
+    shown = {n: sum(json.loads((Path(data) / n / "support.json").read_text())["visible"]) for n in TEST_OBJECTS}
+    assert {n: c["n_kp"] for n, c in res["categories"].items()} == shown and res["seconds_per_frame"]["sift"] > 0
 
 
 @pytest.mark.slow
