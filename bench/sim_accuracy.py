@@ -347,6 +347,12 @@ def _f(x: float) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{x:.3f}"
 
 
+def _n_kp(c: dict) -> str:
+    """A category's N_KP: the keypoints AnyOKP scores (an onboarded card's), and the support image's where they differ."""
+    n = c.get("card_kp", c["n_kp"])
+    return str(n) if n == c["n_kp"] else f"{n} (support image {c['n_kp']})"
+
+
 def format_tables(res: dict) -> str:
     """Table I and Table II in Markdown, in the paper's form, with the settings, seed and seconds per frame."""
     cats = res["categories"]
@@ -375,7 +381,7 @@ def format_tables(res: dict) -> str:
     for name, c in cats.items():
         for i, m in enumerate(methods):
             t = c["table2"][m]
-            head = f"| {name.replace('_', ' ')} | {c['n_kp']} | {c['n_ins']} |" if i == 0 else "| | | |"
+            head = f"| {name.replace('_', ' ')} | {_n_kp(c)} | {c['n_ins']} |" if i == 0 else "| | | |"
             lines.append(f"{head} {label[m]} | {_f(t['R_KP'])} | {_f(t['P_KP'])} | {_f(t['R_INS'])} | "
                          f"{_f(t['P_INS'])} | {c['seconds_per_frame'][m]:.2f} |")
     for i, m in enumerate(methods):
