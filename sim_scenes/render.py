@@ -84,6 +84,21 @@ def project_points(points_world: np.ndarray, T_world_camera: np.ndarray, K: np.n
 SEEN_TOL_M = 0.006
 
 
+def _window(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray | None, instance: int | None,
+            window: int, znear: float) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(N,) in the image and in front of the camera; the depths (N, P) of the pixels within `window` of each point;
+    which of them show instance `instance` (N, P), or None without a segmentation."""
+    h, w = depth.shape
+    inside = (z > znear) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
+    offs = np.arange(-window, window + 1)
+    uu = np.clip(ui[:, None, None] + offs[None, None, :], 0, w - 1)
+    vv = np.clip(vi[:, None, None] + offs[None, :, None], 0, h - 1)
+    own = None if seg is None or instance is None else seg[vv, uu].reshape(len(z), -1) == instance
+    return inside, depth[vv, uu].reshape(len(z), -1), own
+
+
 def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray | None = None,
                instance: int | None = None, seen_tol: float = SEEN_TOL_M, window: int = 1,
                znear: float = 0.01, under_surface: np.ndarray | None = None) -> np.ndarray:
@@ -92,18 +107,11 @@ def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np.ndarray
     for points inside the body (a ball's centre; m under its surface). So a mark, corner or tip on the surface is
     visible where a person could mark it in the image: not behind another body, nor on a face turned away from
     the camera (a looser "hidden by at most 3 cm of its own object" rule counted the back of a box as visible)."""
-    h, w = depth.shape
-    inside = (z > znear) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
-    ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
-    vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
-    offs = np.arange(-window, window + 1)
-    uu = np.clip(ui[:, None, None] + offs[None, None, :], 0, w - 1)
-    vv = np.clip(vi[:, None, None] + offs[None, :, None], 0, h - 1)
-    d = depth[vv, uu].reshape(len(z), -1)
+    inside, d, own = _window(uv, z, depth, seg, instance, window, znear)
     tol = seen_tol + (0.0 if under_surface is None else np.maximum(np.asarray(under_surface, float), 0.0))
     seen = np.abs(d - z[:, None]) <= np.broadcast_to(tol, z.shape)[:, None]
-    if seg is not None and instance is not None:
-        seen &= seg[vv, uu].reshape(len(z), -1) == instance
+    if own is not None:
+        seen &= own
     return inside & seen.any(axis=1)
 
 
@@ -115,17 +123,9 @@ def lenient_visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np
     nearer. It also admits marks on faces turned away from the camera; it stays only for what was built on it: the
     canonical support view each scene seed's layout is turned by, and the sim pick's built-in support labels
     (`project_keypoints(strict=False)`)."""
-    h, w = depth.shape
-    inside = (z > znear) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
-    ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
-    vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
-    offs = np.arange(-window, window + 1)
-    uu = np.clip(ui[:, None, None] + offs[None, None, :], 0, w - 1)
-    vv = np.clip(vi[:, None, None] + offs[None, :, None], 0, h - 1)
-    d = depth[vv, uu].reshape(len(z), -1)
+    inside, d, own = _window(uv, z, depth, seg, instance, window, znear)
     clear = (d >= (z - tol)[:, None]).any(axis=1)
-    if seg is not None and instance is not None:
-        own = seg[vv, uu].reshape(len(z), -1) == instance
+    if own is not None:
         clear |= (own & (d >= (z - self_tol)[:, None])).any(axis=1)
     return inside & clear
 

@@ -108,6 +108,28 @@ def test_keypoints_lie_on_the_surface_and_are_seen_from_above(name, assets):
         assert seen, f"{name}.{kname} cannot be seen from 30 degrees or higher"
 
 
+def test_part_signed_distances_are_exact_on_simple_shapes():
+    box = Part("b", "box", (0.1, 0.2, 0.3), (0.0, 0.0, 0.0), 1.0, "m")
+    np.testing.assert_allclose(box.signed_distance(np.array([[0.1, 0, 0], [0.2, 0, 0], [0, 0, 0], [0.2, 0.3, 0]])),
+                               [0.0, 0.1, -0.1, np.hypot(0.1, 0.1)], atol=1e-12)
+    cap = Part.segment("c", "capsule", 0.01, (0, 0, -0.05), (0, 0, 0.05), 1.0, "m")
+    np.testing.assert_allclose(cap.signed_distance(np.array([[0, 0, 0.06], [0.02, 0, 0], [0, 0, 0]])),
+                               [0.0, 0.01, -0.01], atol=1e-12)
+    cyl = Part.segment("y", "cylinder", 0.01, (1, 0, 0), (1, 0, 0.1), 1.0, "m")  # along z, centre (1, 0, 0.05)
+    np.testing.assert_allclose(cyl.signed_distance(np.array([[1, 0, 0.1], [1, 0, 0.05], [1.03, 0, 0.12]])),
+                               [0.0, -0.01, np.hypot(0.02, 0.02)], atol=1e-12)
+    ball = Part("s", "sphere", (0.02,), (0.0, 0.0, 0.5), 1.0, "m")
+    np.testing.assert_allclose(ball.signed_distance(np.array([[0, 0, 0.53], [0, 0, 0.5]])), [0.01, -0.02], atol=1e-12)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_keypoints_are_marks_corners_or_tips_on_the_surface(name):
+    """What the ground truth's visibility rule (sim_scenes.render.visibility) assumes: no keypoint lies inside a body
+    by more than its tolerance."""
+    d = get_object(name).keypoint_surface_distance()
+    assert np.all(np.abs(d) <= 0.002), dict(zip(get_object(name).keypoint_names, d))
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_grasp_point_is_on_a_flat_upward_box_face(name, assets):
     obj = get_object(name)
