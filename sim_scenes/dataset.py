@@ -106,8 +106,10 @@ def _frame_json(scene: S.Scene, camera: str, kps: list[dict], image: str, width:
 SUPPORT_FILL = 0.5
 
 
-def write_support(obj, folder: Path, seed: int, width: int = 640, height: int = 480, fill: float = SUPPORT_FILL) -> dict:
-    """Render the clean support scene of one object: support.png, support.json, support_mask.png, the card."""
+def write_support(obj, folder: Path, seed: int, width: int = 640, height: int = 480, fill: float = SUPPORT_FILL,
+                  strict: bool = True) -> dict:
+    """Render the clean support scene of one object: support.png, support.json, support_mask.png, the card
+    (`strict`: which keypoints are visible, as `render.project_keypoints`)."""
     from .objects import write_card
 
     sc = S.build_scene(S.SceneConfig(object=obj, n_instances=1, seed=seed, support=True, with_robot=False))
@@ -116,7 +118,7 @@ def write_support(obj, folder: Path, seed: int, width: int = 640, height: int = 
     with Renderer(sc, width, height) as r:
         rgb = r.rgb("survey")
         mask = (r.segmentation("survey") == 0).astype(np.uint8) * 255
-        kp = project_keypoints(sc, "survey", width, height, renderer=r)[0]
+        kp = project_keypoints(sc, "survey", width, height, renderer=r, strict=strict)[0]
     atomic_write_image(folder / "support.png", rgb)
     atomic_write_image(folder / "support_mask.png", np.repeat(mask[..., None], 3, axis=2))
     atomic_write_json(folder / "support.json", {

@@ -29,9 +29,12 @@ from anyokp.errors import AnyOKPError
 from anyokp.fileio import atomic_write_image, atomic_write_json, swap_dir_into_place
 
 from . import scene as S
-from .dataset import FORMAT_VERSION, category_seed, parse_instances, pose_to_dict, write_support
+from .dataset import category_seed, parse_instances, pose_to_dict, write_support
 from .render import Renderer, project_keypoints
 
+#: The sequences' own format: 2, the ground truth of dataset format 2 (render.lenient_visibility) for their support
+#: and frames, so the tracker's measured numbers stand; the accuracy dataset (format 3) uses the strict rule.
+FORMAT_VERSION = 2
 TURN_DEG = 10.0  # each instance turns by up to this much either way over a sequence
 ROW_GAP = 0.06  # metres between the footprints of neighbouring rows (default; smaller: more overlap in the image)
 PASS_HALF_M = 0.15  # the instance behind slides from -this to +this across the line of sight
@@ -148,7 +151,7 @@ def render_moving(obj, seed: int, frames: int, n_instances: int, width: int = 64
                                   "this layout is a bug, report it with the seed")
             sc.set_survey_camera(T)
             rgb = r.rgb("survey")
-            kps = project_keypoints(sc, "survey", width, height, renderer=r)
+            kps = project_keypoints(sc, "survey", width, height, renderer=r, strict=False)
             yield rgb, _frame_json(sc, kps, f"{f:03d}.png", width, height)
 
 
@@ -186,7 +189,7 @@ def write_moving_dataset(out: str | os.PathLike, seed: int = 0, objects: list[st
             n_inst = int(np.random.default_rng(cseed).integers(lo, hi + 1))
             folder = tmp / obj.name
             (folder / "seq").mkdir(parents=True)
-            sup = write_support(obj, folder, cseed + 1, width, height)
+            sup = write_support(obj, folder, cseed + 1, width, height, strict=False)
             for f, (rgb, fj) in enumerate(render_moving(obj, cseed, frames, n_inst, width, height, row_gap=row_gap)):
                 atomic_write_image(folder / "seq" / fj["image"], rgb)
                 atomic_write_json(folder / "seq" / f"{f:03d}.json", fj)

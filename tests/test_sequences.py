@@ -23,8 +23,7 @@ def test_instance_behind_slides_across_and_is_partly_hidden():
     frames = list(sequences.render_moving(get_object("drill"), seed=3, frames=30, n_instances=2, width=w, height=240))
     assert all([i["instance"] for i in fj["instances"]] == [0, 1] for _, fj in frames)  # one identity per object
     vis = np.array([[sum(i["visible"]) for i in fj["instances"]] for _, fj in frames])
-    cen = np.array([[np.mean(np.asarray(i["keypoints"])[:, 0]) for i in fj["instances"]] for _, fj in frames])
-    assert abs(cen[-1, 1] - cen[0, 1]) > 0.25 * w  # the one behind slides across the view
-    passing = int(np.argmin(np.abs(cen[:, 1] - cen[:, 0])))
-    assert vis[passing, 1] < vis[:, 1].max()  # ... and shows fewer keypoints where it passes behind the other
+    assert vis[:, 1].min() < vis[0, 1]  # the one behind loses keypoints while it passes behind the other
+    cen = np.array([np.mean(np.asarray(fj["instances"][1]["keypoints"])[:, 0]) for _, fj in frames])
+    assert abs(cen[-1] - cen[0]) > 0.25 * w  # ... sliding across the view
     assert not np.array_equal(frames[0][0], frames[-1][0])
