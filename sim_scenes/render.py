@@ -120,9 +120,9 @@ def lenient_visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, seg: np
                        znear: float = 0.01) -> np.ndarray:
     """(N,) bool, the rule before `visibility`: in the image, in front of the camera and some pixel within `window`
     sees no surface nearer than the point's depth minus `tol`, or sees the point's own instance at most `self_tol`
-    nearer. It also admits marks on faces turned away from the camera; it stays only for what was built on it: the
-    canonical support view each scene seed's layout is turned by, and the sim pick's built-in support labels
-    (`project_keypoints(strict=False)`)."""
+    nearer. It also admits marks on faces turned away from the camera; it stays only for what was built and
+    measured on it (`project_keypoints(strict=False)`): the canonical support view each scene seed's layout is
+    turned by, the sim pick's built-in support labels and the tracking sequences (sequence format 2)."""
     inside, d, own = _window(uv, z, depth, seg, instance, window, znear)
     clear = (d >= (z - tol)[:, None]).any(axis=1)
     if own is not None:
@@ -164,7 +164,7 @@ def project_keypoints(scene: Scene, camera: str, width: int = 640, height: int =
                       strict: bool = True) -> list[dict]:
     """Ground-truth keypoints of every target instance seen from a camera:
     [{"instance": i, "uv": (K, 2), "visible": (K,) bool, "depth": (K,)}, ...]; `visible` by `visibility`, or with
-    strict=False by `lenient_visibility` (only for the canonical support view and the sim pick's own support)."""
+    strict=False by `lenient_visibility` (see there where it is still used)."""
     own = renderer is None
     r = Renderer(scene, width, height) if own else renderer
     if (r.width, r.height) != (width, height):
