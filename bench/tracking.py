@@ -43,8 +43,7 @@ DEFAULT_OBJECTS = ["drill", "extinguisher", "hammer", "screwdriver"]
 def cached_sequences(seed: int, frames: int, objects: list[str], instances: tuple[int, int], row_gap: float) -> Path:
     """The moving sequences of `seed`, rendered on first use into the benchmark cache."""
     from bench.sim_accuracy import cache_root
-    from sim_scenes.sequences import FORMAT_VERSION
-    from sim_scenes.sequences import ROW_GAP, write_moving_dataset
+    from sim_scenes.sequences import FORMAT_VERSION, ROW_GAP, write_moving_dataset
 
     env = os.environ.get("ANYOKP_BENCH_CACHE")
     root = Path(env) / "tracking" if env else cache_root().parent / "tracking"
