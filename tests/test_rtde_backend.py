@@ -136,6 +136,20 @@ def test_guarded_move_linear_stops_on_a_tool_contact_and_holds_there():
     assert be.move_linear_guarded(KIN.fk(Q0), 0.05, 0.3)  # a contact within the grace time is the start's jolt
 
 
+def test_guarded_move_that_ends_short_rests_on_something_and_is_no_error():
+    be, robot, _ = make()
+    robot.stall_moves = True  # the move ends where it is: 5 cm short, no toolContact
+    T = KIN.fk(Q0)
+    T[2, 3] -= 0.05
+    assert not be.move_linear_guarded(T, 0.05, 0.3, stop_lag_m=0.01)
+    assert "stopScript" not in robot.names()  # a guarded move may end short: the caller measures how far
+    assert be.move_linear_guarded(KIN.fk(Q0), 0.05, 0.3)  # within stop_lag_m of its target: arrived, as in the sim
+    T[2, 3] = KIN.fk(Q0)[2, 3] - 0.006
+    assert be.move_linear_guarded(T, 0.05, 0.3, stop_lag_m=0.01)  # 6 mm short with a 10 mm lag: the sim's arrival
+    with pytest.raises(RobotError, match="away from its target"):
+        be.move_linear(T, 0.05, 0.3)  # an unguarded move must arrive within position_tolerance
+
+
 def test_move_short_of_target_raises():
     be, robot, _ = make()
     robot.stall_moves = True

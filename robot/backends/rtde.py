@@ -453,9 +453,11 @@ class RTDEBackend(RobotBackend):
             self.servo_stop()
 
     def _watch_move(self, kind: str, send: Callable[[], bool], error: Callable[[], float], tol: float,
-                    stop_when: Callable[[], bool] | None = None) -> bool:
+                    stop_when: Callable[[], bool] | None = None, short_ok: bool = False) -> bool:
         """Send an asynchronous move and watch it to its end; any fault stops the arm and raises. With
-        `stop_when` (checked after `contact_grace_s`), stopL where it turns true and return True (stopped short)."""
+        `stop_when` (checked after `contact_grace_s`), stopL where it turns true and return True (stopped short).
+        `short_ok` (a guarded move): ending farther than `tol` from the target means it rests on something (True),
+        not an error."""
         c = self.rtde_c
         before = c.getAsyncOperationProgressEx().operationId()
         self._moving = kind
@@ -486,6 +488,9 @@ class RTDEBackend(RobotBackend):
                 self._sleep(self.config.poll_s)
             self._ready(kind, moving=True)  # a protective stop also ends the operation: it is no arrival
             err = error()
+            if err > tol and short_ok:
+                self._moving = None
+                return True
             if err > tol:
                 raise RobotError(f"{kind}: the move ended {err:.4f} away from its target (tolerance {tol}): "
                                  f"check for a collision or a safety limit on the pendant")
@@ -506,9 +511,10 @@ class RTDEBackend(RobotBackend):
         self._watch_move("moveJ", lambda: self.rtde_c.moveJ(target, float(speed), float(accel), True),
                          lambda: float(np.abs(self.joint_positions() - q).max()), self.config.joint_tolerance)
 
-    def _move_l(self, T_base_tool: np.ndarray, speed: float, accel: float, guarded: bool) -> bool:
+    def _move_l(self, T_base_tool: np.ndarray, speed: float, accel: float, guarded: bool,
+                arrive_m: float | None = None) -> bool:
         """moveL of the TCP to T_base_tool @ T_tool0_tcp, watched to its end; `guarded`: stopped (True) where the
-        controller's toolContact reports a contact."""
+        controller's toolContact reports a contact, or where it ends more than `arrive_m` from the target."""
         T = np.asarray(T_base_tool, dtype=float)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise RobotError(f"moveL: target must be a finite 4x4 pose, got shape {T.shape}")
@@ -517,8 +523,10 @@ class RTDEBackend(RobotBackend):
         target = pose_to_ur(T @ self.config.T_tool0_tcp)
         return self._watch_move("moveL", lambda: self.rtde_c.moveL(target, float(speed), float(accel), True),
                                 lambda: float(np.linalg.norm(self.tcp_pose()[:3, 3] - T[:3, 3])),
-                                self.config.position_tolerance,
-                                stop_when=(lambda: self.rtde_c.toolContact([0.0] * 6) > 0) if guarded else None)
+                                max(self.config.position_tolerance, arrive_m or 0.0) if guarded
+                                else self.config.position_tolerance,
+                                stop_when=(lambda: self.rtde_c.toolContact([0.0] * 6) > 0) if guarded else None,
+                                short_ok=guarded)
 
     def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
         """Blocking moveL of the TCP to T_base_tool @ T_tool0_tcp, watched to its end."""
@@ -527,9 +535,9 @@ class RTDEBackend(RobotBackend):
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:
         """moveL watched for a contact (the controller's toolContact, from any direction, judged from its joint
-        currents; stop_lag_m is the sim's measure and unused here): on one, stopL and hold there (False); else
-        the move must arrive as in move_linear (True)."""
-        return not self._move_l(T_base_tool, speed, accel, guarded=True)
+        currents): on one, stopL and hold there (False). Without one it arrived (True) when it ends within
+        stop_lag_m of the target, as the sim backend judges it; farther, it rests on something (False)."""
+        return not self._move_l(T_base_tool, speed, accel, guarded=True, arrive_m=stop_lag_m)
 
     def servo_joints(self, q: np.ndarray, dt: float) -> None:
         """One servoJ step (configured lookahead and gain), then wait out the period: waitPeriod when dt is the
