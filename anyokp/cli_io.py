@@ -17,6 +17,7 @@ import numpy as np
 from .errors import AnyOKPError
 from .fileio import atomic_write_json, check_output_path
 
+EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
@@ -97,11 +98,16 @@ def error_line(e: BaseException) -> str:
 
 
 def run_cli(body: Callable[[], int | None], user_errors: tuple[type[BaseException], ...] = (),
-            on_interrupt: Callable[[], None] | None = None) -> int:
+            on_interrupt: Callable[[], None] | None = None,
+            cell_errors: tuple[type[BaseException], ...] = ()) -> int:
     """Run a command body: AnyOKPError, `user_errors` and OS errors on files (permission, a folder given for a
-    file) are one line on stderr and exit 2; Ctrl-C calls `on_interrupt` and exits 130."""
+    file) are one line on stderr and exit 2; `cell_errors` (a robot that refuses or faults: no bad input) one line
+    and exit 1; Ctrl-C calls `on_interrupt` and exits 130."""
     try:
         return int(body() or 0)
+    except cell_errors as e:
+        print(error_line(e), file=sys.stderr, flush=True)
+        return EXIT_FAILED
     except (AnyOKPError, *user_errors) as e:
         print(error_line(e), file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT

@@ -425,6 +425,10 @@ def _rtde_backend(args, limits):
     config = (RTDEConfig.from_yaml(args.robot_config, robot_ip=args.robot_ip) if args.robot_config
               else RTDEConfig(args.robot_ip))
     config.apply_robot_model(args.robot_model)
+    if args.check:
+        from robot.io.preflight import require_preflight
+
+        require_preflight(config, args.camera, args.camera_file, log)
     camera = open_camera(args.camera)
     try:
         backend = open_rtde_backend(config, limits=limits, dry_run=args.dry_run, camera=camera, camera_info=info)
@@ -457,6 +461,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--nominal-handeye", help="a hand-eye file with a rough T_flange_camera to aim the first views")
     ap.add_argument("--safety-file", help="rtde: SafetyLimits YAML (default robot.safety's UR5 limits)")
     ap.add_argument("--dry-run", action="store_true", help="plan and print the moves, send none, write nothing")
+    from robot.io.preflight import add_check_arg
+
+    add_check_arg(ap)
     ap.add_argument("--save-images", help="new folder for the view images + flange poses (for calib.intrinsics)")
     ap.add_argument("--views-dir", help="solve from a --save-images folder instead of moving a robot")
     ap.add_argument("--seed", type=int, default=0, help="sim scene seed")
@@ -474,6 +481,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_record_args(args)
         if args.views_dir and (args.record or args.foxglove is not None):
             raise AnyOKPError("--record/--foxglove record a robot's views: use them with --backend, not --views-dir")
+        if args.check and args.backend != "rtde":
+            raise AnyOKPError("--check runs the preflight of a real robot: use it with --backend rtde")
         if (args.backend is None) == (args.views_dir is None):
             raise AnyOKPError("give either --backend sim|rtde or --views-dir DIR")
         if args.board is None and args.backend != "sim":
@@ -566,7 +575,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     try:
-        return run_cli(body, (RobotError,))
+        from robot.backends.rtde import RobotConnectError
+
+        return run_cli(body, (RobotError,), cell_errors=(RobotConnectError,))
     finally:
         if rec is not None:  # stopped early: kept when the robot was recorded
             rec.close(keep=recording is not None)

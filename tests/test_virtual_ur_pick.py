@@ -49,13 +49,33 @@ def test_a_fault_is_one_line_exit_1_nothing_written(vur, tmp_path):
     assert not (tmp_path / "pick.json").exists()
 
 
+def test_check_stops_before_anything_moves(vur, tmp_path):
+    ctl = vur["ports"]["control"]
+    before = send(HOST, ctl, "state")["motions"]
+    send(HOST, ctl, "remote-control off")
+    try:
+        p = _pick(vur, tmp_path / "pick.json", "--check")
+    finally:
+        send(HOST, ctl, "remote-control on")
+    errors = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 1 and errors == [
+        "error: preflight: 1 of 9 checks failed, nothing moved: remote control: off: switch the robot to Remote "
+        "Control on the pendant (enable it under Settings > System > Remote Control first)"], p.stderr[-2000:]
+    assert "FAIL remote control" in p.stderr and "ok   camera" in p.stderr
+    assert send(HOST, ctl, "state")["motions"] == before and not (tmp_path / "pick.json").exists()
+    p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "drill", "--check"], capture_output=True,
+                       text=True, timeout=120, cwd=ROOT)
+    assert p.returncode == 2 and p.stderr.strip().splitlines()[-1] == (
+        "error: --check runs the preflight of a real robot: use it with --backend rtde")
+
+
 def test_pick_through_ur_rtde(vur, tmp_path):
     from bench.rtde_picks import judge
 
     port = vur["ports"]["control"]
     truth0 = send(HOST, port, "truth")
     out = tmp_path / "pick.json"
-    p = _pick(vur, out)
+    p = _pick(vur, out, "--check")  # every preflight check passes, then the pick goes on
     truth1 = send(HOST, port, "truth")
     summary = json.loads(out.read_text())
     assert p.returncode == 0 and summary["success"], p.stderr[-3000:]

@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     from robot.arms.ur_models import add_robot_model_arg
 
     add_robot_model_arg(p)
+    from robot.io.preflight import add_check_arg
+
+    add_check_arg(p)
     p.add_argument("--dry-run", action="store_true", help="print the planned views, move nothing, write nothing")
     p.add_argument("--overwrite", action="store_true", help="replace an existing, non-empty --out folder")
     p.add_argument("--drop-unconfirmed", action="store_true",
@@ -88,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         check_record_args(args)
         if args.views < 2:
             raise RobotError("--views must be at least 2 (a keypoint needs 2 views to be triangulated)")
+        if args.check and args.backend != "rtde":
+            raise RobotError("--check runs the preflight of a real robot: use it with --backend rtde")
         if args.placements < 1:
             raise RobotError(f"--placements {args.placements}: give 1 or more")
         if args.support and len(args.support) > args.placements:
@@ -149,7 +154,9 @@ def main(argv: list[str] | None = None) -> int:
             setup.backend.stop()
 
     try:
-        return run_cli(body, (RobotError, AnyOKPError), on_interrupt=stop)
+        from robot.backends.rtde import RobotConnectError
+
+        return run_cli(body, (RobotError, AnyOKPError), on_interrupt=stop, cell_errors=(RobotConnectError,))
     finally:
         if rec is not None:  # a run that stopped early: kept when the robot was recorded, else discarded
             rec.close(keep=recording is not None and recording.backend is not None)

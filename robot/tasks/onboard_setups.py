@@ -159,6 +159,10 @@ def setup_rtde(args, log) -> OnboardSetup:
     cfg = RTDEConfig.from_dict(read_mapping(Path(args.robot_config), "robot config") if args.robot_config else {},
                                robot_ip=args.robot_ip)
     cfg.apply_robot_model(args.robot_model)
+    if getattr(args, "check", False):
+        from robot.io.preflight import require_preflight
+
+        require_preflight(cfg, args.camera, args.camera_file, log)
     kin = build_kinematics(cfg.robot_model, T_tool0_tcp=cfg.T_tool0_tcp)
     cam = open_camera(args.camera)
     inner = RTDEBackend(cfg, camera=cam, camera_info=camera, read_only=args.dry_run, fk=kin.fk)

@@ -23,6 +23,7 @@ from robot.errors import RobotError
 from robot.geometry.footprint import may_cross
 from robot.geometry.pose import PoseEstimate, lean_deg
 from robot.io.cards import ObjectCard, load_camera_file, load_card, load_handeye_file, read_mapping
+from robot.io.preflight import add_check_arg, require_preflight
 from robot.motion.controller import Controller, pose_error
 from robot.motion.kinematics import URKinematics, build_kinematics
 from robot.perception.perceive import Observation, Perception
@@ -66,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot-config", help="rtde: YAML of RTDEConfig fields (gripper I/O, tcp_offset, ...)")
     p.add_argument("--rtde-upper-registers", action="store_true", help="rtde: use input registers 24-47 (when 0-23 "
                    "belong to a fieldbus adapter or URCap)")
+    add_check_arg(p)
     p.add_argument("--card", help="object card YAML with its prototypes (required for rtde; in sim it replaces the "
                                   "object's built-in card, e.g. a card from python -m robot.onboard)")
     p.add_argument("--camera", help="rtde: camera source (index, video file or URL)")
@@ -176,6 +178,12 @@ def check_rtde_args(args) -> None:
         raise RobotError(f"--backend rtde needs {', '.join(missing)}")
 
 
+def check_check_arg(args) -> None:
+    """--check runs a real robot's preflight: refused with the sim backend (nothing there to check)."""
+    if getattr(args, "check", False) and args.backend != "rtde":
+        raise RobotError("--check runs the preflight of a real robot: use it with --backend rtde")
+
+
 def check_input_files(args) -> None:
     """Read every file named on the command line before anything is built, learned or moved: a bad one stops the
     pick here with one line (the prototypes' fit to the model is checked once the model exists)."""
@@ -213,6 +221,8 @@ def setup_rtde(args, okp, log: Callable[[str], None]) -> Setup:
     config.apply_robot_model(getattr(args, "robot_model", None))
     if getattr(args, "rtde_upper_registers", False):
         config.upper_registers = True
+    if getattr(args, "check", False):
+        require_preflight(config, args.camera, args.camera_file, log)
     kin = build_kinematics(config.robot_model, T_tool0_tcp=config.T_tool0_tcp)
     cam = open_camera(args.camera)
     inner = RTDEBackend(config, camera=cam, camera_info=camera, read_only=args.dry_run, fk=kin.fk)
@@ -644,6 +654,7 @@ def main(argv: list[str] | None = None) -> int:
         check_record_args(args)
         if args.backend == "rtde":
             check_rtde_args(args)
+        check_check_arg(args)
         check_input_files(args)
         if args.video:
             from robot.io.video import VideoRecorder

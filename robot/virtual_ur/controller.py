@@ -175,7 +175,7 @@ class VirtualController:
                 return {"robot_mode": s.robot_mode, "safety_mode": s.safety_mode, "runtime_state": s.runtime_state,
                         "q": [float(v) for v in s.q], "digital_out": s.digital_out, "moving": self.arm.moving,
                         "time": self.arm.time, "input_int": s.input_int[:3], "output_int": s.output_int[:3],
-                        "output_double_0": s.output_double[0],
+                        "output_double_0": s.output_double[0], "motions": self.faults.moves,
                         "program": None if self.program is None else {"running": self.program.running,
                                                                       "executing": self.program.executing}}
         if cmd == "truth":
