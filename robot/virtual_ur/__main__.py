@@ -11,8 +11,21 @@ import os
 import signal
 import sys
 import tempfile
-import threading
 from pathlib import Path
+
+
+class StopFlag:
+    """Set from a signal handler: a plain flag, since a threading.Event's lock is not reentrant (a second signal
+    arriving inside the first handler's Event.set deadlocked the process)."""
+
+    def __init__(self) -> None:
+        self._set = False
+
+    def set(self) -> None:
+        self._set = True
+
+    def is_set(self) -> bool:
+        return self._set
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"arm a fault: {', '.join(TIMED)} (fired 0.3 s into the MOVE-th motion, default 1st); "
                         f"{', '.join(STANDING)}")
     p.add_argument("--out", help="folder for the files it writes (default: a new temporary folder)")
+    p.add_argument("--board", metavar="SPEC", help="a calibration board on the table instead of the objects, for "
+                   "calib.handeye --backend rtde (e.g. charuco:9x7:0.025:0.018:DICT_5X5_100, the sim's default)")
     p.add_argument("--card", action="store_true", help="also learn (cached) and write the object's card with its "
                    "prototypes, for robot.pick --card")
     p.add_argument("--backbone", default="effnet_lite0", help="AnyOKP backbone of the card's prototypes")
@@ -58,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     from .controller import Firmware, Options, VirtualController, ready_line
     from .faults import Faults
 
-    stop = threading.Event()
+    stop = StopFlag()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     vc = None
@@ -72,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
                        instances=args.instances, seed=args.seed, distractors=args.distractors, clutter=args.clutter,
                        firmware=Firmware.parse(args.firmware), faults=Faults.parse(args.fault), out=out,
                        card=args.card, backbone=args.backbone, unlock_delay_s=args.unlock_delay,
-                       control_port=args.control_port)
+                       control_port=args.control_port, board=args.board)
         vc = VirtualController(opts)
         print(ready_line(vc.ready_info()), flush=True)
         vc.run(stop)

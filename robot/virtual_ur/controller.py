@@ -77,6 +77,7 @@ class Options:
     unlock_delay_s: float = 5.0
     jpeg_quality: int = 100
     control_port: int = 0
+    board: str | None = None  # a calibration board on the table instead of the objects (calib.handeye)
 
 
 class VirtualController:
@@ -94,14 +95,24 @@ class VirtualController:
         self.faults = opts.faults
         opts.out.mkdir(parents=True, exist_ok=True)
         # the card first, as the sim pick learns before it builds its world (the support renders' GL contexts)
-        card = write_card_file(opts.object, opts.out, opts.backbone) if opts.card else None
-        self.world = SimWorld(opts.object, opts.instances, opts.seed, opts.distractors, clutter=opts.clutter,
-                              robot_model=opts.robot_model)
-        from robot.tasks.sim_setup import object_model
+        if opts.board is not None:
+            from .board import board_world
 
-        size_z = float(object_model(opts.object).size[2])
-        self.start_q = self.world.observation_joints(size_z)[0]
-        self.world.backend.reset_arm(self.start_q)  # as the sim pick: the episode starts at the observation pose
+            if opts.card:
+                raise RobotError("--card needs the objects on the table: leave it out with --board")
+            card = None
+            self.world = board_world(opts.board, opts.seed, opts.robot_model)
+            self.start_q = self.world.backend.joint_positions()  # above the board, as a user jogs it for hand-eye
+        else:
+            # the card first, as the sim pick learns before it builds its world (the support renders' GL contexts)
+            card = write_card_file(opts.object, opts.out, opts.backbone) if opts.card else None
+            self.world = SimWorld(opts.object, opts.instances, opts.seed, opts.distractors, clutter=opts.clutter,
+                                  robot_model=opts.robot_model)
+            from robot.tasks.sim_setup import object_model
+
+            size_z = float(object_model(opts.object).size[2])
+            self.start_q = self.world.observation_joints(size_z)[0]
+            self.world.backend.reset_arm(self.start_q)  # as the sim pick: the episode starts at the observation pose
         self.state = ControllerState(t0=time.monotonic(), remote_control=not self.faults.remote_control_off)
         fw = opts.firmware
         self.period = 1.0 / (500.0 if fw.e_series else 125.0)
@@ -149,8 +160,9 @@ class VirtualController:
                 "ports": {"dashboard": self.dashboard.listener.port, "rtde": self.rtde.listener.port,
                           "script": self.script.listener.port, "control": self.control.port},
                 "camera_url": f"http://{self.opts.host}:{self.camera.port}/stream.mjpg", **self.files,
-                "robot_model": self.opts.robot_model, "firmware": ".".join(map(str, self.opts.firmware.version)),
-                "rate_hz": round(1.0 / self.period), "object": self.opts.object, "instances": self.opts.instances,
+                "robot_model": self.opts.robot_model, "board": self.opts.board, "firmware": ".".join(map(str, self.opts.firmware.version)),
+                "rate_hz": round(1.0 / self.period), "object": None if self.opts.board else self.opts.object,
+                "instances": 0 if self.opts.board else self.opts.instances,
                 "seed": self.opts.seed, "workspace": ",".join(f"{v:.4f}" for v in ws),
                 "faults": {"at_move": self.faults.at_move, "script_never_starts": self.faults.script_never_starts,
                            "fieldbus_registers": self.faults.fieldbus,
@@ -182,9 +194,12 @@ class VirtualController:
             with s.lock:
                 w = self.world
                 poses = w.backend.gt_instance_poses()
-                return {"time": self.arm.time, "held": sorted(int(i) for i in w.backend.held_instances()),
-                        "instances": [{"T_base": np.round(T, 6).tolist(), "is_target": bool(inst.is_target)}
-                                      for T, inst in zip(poses, w.scene.instances)]}
+                out = {"time": self.arm.time, "held": sorted(int(i) for i in w.backend.held_instances()),
+                       "instances": [{"T_base": np.round(T, 6).tolist(), "is_target": bool(inst.is_target)}
+                                     for T, inst in zip(poses, w.scene.instances)]}
+                if getattr(w, "T_base_board", None) is not None:
+                    out["board"] = {"spec": w.spec, "T_base": np.round(w.T_base_board, 6).tolist()}
+                return out
         if cmd in ("protective-stop", "estop"):
             with self._lock:
                 self._timed.append((0.0, cmd))
@@ -295,8 +310,9 @@ class VirtualController:
             self.program.cycle(report)
         self.state.refresh()
 
-    def run(self, stop: threading.Event) -> None:
-        """Step in real time (simulated time follows the wall clock; after a stall it catches up, at most 0.5 s)."""
+    def run(self, stop) -> None:
+        """Step in real time until `stop.is_set()` (simulated time follows the wall clock; after a stall it catches up,
+        at most 0.5 s)."""
         next_t = time.monotonic()
         while not stop.is_set():
             self.tick()

@@ -32,6 +32,11 @@ class Motion:
     settle_until: float | None = None
 
 
+#: rad/s: a settled arm also stands still, so that the frame rendered then shows the pose reported later (the sim
+#: backend renders and reads at one instant; a real UR's move ends at rest on its trajectory)
+SETTLED_QD = 0.005
+
+
 class SimArm:
     """Carry out motions on a SimWorld's backend; `cycle()` advances one control period of simulated time."""
 
@@ -131,7 +136,8 @@ class SimArm:
                 if m.kind == "movel":
                     lag = np.linalg.norm(self.b.kin.fk(q, "tool0")[:3, 3] - self.b.kin.fk(self.q_cmd, "tool0")[:3, 3])
                     self.contact_cycles = self.contact_cycles + 1 if lag > CONTACT_LAG_M else 0
-            elif self.time >= m.settle_until or np.abs(q - m.traj.q[-1]).max() <= self.b.settle_tol:
+            elif self.time >= m.settle_until or (np.abs(q - m.traj.q[-1]).max() <= self.b.settle_tol and np.abs(
+                    self.b.data.qvel[self.b.scene._arm_dadr]).max() <= SETTLED_QD):
                 self.motion = None
                 settled = True
         self.publish()
