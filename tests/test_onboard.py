@@ -143,10 +143,20 @@ def test_dry_run_prints_the_views_moves_nothing_writes_nothing(tmp_path):
     assert out["dry_run"] and [v["kind"] for v in views] == ["cap"] * 3 + ["working"] * 2
     assert all(len(v["joints"]) == 6 for v in views) and "view 1: azimuth" in r.stderr and "working view 4" in r.stderr
     assert not (tmp_path / "h").exists()
-    # the working views stand 1.35x farther from the object than the cap, and lower (elevation 45 deg first)
-    centre = np.array([float(c) for c in r.stderr.split("object near (")[1].split(")")[0].split(",")])
-    reach = [np.linalg.norm(np.asarray(v["camera_position"])[:2] - centre) for v in views]
-    assert min(reach[3:]) > 1.2 * max(reach[:3])
+    # the working views stand 1.35x farther from the object than the cap
+    dist = [v["distance_m"] for v in views]
+    assert min(dist[3:]) > 1.3 * max(dist[:3])
+    # no view, and no joint move between them, puts the arm into the table (a pose whose IK solution puts the
+    # upper arm through the table top is left out: the sim's arm used to stop on the table there, silently)
+    from robot.motion.kinematics import build_kinematics
+    from robot.tasks.onboard import Onboarder
+
+    kin = build_kinematics("ur5")
+    qs = [np.asarray(v["joints"]) for v in views]
+    for a, b in zip(qs, qs[1:]):
+        for t in np.linspace(0, 1, 12):
+            q = (1 - t) * a + t * b
+            assert all(kin.fk(q, f)[2, 3] >= m - 1e-9 for f, m in Onboarder.TABLE_CLEARANCE if f != "camera")
 
 
 def _placement(points: dict):

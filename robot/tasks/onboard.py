@@ -170,8 +170,8 @@ class Onboarder:
         return (o + t[:, None] * d[ok]).mean(axis=0)
 
     def plan(self, T_first: np.ndarray, q_first: np.ndarray, centre: np.ndarray,
-             poses: tuple[tuple[float | None, ...], ...] | None = None, n: int | None = None
-             ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+             poses: tuple[tuple[float | None, ...], ...] | None = None, n: int | None = None,
+             q_start: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray, float]]:
         """Reachable camera poses around `centre`, (joints, T_base_camera, azimuth offset) for up to n of them in
         the order given: by default the cap at the first view's distance (views-1 of `poses_deg`); `poses` are
         (azimuth offset, elevation or None for the first view's[, distance over the first view's]) in degrees."""
@@ -181,9 +181,9 @@ class Onboarder:
         el0 = float(np.arcsin(np.clip(rel[2] / dist, -1, 1)))
         poses = self.cfg.poses_deg if poses is None else poses
         n = self.cfg.views - 1 if n is None else n
-        out, q_seed = [], q_first
+        out, q_seed, skipped = [], q_first, 0
         for daz, el_deg, *factor in poses:
-            if len(out) >= n:
+            if len(out) + skipped >= n:
                 break
             el = max(el0 if el_deg is None else np.radians(el_deg), np.radians(self.cfg.min_elevation_deg))
             az = az0 + np.radians(daz)
@@ -192,10 +192,38 @@ class Onboarder:
             if eye[2] < self.s.table_z + 0.15:
                 continue
             T = look_at(eye, centre)
-            res = self.ctrl.solve_ik(q_seed, T, "camera", max_steps=800)
-            if res.converged and self.kin.within_limits(res.q):
-                out.append((res.q, T, daz))
+            q_from = out[-1][0] if out else (q_first if q_start is None else q_start)  # where the arm comes from
+            q_up = q_first.copy()  # the first view's elbow-up posture turned toward the eye
+            q_up[0] += float(np.arctan2(eye[1], eye[0]) - np.arctan2(T_first[1, 3], T_first[0, 3]))
+            through_table = False
+            # then pulled toward the first view's posture, then from that posture turned toward the eye
+            for seed, posture in ((q_seed, None), (q_from, q_first), (q_up, q_up)):
+                res = self.ctrl.solve_ik(seed, T, "camera", q_posture=posture, max_steps=800)
+                if not (res.converged and self.kin.within_limits(res.q)):
+                    continue
+                if self.clear_of_table(q_from, res.q):
+                    out.append((res.q, T, daz))
+                    through_table = False
+                    break
+                through_table = True
+            if through_table:  # left out, not replaced: the views asked stay the same whatever the IK finds
+                skipped += 1
+                self.log(f"  the view at azimuth {daz:+.0f} deg is left out: the arm would pass through the table "
+                         "to reach it")
         return out
+
+    #: frames that must stay above the table top by their margin (m) at a view and on the joint move to it
+    TABLE_CLEARANCE = (("forearm_link", 0.06), ("wrist_1_link", 0.05), ("wrist_2_link", 0.05),
+                       ("wrist_3_link", 0.05), ("camera", 0.05))
+
+    def clear_of_table(self, q_from: np.ndarray, q_to: np.ndarray, samples: int = 12) -> bool:
+        """Whether the arm stays above the table on the joint-linear move q_from -> q_to (an IK solution can put
+        the upper arm through the table: the sim's arm then stops on it, a real one protective-stops)."""
+        for a in np.linspace(0.0, 1.0, samples):
+            q = (1 - a) * np.asarray(q_from, float) + a * np.asarray(q_to, float)
+            if any(self.kin.fk(q, f)[2, 3] < self.s.table_z + m for f, m in self.TABLE_CLEARANCE):
+                return False
+        return True
 
     # -- the run --------------------------------------------------------------------------------------------
     def run(self) -> dict:
@@ -249,7 +277,8 @@ class Onboarder:
                                      f"placed before ({', '.join(placed)}): click at least 2 of them, to register it")
         centre = self.centre_estimate(T0, uv0)
         plan = self.plan(T0, q0, centre)
-        working = self.plan(T0, q0, centre, self.cfg.working_poses_deg, self.cfg.working_views)
+        working = self.plan(T0, q0, centre, self.cfg.working_poses_deg, self.cfg.working_views,
+                            q_start=plan[-1][0] if plan else None)
         self.log(f"onboarding: {tag}object near ({centre[0]:.3f}, {centre[1]:.3f}) m in the base frame; "
                  f"{len(plan)} more view(s) reachable of {self.cfg.views - 1} asked"
                  + (f", {len(working)} working-distance view(s) of {self.cfg.working_views}"
@@ -268,7 +297,8 @@ class Onboarder:
 
             def rows(views, kind):
                 return [{"joints": np.round(q, 5).tolist(), "azimuth_deg": daz, "kind": kind,
-                         "camera_position": np.round(T[:3, 3], 4).tolist()} for q, T, daz in views]
+                         "camera_position": np.round(T[:3, 3], 4).tolist(),
+                         "distance_m": round(float(np.linalg.norm(T[:3, 3] - centre)), 4)} for q, T, daz in views]
 
             return {"dry_run": True, "placements": self.cfg.placements,
                     "planned_views": rows(plan, "cap") + rows(working, "working")}

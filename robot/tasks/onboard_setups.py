@@ -18,15 +18,13 @@ def setup_sim(args, log, frame_hook=None) -> OnboardSetup:
     `frame_hook` gets the wrist frames rendered while the arm moves (a recording)."""
     from robot.arms.ur_models import resolve_robot_model
     from robot.tasks.sim_setup import SimWorld, object_model
-    from sim_scenes.render import incidence_deg, on_visible_surface, project_keypoints
+    from sim_scenes.render import project_keypoints
 
     model = object_model(args.object)
     arm = resolve_robot_model(args.robot_model)
     world = SimWorld(args.object, 1, args.seed, 0, robot_model=arm, frame_hook=frame_hook)
-    place_alone(world, world.observe_point[:2])  # the workspace centre of the table laid out for this arm
     scene = world.scene
-    q_first = world.observation_joints(float(model.size[2]))[0]
-    world.backend.reset_arm(q_first)
+    q_first, turn = show_alone(world, model, args.turn, args.max_turn)
     table_z = float((np.linalg.inv(scene.T_world_base) @ np.array([0.0, 0.0, 0.0, 1.0]))[2])
     renderer = world.backend.renderer
 
@@ -36,20 +34,8 @@ def setup_sim(args, log, frame_hook=None) -> OnboardSetup:
         return [n for n, v in zip(model.keypoint_names, vis) if v], np.asarray(kp["uv"], float)[vis]
 
     def clickable() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """From one rendering of the first view: the keypoints' (K, 2) pixels, which of them lie on their own
-        visible surface (what a user can click), and which of those are not seen edge-on (< 75 deg incidence)."""
-        cam = world.backend.camera_info()
-        kp = project_keypoints(scene, "wrist", cam.width, cam.height, renderer=renderer)[0]
-        depth = renderer.depth("wrist")
-        ok = np.asarray(kp["visible"], bool) & on_visible_surface(kp["uv"], kp["depth"], depth)
-        return np.asarray(kp["uv"], float), ok, ok & (incidence_deg(kp["uv"], depth, cam.K) < 75.0)
+        return clickable_keypoints(world)
 
-    def score() -> tuple[int, int]:
-        _, ok, face_on = clickable()
-        return int(face_on.sum()), int(ok.sum())  # the most clickable and not edge-on, then the most clickable
-
-    turn = show_object(world, score, turns=None if args.turn is None else (float(args.turn),),
-                       max_turn_deg=args.max_turn)
     log(f"the object is turned {turn:+.0f} deg about the vertical to show the first view the most keypoints (as a "
         "user shows it to the robot)")
     backend = _safe(world.backend, args, log, arm, table_z=table_z)
@@ -81,6 +67,34 @@ def setup_sim(args, log, frame_hook=None) -> OnboardSetup:
 
     return OnboardSetup(backend, world.backend.camera_info(), scene.T_tool0_camera, table_z, q_first, clicks,
                         [world.backend.close], truth, visible, arm, next_placement)
+
+
+def clickable_keypoints(world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """From one rendering of the wrist view of a sim world: the keypoints' (K, 2) pixels, which of them lie on their
+    own visible surface (what a user can click), and which of those are not seen edge-on (< 75 deg incidence)."""
+    from sim_scenes.render import incidence_deg, on_visible_surface, project_keypoints
+
+    cam, renderer = world.backend.camera_info(), world.backend.renderer
+    kp = project_keypoints(world.scene, "wrist", cam.width, cam.height, renderer=renderer)[0]
+    depth = renderer.depth("wrist")
+    ok = np.asarray(kp["visible"], bool) & on_visible_surface(kp["uv"], kp["depth"], depth)
+    return np.asarray(kp["uv"], float), ok, ok & (incidence_deg(kp["uv"], depth, cam.K) < 75.0)
+
+
+def show_alone(world, model, turn: float | None = None, max_turn: float = 180.0) -> tuple[np.ndarray, float]:
+    """The stand-in user's setup of an onboarding: the one object moved to the table's workspace centre, the arm at
+    its first view, the object turned (or by `turn` degrees) to show that view the most keypoints face-on; returns
+    (the first view's joints, the turn)."""
+    place_alone(world, world.observe_point[:2])  # the workspace centre of the table laid out for this arm
+    q_first = world.observation_joints(float(model.size[2]))[0]
+    world.backend.reset_arm(q_first)
+
+    def score() -> tuple[int, int]:
+        _, ok, face_on = clickable_keypoints(world)
+        return int(face_on.sum()), int(ok.sum())  # the most clickable and not edge-on, then the most clickable
+
+    turned = show_object(world, score, turns=None if turn is None else (float(turn),), max_turn_deg=max_turn)
+    return q_first, turned
 
 
 def place_alone(world, xy: np.ndarray) -> None:

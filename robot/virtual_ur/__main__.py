@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for the files it writes (default: a new temporary folder)")
     p.add_argument("--board", metavar="SPEC", help="a calibration board on the table instead of the objects, for "
                    "calib.handeye --backend rtde (e.g. charuco:9x7:0.025:0.018:DICT_5X5_100, the sim's default)")
+    p.add_argument("--onboard", action="store_true", help="the object alone on the table, turned to show the arm's "
+                   "first view its keypoints, for robot.onboard --backend rtde (as robot.onboard's sim lays it out)")
     p.add_argument("--card", action="store_true", help="also learn (cached) and write the object's card with its "
                    "prototypes, for robot.pick --card")
     p.add_argument("--backbone", default="effnet_lite0", help="AnyOKP backbone of the card's prototypes")
@@ -80,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.instances < 1:
             raise RobotError("--instances must be at least 1")
+        if args.board and (args.onboard or args.card):
+            raise RobotError("--board puts a calibration board on the table instead of the objects: leave out "
+                             "--onboard and --card")
         if args.unlock_delay < 0:
             raise RobotError("--unlock-delay must not be negative")
         out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="virtual_ur_"))
@@ -87,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
                        instances=args.instances, seed=args.seed, distractors=args.distractors, clutter=args.clutter,
                        firmware=Firmware.parse(args.firmware), faults=Faults.parse(args.fault), out=out,
                        card=args.card, backbone=args.backbone, unlock_delay_s=args.unlock_delay,
-                       control_port=args.control_port, board=args.board)
+                       control_port=args.control_port, board=args.board,
+                       onboard=args.onboard)
         vc = VirtualController(opts)
         print(ready_line(vc.ready_info()), flush=True)
         vc.run(stop)

@@ -1,7 +1,8 @@
 """The control endpoint (loopback, tests and benches only): one command per line, one JSON line back.
 
 Commands: `state`, `truth` (the scene's ground truth: every instance's pose in the base frame, which is the target,
-which the suction holds), `protective-stop`, `estop`, `release-estop`, `drop-sockets`, `fieldbus on|off`,
+which the suction holds; with --board the board's pose), `clicks` (the stand-in user: the keypoints clickable in the
+wrist camera's current view, as a support.json holds them), `protective-stop`, `estop`, `release-estop`, `drop-sockets`, `fieldbus on|off`,
 `remote-control on|off`, `script-never-starts on|off`.
 """
 from __future__ import annotations

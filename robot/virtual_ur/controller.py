@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import logging
+import queue
 import threading
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,6 +80,7 @@ class Options:
     jpeg_quality: int = 100
     control_port: int = 0
     board: str | None = None  # a calibration board on the table instead of the objects (calib.handeye)
+    onboard: bool = False  # the object alone, shown to the arm's first view (robot.onboard)
 
 
 class VirtualController:
@@ -106,13 +109,19 @@ class VirtualController:
         else:
             # the card first, as the sim pick learns before it builds its world (the support renders' GL contexts)
             card = write_card_file(opts.object, opts.out, opts.backbone) if opts.card else None
-            self.world = SimWorld(opts.object, opts.instances, opts.seed, opts.distractors, clutter=opts.clutter,
-                                  robot_model=opts.robot_model)
             from robot.tasks.sim_setup import object_model
 
-            size_z = float(object_model(opts.object).size[2])
-            self.start_q = self.world.observation_joints(size_z)[0]
-            self.world.backend.reset_arm(self.start_q)  # as the sim pick: the episode starts at the observation pose
+            model = object_model(opts.object)
+            if opts.onboard:
+                from robot.tasks.onboard_setups import show_alone
+
+                self.world = SimWorld(opts.object, 1, opts.seed, 0, robot_model=opts.robot_model)
+                self.start_q, _ = show_alone(self.world, model)  # as robot.onboard's sim: alone, turned to the view
+            else:
+                self.world = SimWorld(opts.object, opts.instances, opts.seed, opts.distractors, clutter=opts.clutter,
+                                      robot_model=opts.robot_model)
+                self.start_q = self.world.observation_joints(float(model.size[2]))[0]
+                self.world.backend.reset_arm(self.start_q)  # as the sim pick: the episode starts at the observation
         self.state = ControllerState(t0=time.monotonic(), remote_control=not self.faults.remote_control_off)
         fw = opts.firmware
         self.period = 1.0 / (500.0 if fw.e_series else 125.0)
@@ -123,6 +132,7 @@ class VirtualController:
         self._pending: str | None = None
         self._lock = threading.Lock()
         self._timed: list[tuple[float, str]] = []
+        self._in_loop: queue.Queue = queue.Queue()  # (fn, Future): work that must run on the loop's GL thread
         self._protective_since: float | None = None
         self._settle_countdown = -1
         self.servers: list = []
@@ -162,7 +172,8 @@ class VirtualController:
                 "camera_url": f"http://{self.opts.host}:{self.camera.port}/stream.mjpg", **self.files,
                 "robot_model": self.opts.robot_model, "board": self.opts.board, "firmware": ".".join(map(str, self.opts.firmware.version)),
                 "rate_hz": round(1.0 / self.period), "object": None if self.opts.board else self.opts.object,
-                "instances": 0 if self.opts.board else self.opts.instances,
+                "instances": 0 if self.opts.board else 1 if self.opts.onboard else self.opts.instances,
+                "onboard": self.opts.onboard,
                 "seed": self.opts.seed, "workspace": ",".join(f"{v:.4f}" for v in ws),
                 "faults": {"at_move": self.faults.at_move, "script_never_starts": self.faults.script_never_starts,
                            "fieldbus_registers": self.faults.fieldbus,
@@ -200,6 +211,10 @@ class VirtualController:
                 if getattr(w, "T_base_board", None) is not None:
                     out["board"] = {"spec": w.spec, "T_base": np.round(w.T_base_board, 6).tolist()}
                 return out
+        if cmd == "clicks":
+            if self.opts.board:
+                return {"error": "no object on the table (--board)"}
+            return self._on_loop(self._clicks)
         if cmd in ("protective-stop", "estop"):
             with self._lock:
                 self._timed.append((0.0, cmd))
@@ -285,10 +300,35 @@ class VirtualController:
         self._last_render = self._last_publish = time.monotonic()
         self.camera.publish(self._frame)
 
+    def _run_in_loop(self) -> None:
+        while not self._in_loop.empty():
+            fn, fut = self._in_loop.get_nowait()
+            try:
+                fut.set_result(fn())
+            except Exception as e:  # answered to the caller, the loop goes on
+                fut.set_exception(e)
+
+    def _on_loop(self, fn, timeout_s: float = 10.0):
+        """Run `fn` on the control loop's thread (which owns the renderer's GL context) and return its result."""
+        fut: Future = Future()
+        self._in_loop.put((fn, fut))
+        return fut.result(timeout=timeout_s)
+
+    def _clicks(self) -> dict:
+        """The stand-in user's clicks on the wrist camera's current view: the keypoints on their own visible
+        surface (robot.onboard's sim rule), as a support.json holds them."""
+        from robot.tasks.onboard_setups import clickable_keypoints
+        from robot.tasks.sim_setup import object_model
+
+        uv, ok, _ = clickable_keypoints(self.world)
+        names = list(object_model(self.opts.object).keypoint_names)
+        return {"names": [n for n, v in zip(names, ok) if v], "keypoints": np.round(uv[ok], 2).tolist()}
+
     def tick(self) -> None:
         """One control period: start an uploaded script, fire due faults, step the arm, run the script's loop, and
         keep the camera stream fresh."""
         self._start_pending()
+        self._run_in_loop()
         self._fire()
         settled = self.arm.cycle()
         now = time.monotonic()
