@@ -575,9 +575,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     try:
-        from robot.backends.rtde import RobotConnectError
+        from robot.errors import RobotFault
 
-        return run_cli(body, (RobotError,), cell_errors=(RobotConnectError,))
+        return run_cli(body, (RobotError,), cell_errors=(RobotFault,))
     finally:
         if rec is not None:  # stopped early: kept when the robot was recorded
             rec.close(keep=recording is not None)

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from robot.backends.base import CameraInfo, RobotBackend
-from robot.errors import RobotError
+from robot.errors import RobotError, RobotFault
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,7 @@ CONNECT_ERRORS = {
 }
 
 
-class RobotConnectError(RobotError):
+class RobotConnectError(RobotFault):
     """The robot could not be connected to or refused the connection (a fault of the cell, not of the input)."""
 
 
@@ -366,7 +366,7 @@ class RTDEBackend(RobotBackend):
 
     def _ensure_connected(self, what: str, allow_reconnect: bool) -> None:
         if self._closed:
-            raise RobotError(f"{what}: the robot connection is closed")
+            raise RobotFault(f"{what}: the robot connection is closed")
         if self._connected():
             return
         if allow_reconnect:
@@ -381,20 +381,20 @@ class RTDEBackend(RobotBackend):
                 if self._connected():
                     log.warning("reconnected to the robot at %s", self.config.robot_ip)
                     return
-        raise RobotError(f"{what}: lost the connection to the robot at {self.config.robot_ip}: check the network "
+        raise RobotFault(f"{what}: lost the connection to the robot at {self.config.robot_ip}: check the network "
                          f"and the robot, then rerun")
 
     def _check_safety(self, what: str) -> None:
         r = self.rtde_r
         if r.isEmergencyStopped():
-            raise RobotError(f"{what}: the robot is emergency-stopped: release the E-stop, re-enable it on the "
+            raise RobotFault(f"{what}: the robot is emergency-stopped: release the E-stop, re-enable it on the "
                              f"pendant, then rerun")
         if r.isProtectiveStopped():
-            raise RobotError(f"{what}: the robot is protective-stopped: find the cause, unlock it on the pendant, "
+            raise RobotFault(f"{what}: the robot is protective-stopped: find the cause, unlock it on the pendant, "
                              f"then rerun")
         mode = int(r.getSafetyMode())
         if mode not in _MOVABLE_SAFETY_MODES:
-            raise RobotError(f"{what}: the robot's safety mode is '{SAFETY_MODES.get(mode, mode)}': clear it on the "
+            raise RobotFault(f"{what}: the robot's safety mode is '{SAFETY_MODES.get(mode, mode)}': clear it on the "
                              f"pendant, then rerun")
 
     def _ready(self, what: str, moving: bool = False) -> None:
@@ -405,7 +405,7 @@ class RTDEBackend(RobotBackend):
         self._check_safety(what)
         if not moving and (self._script_stopped or not self.rtde_c.isProgramRunning()):
             if not self.rtde_c.reuploadScript():
-                raise RobotError(f"{what}: the control script is not running and could not be restarted: "
+                raise RobotFault(f"{what}: the control script is not running and could not be restarted: "
                                  f"check Remote Control mode on the pendant")
             # ur_rtde sends the script and returns: the controller reports it running a few periods later
             for _ in range(int(self.config.script_start_timeout_s / self.config.poll_s) + 1):
@@ -413,19 +413,19 @@ class RTDEBackend(RobotBackend):
                     break
                 self._sleep(self.config.poll_s)
             else:
-                raise RobotError(f"{what}: the re-uploaded control script did not start within "
+                raise RobotFault(f"{what}: the re-uploaded control script did not start within "
                                  f"{self.config.script_start_timeout_s:.0f} s: check Remote Control mode and popups "
                                  "on the pendant")
             self._script_stopped = False
             # a TCP set by a program ends with it: set it again for the new one
             if not self.rtde_c.setTcp(pose_to_ur(self.config.T_tool0_tcp)):
-                raise RobotError(f"{what}: the robot refused setTcp after restarting the control script")
+                raise RobotFault(f"{what}: the robot refused setTcp after restarting the control script")
         elif moving and not self.rtde_c.isProgramRunning():
             # a protective or emergency stop also ends the script; the receive stream may show it a period later
             for _ in range(max(1, int(0.1 / self.config.poll_s))):
                 self._sleep(self.config.poll_s)
                 self._check_safety(what)
-            raise RobotError(f"{what}: the robot's control script stopped during the motion")
+            raise RobotFault(f"{what}: the robot's control script stopped during the motion")
 
     # -- state ---------------------------------------------------------------------------------------------------
     def joint_positions(self) -> np.ndarray:
@@ -463,7 +463,7 @@ class RTDEBackend(RobotBackend):
         self._moving = kind
         try:
             if not send():
-                raise RobotError(f"{kind}: the robot refused the move (unreachable or outside its safety limits)")
+                raise RobotFault(f"{kind}: the robot refused the move (unreachable or outside its safety limits)")
             t0 = self._clock()
             seen = False
             while True:
@@ -481,10 +481,10 @@ class RTDEBackend(RobotBackend):
                 if not seen and elapsed > self.config.move_start_timeout_s:
                     if error() <= tol:
                         break  # too short to be seen running, and already there
-                    raise RobotError(f"{kind}: the move never started on the robot within "
+                    raise RobotFault(f"{kind}: the move never started on the robot within "
                                      f"{self.config.move_start_timeout_s:.1f} s")
                 if elapsed > self.config.move_timeout_s:
-                    raise RobotError(f"{kind}: the move did not finish within {self.config.move_timeout_s:.0f} s")
+                    raise RobotFault(f"{kind}: the move did not finish within {self.config.move_timeout_s:.0f} s")
                 self._sleep(self.config.poll_s)
             self._ready(kind, moving=True)  # a protective stop also ends the operation: it is no arrival
             err = error()
@@ -492,7 +492,7 @@ class RTDEBackend(RobotBackend):
                 self._moving = None
                 return True
             if err > tol:
-                raise RobotError(f"{kind}: the move ended {err:.4f} away from its target (tolerance {tol}): "
+                raise RobotFault(f"{kind}: the move ended {err:.4f} away from its target (tolerance {tol}): "
                                  f"check for a collision or a safety limit on the pendant")
         except BaseException:
             self.stop()

@@ -154,9 +154,9 @@ def main(argv: list[str] | None = None) -> int:
             setup.backend.stop()
 
     try:
-        from robot.backends.rtde import RobotConnectError
+        from robot.errors import RobotFault
 
-        return run_cli(body, (RobotError, AnyOKPError), on_interrupt=stop, cell_errors=(RobotConnectError,))
+        return run_cli(body, (RobotError, AnyOKPError), on_interrupt=stop, cell_errors=(RobotFault,))
     finally:
         if rec is not None:  # a run that stopped early: kept when the robot was recorded, else discarded
             rec.close(keep=recording is not None and recording.backend is not None)

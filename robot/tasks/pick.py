@@ -678,7 +678,7 @@ def main(argv: list[str] | None = None) -> int:
             setup = setup_rtde(args, okp, log)
         summary = PickRun(setup, args.instance, args.max_servo, log, video, args.dry_run, live, recording).run()
     except (RobotError, AnyOKPError) as e:
-        from robot.backends.rtde import RobotConnectError
+        from robot.errors import RobotFault
 
         print(error_line(e), file=sys.stderr)
         if video is not None:
@@ -687,7 +687,7 @@ def main(argv: list[str] | None = None) -> int:
             rec.close(keep=recording is not None and recording.backend is not None)
         for close in (setup.closers if setup else []) + ([live.close] if live else []):
             close()
-        return 1 if isinstance(e, RobotConnectError) else 2  # a robot that refuses is no bad input
+        return 1 if isinstance(e, RobotFault) else 2  # a robot that refuses or faults is no bad input
     except KeyboardInterrupt:
         if setup is not None:
             setup.backend.stop()
