@@ -231,7 +231,7 @@ def setup_rtde(args, okp, log: Callable[[str], None]) -> Setup:
     ws = parse_workspace(args.workspace) if getattr(args, "workspace", None) else None
     perception = Perception(okp, protos, card, camera, T_tool0_camera, table_z=ws.table_z if ws else None)
     return Setup(backend, card, perception, config.T_tool0_tcp,
-                 [inner.joint_positions()], None, None, [], [backend.close, cam.close],
+                 [inner.joint_positions()], None, card.view_pose, [], [backend.close, cam.close],
                  tool=rtde_tool(config), robot_model=config.robot_model, workspace=ws)
 
 
