@@ -40,8 +40,11 @@ setInterval(showTracks, 500);
 class FrameBoard:
     """The latest JPEG frame and JSON, shared between the producer and every HTTP client thread."""
 
-    def __init__(self, quality: int = 80) -> None:
+    def __init__(self, quality: int = 80, full_chroma: bool = False) -> None:
         self.quality = int(quality)
+        self._params = [cv2.IMWRITE_JPEG_QUALITY, self.quality]
+        if full_chroma:  # 4:4:4: no chroma subsampling (the default 4:2:0 shifts colour edges by up to a pixel)
+            self._params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
         self._cond = threading.Condition()
         self._jpeg: bytes | None = None
         self._json: bytes = b"{}"
@@ -52,7 +55,7 @@ class FrameBoard:
         """Encode and post a new frame (RGB uint8) and/or the latest JSON; wakes waiting clients."""
         jpeg = None
         if rgb is not None:
-            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), self._params)
             if not ok:
                 raise AnyOKPError("cannot JPEG-encode the frame for the MJPEG stream")
             jpeg = buf.tobytes()
@@ -164,8 +167,9 @@ class LocalHTTPServer:
 class MJPEGServer:
     """Serve a `FrameBoard` over HTTP in a background thread; `publish` new frames, `close` when done."""
 
-    def __init__(self, port: int = 0, host: str = "127.0.0.1", title: str = "", quality: int = 80) -> None:
-        self.board = FrameBoard(quality)
+    def __init__(self, port: int = 0, host: str = "127.0.0.1", title: str = "", quality: int = 80,
+                 full_chroma: bool = False) -> None:
+        self.board = FrameBoard(quality, full_chroma)
         self._http = LocalHTTPServer(_handler(self.board, title), host, port)
 
     @property

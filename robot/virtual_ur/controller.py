@@ -141,7 +141,7 @@ class VirtualController:
         self.files["card"] = card
         try:
             self.camera = MJPEGServer(0, opts.host, title=f"virtual UR {opts.robot_model} wrist camera",
-                                      quality=opts.jpeg_quality)
+                                      quality=opts.jpeg_quality, full_chroma=True)
             self.servers.append(self.camera)
             self.dashboard = DashboardServer(opts.host, self.state, fw.polyscope, SERIAL, opts.robot_model,
                                              fw.e_series, lambda: self._protective_since, opts.unlock_delay_s,
