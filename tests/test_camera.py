@@ -90,6 +90,20 @@ def test_live_source_gives_the_newest_frame_and_sets_the_size():
         cam.read()
 
 
+def test_read_after_gives_only_a_frame_that_arrived_later():
+    import time
+
+    FakeCapture.opened = []
+    cam = open_camera(0, capture_factory=lambda t: FakeCapture(t))
+    first = cam.read()
+    t = time.monotonic()  # e.g. when the arm stopped: a frame already in hand may show it moving
+    later = cam.read_after(t)
+    assert cam._frame_t > t and later[0, 0, 0] > first[0, 0, 0]
+    cam.close()
+    with pytest.raises(RobotError, match="closed"):
+        cam.read_after(time.monotonic())
+
+
 def test_live_source_reconnects_a_bounded_number_of_times():
     FakeCapture.opened = []
     made = []

@@ -134,6 +134,7 @@ class RTDEConfig:
     stop_joint_accel: float = 2.0         # rad/s^2 for stopJ / servoStop
     stop_linear_accel: float = 1.0        # m/s^2 for stopL
     contact_grace_s: float = 0.1          # a guarded moveL ignores toolContact this long after its start
+    camera_latency_s: float = 0.1         # a frame arriving sooner than this after a move ended may show it moving
     fk_check_tolerance: float = 0.01      # m: the model's FK must match the robot's flange pose at connect
     fk_settle_s: float = 0.5              # ... after the reported pose has had this long to follow setTcp
     robot_model: str | None = None        # ur3 | ur3e | ur5 | ur5e | ur10 | ur10e (robot.arms.ur_models); None: ur5
@@ -283,6 +284,7 @@ class RTDEBackend(RobotBackend):
         self.rtde_c = self.rtde_r = self.rtde_io = None
         self._servoing = False
         self._moving: str | None = None     # "moveJ" / "moveL" while one runs
+        self._stopped_at: float | None = None  # time.monotonic() when the last motion ended (camera_frame waits)
         self._script_stopped = False
         self._closed = False
         self._servo_next: float | None = None
@@ -472,6 +474,7 @@ class RTDEBackend(RobotBackend):
                     c.stopL(self.config.stop_linear_accel, False)
                     self._ready(kind, moving=True)
                     self._moving = None
+                    self._stopped_at = _time.monotonic()
                     return True
                 st = c.getAsyncOperationProgressEx()
                 seen = seen or st.isAsyncOperationRunning() or st.operationId() != before
@@ -490,6 +493,7 @@ class RTDEBackend(RobotBackend):
             err = error()
             if err > tol and short_ok:
                 self._moving = None
+                self._stopped_at = _time.monotonic()
                 return True
             if err > tol:
                 raise RobotFault(f"{kind}: the move ended {err:.4f} away from its target (tolerance {tol}): "
@@ -498,6 +502,7 @@ class RTDEBackend(RobotBackend):
             self.stop()
             raise
         self._moving = None
+        self._stopped_at = _time.monotonic()
         return False
 
     def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
@@ -579,6 +584,7 @@ class RTDEBackend(RobotBackend):
         self._servoing = False
         self._ensure_connected("servoStop", allow_reconnect=False)
         self.rtde_c.servoStop(self.config.stop_joint_accel)
+        self._stopped_at = _time.monotonic()
 
     # -- gripper -------------------------------------------------------------------------------------------------
     def _set_output(self, pin: int, on: bool) -> None:
@@ -625,7 +631,11 @@ class RTDEBackend(RobotBackend):
     def camera_frame(self) -> np.ndarray:
         if self.camera is None:
             raise RobotError("no camera: pass --camera SOURCE")
-        img = self.camera.read()
+        read_after = getattr(self.camera, "read_after", None)  # robot.io.camera.CameraSource
+        if read_after is not None and self._stopped_at is not None:
+            img = read_after(self._stopped_at + self.config.camera_latency_s)
+        else:
+            img = self.camera.read()
         info = self._camera_info
         if info is not None and img.shape[:2] != (info.height, info.width):
             raise RobotError(f"the camera gives {img.shape[1]}x{img.shape[0]} frames but the camera file is for "

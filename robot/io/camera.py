@@ -62,6 +62,7 @@ class CameraSource:
         self._cond = threading.Condition(self._lock)
         self._frame: np.ndarray | None = None
         self._frame_id = 0
+        self._frame_t = 0.0  # time.monotonic() when the newest frame arrived
         self._read_id = 0
         self._error: str | None = None
         self._closed = False
@@ -143,7 +144,26 @@ class CameraSource:
             with self._cond:
                 self._frame = frame
                 self._frame_id += 1
+                self._frame_t = time.monotonic()
                 self._cond.notify_all()
+
+    def read_after(self, t: float) -> np.ndarray:
+        """The newest frame that arrived after time.monotonic() `t` (waiting for one): after a move, a frame that
+        cannot show where the arm was before it stopped. A file or unthreaded source reads on."""
+        if not self.threaded:
+            return self.read()
+        deadline = time.monotonic() + self.read_timeout_s
+        with self._cond:
+            while self._frame_t <= t and self._error is None and not self._closed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise RobotError(f"camera '{self.name}' gave no frame within {self.read_timeout_s:.1f} s of the "
+                                     "arm stopping: check the stream")
+                self._cond.wait(left)
+            if self._frame_t <= t:
+                raise RobotError(self._error or f"camera '{self.name}' is closed")
+            self._read_id = self._frame_id
+            return self._frame.copy()
 
     def read(self) -> np.ndarray:
         """The newest frame (a live source waits for one newer than the last returned), HxWx3 uint8 RGB."""

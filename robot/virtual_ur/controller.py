@@ -134,7 +134,7 @@ class VirtualController:
         self._timed: list[tuple[float, str]] = []
         self._in_loop: queue.Queue = queue.Queue()  # (fn, Future): work that must run on the loop's GL thread
         self._protective_since: float | None = None
-        self._settle_countdown = -1
+        self._report_at: float | None = None  # wall time at which a settled move reports finished
         self.servers: list = []
         self.files: dict[str, str | None] = {}
         self.files.update(write_camera_files(self.world, opts.out))
@@ -334,7 +334,8 @@ class VirtualController:
         now = time.monotonic()
         if settled:
             self._render()  # the frame of the arrived arm goes out before the move reports finished
-            self._settle_countdown = max(1, int(round(SETTLED_FRAME_LEAD_S / self.tick_s)))
+            self._report_at = time.monotonic() + SETTLED_FRAME_LEAD_S  # wall time, not ticks: a loop catching up
+            # must not shorten it
         elif self.arm.moving:
             pass  # no frame while moving: a reader must never get a frame of where the arm was
         elif now - self._last_render > IDLE_FRAME_S:
@@ -343,9 +344,9 @@ class VirtualController:
             self._last_publish = now
             self.camera.publish(self._frame)
         report = False
-        if self._settle_countdown > 0:
-            self._settle_countdown -= 1
-            report = self._settle_countdown == 0
+        if self._report_at is not None and now >= self._report_at:
+            self._report_at = None
+            report = True
         if self.program is not None:
             self.program.cycle(report)
         self.state.refresh()
