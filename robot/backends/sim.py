@@ -144,10 +144,12 @@ class SimBackend(RobotBackend):
             self._step(q)
 
     def gripper_open(self) -> None:
-        """Suction off; wait 0.3 s for release."""
+        """Suction off; wait 0.3 s for release (none when it was off already)."""
+        was_on = self._suction
         self._suction = False
         self.scene.set_suction(False)
-        self._settle_gripper(0.3)
+        if was_on:
+            self._settle_gripper(0.3)
 
     def gripper_close(self) -> None:
         """Suction on; wait 0.5 s for the adhesion to hold."""

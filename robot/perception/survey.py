@@ -212,6 +212,16 @@ def view_preference(tags: np.ndarray, elevations: tuple[float, ...]) -> np.ndarr
 _PLANS: dict[tuple, SurveyPlan] = {}
 
 
+def unwrap_joints(q: np.ndarray, q_near: np.ndarray, limit: float = 2 * math.pi - 0.05) -> np.ndarray:
+    """q with each joint moved by a full turn where that stays within +-`limit` (a UR's joints turn +-2 pi) and
+    brings it nearer q_near's: the same pose, a shorter joint move."""
+    q = np.asarray(q, float).copy()
+    for j in range(len(q)):
+        q[j] = min((q[j] + k * 2 * math.pi for k in (-1, 0, 1) if abs(q[j] + k * 2 * math.pi) <= limit),
+                   key=lambda a: abs(a - float(q_near[j])), default=q[j])
+    return q
+
+
 def plan_survey(reach: Reach, camera: CameraInfo, mask: np.ndarray | None, ws: Workspace, size: np.ndarray,
                 q_start: np.ndarray, elevations: tuple[float, ...] = (55.0, 65.0, 75.0), fill: float = 0.6,
                 azimuths: tuple[float, ...] = (0.0, 45.0, -45.0),
@@ -254,6 +264,7 @@ def plan_survey(reach: Reach, camera: CameraInfo, mask: np.ndarray | None, ws: W
                          "mount the camera differently")
     order, q_now, rest = [], np.asarray(q_start, float), list(chosen)
     while rest:  # nearest neighbour in joint space: a short path through the views
+        rest = [(T, unwrap_joints(q, q_now)) for T, q in rest]
         i = int(np.argmin([np.abs(q - q_now).max() for _, q in rest]))
         order.append(rest.pop(i))
         q_now = order[-1][1]
@@ -482,7 +493,8 @@ class Surveyor:
                  tries_per_spot: int = 2, log: Callable[[str], None] = lambda s: None,
                  keeps_out: Callable[[np.ndarray], bool] | None = None,
                  crossing_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]] | None = None,
-                 crossing_tries: int = 2, observe_leaning: Callable[[], "object"] | None = None) -> None:
+                 crossing_tries: int = 2, observe_leaning: Callable[[], "object"] | None = None,
+                 relook_posed: bool = True, relook_min_keypoints: int = 0) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
         #: the crossing looks: the views to take them from, how many per instance at most, and their observation
         #: (leaning poses preferred wherever one fits, Perception.lean: a leaning hammer's keypoints are
@@ -496,6 +508,10 @@ class Surveyor:
         self.valid = valid_region(camera, mask, border_px)
         self.T_object_view, self.view_poses = T_object_view, view_poses
         self.max_relooks, self.tries_per_spot, self.log = max_relooks, tries_per_spot, log
+        #: re-look budget rules: with relook_posed False, a spot that some posed estimate explains (centre within the
+        #: merge radius, or on its footprint), even a partial one, gets no re-look (the servo refines the one picked);
+        #: a detection with fewer than relook_min_keypoints keypoints is no evidence of an instance there
+        self.relook_posed, self.relook_min_keypoints = relook_posed, relook_min_keypoints
         self.size = np.asarray(card.size, float)
         self.radius = merge_radius(self.size)
         #: the object may lie across another (its card's max_lean_deg): crossing estimates are two objects
@@ -518,6 +534,12 @@ class Surveyor:
                 if spot is not None:
                     partial.append((spot, c, obs.T_base_camera, why))
         return partial, len(obs.candidates)
+
+    def _explained(self, spot: np.ndarray, found: list[Found]) -> bool:
+        """Whether some posed estimate (whole or partial) accounts for a spot: centre within the merge radius, or the
+        spot on its footprint."""
+        return any(np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius
+                   or on_footprint(spot, f.cand.T_base_object, self.size) for f in found)
 
     def _posed_by_views(self, found: list[Found]) -> list[Found]:
         """Instances no single view posed, posed by the views' unexplained keypoints together (multiview_pose); one
@@ -672,6 +694,13 @@ class Surveyor:
             whole = [f for f in found if not f.partial
                      and np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius]
             if whole or any(np.linalg.norm(s[:2] - spot[:2]) < self.radius for s in looked_at):
+                continue
+            if not self.relook_posed and self._explained(spot, found):
+                continue
+            if len(c.instance.keypoints) < self.relook_min_keypoints:
+                self.log(f"a detection at ({spot[0]:.2f}, {spot[1]:.2f}) m with {len(c.instance.keypoints)} keypoint(s) "
+                         "is too little evidence of an instance for a re-look")
+                unresolved.append(spot)
                 continue
             if relooks >= self.max_relooks:
                 self.log(f"re-look limit ({self.max_relooks}) reached: a detection at ({spot[0]:.2f}, {spot[1]:.2f}) "

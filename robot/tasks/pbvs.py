@@ -55,7 +55,7 @@ class PBVSConfig:
     nudge_lag_m: float = 0.03
     push_m: float = 0.004
     lift_m: float = 0.15
-    hold_s: float = 1.0
+    hold_s: float = 0.3  # after the lift, before the vacuum is read: the object has stopped swinging
     free_yaw: bool = True  # suction: any rotation about the approach axis grasps equally
     T_object_view: np.ndarray | None = None  # camera pose in the object frame to servo to (the support view)
     # Views tried in order until one is reachable: (elevation in deg or None for the support view's, distance as a
@@ -78,10 +78,18 @@ class PBVSConfig:
     upper_arm_radius: float = 0.07
     forearm_radius: float = 0.056
     tool_radius: float = 0.045  # around each of CLEAR_FRAMES (the tool, the camera, the wrists)
-    joint_speed: float = 1.0
-    joint_accel: float = 2.0
-    linear_speed: float = 0.15
+    # Joint moves keep the tool above everything on the table (`clear_z`, `move_joints_clear`): nothing is near, so
+    # they run at a UR's working speed (its limit is 3.14 rad/s; URScript's moveJ default 1.05 rad/s, 1.4 rad/s^2).
+    joint_speed: float = 2.0
+    joint_accel: float = 4.0
+    linear_speed: float = 0.25  # straight moves away from the objects (rises, lifts): URScript's moveL default
     approach_speed: float = 0.05
+    #: the guarded approach to a grasp runs at view_descent_speed down to this far above the grasp, then at
+    #: approach_speed (both stop on contact)
+    slow_zone_m: float = 0.035
+    #: the servo stops once the grasp point moves less than pose_tol_m between two looks and the yaw less than this
+    #: (a suction grasp's own yaw is free; the yaw matters for where the grasp point lies and for a place)
+    grasp_tol_deg: float = 5.0
     #: the guarded way down to a viewing pose: slower than linear_speed (at 15 cm/s the sim's position servos lag
     #: over stop_lag_m in free motion in some re-look configurations, which reads as contact), faster than approach
     view_descent_speed: float = 0.08
@@ -436,8 +444,12 @@ class PBVSPicker:
             dm, dr = pose_error(T_est, T_new)
             steps.append(ServoStep(it, dm, float(np.degrees(dr)), T_new))
             self.log(f"servo step {it}: pose update {1000 * dm:.1f} mm, {np.degrees(dr):.1f} deg")
+            moved = float(np.linalg.norm((T_new @ self.card.grasp_pose)[:3, 3] - (T_est @ self.card.grasp_pose)[:3, 3]))
             T_est = T_new
             if dm <= self.cfg.pose_tol_m and np.degrees(dr) <= self.cfg.pose_tol_deg:
+                break
+            if moved <= self.cfg.pose_tol_m and np.degrees(dr) <= self.cfg.grasp_tol_deg:
+                self.log(f"  the grasp point moved {1000 * moved:.1f} mm: close enough")
                 break
         return T_est, steps
 
@@ -496,7 +508,11 @@ class PBVSPicker:
         def short_of_press() -> float:
             return float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))
 
-        if (not self.move_tcp_guarded(T_press, self.cfg.approach_speed) and short_of_press() > self.cfg.blocked_m
+        T_slow = T_grasp.copy()
+        T_slow[:3, 3] -= approach * self.cfg.slow_zone_m
+        met = (self.cfg.slow_zone_m < self.cfg.pregrasp_m
+               and not self.move_tcp_guarded(T_slow, self.cfg.view_descent_speed))
+        if ((met or not self.move_tcp_guarded(T_press, self.cfg.approach_speed)) and short_of_press() > self.cfg.blocked_m
                 and push):
             self.log(f"the approach met something {100 * short_of_press():.1f} cm short of the grasp: going on with "
                      "a bounded push")

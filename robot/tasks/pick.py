@@ -270,6 +270,15 @@ def _pose_json(T: np.ndarray | None):
             "quaternion": np.round(Rotation.from_matrix(T[:3, :3]).as_quat(), 6).tolist()}
 
 
+#: The survey's views see the object at this fraction of the image's short side (plan_survey's fill): wide views,
+#: the UR5 workspace in three for the drill (measured: at 0.4 one view sees it all, but finds one drill of three).
+SURVEY_FILL = 0.5
+#: Re-looks the survey may spend, each only where a detection with at least RELOOK_MIN_KEYPOINTS keypoints was
+#: seen and no posed estimate explains it (Surveyor's re-look rules).
+RELOOK_BUDGET = 3
+RELOOK_MIN_KEYPOINTS = 3
+
+
 class PickRun:
     """One episode on a prepared Setup; returns the JSON summary."""
 
@@ -318,7 +327,11 @@ class PickRun:
             setup.perception.tool_mask = tool_mask(setup.tool, setup.perception.camera,
                                                    setup.perception.T_tool0_camera)
         self.plan = self.survey_result = None
-        self.survey_reproj_px = 20.0  # the survey only locates instances; the servo's close looks refine them
+        self.survey_fill = SURVEY_FILL
+        self.relook_budget = RELOOK_BUDGET
+        self.survey_reproj_px = 20.0
+        self.times: dict[str, float] = {}  # robot seconds per phase (survey, servo, grasp, lift, place, ...)
+        self._phase, self._phase_t0 = None, 0.0  # the survey only locates instances; the servo's close looks refine them
 
     def observe(self, max_reproj_px: float | None = None, survey: bool = False) -> Observation:
         obs = self.s.perception.observe(self.s.backend, max_reproj_px, survey)
@@ -339,7 +352,12 @@ class PickRun:
         return obs
 
     def phase(self, name: str, detail: str = "") -> None:
-        """Tell the live view (--serve) and the recording what the pick is doing now."""
+        """Tell the live view (--serve) and the recording what the pick is doing now; robot time is summed per
+        phase (`times_s` in the summary)."""
+        t = self.s.backend.time()
+        if self._phase is not None:
+            self.times[self._phase] = self.times.get(self._phase, 0.0) + t - self._phase_t0
+        self._phase, self._phase_t0 = name, t
         if self.live is not None:
             self.live.set_phase(name, detail)
         if self.recording is not None:
@@ -377,7 +395,7 @@ class PickRun:
             return list(self.s.observe_joints)
         more = {"elevations": tuple(self.s.survey_elevations)} if self.s.survey_elevations is not None else {}
         self.plan = plan_survey(self._reach, self.s.perception.camera, self.s.perception.tool_mask, self.s.workspace,
-                                self.s.card.size, self.s.observe_joints[0], log=self.log, **more,
+                                self.s.card.size, self.s.observe_joints[0], log=self.log, fill=self.survey_fill, **more,
                                 context=(self.s.robot_model, self.s.perception.T_tool0_camera.round(6).tobytes(),
                                          np.asarray(self.s.T_tool0_tcp).round(6).tobytes()))
         return list(self.plan.joints)
@@ -393,7 +411,7 @@ class PickRun:
 
         def move_to(q: np.ndarray) -> bool:
             self.phase("survey", "")
-            return mover.move_joints_clear(q, 0.5, 1.0)
+            return mover.move_joints_clear(q)
 
         def observe_leaning() -> Observation:  # a crossing look: leaning poses preferred wherever one fits
             perc.lean = "prefer"
@@ -406,7 +424,8 @@ class PickRun:
                       self._relook_poses, perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,
                       getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out,
                       crossing_poses=lambda T_bo, T_ov: self._relook_poses(T_bo, T_ov, None),
-                      observe_leaning=observe_leaning)
+                      observe_leaning=observe_leaning, max_relooks=self.relook_budget, relook_posed=False,
+                      relook_min_keypoints=RELOOK_MIN_KEYPOINTS)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res
         T_ref = self.kin.fk(self.s.observe_joints[0], "camera")
@@ -451,6 +470,7 @@ class PickRun:
         outcome = None
         chosen_T = None
         try:
+            self.phase("survey", "")
             self.s.backend.gripper_open()
             cands, n_det = self.survey()
             order = left_to_right(cands)
@@ -533,6 +553,7 @@ class PickRun:
         q_end = self.s.backend.joint_positions()
         summary["arm_at_observation"] = bool(np.abs(q_end - self.s.observe_joints[0]).max() < 0.01)
         summary["sim_time_s" if self.s.truth else "robot_time_s"] = round(self.s.backend.time() - t_sim0, 3)
+        summary["times_s"] = {k: round(v, 3) for k, v in self.times.items()}
         summary["wall_time_s"] = round(time.perf_counter() - t_wall, 3)
         return summary
 
