@@ -102,6 +102,47 @@ class SceneConfig:
     # last of them lies across the first one's handle instead, where it fits
     clutter: bool = False
     robot_model: str = "ur5"  # a name in robot.arms.ur_models.MODELS (ur3, ur3e, ur5, ur5e, ur10, ur10e)
+    places: bool = False  # the `bin` and the `shelf` beside the workspace (SimPlace, PLACES), where picks put objects
+
+
+@dataclass(frozen=True)
+class SimPlace:
+    """A place beside the workspace (UR5 layout, base frame; scaled with the layout): its centre on the table, its
+    inner extents (along base x, base y), the height of its floor above the table and of its walls (0: none).
+    Objects put there stand on z = table + floor, yaw `yaw_deg`."""
+
+    name: str
+    centre: tuple[float, float]
+    inner: tuple[float, float]
+    floor: float
+    walls: float
+    yaw_deg: float = 0.0
+
+
+#: The sim's places, beside the robot's base right and left as it looks at the workspace: a tray with 6 cm walls
+#: and a 10 cm high shelf, clear of where `_place` may stand objects (distractors up to 10 cm outside the workspace,
+#: plus half their diagonal) and within the UR5's reach with a held drill at its carry height.
+PLACES = (SimPlace("bin", (-0.08, -0.55), (0.30, 0.36), 0.0, 0.06),
+          SimPlace("shelf", (-0.08, 0.55), (0.30, 0.30), 0.10, 0.0))
+PLACE_WALL = 0.008  # wall thickness (m)
+
+
+def _add_places(spec: mujoco.MjSpec, layout: "SimLayout") -> None:
+    """The PLACES as static boxes on the table (objects and the arm collide with them)."""
+    k = layout.scale
+    for pl in PLACES:
+        cx, cy = (-k * pl.centre[0], -k * pl.centre[1])  # world = base yawed by pi
+        ix, iy = k * pl.inner[0], k * pl.inner[1]
+        kw = dict(rgba=[0.35, 0.45, 0.6, 1], friction=[0.8, 0.005, 0.0001], contype=1, conaffinity=1)
+        if pl.floor > 0:
+            spec.worldbody.add_geom(name=f"{pl.name}_top", type=mujoco.mjtGeom.mjGEOM_BOX,
+                                    size=[ix / 2, iy / 2, pl.floor / 2], pos=[cx, cy, pl.floor / 2], **kw)
+        if pl.walls > 0:
+            t, h = PLACE_WALL, pl.walls
+            for n, (sx, sy, px, py) in enumerate(((ix / 2 + t, t / 2, 0, iy / 2 + t / 2), (ix / 2 + t, t / 2, 0, -iy / 2 - t / 2),
+                                                 (t / 2, iy / 2, ix / 2 + t / 2, 0), (t / 2, iy / 2, -ix / 2 - t / 2, 0))):
+                spec.worldbody.add_geom(name=f"{pl.name}_wall{n}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx, sy, h / 2],
+                                        pos=[cx + px, cy + py, pl.floor + h / 2], **kw)
 
 
 @dataclass
@@ -841,6 +882,8 @@ def build_scene(config: SceneConfig) -> Scene:
     _add_table(spec, rng, config, asset_dir, layout)
     _add_lights(spec, rng, config, centre_ws[:3])
     _add_planes(spec, config.planes, asset_dir)
+    if config.places and not config.support:
+        _add_places(spec, layout)
     eye = [-1.45 * k, 0.85 * k, 0.95]
     spec.worldbody.add_camera(name="overview", pos=eye,
                               quat=list(_quat_wxyz(look_at(eye, [-0.45 * k, 0.0, 0.05])[:3, :3] @ _CV_FROM_MJ)),

@@ -14,7 +14,9 @@ from anyokp.types import Instance
 from robot.errors import RobotError
 from robot.geometry.pose import PoseEstimate
 
-POLICIES = ("nearest", "leftmost", "highest-score")
+POLICIES = ("nearest", "leftmost", "highest-score", "all")
+#: The orders a clear-the-table run (`--instance all`) may take the instances in (`clear_order`).
+ORDERS = ("left-to-right", "right-to-left", "nearest")
 
 
 @dataclass
@@ -44,8 +46,9 @@ AT_RADIUS_M = 0.05
 
 
 def parse_policy(text: str | int | tuple) -> str | int | tuple[float, float]:
-    """'nearest' | 'leftmost' | 'highest-score' | a non-negative integer index | 'at:X,Y' (base frame, metres: the
-    instance nearest that point, e.g. one of the survey's printed positions); anything else is a RobotError."""
+    """'nearest' | 'leftmost' | 'highest-score' | 'all' (every instance, `clear_order`) | a non-negative integer
+    index | 'at:X,Y' (base frame, metres: the instance nearest that point, e.g. one of the survey's printed
+    positions); anything else is a RobotError."""
     if isinstance(text, tuple):
         return (float(text[0]), float(text[1]))
     if isinstance(text, (int, np.integer)):
@@ -122,3 +125,23 @@ def select_instance(candidates: list[Candidate], policy: str | int) -> int:
     if policy == "highest-score":
         return max(order, key=lambda i: float(candidates[i].instance.score))
     return min(order, key=lambda i: float(np.linalg.norm(candidates[i].pose.T_camera_object[:3, 3])))
+
+
+def clear_order(candidates: list[Candidate], order: str = "left-to-right") -> list[int]:
+    """Every candidate with a pose, in the order a clear-the-table run picks them (one of ORDERS; `nearest`: to the
+    reference camera first), an instance another lies across (`covered_by`) after the one on it."""
+    if order not in ORDERS:
+        raise RobotError(f"unknown order '{order}': use one of {', '.join(ORDERS)}")
+    idx = left_to_right(candidates)
+    if order == "right-to-left":
+        idx = idx[::-1]
+    elif order == "nearest":
+        idx = sorted(idx, key=lambda i: float(np.linalg.norm(candidates[i].pose.T_camera_object[:3, 3])))
+    out: list[int] = []
+    pending = list(idx)
+    while pending:  # the first whose cover (if any) is already taken
+        i = next((i for i in pending if getattr(candidates[i], "covered_by", None) is None
+                  or not any(candidates[j] is candidates[i].covered_by for j in pending)), pending[0])
+        pending.remove(i)
+        out.append(i)
+    return out

@@ -535,11 +535,28 @@ class Surveyor:
                     partial.append((spot, c, obs.T_base_camera, why))
         return partial, len(obs.candidates)
 
-    def _explained(self, spot: np.ndarray, found: list[Found]) -> bool:
-        """Whether some posed estimate (whole or partial) accounts for a spot: centre within the merge radius, or the
-        spot on its footprint."""
-        return any(np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius
-                   or on_footprint(spot, f.cand.T_base_object, self.size) for f in found)
+    def _explained(self, c: Candidate, T_base_camera: np.ndarray, found: list[Found], max_px: float = 25.0) -> bool:
+        """Whether some posed estimate (whole or partial) accounts for a detection: its own pose, or the detection's
+        keypoints lying within `max_px` (median, at least 2 shared) of that estimate's keypoints projected into the
+        view that saw it (two detections of one object, or a look-alike on it)."""
+        if c.T_base_object is not None:
+            return True
+        ids = [k for k in c.instance.keypoints if k < len(self.card.keypoints_3d)]
+        if len(ids) < 2:
+            return False
+        uv = np.array([c.instance.keypoints[k] for k in ids], float)
+        K = np.asarray(self.camera.K, float)
+        X_obj = np.asarray(self.card.keypoints_3d, float)[ids]
+        T_cb = np.linalg.inv(T_base_camera)
+        for f in found:
+            T = T_cb @ f.cand.T_base_object
+            X = X_obj @ T[:3, :3].T + T[:3, 3]
+            if (X[:, 2] <= 0.05).any():
+                continue
+            proj = np.stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]], axis=1)
+            if float(np.median(np.linalg.norm(proj - uv, axis=1))) < max_px:
+                return True
+        return False
 
     def _posed_by_views(self, found: list[Found]) -> list[Found]:
         """Instances no single view posed, posed by the views' unexplained keypoints together (multiview_pose); one
@@ -695,7 +712,8 @@ class Surveyor:
                      and np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius]
             if whole or any(np.linalg.norm(s[:2] - spot[:2]) < self.radius for s in looked_at):
                 continue
-            if not self.relook_posed and self._explained(spot, found):
+            if not self.relook_posed and self._explained(c, T_bc, found):
+                self.log(f"no re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: a posed estimate explains the detection there")
                 continue
             if len(c.instance.keypoints) < self.relook_min_keypoints:
                 self.log(f"a detection at ({spot[0]:.2f}, {spot[1]:.2f}) m with {len(c.instance.keypoints)} keypoint(s) "

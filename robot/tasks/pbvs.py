@@ -14,6 +14,7 @@ from robot.backends.base import RobotBackend
 from robot.errors import RobotError
 from robot.geometry.footprint import crossing, may_cross, same_instance
 from robot.geometry.frames import look_at, look_down_pose, rot4, rot_z
+from robot.geometry.pose import lean_deg
 from robot.io.cards import ObjectCard
 from robot.motion.controller import Controller, interpolate_pose, pose_error
 
@@ -94,6 +95,12 @@ class PBVSConfig:
     #: over stop_lag_m in free motion in some re-look configurations, which reads as contact), faster than approach
     view_descent_speed: float = 0.08
     linear_accel: float = 0.5
+    #: joint moves holding an object: a UR's moveJ defaults (at 2 rad/s, 4 rad/s^2 a held drill slid 16 mm on the pad)
+    carry_joint_speed: float = 1.05
+    carry_joint_accel: float = 1.4
+    #: the guarded way down to a place, to slow_zone_m above it (then approach_speed), and the lag that stops it there
+    place_descent_speed: float = 0.25
+    place_stop_lag_m: float = 0.015
 
 
 def link_axis(kin, q: np.ndarray, link: str, child: str, start: float, n: int = 8) -> np.ndarray:
@@ -110,6 +117,14 @@ def upper_arm_axis(kin, q: np.ndarray, n: int = 8, start: float = 0.5) -> np.nda
     out: it rises from the shoulder's own height whatever the pose, over the ring about the base that objects keep
     clear of; the elbow half is what comes down on them."""
     return link_axis(kin, q, "upper_arm_link", "forearm_link", start, n)
+
+
+def mean_upright_pose(poses: list[np.ndarray]) -> np.ndarray:
+    """The mean of upright poses: positions averaged, yaws by their circular mean."""
+    yaws = np.array([np.arctan2(T[1, 0], T[0, 0]) for T in poses])
+    T = rot_z(float(np.arctan2(np.sin(yaws).mean(), np.cos(yaws).mean())))
+    T[:3, 3] = np.mean([P[:3, 3] for P in poses], axis=0)
+    return T
 
 
 def box_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -152,6 +167,7 @@ class PBVSPicker:
 
         self.log = log or stderr_log
         self.on_phase: Callable[[str, str], None] = lambda phase, detail="": None  # the live view's phase line
+        self.T_base_tcp_grasp: np.ndarray | None = None  # the TCP when the suction went on (the last grasp)
 
     # --- poses -------------------------------------------------------------------------------------------------
     def view_distance(self) -> float:
@@ -451,9 +467,12 @@ class PBVSPicker:
             if moved <= self.cfg.pose_tol_m and np.degrees(dr) <= self.cfg.grasp_tol_deg:
                 self.log(f"  the grasp point moved {1000 * moved:.1f} mm: close enough")
                 break
+        if len(steps) >= 2 and all(lean_deg(st.T_base_object) < 1.0 for st in steps):
+            T_est = mean_upright_pose([st.T_base_object for st in steps])  # the close looks' noise (a few deg of
+            # yaw each) averaged out
         return T_est, steps
 
-    def grasp_and_lift(self, T_base_object: np.ndarray) -> tuple[bool, float, str]:
+    def grasp_and_lift(self, T_base_object: np.ndarray, lift_to_z: float | None = None) -> tuple[bool, float, str]:
         """Approach along the grasp axis, grasp, lift straight up, hold; returns (held, lift in m, reason). The
         descent stops where the arm meets something (`PBVSConfig.stop_lag_m`), goes on once with a bounded push
         (`nudge_lag_m`), and still more than `blocked_m` short of the grasp with the suction holding nothing, backs
@@ -475,7 +494,9 @@ class PBVSPicker:
         z0 = self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3]
         T_up = T_press.copy()  # straight up from the commanded press pose (also meaningful in a dry run)
         T_up[2, 3] += self.cfg.lift_m
-        self.on_phase("lift", f"{100 * self.cfg.lift_m:.0f} cm")
+        if lift_to_z is not None:  # straight on up to the carry height of a place that follows
+            T_up[2, 3] = max(T_up[2, 3], lift_to_z)
+        self.on_phase("lift", f"{100 * (T_up[2, 3] - T_press[2, 3]):.0f} cm")
         self.move_tcp_linear(T_up, self.cfg.linear_speed)
         self.hold(self.cfg.hold_s)
         lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)
@@ -519,6 +540,7 @@ class PBVSPicker:
             self.move_tcp_guarded(T_press, self.cfg.approach_speed, self.cfg.nudge_lag_m)
         short = short_of_press()
         self.backend.gripper_close()
+        self.T_base_tcp_grasp = self.kin.fk(self.backend.joint_positions(), "tcp")  # where the pad holds it (a place)
         if push and self.cfg.push_m < short <= self.cfg.blocked_m and not self.backend.gripper_grasped():
             # stopped a little short, nothing held: the sim's servos lag past stop_lag_m on some tilted approaches
             # (hammer clutter 51002: 1.0 cm above the face of one lying across another, no contact)
@@ -535,8 +557,13 @@ class PBVSPicker:
                              "where the arm must go (the arm stopped on it and backed off)")
         return T_press, None
 
-    def pick(self, T_base_object: np.ndarray, perceive: Perceive) -> PickOutcome:
-        """Refine the estimate by servoing, then grasp and lift; RobotError for unreachable or lost targets."""
+    def pick(self, T_base_object: np.ndarray, perceive: Perceive, carry: bool = False) -> PickOutcome:
+        """Refine the estimate by servoing, then grasp and lift (with `carry`, on up to the carry height over
+        everything: a place follows); RobotError for unreachable or lost targets."""
         T_est, steps = self.refine(T_base_object, perceive)
-        ok, lifted, reason = self.grasp_and_lift(T_est)
+        lift_to = None
+        if carry and self.cfg.clear_z is not None:
+            T_g = self.grasp_tcp_pose(T_est)
+            lift_to = self.cfg.clear_z + float(T_g[2, 3] - T_est[2, 3])  # the object's bottom at the clearance height
+        ok, lifted, reason = self.grasp_and_lift(T_est, lift_to)
         return PickOutcome(ok, reason, T_est, steps, lifted)

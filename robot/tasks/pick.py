@@ -26,7 +26,7 @@ from robot.io.cards import ObjectCard, load_camera_file, load_card, load_handeye
 from robot.motion.controller import Controller, pose_error
 from robot.motion.kinematics import URKinematics, build_kinematics
 from robot.perception.perceive import Observation, Perception
-from robot.perception.select import Candidate, left_to_right, parse_policy, select_instance
+from robot.perception.select import ORDERS, Candidate, left_to_right, parse_policy, select_instance
 from robot.perception.survey import Surveyor, ToolGeometry, Workspace, lies_across, plan_survey, tool_mask
 from robot.perception.target_track import TrackedTarget
 from robot.tasks.pbvs import PBVSConfig, PBVSPicker, TargetLost
@@ -53,13 +53,22 @@ class Setup:
     elbow_min_z: float | None = None  # base frame: the elbow stays above this (None: PBVSConfig's, for a UR5 on z=0)
     survey_elevations: tuple[float, ...] | None = None  # plan_survey's view elevations (None: its defaults)
     view_candidates: tuple | None = None  # PBVSConfig.view_candidates (None: its defaults)
+    places: dict = field(default_factory=dict)  # robot.tasks.place.Place by name (the sim's bin and shelf)
+    truth_speed: Callable[[], list[float]] | None = None  # sim: each instance's linear speed (m/s), for the summary
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m robot.pick", description=__doc__.splitlines()[0])
     p.add_argument("--object", required=True, help="sim object name (drill, paper_box, ...) or, with rtde, a label")
     p.add_argument("--instance", default="nearest", help="nearest | leftmost | highest-score | INDEX (0 = leftmost) | "
-                   "at:X,Y (the instance nearest that base-frame point, metres)")
+                   "at:X,Y (the instance nearest that base-frame point, metres) | all (clear the table: every "
+                   "instance, in --order; with --place, each put there)")
+    p.add_argument("--place", help="put the picked object down there: X,Y,Z[,YAW] (base frame, metres; YAW in degrees, "
+                   "default the yaw it stood at) or a place's name (the sim has bin and shelf; others from --places)")
+    p.add_argument("--places", metavar="FILE", help="places file (YAML/JSON: places: {NAME: {position: [x, y, z], "
+                   "yaw_deg: Y, area: [ax, ay]}}) for --place NAME")
+    p.add_argument("--order", choices=ORDERS, default="left-to-right", help="--instance all: the order the "
+                   "instances are picked in")
     p.add_argument("--backend", choices=("sim", "rtde"), default="sim")
     add_robot_model_arg(p)
     p.add_argument("--robot-ip", help="rtde: the robot's address")
@@ -147,7 +156,8 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
                  q_obs, world.truth, T_object_view, q_extra, [world.backend.close],
                  workspace=replace(sim_workspace(lay), max_height=SIM_TALLEST_M), tool=sim_tool_geometry(), robot_model=model,
                  elbow_min_z=world.elbow_min_z, survey_elevations=world.survey_elevations(),
-                 view_candidates=world.view_candidates(T_object_view, float(card.size[2])))
+                 view_candidates=world.view_candidates(T_object_view, float(card.size[2])), places=world.places(),
+                 truth_speed=world.speeds)
 
 
 def load_card_prototypes(path: str, okp) -> tuple[ObjectCard, "Prototypes"]:
@@ -283,9 +293,13 @@ class PickRun:
     """One episode on a prepared Setup; returns the JSON summary."""
 
     def __init__(self, setup: Setup, policy: str | int, max_servo: int = 3, log: Callable[[str], None] | None = None,
-                 video=None, dry_run: bool = False, live=None, recording=None) -> None:
+                 video=None, dry_run: bool = False, live=None, recording=None, place=None,
+                 order: str = "left-to-right") -> None:
         self.s = setup
         self.policy = parse_policy(policy)
+        self.place = place  # robot.tasks.place.Place: where each picked object is put (None: held up)
+        self.order = order  # a clear-the-table run's order (robot.perception.select.ORDERS)
+        self._place_T: np.ndarray | None = None
         from anyokp.cli_io import log as stderr_log
 
         self.log = log or stderr_log
@@ -497,6 +511,8 @@ class PickRun:
                 raise RobotError(f"no instance of '{self.s.card.name}' found: nothing to pick")
             picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
             picker.on_phase = self.phase
+            if self.policy == "all":
+                return self._finish(self._clear(summary, cands, picker, truth0), t_wall, t_sim0)
             remaining = list(cands)
             while True:
                 idx = select_instance(remaining, self.policy)
@@ -518,7 +534,8 @@ class PickRun:
                 if may_cross(self.s.card) and self.table_z is not None:  # the servo fits its target as the survey
                     perc.lean = "require" if lies_across(chosen_T, self.table_z) else "never"  # saw it
                 try:
-                    outcome = picker.pick(chosen_T, TrackedTarget(self.observe, perc, log=self.log))
+                    outcome = picker.pick(chosen_T, TrackedTarget(self.observe, perc, log=self.log),
+                                          carry=self.place is not None)
                     break
                 except TargetLost as e:
                     if isinstance(self.policy, (int, tuple)) or len(remaining) == 1:
@@ -536,6 +553,11 @@ class PickRun:
             summary["success"] = outcome.success
             if not outcome.success:
                 summary["reason"] = outcome.reason
+            elif self.place is not None:
+                summary["place"] = self._place_held(picker, outcome.T_base_object, 0)
+                if not summary["place"]["placed"]:
+                    summary["success"] = False
+                    summary["reason"] = summary["place"]["reason"]
         except RobotError as e:
             summary["reason"] = str(e)
             self.log(f"pick failed: {e}")
@@ -546,8 +568,14 @@ class PickRun:
                 summary["reason"] = "dry run: the whole pick was planned and printed, nothing moved"
         if truth0 is not None:
             self._ground_truth(summary, truth0, outcome.T_base_object if outcome is not None else chosen_T)
+            if "place" in summary:
+                self._place_truth(summary, summary["place"], summary["ground_truth"].get("chosen_instance"), truth0)
         if not summary["success"] and not self.dry_run:
             self._safe_retreat()
+        return self._finish(summary, t_wall, t_sim0)
+
+    def _finish(self, summary: dict, t_wall: float, t_sim0: float) -> dict:
+        """The summary's closing fields: detections, where the arm ended, robot and wall time."""
         self.phase("done", "picked" if summary["success"] else summary.get("reason", "not picked"))
         summary["detections"] = self.n_detect
         q_end = self.s.backend.joint_positions()
@@ -555,6 +583,121 @@ class PickRun:
         summary["sim_time_s" if self.s.truth else "robot_time_s"] = round(self.s.backend.time() - t_sim0, 3)
         summary["times_s"] = {k: round(v, 3) for k, v in self.times.items()}
         summary["wall_time_s"] = round(time.perf_counter() - t_wall, 3)
+        return summary
+
+    def check_place(self) -> None:
+        """Refuse the run's place (RobotError: exit 2, before anything moves) when the arm cannot put the object
+        there (robot.tasks.place.check_place)."""
+        if self.place is not None:
+            from robot.tasks.place import check_place
+
+            check_place(PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log), self.place,
+                        self.s.card)
+
+    def _place_held(self, picker: PBVSPicker, T_est: np.ndarray, k: int) -> dict:
+        """Put the object just picked (estimated at T_est) at the k-th spot of the run's place; when the way there
+        fails, put it back where it stood. The place's JSON."""
+        from robot.tasks.place import Placer, yaw_of
+
+        self.phase("place", self.place.name)
+        spots = self.place.slots(self.s.card.size)
+        if k >= len(spots):
+            return {"placed": False, "place": self.place.name, "reason": f"the place '{self.place.name}' is full "
+                    f"({len(spots)} object(s) of this size): nothing more fits there"}
+        T_obj = self.place.pose(yaw_of(T_est), spots[k])
+        T_tcp_object = np.linalg.inv(picker.T_base_tcp_grasp) @ T_est
+        placer = Placer(picker, self.log)
+        res = placer.place(T_obj, T_tcp_object)
+        self._place_T = T_obj
+        out = {"placed": res.placed, "place": self.place.name, "spot": k, "pose_base": _pose_json(T_obj)}
+        if not res.placed:
+            out["reason"] = res.reason
+            self.log(f"place failed: {res.reason}; putting the object back where it stood")
+            out["put_back"] = placer.place(T_est, T_tcp_object).placed
+        return out
+
+    #: A placed object counts (sim ground truth) when it rests this close to the place pose (m, deg) and upright.
+    PLACE_TOL_M, PLACE_TOL_DEG = 0.02, 10.0
+
+    def _place_truth(self, summary: dict, place: dict, i: int | None, truth0) -> None:
+        """Sim only: where the placed instance came to rest against the place pose (position, yaw, lean, speed);
+        outside the tolerances the pick is no success."""
+        if i is None or not place.get("placed"):
+            return
+        T = self.s.truth()[i][0]
+        T_goal = self._place_T
+        dm = float(np.linalg.norm(T[:3, 3] - T_goal[:3, 3]))
+        dyaw = float(np.degrees(abs((np.arctan2(T[1, 0], T[0, 0]) - np.arctan2(T_goal[1, 0], T_goal[0, 0]) + np.pi)
+                                    % (2 * np.pi) - np.pi)))
+        lean = float(lean_deg(T))
+        speed = float(self.s.truth_speed()[i]) if self.s.truth_speed is not None else 0.0
+        ok = dm <= self.PLACE_TOL_M and dyaw <= self.PLACE_TOL_DEG and lean <= self.PLACE_TOL_DEG and speed < 0.01
+        place["ground_truth"] = {"error_mm": round(1000 * dm, 1), "yaw_error_deg": round(dyaw, 1),
+                                 "lean_deg": round(lean, 1), "speed_m_s": round(speed, 4), "ok": ok}
+        if not ok and summary.get("success"):
+            summary["success"] = False
+            summary["reason"] = (f"ground truth: the object came to rest {1000 * dm:.0f} mm, {dyaw:.0f} deg (yaw) from "
+                                 f"the place, leaning {lean:.0f} deg" + (", still moving" if speed >= 0.01 else ""))
+
+    def _clear(self, summary: dict, cands: list[Candidate], picker: PBVSPicker, truth0) -> dict:
+        """`--instance all`: pick (and place) every instance in the run's order from the one survey; each pick's
+        servo looks refresh its target's estimate. A failed pick is reported and the run goes on."""
+        from robot.perception.select import clear_order
+
+        b = self.s.backend
+        ltr = left_to_right(cands)
+        seq = clear_order(cands, self.order)
+        summary["order"] = self.order
+        self.log(f"clearing the table: {len(seq)} instance(s), {self.order}")
+        picks, placed = [], 0
+        perc = self.s.perception
+        for n, j in enumerate(seq):
+            c = cands[j]
+            t0, times0 = b.time(), dict(self.times)
+            truth_b = self.s.truth() if self.s.truth else None
+            rec: dict = {"pick": n, "left_to_right_index": ltr.index(j), "pose_base": _pose_json(c.T_base_object),
+                         "success": False}
+            self.log(f"pick {n + 1}/{len(seq)}: instance [{ltr.index(j)}], {_fmt_pose(c.T_base_object)}")
+            T_est = c.T_base_object
+            if may_cross(self.s.card) and self.table_z is not None:
+                perc.lean = "require" if lies_across(c.T_base_object, self.table_z) else "never"
+            try:
+                outcome = picker.pick(c.T_base_object, TrackedTarget(self.observe, perc, log=self.log),
+                                      carry=self.place is not None)
+                T_est = outcome.T_base_object
+                rec.update(servo_iterations=len(outcome.steps), estimate_base=_pose_json(T_est),
+                           lifted_m=round(outcome.lifted_m, 4), success=outcome.success)
+                if not outcome.success:
+                    rec["reason"] = outcome.reason
+                elif self.place is not None:
+                    rec["place"] = self._place_held(picker, T_est, placed)
+                    if rec["place"]["placed"]:
+                        placed += 1
+                    else:
+                        rec["success"], rec["reason"] = False, rec["place"]["reason"]
+            except RobotError as e:
+                rec["reason"] = str(e)
+            finally:
+                perc.lean = "auto"
+            if truth_b is not None:
+                self._ground_truth(rec, truth_b, T_est)
+                if "place" in rec:
+                    self._place_truth(rec, rec["place"], rec["ground_truth"].get("chosen_instance"), truth_b)
+            if not rec["success"]:
+                self.log(f"pick {n + 1} failed: {rec.get('reason', '')}; going on with the others")
+                if not self.dry_run:
+                    self._safe_retreat()
+            rec["robot_time_s"] = round(b.time() - t0, 3)
+            if n == 0:
+                rec["with_survey_s"] = round(b.time() - t0 + times0.get("survey", 0.0), 3)
+            rec["times_s"] = {k: round(v - times0.get(k, 0.0), 3) for k, v in self.times.items()
+                              if v - times0.get(k, 0.0) > 1e-6}
+            picks.append(rec)
+        summary["picks"] = picks
+        summary["picked"] = sum(p["success"] for p in picks)
+        summary["success"] = bool(picks) and all(p["success"] for p in picks)
+        if not summary["success"]:
+            summary["reason"] = f"{len(picks) - summary['picked']} of {len(picks)} pick(s) failed"
         return summary
 
     def _index_warning(self, T_chosen: np.ndarray, res) -> str | None:
@@ -600,7 +743,7 @@ class PickRun:
                        "chosen_lift_m": round(float(truth1[i][0][2, 3] - truth0[i][0][2, 3]), 4)})
             others = [float(np.linalg.norm(truth1[j][0][:3, 3] - truth0[j][0][:3, 3]))
                       for j in range(len(truth0)) if j != i]
-            if summary["success"] and gt["chosen_lift_m"] < 0.10:
+            if summary["success"] and gt["chosen_lift_m"] < 0.10 and "place" not in summary:  # a placed one: _place_truth
                 summary["success"] = False
                 summary["reason"] = f"ground truth: the chosen instance rose only {100 * gt['chosen_lift_m']:.1f} cm"
         else:
@@ -666,6 +809,19 @@ def main(argv: list[str] | None = None) -> int:
         if args.backend == "rtde":
             check_rtde_args(args)
         check_input_files(args)
+        places = {}
+        if args.places:
+            from robot.tasks.place import load_places
+
+            places = load_places(args.places)
+        if args.place:
+            from robot.tasks.place import parse_place
+
+            try:
+                parse_place(args.place, places)
+            except RobotError:
+                if args.backend == "rtde" or "," in args.place:
+                    raise  # a malformed pose, or a name no file gives (the sim's own are known once it is built)
         if args.video:
             from robot.io.video import VideoRecorder
 
@@ -686,7 +842,14 @@ def main(argv: list[str] | None = None) -> int:
             setup = setup_sim(args, okp, log, frame_hook=(lambda rgb: [h(rgb) for h in hooks]) if hooks else None)
         else:
             setup = setup_rtde(args, okp, log)
-        summary = PickRun(setup, args.instance, args.max_servo, log, video, args.dry_run, live, recording).run()
+        place = None
+        if args.place:
+            from robot.tasks.place import parse_place
+
+            place = parse_place(args.place, {**setup.places, **places})
+        run = PickRun(setup, args.instance, args.max_servo, log, video, args.dry_run, live, recording, place, args.order)
+        run.check_place()
+        summary = run.run()
     except (RobotError, AnyOKPError) as e:
         from robot.backends.rtde import RobotConnectError
 

@@ -159,7 +159,8 @@ class SimWorld:
         try:
             self.layout = sim_layout(robot_model)
             self.scene = build_scene(SceneConfig(object=scene_object, n_instances=n_instances, seed=seed,
-                                                 distractors=distractors, clutter=clutter, robot_model=robot_model))
+                                                 distractors=distractors, clutter=clutter, robot_model=robot_model,
+                                                 places=True))
         except AnyOKPError as e:
             raise RobotError(str(e)) from None
         self.scene.settle()
@@ -239,6 +240,21 @@ class SimWorld:
                              f"m at {elevations[0]:.0f}-{elevations[-1]:.0f} deg): the camera mount or the object does "
                              "not suit this arm")
         return out
+
+    def places(self) -> dict:
+        """The scene's places (sim_scenes.scene.PLACES: `bin`, `shelf`) as robot.tasks.place Places, base frame:
+        on the floor of each, its inner area less 2 cm a side."""
+        from robot.tasks.place import Place
+        from sim_scenes.scene import PLACES
+
+        k, z = self.layout.scale, self.layout.table_z
+        return {p.name: Place(p.name, np.array([k * p.centre[0], k * p.centre[1], z + p.floor]), p.yaw_deg,
+                              (k * p.inner[0] - 0.04, k * p.inner[1] - 0.04)) for p in PLACES}
+
+    def speeds(self) -> list[float]:
+        """Ground truth: each instance's linear speed (m/s)."""
+        sc = self.scene
+        return [float(np.linalg.norm(sc.data.qvel[sc._free_dadr[i]:sc._free_dadr[i] + 3])) for i in range(len(sc.instances))]
 
     def truth(self) -> list[tuple[np.ndarray, bool]]:
         """Ground truth: (pose in base, is_target) of every instance."""

@@ -1,0 +1,232 @@
+"""Putting a held object down: where (`--place X,Y,Z[,YAW]` or a name from a places file), whether the arm can get
+there (checked before anything moves), and the motion: up to the carry height, across, down under the guard,
+released, back up.
+
+A place is where the object's frame origin (the bottom centre of a sim object or an onboarded one) comes to rest, in
+the base frame, with the object upright; its yaw is the place's (degrees) or, when it names none, the one the object
+stood at. A place with an `area` takes several objects (a clear-the-table run) side by side in a grid.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from robot.errors import RobotError
+from robot.geometry.frames import rot_z
+from robot.io.cards import read_mapping
+
+#: Gap between two objects set down side by side at one place (m).
+PLACE_GAP_M = 0.03
+#: The object is let go this far above the place (m): released, it drops that far.
+RELEASE_ABOVE_M = 0.002
+
+
+@dataclass
+class Place:
+    """Where a held object is put: base-frame position of its frame origin at rest, its yaw (deg; None: as it
+    stood), and optionally the area (along the place's x, along its y; m) that several objects share."""
+
+    name: str
+    position: np.ndarray
+    yaw_deg: float | None = None
+    area: tuple[float, float] | None = None
+
+    def describe(self) -> str:
+        p = self.position
+        return (f"'{self.name}' ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m"
+                + (f", yaw {self.yaw_deg:.0f} deg" if self.yaw_deg is not None else ""))
+
+    def slots(self, size: np.ndarray) -> list[np.ndarray]:
+        """Base-frame offsets from `position` of the spots for successive objects of footprint size[:2]: with an
+        area, a grid (rows along the place's x, columns along its y) centred on the position, as many as fit; without
+        one, the position only."""
+        if self.area is None:
+            return [np.zeros(3)]
+        px, py = float(size[0]) + PLACE_GAP_M, float(size[1]) + PLACE_GAP_M
+        rows = max(1, int((self.area[0] + PLACE_GAP_M) // px))
+        cols = max(1, int((self.area[1] + PLACE_GAP_M) // py))
+        R = rot_z(math.radians(self.yaw_deg or 0.0))[:3, :3]
+        out = []
+        for r in range(rows):
+            for c in range(cols):
+                local = np.array([(r - (rows - 1) / 2) * px, (c - (cols - 1) / 2) * py, 0.0])
+                out.append(R @ local)
+        return out
+
+    def pose(self, yaw_rad: float, slot: np.ndarray | None = None) -> np.ndarray:
+        """The object's pose at rest there (upright), at `yaw_rad` unless the place names its own yaw."""
+        T = rot_z(math.radians(self.yaw_deg) if self.yaw_deg is not None else yaw_rad)
+        T[:3, 3] = self.position + (np.zeros(3) if slot is None else slot)
+        return T
+
+
+def _vector(v, n: int, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(v, float).ravel()
+    except (TypeError, ValueError):
+        a = np.zeros(0)
+    if a.shape != (n,) or not np.isfinite(a).all():
+        raise RobotError(f"{what}: give {n} finite numbers")
+    return a
+
+
+def load_places(path: str | Path) -> dict[str, Place]:
+    """A places file: `places: {NAME: {position: [x, y, z], yaw_deg: Y, area: [ax, ay]}}` (base frame, metres and
+    degrees; yaw_deg and area optional); a malformed one is a one-line RobotError naming the field."""
+    data = read_mapping(Path(path), "places file")
+    places = data.get("places")
+    if not isinstance(places, dict) or not places:
+        raise RobotError(f"places file '{path}': needs a mapping 'places' of NAME: {{position: [x, y, z]}}")
+    out = {}
+    for name, d in places.items():
+        where = f"places file '{path}', place '{name}'"
+        if not isinstance(d, dict) or "position" not in d:
+            raise RobotError(f"{where}: needs position: [x, y, z] (base frame, metres)")
+        unknown = set(d) - {"position", "yaw_deg", "area"}
+        if unknown:
+            raise RobotError(f"{where}: unknown key(s) {sorted(unknown)}: use position, yaw_deg, area")
+        yaw = d.get("yaw_deg")
+        if yaw is not None:
+            yaw = float(_vector([yaw], 1, f"{where} yaw_deg")[0])
+        area = d.get("area")
+        if area is not None:
+            area = tuple(float(a) for a in _vector(area, 2, f"{where} area"))
+            if min(area) <= 0:
+                raise RobotError(f"{where} area: both extents must be positive metres")
+        out[str(name)] = Place(str(name), _vector(d["position"], 3, f"{where} position"), yaw, area)
+    return out
+
+
+def parse_place(text: str, places: dict[str, Place]) -> Place:
+    """'X,Y,Z[,YAW]' (base frame, metres, degrees) or the name of a known place -> Place; else a one-line RobotError."""
+    if text in places:
+        return places[text]
+    parts = text.split(",")
+    try:
+        v = [float(t) for t in parts]
+    except ValueError:
+        v = []
+    if len(v) not in (3, 4) or not np.isfinite(v).all():
+        known = f" or one of the places {', '.join(sorted(places))}" if places else " (or a name with --places FILE)"
+        raise RobotError(f"--place '{text}': give X,Y,Z[,YAW] in the base frame (metres, degrees){known}")
+    return Place("pose", np.array(v[:3]), v[3] if len(v) == 4 else None)
+
+
+@dataclass
+class PlaceResult:
+    """What the place did: whether the object was let go at the place, the object pose asked for, why not."""
+
+    placed: bool
+    T_place_object: np.ndarray
+    reason: str = ""
+    released: bool = False  # the suction was switched off (at the place or where the way down stopped)
+
+
+def yaw_of(T: np.ndarray) -> float:
+    """Yaw (rad) of a pose's x axis about base z."""
+    return float(math.atan2(T[1, 0], T[0, 0]))
+
+
+class Placer:
+    """The place motion on a PBVSPicker's primitives (its IK, clearance crossing and guarded lines): carry, cross,
+    lower under the guard, release, rise. `clear_z` is the pick's clearance height (PBVSConfig.clear_z)."""
+
+    def __init__(self, picker, log: Callable[[str], None] = lambda s: None) -> None:
+        self.p = picker
+        self.cfg = picker.cfg
+        self.kin = picker.kin
+        self.log = log
+
+    def carry_z(self, T_tcp_object: np.ndarray) -> float:
+        """TCP height at which the held object's bottom keeps the clearance height: clear_z plus how far the object
+        hangs below the TCP."""
+        hang = float(T_tcp_object[2, 3])  # the object's origin (its bottom) along the TCP's z, which points down
+        return float(self.cfg.clear_z or 0.0) + max(0.0, hang)
+
+    def tcp_goal(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> np.ndarray:
+        """The TCP pose that puts the held object at T_place_object (RELEASE_ABOVE_M above it)."""
+        T = T_place_object @ np.linalg.inv(T_tcp_object)
+        T[2, 3] += RELEASE_ABOVE_M
+        return T
+
+    def reachable(self, T_tcp: np.ndarray, q_seed: np.ndarray | None = None) -> np.ndarray | None:
+        """Joints putting the TCP at T_tcp with the arm clear (the elbow rule), or None."""
+        q0 = self.p.canonical_q(T_tcp[:3, 3]) if q_seed is None else q_seed
+        res = self.p.ctrl.solve_ik(q0, T_tcp, "tcp", q_posture=self.p.canonical_q(T_tcp[:3, 3]), max_steps=400)
+        return res.q if res.converged and self.p.arm_clear(res.q) else None
+
+    def place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> PlaceResult:
+        """Carry the held object over T_place_object, lower it under the guard, release it, rise."""
+        b, cfg = self.p.backend, self.cfg
+        T_goal = self.tcp_goal(T_place_object, T_tcp_object)
+        z_carry = max(self.carry_z(T_tcp_object), float(T_goal[2, 3]) + cfg.pregrasp_m)
+        T_over = T_goal.copy()
+        T_over[2, 3] = z_carry
+        q_over = self.reachable(T_over)
+        if q_over is None or self.reachable(T_goal, q_over) is None:
+            return PlaceResult(False, T_place_object, "the place is out of the arm's reach with the object as it is "
+                                                      "held")
+        T_now = self.kin.fk(b.joint_positions(), "tcp")
+        if T_now[2, 3] < z_carry - 1e-3:  # straight up first: the held object hangs below the tool
+            T_up = T_now.copy()
+            T_up[2, 3] = z_carry
+            self.p.move_tcp_linear(T_up, cfg.linear_speed)
+        q_near = self.reachable(T_over, b.joint_positions())  # from up here: the nearer solution, when it converges
+        q_over = q_over if q_near is None else q_near
+        T_over_tool0 = T_over @ np.linalg.inv(self.kin.frame_offset("tcp"))
+        self.p._cross(q_over, T_over_tool0, z_carry, cfg.carry_joint_speed, cfg.carry_joint_accel)
+        T_slow = T_goal.copy()
+        T_slow[2, 3] += cfg.slow_zone_m
+        arrived = (self.p.move_tcp_guarded(T_slow, cfg.place_descent_speed, cfg.place_stop_lag_m)
+                   if T_over[2, 3] > T_slow[2, 3] else True)
+        if arrived:
+            self.p.move_tcp_guarded(T_goal, cfg.approach_speed)
+        short = float(self.kin.fk(b.joint_positions(), "tcp")[2, 3] - T_goal[2, 3])
+        if short > cfg.blocked_m:
+            self.log(f"the way down to the place met something {100 * short:.1f} cm above it: back up, still holding")
+            self.p.move_tcp_linear(T_over, cfg.linear_speed)
+            return PlaceResult(False, T_place_object, f"the way down to the place is blocked {100 * short:.1f} cm "
+                                                      "above it: something stands there")
+        b.gripper_open()
+        T_up = self.kin.fk(b.joint_positions(), "tcp")
+        T_up[2, 3] += cfg.pregrasp_m
+        self.p.move_tcp_linear(T_up, cfg.linear_speed)
+        return PlaceResult(True, T_place_object, released=True)
+
+
+def check_place(picker, place: Place, card, slots: int = 1) -> None:
+    """Refuse (RobotError, before anything moves) a place the arm cannot put this object at: the TCP over its first
+    `slots` spots at the card's grasp, for some grasp yaw (suction: free about the approach axis), at the place and
+    at the carry height above it."""
+    placer = Placer(picker)
+    T_grasp = np.asarray(card.grasp_pose, float)
+    size = np.asarray(card.size, float)
+    spots = place.slots(size)
+    if len(spots) < slots:
+        raise RobotError(f"the place {place.describe()} holds {len(spots)} object(s) of this size, not {slots}: give a "
+                         "larger area or another place")
+    yaws = [0.0] if place.yaw_deg is not None else [k * math.pi / 4 for k in range(8)]
+    for i, slot in enumerate(spots[:slots]):
+        ok = False
+        for yaw in yaws:
+            T_obj = place.pose(yaw, slot)
+            for phi in np.radians(np.arange(0, 360, 45)):
+                T_tcp_object = np.linalg.inv(T_grasp @ rot_z(phi))
+                T_goal = placer.tcp_goal(T_obj, T_tcp_object)
+                T_over = T_goal.copy()
+                T_over[2, 3] = max(placer.carry_z(T_tcp_object), T_goal[2, 3] + picker.cfg.pregrasp_m)
+                q = placer.reachable(T_over)
+                if q is not None and placer.reachable(T_goal, q) is not None:
+                    ok = True
+                    break
+            if ok:
+                break
+        if not ok:
+            p = place.position + slot
+            raise RobotError(f"the place {place.describe()} is out of the arm's reach for this object"
+                             + (f" (spot {i + 1}, at ({p[0]:.3f}, {p[1]:.3f}) m)" if i else "")
+                             + ": choose a place nearer the robot")
