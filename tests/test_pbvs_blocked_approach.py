@@ -115,7 +115,7 @@ def test_a_blocked_descent_tries_the_cards_alternatives_farthest_from_the_base_f
     held, lifted, reason = picker.grasp_and_lift(object_at(0.45, 0.1))
     assert held and lifted > 0.1 and reason == ""
     kinds = [k for k, _ in arm.log]
-    assert kinds.count("guarded") == 3  # stopped, pushed once, then the alternative's single descent
+    assert kinds.count("guarded") == 4  # stopped, pushed once, then the alternative's descent (fast, then slow)
     assert any("alternative 1 of 2, 6.0 cm" in m for m in logs)
     np.testing.assert_allclose(kin.fk(arm.q, "tcp")[:2, 3], [0.51, 0.1], atol=2e-3)
 
@@ -132,12 +132,13 @@ def test_when_every_grasp_is_blocked_the_pick_backs_off_with_the_reason(kin_ctrl
 
 
 class LagStopArm(StopArm):
-    """The first guarded descent stops 1 cm above the press pose with nothing touched (the sim's servos lagging
-    past the stop threshold on a tilted approach); later ones get down."""
+    """The first guarded descent that goes below stop_z stops 1 cm above the press pose with nothing touched (the
+    sim's servos lagging past the stop threshold on a tilted approach); later ones get down."""
 
     def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
         reached = super().move_linear_guarded(T, speed, accel, stop_lag_m)
-        self.stop_z = None
+        if not reached:
+            self.stop_z = None
         return reached
 
 
@@ -149,5 +150,5 @@ def test_a_descent_stopped_a_little_short_with_nothing_held_goes_on_once(kin_ctr
     picker = PBVSPicker(arm, ctrl, card(), PBVSConfig(free_yaw=False), log=logs.append)
     held, lifted, reason = picker.grasp_and_lift(object_at(0.45, 0.1))
     assert held and lifted > 0.1 and reason == ""
-    assert [k for k, _ in arm.log].count("guarded") == 2
+    assert [k for k, _ in arm.log].count("guarded") == 3  # fast to the slow zone, slow (stopped short), once more
     assert any("stopped 1.0 cm short of the grasp with nothing held: going on with a bounded push" in m for m in logs)

@@ -95,7 +95,8 @@ class PBVSConfig:
     #: over stop_lag_m in free motion in some re-look configurations, which reads as contact), faster than approach
     view_descent_speed: float = 0.08
     linear_accel: float = 0.5
-    #: joint moves holding an object: a UR's moveJ defaults (at 2 rad/s, 4 rad/s^2 a held drill slid 16 mm on the pad)
+    #: joint moves holding an object: URScript's moveJ defaults (measured in sim, a held drill slid on the pad 16 mm
+    #: at 2 rad/s, 4 rad/s^2; 9-11 mm at these; 8 mm at 0.8 rad/s, 0.8 rad/s^2, taking 1 s longer: it creeps in time)
     carry_joint_speed: float = 1.05
     carry_joint_accel: float = 1.4
     #: the guarded way down to a place, to slow_zone_m above it (then approach_speed), and the lag that stops it there

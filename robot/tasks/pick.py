@@ -365,13 +365,18 @@ class PickRun:
             self.recording.observation(obs)
         return obs
 
-    def phase(self, name: str, detail: str = "") -> None:
-        """Tell the live view (--serve) and the recording what the pick is doing now; robot time is summed per
-        phase (`times_s` in the summary)."""
+    def _flush_phase(self) -> None:
+        """Add the robot time since the last phase change to the current phase's total."""
         t = self.s.backend.time()
         if self._phase is not None:
             self.times[self._phase] = self.times.get(self._phase, 0.0) + t - self._phase_t0
-        self._phase, self._phase_t0 = name, t
+        self._phase_t0 = t
+
+    def phase(self, name: str, detail: str = "") -> None:
+        """Tell the live view (--serve) and the recording what the pick is doing now; robot time is summed per
+        phase (`times_s` in the summary)."""
+        self._flush_phase()
+        self._phase = name
         if self.live is not None:
             self.live.set_phase(name, detail)
         if self.recording is not None:
@@ -478,6 +483,7 @@ class PickRun:
 
     def run(self) -> dict:
         t_wall, t_sim0 = time.perf_counter(), self.s.backend.time()
+        self._t_run0 = t_sim0
         truth0 = self.s.truth() if self.s.truth else None
         summary: dict = {"success": False, "object": self.s.card.name, "policy": self.policy,
                          "dry_run": self.dry_run}
@@ -580,8 +586,9 @@ class PickRun:
         summary["detections"] = self.n_detect
         q_end = self.s.backend.joint_positions()
         summary["arm_at_observation"] = bool(np.abs(q_end - self.s.observe_joints[0]).max() < 0.01)
+        self._flush_phase()
         summary["sim_time_s" if self.s.truth else "robot_time_s"] = round(self.s.backend.time() - t_sim0, 3)
-        summary["times_s"] = {k: round(v, 3) for k, v in self.times.items()}
+        summary["times_s"] = {k: round(v, 3) for k, v in self.times.items() if v > 1e-6}
         summary["wall_time_s"] = round(time.perf_counter() - t_wall, 3)
         return summary
 
@@ -653,6 +660,7 @@ class PickRun:
         perc = self.s.perception
         for n, j in enumerate(seq):
             c = cands[j]
+            self._flush_phase()
             t0, times0 = b.time(), dict(self.times)
             truth_b = self.s.truth() if self.s.truth else None
             rec: dict = {"pick": n, "left_to_right_index": ltr.index(j), "pose_base": _pose_json(c.T_base_object),
@@ -679,17 +687,19 @@ class PickRun:
                 rec["reason"] = str(e)
             finally:
                 perc.lean = "auto"
+            robot_ok = rec["success"]
             if truth_b is not None:
                 self._ground_truth(rec, truth_b, T_est)
                 if "place" in rec:
                     self._place_truth(rec, rec["place"], rec["ground_truth"].get("chosen_instance"), truth_b)
             if not rec["success"]:
                 self.log(f"pick {n + 1} failed: {rec.get('reason', '')}; going on with the others")
-                if not self.dry_run:
+                if not robot_ok and not self.dry_run:  # (a ground-truth verdict leaves the arm where it is)
                     self._safe_retreat()
+            self._flush_phase()
             rec["robot_time_s"] = round(b.time() - t0, 3)
-            if n == 0:
-                rec["with_survey_s"] = round(b.time() - t0 + times0.get("survey", 0.0), 3)
+            if n == 0:  # the first pick's time counts the survey before it
+                rec["with_survey_s"] = round(b.time() - self._t_run0, 3)
             rec["times_s"] = {k: round(v - times0.get(k, 0.0), 3) for k, v in self.times.items()
                               if v - times0.get(k, 0.0) > 1e-6}
             picks.append(rec)

@@ -1,0 +1,177 @@
+"""Pick and place, clear the table, the survey's re-look budget: known answers without rendering, and the command's
+refusals (exit 2, one line, before anything is built or moved)."""
+import math
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from anyokp.types import Instance
+from robot.backends.base import CameraInfo
+from robot.errors import RobotError
+from robot.geometry.frames import look_at, rot_z
+from robot.geometry.pose import PoseEstimate
+from robot.perception.select import Candidate, clear_order, parse_policy
+from robot.perception.survey import Surveyor, unwrap_joints
+from robot.tasks.pbvs import mean_upright_pose
+from robot.tasks.place import Place, Placer, load_places, parse_place
+
+CAM = CameraInfo(640, 480, np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]), np.zeros(5))
+
+
+def test_place_from_a_pose_or_a_name():
+    bin_ = Place("bin", np.array([0.1, -0.5, 0.0]), 0.0, (0.26, 0.32))
+    p = parse_place("0.4,0.1,0.02,90", {"bin": bin_})
+    assert np.allclose(p.position, [0.4, 0.1, 0.02]) and p.yaw_deg == 90.0 and p.area is None
+    assert parse_place("0.4,0.1,0.02", {}).yaw_deg is None
+    assert parse_place("bin", {"bin": bin_}) is bin_
+    for bad in ("0.4,0.1", "a,b,c", "0.4,0.1,nan", "cupboard"):
+        with pytest.raises(RobotError, match="--place"):
+            parse_place(bad, {"bin": bin_})
+
+
+def test_place_pose_keeps_the_yaw_it_stood_at_unless_the_place_names_one():
+    free = Place("pose", np.array([0.4, 0.1, 0.02]))
+    T = free.pose(math.radians(30))
+    assert np.allclose(T[:3, 3], [0.4, 0.1, 0.02]) and math.isclose(math.atan2(T[1, 0], T[0, 0]), math.radians(30))
+    assert np.allclose(T[:3, 2], [0, 0, 1])  # upright
+    T = Place("p", np.zeros(3), 90.0).pose(math.radians(30))
+    assert math.isclose(math.atan2(T[1, 0], T[0, 0]), math.pi / 2)
+
+
+def test_an_area_takes_objects_side_by_side_in_a_grid():
+    bin_ = Place("bin", np.array([0.0, -0.5, 0.0]), 0.0, (0.26, 0.32))
+    spots = bin_.slots(np.array([0.226, 0.076, 0.2]))  # drills: one row along x, three along y
+    assert len(spots) == 3
+    assert np.allclose([s[1] for s in spots], [-0.106, 0.0, 0.106]) and np.allclose([s[0] for s in spots], 0.0)
+    turned = Place("bin", np.zeros(3), 90.0, (0.26, 0.32)).slots(np.array([0.226, 0.076, 0.2]))
+    assert np.allclose([s[0] for s in turned], [0.106, 0.0, -0.106], atol=1e-9)  # the grid turns with the place
+    assert len(Place("p", np.zeros(3)).slots(np.array([0.2, 0.1, 0.1]))) == 1
+
+
+def test_places_file(tmp_path):
+    f = tmp_path / "places.yaml"
+    f.write_text("places:\n  tray: {position: [0.3, -0.4, 0.01], yaw_deg: 45, area: [0.3, 0.2]}\n"
+                 "  shelf: {position: [0.3, 0.4, 0.1]}\n")
+    places = load_places(f)
+    assert places["tray"].yaw_deg == 45.0 and places["tray"].area == (0.3, 0.2)
+    assert places["shelf"].yaw_deg is None and np.allclose(places["shelf"].position, [0.3, 0.4, 0.1])
+    for text, field in (("places:\n  a: {position: [1, 2]}\n", "position"),
+                        ("places:\n  a: {position: [1, 2, 3], yaw: 3}\n", "unknown key"),
+                        ("places:\n  a: {position: [1, 2, 3], area: [0.1, -1]}\n", "area"),
+                        ("nothing: 1\n", "places")):
+        f.write_text(text)
+        with pytest.raises(RobotError, match=field):
+            load_places(f)
+
+
+def test_the_carry_height_lifts_the_held_object_over_the_clearance_height():
+    """The TCP carries a 22 cm tall drill held at its top so that its bottom keeps clear_z; the TCP goal puts the
+    object's frame at the place, let go 2 mm above it."""
+    picker = SimpleNamespace(cfg=SimpleNamespace(clear_z=0.28), kin=None)
+    G = np.diag([1.0, -1.0, -1.0, 1.0])
+    G[:3, 3] = [-0.035, 0.0, 0.217]  # the drill card's grasp: the TCP in the object frame, z down into it
+    T_tcp_object = np.linalg.inv(G)
+    placer = Placer(picker)
+    assert placer.carry_z(T_tcp_object) == pytest.approx(0.28 + 0.217)
+    T_place = rot_z(0.3)
+    T_place[:3, 3] = [0.1, -0.5, 0.0]
+    T_goal = placer.tcp_goal(T_place, T_tcp_object)
+    T_obj = T_goal @ T_tcp_object
+    assert np.allclose(T_obj[:3, 3], [0.1, -0.5, 0.002]) and np.allclose(T_obj[:3, :3], T_place[:3, :3])
+
+
+def _cand(x: float, y: float, covered_by=None) -> Candidate:
+    T = np.eye(4)
+    T[:3, 3] = [x, y, 0.0]
+    T_rc = np.eye(4)
+    T_rc[:3, 3] = [x - 0.3, y, 0.5]  # the reference camera stands at (0.3, 0, 0.5) looking at the table
+    c = Candidate(Instance(keypoints={0: (1.0, 1.0)}, score=0.5), PoseEstimate(T_rc, 2.0, [0], ""), T,
+                  order_u=-y)
+    c.covered_by = covered_by
+    return c
+
+
+def test_clear_orders_and_one_lying_across_goes_first():
+    a, b, c = _cand(0.4, 0.2), _cand(0.6, 0.0), _cand(0.35, -0.2)
+    assert clear_order([a, b, c]) == [0, 1, 2]  # left to right: decreasing base y
+    assert clear_order([a, b, c], "right-to-left") == [2, 1, 0]
+    assert clear_order([a, b, c], "nearest") == [2, 0, 1]
+    under = _cand(0.5, 0.3, covered_by=c)  # leftmost, but c lies across it
+    assert clear_order([under, b, c]) == [1, 2, 0]
+    assert parse_policy("all") == "all"
+    with pytest.raises(RobotError, match="order"):
+        clear_order([a], "random")
+
+
+def test_unwrapped_joints_take_the_short_way_round():
+    q = np.array([0.1, -1.6, 1.6, -1.5, -1.57, 3.0])
+    near = np.array([0.0, -1.6, 1.6, -1.5, -1.57, -3.0])
+    out = unwrap_joints(q, near)
+    assert out[5] == pytest.approx(3.0 - 2 * math.pi) and np.allclose(out[:5], q[:5])
+    assert unwrap_joints(np.array([1.0]), np.array([6.2]))[0] == 1.0  # 1 + 2 pi is nearer but past the joint limit
+    assert unwrap_joints(np.array([6.0]), np.array([-0.5]))[0] == pytest.approx(6.0 - 2 * math.pi)
+
+
+def test_the_mean_of_upright_poses_averages_yaw_on_the_circle():
+    a, b = rot_z(math.radians(179.0)), rot_z(math.radians(-177.0))
+    a[:3, 3], b[:3, 3] = [0.1, 0.0, 0.0], [0.3, 0.2, 0.0]
+    T = mean_upright_pose([a, b])
+    assert math.degrees(math.atan2(T[1, 0], T[0, 0])) == pytest.approx(-179.0)
+    assert np.allclose(T[:3, 3], [0.2, 0.1, 0.0])
+
+
+def _down(x, y, h):
+    return look_at(np.array([x, y, h]), np.array([x + 1e-4, y, 0.0]))
+
+
+def test_the_relook_budget_spends_looks_only_on_unexplained_evidence():
+    """One view sees: a posed instance cut by the image border, a second detection on that same instance without a
+    pose (its keypoints where the posed one's project), a 2-keypoint scrap, and three unposed detections elsewhere. With the pick's rules
+    (relook_posed False, 3 keypoints of evidence, budget 2) only two of the three unexplained ones are looked at
+    again, once each; the rest are reported unresolved."""
+    T_bc = _down(0.5, 0.0, 0.5)
+    K = CAM.K
+    kp3d = np.array([[0.03, 0.02, 0.0], [-0.03, 0.02, 0.0], [-0.03, -0.02, 0.0], [0.03, -0.02, 0.0]])
+    card = SimpleNamespace(size=np.array([0.1, 0.06, 0.05]), keypoints_3d=kp3d)
+
+    def project(T_bo):
+        T = np.linalg.inv(T_bc) @ T_bo
+        X = kp3d @ T[:3, :3].T + T[:3, 3]
+        return {k: (float(K[0, 0] * x / z + K[0, 2]), float(K[1, 1] * y / z + K[1, 2])) for k, (x, y, z) in enumerate(X)}
+
+    T_a = np.eye(4)
+    T_a[:3, 3] = [0.5, 0.0, 0.0]
+    at_border = {**project(T_a), 0: (4.0, 240.0)}  # posed, but partial: a keypoint at the image border
+    posed = Candidate(Instance(keypoints=at_border, score=0.6), PoseEstimate(np.eye(4), 2.0, [1, 2, 3], ""), T_a)
+
+    def unposed(kps):
+        return Candidate(Instance(keypoints=kps, score=0.5), PoseEstimate(None, 40.0, [], "the pose is -9 cm off "
+                                                                          "the support surface"), None)
+
+    same = unposed({k: (u + 3.0, v - 2.0) for k, (u, v) in project(T_a).items()})
+    scrap = unposed({0: (100.0, 100.0), 1: (120.0, 100.0)})
+    elsewhere = [unposed({0: (u, 400.0), 1: (u + 30, 400.0), 2: (u + 30, 430.0)}) for u in (60.0, 260.0, 460.0)]
+    first = [posed, same, scrap] + elsewhere
+    looks = iter([first] + [[] for _ in range(5)])
+    moves, lines = [], []
+    sv = Surveyor(lambda: SimpleNamespace(candidates=next(looks), T_base_camera=T_bc), moves.append,
+                  lambda T: np.full(6, 9.0), lambda T_bo, T_ov: [T_bc], CAM, None, card, 0.0, max_relooks=2,
+                  tries_per_spot=1, log=lines.append, relook_posed=False, relook_min_keypoints=3)
+    res = sv.run([np.zeros(6)])
+    assert res.relooks == 2
+    assert sum("a posed estimate explains" in s for s in lines) == 2  # the partial posed one and its duplicate
+    assert sum("too little evidence" in s for s in lines) == 1
+    assert sum("re-look limit (2) reached" in s for s in lines) == 1
+    assert len(res.unresolved) >= 2
+
+
+def test_place_refusals_exit_2_before_anything_is_built():
+    for argv, what in ((["--place", "0.4,0.1"], "--place"), (["--place", "cupboard", "--backend", "rtde"], "rtde"),
+                       (["--instance", "all", "--order", "random"], "--order")):
+        p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "drill", *argv], capture_output=True,
+                           text=True, timeout=120)
+        assert p.returncode == 2, p.stderr[-800:]
+        assert what in p.stderr and "Traceback" not in p.stderr and p.stdout == ""
