@@ -11,6 +11,13 @@ with the instances in a touching row, or, for an object that allows it (the hamm
 other's grip (sim_scenes.scene.SceneConfig.clutter). A
 trial succeeds when the pick is verified, the right instance rose and every other one moved less than 2 cm.
 Survey instance recall = target instances found with a pose / target instances present.
+
+Robot time (the sim clock) per pick, median and p90, beside the wall time: a first pick counts the survey before it.
+`--clear` runs each trial as a clear-the-table run (`--instance all --place bin`): every instance picked and put in
+the sim's bin, each pick its own row entry (first pick / further picks), with the place accuracy (sim ground truth:
+at rest within 2 cm and 10 deg of the place pose, upright). `--save FILE` writes the table's numbers as JSON;
+`--check FILE` compares them with such a file (the last table) and exits 1 on a regression: a robot time median
+more than 15 % up, or success more than 5 points down.
 """
 from __future__ import annotations
 
@@ -27,7 +34,7 @@ if not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # runs from a checkout without `pip install -e .`
 
-CAUSES = ("not found", "pose refused", "grasp missed", "dropped", "other")
+CAUSES = ("not found", "pose refused", "grasp missed", "dropped", "place", "other")
 #: A wrong index between two instances standing this close across (one behind the other) is an index tie
 #: (robot.tasks.pick.PickRun.TIE_M: the pick warns about it); still a failure, counted apart in the table.
 TIE_M = 0.01
@@ -49,6 +56,8 @@ def failure_cause(s: dict) -> str | None:
         return "pose refused"
     if "found" in reason and "no instance" in reason or "out of range" in reason or "not seen again" in reason:
         return "not found"
+    if "came to rest" in reason or "way down to the place" in reason or "place" in reason and "full" in reason:
+        return "place"
     if "blocked" in reason and "short of the grasp" in reason:
         return "grasp missed"  # the arm met something on the way down and backed off
     if "not held" in reason or "rose only" in reason or "lift reached only" in reason:
@@ -65,7 +74,7 @@ def trial_args(obj: str, t: int, seed: int, distractors: tuple[int, int], clutte
 
 
 def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors: tuple[int, int], clutter: bool,
-               log, card: str | None = None, first: int = 0) -> list[dict]:
+               log, card: str | None = None, first: int = 0, clear: bool = False) -> list[dict]:
     """One summary dict per trial (robot.pick's JSON summary, plus the policy asked for and the failure cause);
     trials first .. first + trials - 1, so a run can be extended with the very trials a longer run would add."""
     from anyokp.cli_io import progress
@@ -85,13 +94,25 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
         if policy == "random":
             valid = valid_indices(setup.truth(), setup.card.size)
             pol = str(valid[int(np.random.default_rng(seed).integers(len(valid)))])
+        place = setup.places["bin"] if clear else None
         try:
-            s = PickRun(setup, pol, 3, lambda s: None).run()
+            s = PickRun(setup, "all" if clear else pol, 3, lambda s: None, place=place).run()
         finally:
             for close in setup.closers:
                 close()
-        s["cause"], s["policy_asked"] = failure_cause(s), pol
+        s["cause"], s["policy_asked"] = failure_cause(s), "all" if clear else pol
+        s["seed"] = seed
         out.append(s)
+        if clear:
+            for pk in s.get("picks", []):
+                pk["cause"] = failure_cause(pk)
+                pl = pk.get("place", {}).get("ground_truth", {})
+                log(f"{obj} seed {seed} pick {pk['pick'] + 1}/{len(s['picks'])}: "
+                    f"{'ok ' if pk['cause'] is None else 'FAIL'} {pk['robot_time_s']:.1f} s robot"
+                    + (f" ({pk['with_survey_s']:.1f} s with the survey)" if "with_survey_s" in pk else "")
+                    + (f", placed {pl['error_mm']:.0f} mm {pl['yaw_error_deg']:.0f} deg" if pl else "")
+                    + ("" if pk["cause"] is None else f" ({pk['cause']}: {failure_text(pk)})"))
+            continue
         gt = s.get("ground_truth", {})
         log(f"{obj}{' clutter' if clutter else ''} seed {seed} ({args.instances} inst, {args.distractors} distr, "
             f"policy {pol}): {'ok ' if s['cause'] is None else 'FAIL'} found {gt.get('survey_found', '?')}/"
@@ -125,11 +146,75 @@ def failure_text(s: dict) -> str:
     return s.get("reason", "")
 
 
+def pct(values: list[float], q: float) -> float:
+    """The q-th percentile (numpy's linear one), nan for no values."""
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def timing_rows(results: dict[tuple[str, str], list[dict]]) -> dict:
+    """Per object and set: picks, success, robot time per pick (first: with the survey; further: in a clear run),
+    median and p90, median wall time per trial, place accuracy; the numbers `--save` writes and `--check` reads."""
+    out = {}
+    for (obj, kind), rs in results.items():
+        picks = [(pk, k == 0) for r in rs for k, pk in enumerate(r.get("picks", []))] or [(r, True) for r in rs]
+        first = [pk.get("with_survey_s", pk.get("sim_time_s")) for pk, f in picks if f and pk.get("cause") is None]
+        further = [pk["robot_time_s"] for pk, f in picks if not f and pk.get("cause") is None]
+        places = [pk["place"]["ground_truth"] for pk, _ in picks if pk.get("place", {}).get("ground_truth")]
+        wall = [r["wall_time_s"] for r in rs if "wall_time_s" in r]
+        ok = sum(pk.get("cause") is None for pk, _ in picks)
+        # a clear run that never found an instance left it on the table: a failed pick too
+        n = sum(max(len(r["picks"]), r.get("ground_truth", {}).get("targets", 0)) if "picks" in r else 1 for r in rs)
+        out[f"{obj} / {kind}"] = {
+            "picks": n, "success": round(ok / max(n, 1), 4),
+            "first_median_s": round(float(np.median(first)), 2) if first else None,
+            "first_p90_s": round(pct(first, 90), 2) if first else None,
+            "further_median_s": round(float(np.median(further)), 2) if further else None,
+            "further_p90_s": round(pct(further, 90), 2) if further else None,
+            "wall_median_s": round(float(np.median(wall)), 1) if wall else None,
+            "place_ok": round(sum(p["ok"] for p in places) / len(places), 4) if places else None,
+            "place_error_mm_median": round(float(np.median([p["error_mm"] for p in places])), 1) if places else None,
+            "place_yaw_deg_median": round(float(np.median([p["yaw_error_deg"] for p in places])), 1) if places else None,
+            "seeds": sorted({r.get("seed") for r in rs if r.get("seed") is not None})}
+    return out
+
+
+def timing_table(rows: dict) -> str:
+    """The Markdown table of `timing_rows`."""
+    def f(v, fmt="{:.1f}"):
+        return "-" if v is None else fmt.format(v)
+
+    lines = ["| object / set | picks | success | robot s first (median / p90) | robot s further (median / p90) "
+             "| wall s per trial (median) | placed ok | place error mm / deg (median) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in rows.items():
+        lines.append(f"| {name} | {r['picks']} | {100 * r['success']:.0f} % | {f(r['first_median_s'])} / "
+                     f"{f(r['first_p90_s'])} | {f(r['further_median_s'])} / {f(r['further_p90_s'])} | "
+                     f"{f(r['wall_median_s'])} | " + ("-" if r["place_ok"] is None else f"{100 * r['place_ok']:.0f} %")
+                     + f" | {f(r['place_error_mm_median'], '{:.0f}')} / {f(r['place_yaw_deg_median'])} |")
+    return "\n".join(lines)
+
+
+def check_against(rows: dict, last: dict, time_tol: float = 0.15, success_tol: float = 0.05) -> list[str]:
+    """Regressions of `rows` against the last table's: a robot time median more than time_tol up, or success more
+    than success_tol down, per object and set both have."""
+    out = []
+    for name, r in rows.items():
+        old = last.get(name)
+        if old is None:
+            continue
+        for key in ("first_median_s", "further_median_s"):
+            if r.get(key) is not None and old.get(key) and r[key] > (1 + time_tol) * old[key]:
+                out.append(f"{name}: {key} {r[key]:.2f} s, was {old[key]:.2f} s (+{100 * (r[key] / old[key] - 1):.0f} %)")
+        if r["success"] < old.get("success", 0.0) - success_tol:
+            out.append(f"{name}: success {100 * r['success']:.0f} %, was {100 * old['success']:.0f} %")
+    return out
+
+
 def table(results: dict[tuple[str, str], list[dict]]) -> str:
     """The Markdown table: per object and set, success, survey recall, failures by cause, pose error, wall time."""
     rows = ["| object | set | trials | success | survey recall | false instances | not found | pose refused "
-            "| grasp missed | dropped | other | of them index ties | pose error mm (mean / max) | median wall s |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "| grasp missed | dropped | place | other | of them index ties | pose error mm (mean / max) | median wall s |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for (obj, kind), rs in results.items():
         ok = [r for r in rs if r.get("cause") is None]
         gts = [r.get("ground_truth", {}) for r in rs]
@@ -171,6 +256,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="start at this trial (seed0 + N), e.g. to extend a --trials 10 run to 30 with --trials 20 "
                         "--first-trial 10")
     p.add_argument("--first-clutter-trial", type=int, default=0, help="the same for the clutter trials")
+    p.add_argument("--clear", action="store_true", help="clear-the-table trials: every instance picked and put in "
+                   "the sim's bin (--instance all --place bin); per-pick times, first and further")
+    p.add_argument("--save", metavar="FILE", help="write the timing table's numbers (JSON) to FILE")
+    p.add_argument("--check", metavar="FILE", help="compare with a --save file (the last table): exit 1 on a timing "
+                   "or success regression")
     p.add_argument("--quiet", action="store_true", help="only the table")
     args = p.parse_args(argv)
     from anyokp import AnyOKP
@@ -199,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         results: dict[tuple[str, str], list[dict]] = {}
         for o in objects:
-            results[(o, "2-4 inst")] = run_trials(okp, o, args.trials, args.seed0, policy, distractors, False, log,
-                                                  first=args.first_trial)
+            results[(o, "clear" if args.clear else "2-4 inst")] = run_trials(
+                okp, o, args.trials, args.seed0, policy, distractors, False, log, first=args.first_trial,
+                clear=args.clear)
             if args.clutter_trials:
                 results[(o, "clutter")] = run_trials(okp, o, args.clutter_trials, args.seed0, policy, distractors,
                                                      True, log, first=args.first_clutter_trial)
@@ -215,6 +306,28 @@ def main(argv: list[str] | None = None) -> int:
              "the object allows it)" if args.clutter_trials
              else "") + f", {time.perf_counter() - t0:.0f} s\n")
     print(table(results))
+    rows = timing_rows(results)
+    print("\nRobot time per pick (sim clock; first = survey + pick" + (", each put in the bin" if args.clear else "")
+          + "), wall time per trial on this machine:\n")
+    print(timing_table(rows))
+    if args.save:
+        from anyokp.fileio import atomic_write_json
+
+        atomic_write_json(args.save, rows)
+    if args.check:
+        import json
+
+        try:
+            last = json.loads(open(args.check, encoding="utf-8").read())
+        except (OSError, ValueError) as e:
+            print(f"error: --check '{args.check}' cannot be read ({type(e).__name__}): give a --save file", file=sys.stderr)
+            return 2
+        bad = check_against(rows, last)
+        for line in bad:
+            print(f"REGRESSION: {line}")
+        if bad:
+            return 1
+        print(f"\nno regression against {args.check}")
     return 0
 
 

@@ -20,7 +20,7 @@ from anyokp.recording.cli import add_record_args
 from robot.arms.ur_models import add_robot_model_arg, get_model, resolve_robot_model
 from robot.backends.base import CameraInfo, RobotBackend
 from robot.errors import RobotError
-from robot.geometry.footprint import may_cross
+from robot.geometry.footprint import may_cross, merge_radius
 from robot.geometry.pose import PoseEstimate, lean_deg
 from robot.io.cards import ObjectCard, load_camera_file, load_card, load_handeye_file, read_mapping
 from robot.motion.controller import Controller, pose_error
@@ -282,7 +282,7 @@ def _pose_json(T: np.ndarray | None):
 
 #: The survey's views see the object at this fraction of the image's short side (plan_survey's fill): wide views,
 #: the UR5 workspace in three for the drill (measured: at 0.4 one view sees it all, but finds one drill of three).
-SURVEY_FILL = 0.5
+SURVEY_FILL = 0.55
 #: Re-looks the survey may spend, each only where a detection with at least RELOOK_MIN_KEYPOINTS keypoints was
 #: seen and no posed estimate explains it (Surveyor's re-look rules).
 RELOOK_BUDGET = 3
@@ -658,14 +658,24 @@ class PickRun:
         self.log(f"clearing the table: {len(seq)} instance(s), {self.order}")
         picks, placed = [], 0
         perc = self.s.perception
-        for n, j in enumerate(seq):
-            c = cands[j]
+        queue = [(cands[j], ltr.index(j)) for j in seq]
+        swept = False
+        n = -1
+        while queue or not swept:
+            if not queue:  # the known ones are done: look again from the survey views, the table now emptier
+                swept = True
+                queue = [(c, None) for c in self._sweep([p["pose_matrix"] for p in picks])]
+                if not queue:
+                    break
+            c, li = queue.pop(0)
+            n += 1
             self._flush_phase()
             t0, times0 = b.time(), dict(self.times)
             truth_b = self.s.truth() if self.s.truth else None
-            rec: dict = {"pick": n, "left_to_right_index": ltr.index(j), "pose_base": _pose_json(c.T_base_object),
-                         "success": False}
-            self.log(f"pick {n + 1}/{len(seq)}: instance [{ltr.index(j)}], {_fmt_pose(c.T_base_object)}")
+            rec: dict = {"pick": n, "left_to_right_index": li, "pose_base": _pose_json(c.T_base_object),
+                         "success": False, "pose_matrix": c.T_base_object}
+            self.log(f"pick {n + 1}: " + (f"instance [{li}]" if li is not None else "found by the last look")
+                     + f", {_fmt_pose(c.T_base_object)}")
             T_est = c.T_base_object
             if may_cross(self.s.card) and self.table_z is not None:
                 perc.lean = "require" if lies_across(c.T_base_object, self.table_z) else "never"
@@ -703,12 +713,60 @@ class PickRun:
             rec["times_s"] = {k: round(v - times0.get(k, 0.0), 3) for k, v in self.times.items()
                               if v - times0.get(k, 0.0) > 1e-6}
             picks.append(rec)
+        for p in picks:
+            p.pop("pose_matrix", None)
         summary["picks"] = picks
         summary["picked"] = sum(p["success"] for p in picks)
         summary["success"] = bool(picks) and all(p["success"] for p in picks)
         if not summary["success"]:
             summary["reason"] = f"{len(picks) - summary['picked']} of {len(picks)} pick(s) failed"
+        if truth0 is not None:
+            n_targets = sum(is_t for _, is_t in truth0)
+            summary["ground_truth"] = {"targets": n_targets, "instances": len(truth0),
+                                       "left_on_table": n_targets - summary["picked"]}
+            if summary["success"] and n_targets > summary["picked"]:
+                summary["success"] = False
+                summary["reason"] = (f"ground truth: {n_targets - summary['picked']} instance(s) the survey did not "
+                                     "find are still on the table")
         return summary
+
+    def _sweep(self, tried: list[np.ndarray]) -> list[Candidate]:
+        """After a clear run's known instances, where the survey saw something it never posed (`unresolved`): look
+        again from the survey views that see those spots best (at most two), the table now emptier, for instances
+        with a pose on the workspace that no pick has tried yet; stops at the first view that finds any."""
+        ws = self.s.workspace
+        radius = merge_radius(self.s.card.size)
+        mover = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
+        spots = list(self.survey_result.unresolved) if self.survey_result is not None else []
+        if not spots or self.plan is None:
+            return []
+        cam = self.s.perception.camera
+
+        def off_centre(T_bc: np.ndarray, p: np.ndarray) -> float:  # pixels from the image centre (inf: behind)
+            x = np.linalg.inv(T_bc)[:3, :3] @ p + np.linalg.inv(T_bc)[:3, 3]
+            return float(np.hypot(cam.K[0, 0] * x[0] / x[2], cam.K[1, 1] * x[1] / x[2])) if x[2] > 0.05 else np.inf
+
+        views = sorted({min(range(len(self.plan.joints)), key=lambda v: off_centre(self.plan.T_base_cameras[v], p))
+                        for p in spots})[:2]  # the survey views that see the unresolved spots best
+        self.log(f"{len(spots)} spot(s) the survey saw but never posed: looking again from {len(views)} survey view(s)")
+        for k, q in enumerate(self.plan.joints[v] for v in views):
+            self.phase("survey", "last look")
+            if mover.move_joints_clear(q) is False:
+                continue
+            obs = self.observe(self.survey_reproj_px, survey=True)
+            new = [c for c in obs.candidates if c.T_base_object is not None
+                   and (ws is None or (ws.x[0] - 0.05 <= c.T_base_object[0, 3] <= ws.x[1] + 0.05
+                                       and ws.y[0] - 0.05 <= c.T_base_object[1, 3] <= ws.y[1] + 0.05))
+                   and all(np.linalg.norm(c.T_base_object[:2, 3] - T[:2, 3]) >= radius for T in tried)]
+            new = [c for i, c in enumerate(new) if all(np.linalg.norm(c.T_base_object[:2, 3] - o.T_base_object[:2, 3])
+                                                      >= radius for o in new[:i])]
+            self.log(f"last look {k + 1}: {len(new)} instance(s) not picked yet")
+            if new:
+                for c in new:
+                    T_rc = np.linalg.inv(self.kin.fk(self.s.observe_joints[0], "camera")) @ c.T_base_object
+                    c.pose = PoseEstimate(T_rc, c.pose.reproj_error_px, c.pose.inliers)
+                return new
+        return []
 
     def _index_warning(self, T_chosen: np.ndarray, res) -> str | None:
         """A warning when something the survey saw but never posed lies left of the chosen instance (base y larger;
