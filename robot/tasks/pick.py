@@ -608,12 +608,15 @@ class PickRun:
 
         self.phase("place", self.place.name)
         spots = self.place.slots(self.s.card.size)
-        if k >= len(spots):
-            return {"placed": False, "place": self.place.name, "reason": f"the place '{self.place.name}' is full "
-                    f"({len(spots)} object(s) of this size): nothing more fits there"}
-        T_obj = self.place.pose(yaw_of(T_est), spots[k])
         T_tcp_object = np.linalg.inv(picker.T_base_tcp_grasp) @ T_est
         placer = Placer(picker, self.log)
+        if k >= len(spots):
+            reason = (f"the place '{self.place.name}' is full ({len(spots)} object(s) of this size): nothing more "
+                      "fits there")
+            self.log(f"{reason}; putting the object back where it stood")
+            return {"placed": False, "place": self.place.name, "reason": reason,
+                    "put_back": placer.place(T_est, T_tcp_object).placed}
+        T_obj = self.place.pose(yaw_of(T_est), spots[k])
         res = placer.place(T_obj, T_tcp_object)
         self._place_T = T_obj
         out = {"placed": res.placed, "place": self.place.name, "spot": k, "pose_base": _pose_json(T_obj)}
