@@ -112,6 +112,8 @@ def test_unwrapped_joints_take_the_short_way_round():
     out = unwrap_joints(q, near)
     assert out[5] == pytest.approx(3.0 - 2 * math.pi) and np.allclose(out[:5], q[:5])
     assert unwrap_joints(np.array([1.0]), np.array([6.2]))[0] == 1.0  # 1 + 2 pi is nearer but past the joint limit
+    q = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0])
+    assert unwrap_joints(q, np.array([0.0, 0.0, -3.0, 0.0, 0.0, 0.0]))[2] == 2.0  # the elbow turns +-pi only
     assert unwrap_joints(np.array([6.0]), np.array([-0.5]))[0] == pytest.approx(6.0 - 2 * math.pi)
 
 

@@ -212,13 +212,20 @@ def view_preference(tags: np.ndarray, elevations: tuple[float, ...]) -> np.ndarr
 _PLANS: dict[tuple, SurveyPlan] = {}
 
 
-def unwrap_joints(q: np.ndarray, q_near: np.ndarray, limit: float = 2 * math.pi - 0.05) -> np.ndarray:
-    """q with each joint moved by a full turn where that stays within +-`limit` (a UR's joints turn +-2 pi) and
-    brings it nearer q_near's: the same pose, a shorter joint move."""
+def unwrap_joints(q: np.ndarray, q_near: np.ndarray, lower: np.ndarray | None = None,
+                  upper: np.ndarray | None = None, margin: float = 0.05) -> np.ndarray:
+    """q with each joint moved by a full turn where that brings it nearer q_near's and stays `margin` inside its
+    limits (default a UR's: +-2 pi, the elbow +-pi): the same pose, a shorter joint move."""
     q = np.asarray(q, float).copy()
+    if lower is None or upper is None:
+        upper = np.full(len(q), 2 * math.pi)
+        if len(q) > 2:
+            upper[2] = math.pi  # a UR's elbow turns +-pi
+        lower = -upper
     for j in range(len(q)):
-        q[j] = min((q[j] + k * 2 * math.pi for k in (-1, 0, 1) if abs(q[j] + k * 2 * math.pi) <= limit),
-                   key=lambda a: abs(a - float(q_near[j])), default=q[j])
+        q[j] = min((q[j] + k * 2 * math.pi for k in (-1, 0, 1)
+                    if lower[j] + margin <= q[j] + k * 2 * math.pi <= upper[j] - margin or k == 0),
+                   key=lambda a: abs(a - float(q_near[j])))
     return q
 
 

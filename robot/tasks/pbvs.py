@@ -17,6 +17,7 @@ from robot.geometry.frames import look_at, look_down_pose, rot4, rot_z
 from robot.geometry.pose import lean_deg
 from robot.io.cards import ObjectCard
 from robot.motion.controller import Controller, interpolate_pose, pose_error
+from robot.perception.survey import unwrap_joints
 
 
 class TargetLost(RobotError):
@@ -278,6 +279,7 @@ class PBVSPicker:
         speed = self.cfg.joint_speed if speed is None else speed
         accel = self.cfg.joint_accel if accel is None else accel
         q0 = self.backend.joint_positions()
+        q = unwrap_joints(q, q0, self.kin.lower, self.kin.upper)  # the same pose by the shorter way round
         z = self.cfg.clear_z
         if z is None or self.path_min_z(q0, q) >= z:
             self.backend.move_joints(q, speed, accel)
