@@ -726,7 +726,9 @@ class PickRun:
         if truth0 is not None:
             n_targets = sum(is_t for _, is_t in truth0)
             summary["ground_truth"] = {"targets": n_targets, "instances": len(truth0),
-                                       "left_on_table": n_targets - summary["picked"]}
+                                       "left_on_table": n_targets - summary["picked"],
+                                       **self._survey_truth(summary, truth0, [i for i, (_, t) in enumerate(truth0)
+                                                                              if t], None)}
             if summary["success"] and n_targets > summary["picked"]:
                 summary["success"] = False
                 summary["reason"] = (f"ground truth: {n_targets - summary['picked']} instance(s) the survey did not "
