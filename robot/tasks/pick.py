@@ -20,14 +20,14 @@ from anyokp.recording.cli import add_record_args
 from robot.arms.ur_models import add_robot_model_arg, get_model, resolve_robot_model
 from robot.backends.base import CameraInfo, RobotBackend
 from robot.errors import RobotError
-from robot.geometry.footprint import may_cross
+from robot.geometry.footprint import may_cross, merge_radius
 from robot.geometry.pose import PoseEstimate, lean_deg
 from robot.io.cards import ObjectCard, load_camera_file, load_card, load_handeye_file, read_mapping
 from robot.io.preflight import add_check_arg, require_preflight
 from robot.motion.controller import Controller, pose_error
 from robot.motion.kinematics import URKinematics, build_kinematics
 from robot.perception.perceive import Observation, Perception
-from robot.perception.select import Candidate, left_to_right, parse_policy, select_instance
+from robot.perception.select import ORDERS, Candidate, left_to_right, parse_policy, select_instance
 from robot.perception.survey import Surveyor, ToolGeometry, Workspace, lies_across, plan_survey, tool_mask
 from robot.perception.target_track import TrackedTarget
 from robot.tasks.pbvs import PBVSConfig, PBVSPicker, TargetLost
@@ -54,13 +54,22 @@ class Setup:
     elbow_min_z: float | None = None  # base frame: the elbow stays above this (None: PBVSConfig's, for a UR5 on z=0)
     survey_elevations: tuple[float, ...] | None = None  # plan_survey's view elevations (None: its defaults)
     view_candidates: tuple | None = None  # PBVSConfig.view_candidates (None: its defaults)
+    places: dict = field(default_factory=dict)  # robot.tasks.place.Place by name (the sim's bin and shelf)
+    truth_speed: Callable[[], list[float]] | None = None  # sim: each instance's linear speed (m/s), for the summary
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m robot.pick", description=__doc__.splitlines()[0])
     p.add_argument("--object", required=True, help="sim object name (drill, paper_box, ...) or, with rtde, a label")
     p.add_argument("--instance", default="nearest", help="nearest | leftmost | highest-score | INDEX (0 = leftmost) | "
-                   "at:X,Y (the instance nearest that base-frame point, metres)")
+                   "at:X,Y (the instance nearest that base-frame point, metres) | all (clear the table: every "
+                   "instance, in --order; with --place, each put there)")
+    p.add_argument("--place", help="put the picked object down there: X,Y,Z[,YAW] (base frame, metres; YAW in degrees, "
+                   "default the yaw it stood at) or a place's name (the sim has bin and shelf; others from --places)")
+    p.add_argument("--places", metavar="FILE", help="places file (YAML/JSON: places: {NAME: {position: [x, y, z], "
+                   "yaw_deg: Y, area: [ax, ay]}}) for --place NAME")
+    p.add_argument("--order", choices=ORDERS, default="left-to-right", help="--instance all: the order the "
+                   "instances are picked in")
     p.add_argument("--backend", choices=("sim", "rtde"), default="sim")
     add_robot_model_arg(p)
     p.add_argument("--robot-ip", help="rtde: the robot's address")
@@ -149,7 +158,8 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
                  q_obs, world.truth, T_object_view, q_extra, [world.backend.close],
                  workspace=replace(sim_workspace(lay), max_height=SIM_TALLEST_M), tool=sim_tool_geometry(), robot_model=model,
                  elbow_min_z=world.elbow_min_z, survey_elevations=world.survey_elevations(),
-                 view_candidates=world.view_candidates(T_object_view, float(card.size[2])))
+                 view_candidates=world.view_candidates(T_object_view, float(card.size[2])), places=world.places(),
+                 truth_speed=world.speeds)
 
 
 def load_card_prototypes(path: str, okp) -> tuple[ObjectCard, "Prototypes"]:
@@ -280,13 +290,26 @@ def _pose_json(T: np.ndarray | None):
             "quaternion": np.round(Rotation.from_matrix(T[:3, :3]).as_quat(), 6).tolist()}
 
 
+#: The survey's views see the object at this fraction of the image's short side (plan_survey's fill): wide views,
+#: the UR5 workspace in three for the drill (measured: at 0.4 one view sees it all, but finds one drill of three).
+SURVEY_FILL = 0.55
+#: Re-looks the survey may spend, each only where a detection with at least RELOOK_MIN_KEYPOINTS keypoints was
+#: seen and no posed estimate explains it (Surveyor's re-look rules).
+RELOOK_BUDGET = 3
+RELOOK_MIN_KEYPOINTS = 3
+
+
 class PickRun:
     """One episode on a prepared Setup; returns the JSON summary."""
 
     def __init__(self, setup: Setup, policy: str | int, max_servo: int = 3, log: Callable[[str], None] | None = None,
-                 video=None, dry_run: bool = False, live=None, recording=None) -> None:
+                 video=None, dry_run: bool = False, live=None, recording=None, place=None,
+                 order: str = "left-to-right") -> None:
         self.s = setup
         self.policy = parse_policy(policy)
+        self.place = place  # robot.tasks.place.Place: where each picked object is put (None: held up)
+        self.order = order  # a clear-the-table run's order (robot.perception.select.ORDERS)
+        self._place_T: np.ndarray | None = None
         from anyokp.cli_io import log as stderr_log
 
         self.log = log or stderr_log
@@ -328,7 +351,11 @@ class PickRun:
             setup.perception.tool_mask = tool_mask(setup.tool, setup.perception.camera,
                                                    setup.perception.T_tool0_camera)
         self.plan = self.survey_result = None
-        self.survey_reproj_px = 20.0  # the survey only locates instances; the servo's close looks refine them
+        self.survey_fill = SURVEY_FILL
+        self.relook_budget = RELOOK_BUDGET
+        self.survey_reproj_px = 20.0
+        self.times: dict[str, float] = {}  # robot seconds per phase (survey, servo, grasp, lift, place, ...)
+        self._phase, self._phase_t0 = None, 0.0  # the survey only locates instances; the servo's close looks refine them
 
     def observe(self, max_reproj_px: float | None = None, survey: bool = False) -> Observation:
         obs = self.s.perception.observe(self.s.backend, max_reproj_px, survey)
@@ -348,8 +375,18 @@ class PickRun:
             self.recording.observation(obs)
         return obs
 
+    def _flush_phase(self) -> None:
+        """Add the robot time since the last phase change to the current phase's total."""
+        t = self.s.backend.time()
+        if self._phase is not None:
+            self.times[self._phase] = self.times.get(self._phase, 0.0) + t - self._phase_t0
+        self._phase_t0 = t
+
     def phase(self, name: str, detail: str = "") -> None:
-        """Tell the live view (--serve) and the recording what the pick is doing now."""
+        """Tell the live view (--serve) and the recording what the pick is doing now; robot time is summed per
+        phase (`times_s` in the summary)."""
+        self._flush_phase()
+        self._phase = name
         if self.live is not None:
             self.live.set_phase(name, detail)
         if self.recording is not None:
@@ -387,7 +424,7 @@ class PickRun:
             return list(self.s.observe_joints)
         more = {"elevations": tuple(self.s.survey_elevations)} if self.s.survey_elevations is not None else {}
         self.plan = plan_survey(self._reach, self.s.perception.camera, self.s.perception.tool_mask, self.s.workspace,
-                                self.s.card.size, self.s.observe_joints[0], log=self.log, **more,
+                                self.s.card.size, self.s.observe_joints[0], log=self.log, fill=self.survey_fill, **more,
                                 context=(self.s.robot_model, self.s.perception.T_tool0_camera.round(6).tobytes(),
                                          np.asarray(self.s.T_tool0_tcp).round(6).tobytes()))
         return list(self.plan.joints)
@@ -403,7 +440,7 @@ class PickRun:
 
         def move_to(q: np.ndarray) -> bool:
             self.phase("survey", "")
-            return mover.move_joints_clear(q, 0.5, 1.0)
+            return mover.move_joints_clear(q)
 
         def observe_leaning() -> Observation:  # a crossing look: leaning poses preferred wherever one fits
             perc.lean = "prefer"
@@ -416,7 +453,8 @@ class PickRun:
                       self._relook_poses, perc.camera, perc.tool_mask, self.s.card, table_z, self.s.T_object_view,
                       getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out,
                       crossing_poses=lambda T_bo, T_ov: self._relook_poses(T_bo, T_ov, None),
-                      observe_leaning=observe_leaning)
+                      observe_leaning=observe_leaning, max_relooks=self.relook_budget, relook_posed=False,
+                      relook_min_keypoints=RELOOK_MIN_KEYPOINTS)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res
         T_ref = self.kin.fk(self.s.observe_joints[0], "camera")
@@ -455,12 +493,14 @@ class PickRun:
 
     def run(self) -> dict:
         t_wall, t_sim0 = time.perf_counter(), self.s.backend.time()
+        self._t_run0 = t_sim0
         truth0 = self.s.truth() if self.s.truth else None
         summary: dict = {"success": False, "object": self.s.card.name, "policy": self.policy,
                          "dry_run": self.dry_run}
         outcome = None
         chosen_T = None
         try:
+            self.phase("survey", "")
             self.s.backend.gripper_open()
             cands, n_det = self.survey()
             order = left_to_right(cands)
@@ -487,6 +527,8 @@ class PickRun:
                 raise RobotError(f"no instance of '{self.s.card.name}' found: nothing to pick")
             picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
             picker.on_phase = self.phase
+            if self.policy == "all":
+                return self._finish(self._clear(summary, cands, picker, truth0), t_wall, t_sim0)
             remaining = list(cands)
             while True:
                 idx = select_instance(remaining, self.policy)
@@ -508,7 +550,8 @@ class PickRun:
                 if may_cross(self.s.card) and self.table_z is not None:  # the servo fits its target as the survey
                     perc.lean = "require" if lies_across(chosen_T, self.table_z) else "never"  # saw it
                 try:
-                    outcome = picker.pick(chosen_T, TrackedTarget(self.observe, perc, log=self.log))
+                    outcome = picker.pick(chosen_T, TrackedTarget(self.observe, perc, log=self.log),
+                                          carry=self.place is not None)
                     break
                 except TargetLost as e:
                     if isinstance(self.policy, (int, tuple)) or len(remaining) == 1:
@@ -526,6 +569,11 @@ class PickRun:
             summary["success"] = outcome.success
             if not outcome.success:
                 summary["reason"] = outcome.reason
+            elif self.place is not None:
+                summary["place"] = self._place_held(picker, outcome.T_base_object, 0)
+                if not summary["place"]["placed"]:
+                    summary["success"] = False
+                    summary["reason"] = summary["place"]["reason"]
         except RobotError as e:
             summary["reason"] = str(e)
             self.log(f"pick failed: {e}")
@@ -536,15 +584,204 @@ class PickRun:
                 summary["reason"] = "dry run: the whole pick was planned and printed, nothing moved"
         if truth0 is not None:
             self._ground_truth(summary, truth0, outcome.T_base_object if outcome is not None else chosen_T)
+            if "place" in summary:
+                self._place_truth(summary, summary["place"], summary["ground_truth"].get("chosen_instance"), truth0)
         if not summary["success"] and not self.dry_run:
             self._safe_retreat()
+        return self._finish(summary, t_wall, t_sim0)
+
+    def _finish(self, summary: dict, t_wall: float, t_sim0: float) -> dict:
+        """The summary's closing fields: detections, where the arm ended, robot and wall time."""
         self.phase("done", "picked" if summary["success"] else summary.get("reason", "not picked"))
         summary["detections"] = self.n_detect
         q_end = self.s.backend.joint_positions()
         summary["arm_at_observation"] = bool(np.abs(q_end - self.s.observe_joints[0]).max() < 0.01)
+        self._flush_phase()
         summary["sim_time_s" if self.s.truth else "robot_time_s"] = round(self.s.backend.time() - t_sim0, 3)
+        summary["times_s"] = {k: round(v, 3) for k, v in self.times.items() if v > 1e-6}
         summary["wall_time_s"] = round(time.perf_counter() - t_wall, 3)
         return summary
+
+    def check_place(self) -> None:
+        """Refuse the run's place (RobotError: exit 2, before anything moves) when the arm cannot put the object
+        there (robot.tasks.place.check_place)."""
+        if self.place is not None:
+            from robot.tasks.place import check_place
+
+            check_place(PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log), self.place,
+                        self.s.card)
+
+    def _place_held(self, picker: PBVSPicker, T_est: np.ndarray, k: int) -> dict:
+        """Put the object just picked (estimated at T_est) at the k-th spot of the run's place; when the way there
+        fails, put it back where it stood. The place's JSON."""
+        from robot.tasks.place import Placer, yaw_of
+
+        self.phase("place", self.place.name)
+        spots = self.place.slots(self.s.card.size)
+        T_tcp_object = np.linalg.inv(picker.T_base_tcp_grasp) @ T_est
+        placer = Placer(picker, self.log)
+        if k >= len(spots):
+            reason = (f"the place '{self.place.name}' is full ({len(spots)} object(s) of this size): nothing more "
+                      "fits there")
+            self.log(f"{reason}; putting the object back where it stood")
+            return {"placed": False, "place": self.place.name, "reason": reason,
+                    "put_back": placer.place(T_est, T_tcp_object).placed}
+        T_obj = self.place.pose(yaw_of(T_est), spots[k])
+        res = placer.place(T_obj, T_tcp_object)
+        self._place_T = T_obj
+        out = {"placed": res.placed, "place": self.place.name, "spot": k, "pose_base": _pose_json(T_obj)}
+        if not res.placed:
+            out["reason"] = res.reason
+            self.log(f"place failed: {res.reason}; putting the object back where it stood")
+            out["put_back"] = placer.place(T_est, T_tcp_object).placed
+        return out
+
+    #: A placed object counts (sim ground truth) when it rests this close to the place pose (m, deg) and upright.
+    PLACE_TOL_M, PLACE_TOL_DEG = 0.02, 10.0
+
+    def _place_truth(self, summary: dict, place: dict, i: int | None, truth0) -> None:
+        """Sim only: where the placed instance came to rest against the place pose (position, yaw, lean, speed);
+        outside the tolerances the pick is no success."""
+        if i is None or not place.get("placed"):
+            return
+        T = self.s.truth()[i][0]
+        T_goal = self._place_T
+        dm = float(np.linalg.norm(T[:3, 3] - T_goal[:3, 3]))
+        dyaw = float(np.degrees(abs((np.arctan2(T[1, 0], T[0, 0]) - np.arctan2(T_goal[1, 0], T_goal[0, 0]) + np.pi)
+                                    % (2 * np.pi) - np.pi)))
+        lean = float(lean_deg(T))
+        speed = float(self.s.truth_speed()[i]) if self.s.truth_speed is not None else 0.0
+        ok = dm <= self.PLACE_TOL_M and dyaw <= self.PLACE_TOL_DEG and lean <= self.PLACE_TOL_DEG and speed < 0.01
+        place["ground_truth"] = {"error_mm": round(1000 * dm, 1), "yaw_error_deg": round(dyaw, 1),
+                                 "lean_deg": round(lean, 1), "speed_m_s": round(speed, 4), "ok": ok}
+        if not ok and summary.get("success"):
+            summary["success"] = False
+            summary["reason"] = (f"ground truth: the object came to rest {1000 * dm:.0f} mm, {dyaw:.0f} deg (yaw) from "
+                                 f"the place, leaning {lean:.0f} deg" + (", still moving" if speed >= 0.01 else ""))
+
+    def _clear(self, summary: dict, cands: list[Candidate], picker: PBVSPicker, truth0) -> dict:
+        """`--instance all`: pick (and place) every instance in the run's order from the one survey; each pick's
+        servo looks refresh its target's estimate. A failed pick is reported and the run goes on."""
+        from robot.perception.select import clear_order
+
+        b = self.s.backend
+        ltr = left_to_right(cands)
+        seq = clear_order(cands, self.order)
+        summary["order"] = self.order
+        self.log(f"clearing the table: {len(seq)} instance(s), {self.order}")
+        picks, placed = [], 0
+        perc = self.s.perception
+        queue = [(cands[j], ltr.index(j)) for j in seq]
+        swept = False
+        n = -1
+        while queue or not swept:
+            if not queue:  # the known ones are done: look again from the survey views, the table now emptier
+                swept = True
+                queue = [(c, None) for c in self._sweep([p["pose_matrix"] for p in picks])]
+                if not queue:
+                    break
+            c, li = queue.pop(0)
+            n += 1
+            self._flush_phase()
+            t0, times0 = b.time(), dict(self.times)
+            truth_b = self.s.truth() if self.s.truth else None
+            rec: dict = {"pick": n, "left_to_right_index": li, "pose_base": _pose_json(c.T_base_object),
+                         "success": False, "pose_matrix": c.T_base_object}
+            self.log(f"pick {n + 1}: " + (f"instance [{li}]" if li is not None else "found by the last look")
+                     + f", {_fmt_pose(c.T_base_object)}")
+            T_est = c.T_base_object
+            if may_cross(self.s.card) and self.table_z is not None:
+                perc.lean = "require" if lies_across(c.T_base_object, self.table_z) else "never"
+            try:
+                outcome = picker.pick(c.T_base_object, TrackedTarget(self.observe, perc, log=self.log),
+                                      carry=self.place is not None)
+                T_est = outcome.T_base_object
+                rec.update(servo_iterations=len(outcome.steps), estimate_base=_pose_json(T_est),
+                           lifted_m=round(outcome.lifted_m, 4), success=outcome.success)
+                if not outcome.success:
+                    rec["reason"] = outcome.reason
+                elif self.place is not None:
+                    rec["place"] = self._place_held(picker, T_est, placed)
+                    if rec["place"]["placed"]:
+                        placed += 1
+                    else:
+                        rec["success"], rec["reason"] = False, rec["place"]["reason"]
+            except RobotError as e:
+                rec["reason"] = str(e)
+            finally:
+                perc.lean = "auto"
+            robot_ok = rec["success"]
+            if truth_b is not None:
+                self._ground_truth(rec, truth_b, T_est)
+                if "place" in rec:
+                    self._place_truth(rec, rec["place"], rec["ground_truth"].get("chosen_instance"), truth_b)
+            if not rec["success"]:
+                self.log(f"pick {n + 1} failed: {rec.get('reason', '')}; going on with the others")
+                if not robot_ok and not self.dry_run:  # (a ground-truth verdict leaves the arm where it is)
+                    self._safe_retreat()
+            self._flush_phase()
+            rec["robot_time_s"] = round(b.time() - t0, 3)
+            if n == 0:  # the first pick's time counts the survey before it
+                rec["with_survey_s"] = round(b.time() - self._t_run0, 3)
+            rec["times_s"] = {k: round(v - times0.get(k, 0.0), 3) for k, v in self.times.items()
+                              if v - times0.get(k, 0.0) > 1e-6}
+            picks.append(rec)
+        for p in picks:
+            p.pop("pose_matrix", None)
+        summary["picks"] = picks
+        summary["picked"] = sum(p["success"] for p in picks)
+        summary["success"] = bool(picks) and all(p["success"] for p in picks)
+        if not summary["success"]:
+            summary["reason"] = f"{len(picks) - summary['picked']} of {len(picks)} pick(s) failed"
+        if truth0 is not None:
+            n_targets = sum(is_t for _, is_t in truth0)
+            summary["ground_truth"] = {"targets": n_targets, "instances": len(truth0),
+                                       "left_on_table": n_targets - summary["picked"],
+                                       **self._survey_truth(summary, truth0, [i for i, (_, t) in enumerate(truth0)
+                                                                              if t], None)}
+            if summary["success"] and n_targets > summary["picked"]:
+                summary["success"] = False
+                summary["reason"] = (f"ground truth: {n_targets - summary['picked']} instance(s) the survey did not "
+                                     "find are still on the table")
+        return summary
+
+    def _sweep(self, tried: list[np.ndarray]) -> list[Candidate]:
+        """After a clear run's known instances, where the survey saw something it never posed (`unresolved`): look
+        again from the survey views that see those spots best (at most two), the table now emptier, for instances
+        with a pose on the workspace that no pick has tried yet; stops at the first view that finds any."""
+        ws = self.s.workspace
+        radius = merge_radius(self.s.card.size)
+        mover = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
+        spots = list(self.survey_result.unresolved) if self.survey_result is not None else []
+        if not spots or self.plan is None:
+            return []
+        cam = self.s.perception.camera
+
+        def off_centre(T_bc: np.ndarray, p: np.ndarray) -> float:  # pixels from the image centre (inf: behind)
+            x = np.linalg.inv(T_bc)[:3, :3] @ p + np.linalg.inv(T_bc)[:3, 3]
+            return float(np.hypot(cam.K[0, 0] * x[0] / x[2], cam.K[1, 1] * x[1] / x[2])) if x[2] > 0.05 else np.inf
+
+        views = sorted({min(range(len(self.plan.joints)), key=lambda v: off_centre(self.plan.T_base_cameras[v], p))
+                        for p in spots})[:2]  # the survey views that see the unresolved spots best
+        self.log(f"{len(spots)} spot(s) the survey saw but never posed: looking again from {len(views)} survey view(s)")
+        for k, q in enumerate(self.plan.joints[v] for v in views):
+            self.phase("survey", "last look")
+            if mover.move_joints_clear(q) is False:
+                continue
+            obs = self.observe(self.survey_reproj_px, survey=True)
+            new = [c for c in obs.candidates if c.T_base_object is not None
+                   and (ws is None or (ws.x[0] - 0.05 <= c.T_base_object[0, 3] <= ws.x[1] + 0.05
+                                       and ws.y[0] - 0.05 <= c.T_base_object[1, 3] <= ws.y[1] + 0.05))
+                   and all(np.linalg.norm(c.T_base_object[:2, 3] - T[:2, 3]) >= radius for T in tried)]
+            new = [c for i, c in enumerate(new) if all(np.linalg.norm(c.T_base_object[:2, 3] - o.T_base_object[:2, 3])
+                                                      >= radius for o in new[:i])]
+            self.log(f"last look {k + 1}: {len(new)} instance(s) not picked yet")
+            if new:
+                for c in new:
+                    T_rc = np.linalg.inv(self.kin.fk(self.s.observe_joints[0], "camera")) @ c.T_base_object
+                    c.pose = PoseEstimate(T_rc, c.pose.reproj_error_px, c.pose.inliers)
+                return new
+        return []
 
     def _index_warning(self, T_chosen: np.ndarray, res) -> str | None:
         """A warning when something the survey saw but never posed lies left of the chosen instance (base y larger;
@@ -589,7 +826,7 @@ class PickRun:
                        "chosen_lift_m": round(float(truth1[i][0][2, 3] - truth0[i][0][2, 3]), 4)})
             others = [float(np.linalg.norm(truth1[j][0][:3, 3] - truth0[j][0][:3, 3]))
                       for j in range(len(truth0)) if j != i]
-            if summary["success"] and gt["chosen_lift_m"] < 0.10:
+            if summary["success"] and gt["chosen_lift_m"] < 0.10 and "place" not in summary:  # a placed one: _place_truth
                 summary["success"] = False
                 summary["reason"] = f"ground truth: the chosen instance rose only {100 * gt['chosen_lift_m']:.1f} cm"
         else:
@@ -656,6 +893,19 @@ def main(argv: list[str] | None = None) -> int:
             check_rtde_args(args)
         check_check_arg(args)
         check_input_files(args)
+        places = {}
+        if args.places:
+            from robot.tasks.place import load_places
+
+            places = load_places(args.places)
+        if args.place:
+            from robot.tasks.place import parse_place
+
+            try:
+                parse_place(args.place, places)
+            except RobotError:
+                if args.backend == "rtde" or "," in args.place:
+                    raise  # a malformed pose, or a name no file gives (the sim's own are known once it is built)
         if args.video:
             from robot.io.video import VideoRecorder
 
@@ -676,7 +926,14 @@ def main(argv: list[str] | None = None) -> int:
             setup = setup_sim(args, okp, log, frame_hook=(lambda rgb: [h(rgb) for h in hooks]) if hooks else None)
         else:
             setup = setup_rtde(args, okp, log)
-        summary = PickRun(setup, args.instance, args.max_servo, log, video, args.dry_run, live, recording).run()
+        place = None
+        if args.place:
+            from robot.tasks.place import parse_place
+
+            place = parse_place(args.place, {**setup.places, **places})
+        run = PickRun(setup, args.instance, args.max_servo, log, video, args.dry_run, live, recording, place, args.order)
+        run.check_place()
+        summary = run.run()
     except (RobotError, AnyOKPError) as e:
         from robot.errors import RobotFault
 
