@@ -12,6 +12,11 @@ from .cli_io import add_json_argument, check_json_argument, emit_result, log, pr
 from .errors import AnyOKPError
 
 
+#: The --views option's help (detect, eval, stream).
+VIEWS_HELP = ("support views searched densely per frame, ranked by a cheap score (anyokp.view_select; default "
+              "8); 'all' searches every view (the full search, the reference)")
+
+
 def _add_model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backbone", default=None, help="auto (default for learn), dino_vitb8, dino_vits8, dino_vitb16, dinov2_vitb14, effnet_lite0 (effnet_lite1, effnet_lite2 with their packages); detect defaults to the prototypes' backbone")
     p.add_argument("--weights", default=None, help="local checkpoint for a DINO backbone (.safetensors or .pth)")
@@ -36,7 +41,8 @@ def _model_for(args, protos):
     obj = None if args.objectness is None else args.objectness == "on"
     return AnyOKP.for_prototypes(protos, args.backbone, args.device, args.weights, objectness=obj,
                                  binning=False if args.no_binning else None, tau_e=getattr(args, "tau_e", None),
-                                 tau_ins=getattr(args, "tau_ins", None), runtime=args.runtime)
+                                 tau_ins=getattr(args, "tau_ins", None), runtime=args.runtime,
+                                 views=getattr(args, "views", None))
 
 
 def cmd_learn(args) -> int:
@@ -207,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prototypes", required=True)
     p.add_argument("--image", required=True)
     p.add_argument("--json", default=None, help="also write the detection JSON (printed on stdout) here")
+    p.add_argument("--views", default=None, metavar="K|all", help=VIEWS_HELP)
     p.add_argument("--viz", default=None, help="write a drawing (PNG/JPG) here")
     p.add_argument("--tau-e", type=float, default=None, help="edge similarity threshold (default per backbone, +0.05 for prototypes with several support views)")
     p.add_argument("--tau-ins", type=float, default=None, help="instance score threshold: drop weaker sub-graphs (default 0 keeps all; 0.5 measured best for effnet_lite0 in sim)")
@@ -215,6 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="R_KP, P_KP, R_INS, P_INS over images with ground-truth JSON beside them")
     p.add_argument("--prototypes", required=True)
     p.add_argument("--images", required=True, help="glob of query images, each with <name>.json ground truth")
+    p.add_argument("--views", default=None, metavar="K|all", help=VIEWS_HELP)
     add_json_argument(p, "the metrics")
     p.add_argument("--tau-e", type=float, default=None, help="edge similarity threshold (default per backbone, +0.05 for prototypes with several support views)")
     p.add_argument("--tau-ins", type=float, default=None, help="instance score threshold: drop weaker sub-graphs (default 0 keeps all; 0.5 measured best for effnet_lite0 in sim)")

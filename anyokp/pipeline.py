@@ -17,6 +17,7 @@ from .matching import CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_prototy
 from .metrics import min_keypoints as default_min_keypoints
 from .prototypes import Prototypes, binned_vectors, foreground_edges, prototype_indices
 from .types import Detection, Instance
+from .view_select import DEFAULT_VIEWS, parse_views, select_views
 from .views import SupportView, normalise_rotations, normalise_scales, rotate_support, rotation_centre, union_names
 
 #: Edge-similarity threshold tau_E per backbone family (the paper tuned 0.3 for DINO; DESIGN.md: ~0.4 for effnet).
@@ -68,7 +69,8 @@ class AnyOKP:
                  objectness: bool | None = None, alpha: float = 5.0, binning: bool = True, tau_kp: float = 0.0,
                  tau_e: float | None = None, nms_radius: int = 3, n_seg: int = 8, min_keypoints: int | None = None,
                  fast: bool = True, rotations: Sequence[float] | None = None, tau_ins: float = 0.0,
-                 runtime: str | None = None, scales: Sequence[float] | None = None):
+                 runtime: str | None = None, scales: Sequence[float] | None = None,
+                 views: int | str | None = DEFAULT_VIEWS):
         # runtime: who runs the backbone (torch | onnxruntime | openvino; None: fastest installed on CPU, torch on CUDA)
         self.backbone = _bb.get_backbone(backbone, device=device, weights=weights, runtime=runtime)
         self.device = self.backbone.device
@@ -86,6 +88,9 @@ class AnyOKP:
         #: Scale factors of the support learned as extra views (each rotation at each scale; 1 is the image as
         #: given): a copy at 0.75 covers queries seen from farther away than the support.
         self.scales = normalise_scales(scales)
+        #: Support views searched densely per frame, ranked by anyokp.view_select (None or "all": every view, the
+        #: full search); prototypes with at most this many views are always searched whole.
+        self.views = parse_views(views)
 
     @classmethod
     def for_prototypes(cls, protos: Prototypes, backbone: str | None = None, device: str | torch.device | None = None,
@@ -324,19 +329,28 @@ class AnyOKP:
         z, o, lb, coarse = self._features(rgb, timings, with_coarse=use_coarse)
         t1 = _sync_time(self.device)
         with torch.inference_mode():
+            keep = None
+            if self.views is not None and protos.n_views > self.views:
+                keep = select_views(z, o, protos, self.views, self.nms_radius)
+            search = protos if keep is None else protos.select_views(keep)
+            t1s = _sync_time(self.device)
+            timings["select"] = t1s - t1
             if self.fast:
                 qc = None if coarse is None else (coarse, self.backbone.coarse_channels)
-                idx, sim = best_prototypes(protos.support_features, z, self.binning, protos.support_sq_norms,
-                                           protos.support_boxes, query_coarse=qc)
+                idx, sim = best_prototypes(search.support_features, z, self.binning, search.support_sq_norms,
+                                           search.support_boxes, query_coarse=qc)
             else:
-                idx, sim = best_prototypes_reference(protos.support_features, z, self.binning, protos.support_boxes,
-                                                     protos.support_sq_norms)
+                idx, sim = best_prototypes_reference(search.support_features, z, self.binning, search.support_boxes,
+                                                     search.support_sq_norms)
             t2 = _sync_time(self.device)
-            timings["bpp"] = t2 - t1
-            cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp, self.nms_radius)
+            timings["bpp"] = t2 - t1s
+            cands = candidate_keypoints(idx, sim, search.proto_identity(), search.n_kp, z.shape[-1], self.tau_kp,
+                                        self.nms_radius)
+            G = z.shape[-1]
+            cand_views = _candidate_views(idx, cands, G, keep)
             t3 = _sync_time(self.device)
             timings["nms"] = t3 - t2
-            pairs, phi = self._candidate_edges(z, cands, protos)
+            pairs, phi = self._candidate_edges(z, cands, search)
         t4 = time.perf_counter()
         timings["edges"] = t4 - t3
         cands_np = cands.cpu().numpy().astype(np.float64)
@@ -361,7 +375,8 @@ class AnyOKP:
         timings["grouping"] = time.perf_counter() - t4
         timings["total"] = time.perf_counter() - t0
         return Detection(instances=instances, candidates=out_c, width=W, height=H, names=list(protos.names),
-                         backbone=self.backbone.name, timings=timings, objectness=o.cpu().numpy())
+                         backbone=self.backbone.name, timings=timings, objectness=o.cpu().numpy(), views=keep,
+                         candidate_views=cand_views)
 
     def _candidate_edges(self, z: torch.Tensor, cands: torch.Tensor, protos: Prototypes) -> tuple[np.ndarray, np.ndarray]:
         """All candidate pairs whose identities have an edge prototype, with their eq. 8 similarity."""
@@ -408,6 +423,15 @@ def search_box(pidx: torch.Tensor, fg: np.ndarray | None, grid: int, binning: bo
     grow_x = max(2, int(np.ceil(margin * (xs.max() - xs.min() + 1)))) + (CROP_RING if binning else 0)
     return (max(0, int(ys.min()) - grow_y), min(grid, int(ys.max()) + 1 + grow_y),
             max(0, int(xs.min()) - grow_x), min(grid, int(xs.max()) + 1 + grow_x))
+
+
+def _candidate_views(idx: torch.Tensor, cands: torch.Tensor, grid: int, keep: list[int] | None) -> np.ndarray:
+    """(M,) the support view (index among all views) of each candidate's best prototype, read at the cell nearest it."""
+    if not len(cands):
+        return np.zeros(0, int)
+    c = (cands[:, 1:3] - 0.5).round().long().clamp(0, grid - 1)  # the cell nearest the refined position
+    v = (idx[c[:, 1] * grid + c[:, 0]] // (grid * grid)).cpu().numpy()
+    return v if keep is None else np.asarray(keep, int)[v]
 
 
 def _sync_time(device: torch.device) -> float:

@@ -554,6 +554,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="who runs the backbone (default auto: the fastest installed on CPU, torch on CUDA)")
     parser.add_argument("--tau-e", type=float, default=None, help="edge similarity threshold (default per backbone, +0.05 for prototypes with several support views)")
     parser.add_argument("--tau-ins", type=float, default=None, help="instance score threshold: drop weaker sub-graphs (default 0 keeps all; 0.5 measured best for effnet_lite0 in sim)")
+    parser.add_argument("--views", default=None, metavar="K|all",
+                        help="support views searched densely per frame (default 8, ranked per frame); 'all': every view")
     parser.add_argument("--json-out", default="-", metavar="FILE|-", help="JSON lines, one per processed frame (default: stdout)")
     parser.add_argument("--video-out", metavar="FILE", help="write annotated frames to this video (.mp4/.avi)")
     parser.add_argument("--serve", type=int, metavar="PORT", help="serve annotated frames as MJPEG on this port (0: any free)")
@@ -611,7 +613,8 @@ def _load_detector(args: argparse.Namespace) -> tuple[Detector, Any]:
 
     protos = Prototypes.load(args.prototypes)
     okp = AnyOKP.for_prototypes(protos, args.backbone, args.device, args.weights, tau_e=args.tau_e,
-                                tau_ins=getattr(args, "tau_ins", None), runtime=getattr(args, "runtime", None))
+                                tau_ins=getattr(args, "tau_ins", None), runtime=getattr(args, "runtime", None),
+                                views=getattr(args, "views", None))
     okp.check_compatible(protos)
     return okp, protos
 

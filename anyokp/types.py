@@ -29,6 +29,8 @@ class Detection:
     backbone: str
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
     objectness: np.ndarray | None = None  # (64, 64) activation map in [-1, 1] (eq. 4 + min-max), for drawing
+    views: list[int] | None = None  # the support views searched densely (anyokp.view_select); None: every view
+    candidate_views: np.ndarray | None = None  # (M,) int, the support view of each candidate's best prototype
 
     def to_json(self, image: str | None = None) -> dict:
         """The detection JSON of DESIGN.md."""

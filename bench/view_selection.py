@@ -1,0 +1,204 @@
+"""View selection on onboarded prototypes: detect() time and the four metrics, full search against selected views.
+
+python bench/view_selection.py --onboarded DIR [--data DIR | --seed S] [--frames N] [--objects a,b] [--sets 1,8,64,all]
+                               [--k 8] [--recall-k 1,2,4,8,16,32] [--tau-ins 0.55] [--json-out FILE] [--no-full]
+
+DIR holds robot.onboard folders per object (bench/onboarding.py --out DIR). For each set size n (1, 8, 64 or all
+of a card's support views; n views evenly spaced over the card's, view 0 first) every frame is detected with the
+full search over those views (`views="all"`) and with the k views anyokp.view_select ranks first (`views=k`). The
+backbone runs once per frame; each row's ms is its detect() time plus that frame's backbone + objectness time
+(the medians over all frames). The ranking recall is how often the full search's best view of a grouped keypoint
+(the candidates kept in instances) is among the top k ranked views. Merged instances (an output instance whose
+keypoints are true positives of two GT instances) are counted per row.
+"""
+from __future__ import annotations
+
+import os
+
+if not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import timm  # noqa: F401  (before any MuJoCo EGL context)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from anyokp import AnyOKP  # noqa: E402
+from anyokp.errors import AnyOKPError  # noqa: E402
+from anyokp.fileio import atomic_write_json  # noqa: E402
+from anyokp.imageio import load_rgb  # noqa: E402
+from anyokp.metrics import SCORES, image_metrics, mean_metrics  # noqa: E402
+from anyokp.view_select import DEFAULT_VIEWS, view_votes  # noqa: E402
+from bench.sim_accuracy import REPORTED_SEED, cached_dataset, onboarded_prototypes, remap_gt  # noqa: E402
+
+
+def subset(n_views: int, n: int | None) -> list[int]:
+    """n of n_views indices evenly spaced, view 0 first (None or n >= n_views: all)."""
+    if n is None or n >= n_views:
+        return list(range(n_views))
+    return sorted({int(round(x)) for x in np.linspace(0, n_views - 1, n)})
+
+
+def merged_instances(pred: list[dict], gt: list[dict], width: int, radius_frac: float = 0.05) -> int:
+    """Predicted instances holding true-positive keypoints (same identity, within the TP radius) of two or more GT
+    instances, each GT keypoint counted for the nearest of its instance's matches."""
+    r = radius_frac * width
+    n = 0
+    for inst in pred:
+        owners = set()
+        for k, uv in inst.items():
+            best, who = r, None
+            for g, gi in enumerate(gt):
+                if k in gi:
+                    d = float(np.hypot(uv[0] - gi[k][0], uv[1] - gi[k][1]))
+                    if d < best:
+                        best, who = d, g
+            if who is not None:
+                owners.add(who)
+        n += len(owners) >= 2
+    return n
+
+
+class FeatureMemo:
+    """One frame's backbone features shared by every detect() on it; the time it took, kept."""
+
+    def __init__(self, okp: AnyOKP) -> None:
+        self.key, self.value, self.seconds = None, None, 0.0
+        compute = okp._features
+
+        def features(rgb, timings=None, with_coarse=False):
+            key = (rgb.ctypes.data, rgb.shape, with_coarse)
+            if key != self.key:
+                t0 = time.perf_counter()
+                self.value = compute(rgb, timings, with_coarse=with_coarse)
+                self.seconds, self.key = time.perf_counter() - t0, key
+            elif timings is not None:
+                timings.update(letterbox=0.0, backbone=0.0, objectness=0.0)
+            return self.value
+
+        okp._features = features
+
+
+def run(args) -> dict:
+    from sim_scenes.dataset import load_dataset
+
+    data = Path(args.data) if args.data else cached_dataset(args.seed, args.frames, None)
+    ds = load_dataset(data)
+    objects = [o for o in ds.categories if not args.objects or o in args.objects.split(",")]
+    sets = [None if s.strip() == "all" else int(s) for s in args.sets.split(",")]
+    recall_k = [int(s) for s in args.recall_k.split(",")]
+    okp = AnyOKP("effnet_lite0", tau_ins=args.tau_ins, views="all")
+    memo = FeatureMemo(okp)
+    modes = (["full"] if not args.no_full else []) + ["selected"]
+    rows: dict = {}
+    recall = {k: [0, 0] for k in recall_k}
+    for name in objects:
+        cat = ds.categories[name]
+        protos, kept = onboarded_prototypes(okp, Path(args.onboarded), cat)
+        for n in sets:
+            sub = protos.select_views(subset(protos.n_views, n))
+            label = "all" if n is None else str(n)
+            for mode in modes:
+                rows.setdefault((label, mode), {"per_cat": {}, "ms": [], "merged": 0, "instances": 0})
+                rows[(label, mode)]["per_cat"][name] = []
+            for f, frame in enumerate(cat.frames[:args.frames]):
+                q = load_rgb(frame.image)
+                W = q.shape[1]
+                gt = remap_gt(frame.instances, kept)
+                for mode in modes:
+                    okp.views = None if mode == "full" else args.k
+                    det = okp.detect(q, sub)
+                    r = rows[(label, mode)]
+                    r["ms"].append(1000 * (det.timings["total"] + memo.seconds))
+                    pred = [i.keypoints for i in det.instances]
+                    r["per_cat"][name].append(image_metrics(pred, gt, len(kept), W, covisible=protos.max_covisible()))
+                    r["merged"] += merged_instances(pred, gt, W)
+                    r["instances"] += len(pred)
+                    if mode == "full" and n is None and det.candidate_views is not None:
+                        _ranking_recall(okp, memo, q, sub, det, recall)
+                print(f"{name} views {label} frame {f}", file=sys.stderr, flush=True)
+    out = {"dataset": str(data), "seed": ds.seed, "k": args.k, "objects": objects, "frames": args.frames,
+           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load "
+                      f"{os.getloadavg()[0]:.2f} at the end", "rows": [], "recall": {}}
+    for (label, mode), r in rows.items():
+        per_cat = [mean_metrics(v) for v in r["per_cat"].values()]
+        m = {k: v for k, v in mean_metrics(per_cat).items() if k in SCORES}
+        out["rows"].append({"views": label, "mode": mode, "ms_median": float(np.median(r["ms"])),
+                            "ms_mean": float(np.mean(r["ms"])), "merged": r["merged"], "instances": r["instances"],
+                            **m, "per_category": {c: {k: mean_metrics(v)[k] for k in SCORES}
+                                                  for c, v in r["per_cat"].items()}})
+    out["recall"] = {str(k): (h / t if t else float("nan")) for k, (h, t) in recall.items()}
+    out["recall_counts"] = {str(k): v for k, v in recall.items()}
+    return out
+
+
+def _ranking_recall(okp: AnyOKP, memo: FeatureMemo, q: np.ndarray, protos, det, recall: dict) -> None:
+    """Add this frame's grouped candidates: is the full search's best view of each among the top k ranked?"""
+    z, o, _, _ = memo.value
+    votes = view_votes(z, o, protos, okp.nms_radius)
+    order = np.lexsort((np.arange(len(votes)), -votes))
+    rank = np.empty(len(order), int)
+    rank[order] = np.arange(len(order))
+    used = set()
+    cands = det.candidates
+    for inst in det.instances:
+        for k, (u, v) in inst.keypoints.items():
+            hit = np.flatnonzero((cands[:, 0] == k) & (cands[:, 1] == u) & (cands[:, 2] == v))
+            used.update(int(h) for h in hit[:1])
+    for c in used:
+        r = rank[int(det.candidate_views[c])]
+        for k in recall:
+            recall[k][0] += int(r < k)
+            recall[k][1] += 1
+
+
+def table(res: dict) -> str:
+    lines = [f"views x search, onboarded cards, dataset seed {res['seed']}, {res['frames']} frames per object, "
+             f"selected k = {res['k']}; {res['machine']}", "",
+             "| support views | search | detect ms (median) | R_KP | P_KP | R_INS | P_INS | merged / instances |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for r in res["rows"]:
+        lines.append(f"| {r['views']} | {r['mode']} | {r['ms_median']:.0f} | {r['R_KP']:.3f} | {r['P_KP']:.3f} | "
+                     f"{r['R_INS']:.3f} | {r['P_INS']:.3f} | {r['merged']} / {r['instances']} |")
+    if res["recall"]:
+        lines += ["", "ranking recall (full search's best view of a grouped keypoint in the top k): " + ", ".join(
+            f"k={k} {v:.3f}" for k, v in res["recall"].items())]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python bench/view_selection.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--onboarded", required=True, metavar="DIR")
+    ap.add_argument("--data", default=None)
+    ap.add_argument("--seed", type=int, default=REPORTED_SEED)
+    ap.add_argument("--frames", type=int, default=25)
+    ap.add_argument("--objects", default=None)
+    ap.add_argument("--sets", default="1,8,64,all")
+    ap.add_argument("--k", type=int, default=DEFAULT_VIEWS)
+    ap.add_argument("--recall-k", default="1,2,4,8,16,32")
+    ap.add_argument("--tau-ins", type=float, default=0.55)
+    ap.add_argument("--no-full", action="store_true", help="selected views only (no full-search rows)")
+    ap.add_argument("--json-out", default=None)
+    args = ap.parse_args(argv)
+    try:
+        if args.frames < 1 or args.k < 1:
+            raise AnyOKPError("--frames and --k must be at least 1")
+        res = run(args)
+    except AnyOKPError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(table(res))
+    if args.json_out:
+        atomic_write_json(args.json_out, json.loads(json.dumps(res, default=float)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
