@@ -149,8 +149,8 @@ def _to_grid_index(i: torch.Tensor, box: tuple[int, int, int, int], width: int) 
 
 def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
                     support_sq_norms: torch.Tensor | None = None, boxes: torch.Tensor | None = None,
-                    query_coarse: tuple[torch.Tensor, tuple[int, int]] | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
+                    query_coarse: tuple[torch.Tensor, tuple[int, int]] | None = None,
+                    views: Sequence[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 6-7, fast path: for every query pixel, the index of its most similar support pixel and that cosine.
 
     zs is one support map (D, H, W) or a stack of views (V, D, H, W), searched together (index v*H*W + pixel);
@@ -159,14 +159,15 @@ def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
     binned norms of the support, precomputed at learn time, (H, W) or (V, H, W)) saves recomputing them.
     `query_coarse` (coarse map (C, h, w), channels (lo, hi)): the query's channels lo:hi are a per-pixel positive
     multiple of that map resized bilinearly (Backbone.coarse_channels); the CPU search then takes their Gram at
-    the coarse resolution (same result; ignored where the query does not fit that form).
+    the coarse resolution (same result; ignored where the query does not fit that form). `views`: search only these
+    views of the stack (ascending indices; the returned indices still address the whole stack).
     """
     if zs.dim() == 3:
         zs = zs[None]
         support_sq_norms = None if support_sq_norms is None else support_sq_norms.reshape(1, *zs.shape[-2:])
     if binning and zq.device.type == "cpu" and bpp_cpu.available():
         factor = None if query_coarse is None else _coarse_factor(zq, *query_coarse)
-        return _best_prototypes_fused(zs, zq, support_sq_norms, boxes, factor)
+        return _best_prototypes_fused(zs, zq, support_sq_norms, boxes, factor, views)
     # The query side is shared by all views; its norm is a positive factor per query pixel, so the best view
     # does not depend on it and it is applied once at the end.
     zq_pooled = pool3(zq) if binning else None
@@ -175,7 +176,7 @@ def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
     def search(zv, q, b, sq, box):
         return _best_in_view(zv, q, b, sq, box, zq_pooled)
 
-    idx, best = _over_views(search, zs, zq, binning, support_sq_norms, boxes)
+    idx, best = _over_views(search, zs, zq, binning, support_sq_norms, boxes, views)
     return idx, best * nq.reshape(-1).clamp_min(1e-24).rsqrt()
 
 
@@ -220,14 +221,14 @@ FUSED_COLUMNS = 3072
 GRAM_ALIGN = 16
 
 
-def _support_blocks(zs: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None
-                    ) -> list[tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+def _support_blocks(zs: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None,
+                    views: Sequence[int] | None = None) -> list[tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Per searchable view: its searched pixels with their ring as a (D, RH*RW) block (zero outside the map), the
     layout row (see bpp_cpu.SearchLayout, offset 0), pooled-Gram mask, inverse norms and penalties (RH*RW,)."""
     V, D, H, W = zs.shape
     r = bpp_cpu.RING
     out = []
-    for v in range(V):
+    for v in (range(V) if views is None else views):
         vy0, vy1, vx0, vx1 = searched_rect(_box_of(boxes, v, H, W), H, W)
         if vy1 <= vy0 or vx1 <= vx0:  # a box too small to search anything: no match from this view
             continue
@@ -288,7 +289,8 @@ def _coarse_factor(zq: torch.Tensor, coarse: torch.Tensor, span: tuple[int, int]
 
 
 def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None,
-                           factor: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                           factor: tuple | None = None, views: Sequence[int] | None = None
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
     """`best_prototypes` with binning on the CPU: one Gram matmul of the query with the searched pixels of all
     views and their ring (`_support_blocks`, side by side up to FUSED_COLUMNS), then compiled passes for the pooled
     Gram and the 17 shifted terms, the support norm and the argmax over views (anyokp.bpp_cpu). With `factor`
@@ -300,7 +302,7 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
     best = np.full(nq, -np.inf, np.float32)
     arg = np.zeros(nq, np.int64)
     bpp_cpu.set_threads(torch.get_num_threads())
-    blocks = _support_blocks(zs, sq, boxes)
+    blocks = _support_blocks(zs, sq, boxes, views)
     ws = _workspace()
     while blocks:
         n, cols = 1, blocks[0][0].shape[1]
@@ -334,15 +336,16 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
 
 
 def best_prototypes_reference(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
-                              boxes: torch.Tensor | None = None, support_sq_norms: torch.Tensor | None = None
-                              ) -> tuple[torch.Tensor, torch.Tensor]:
+                              boxes: torch.Tensor | None = None, support_sq_norms: torch.Tensor | None = None,
+                              views: Sequence[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The paper's way, kept as the reference: concatenate 17 D channels, normalise, one big matmul, argmax
     (per support view, over the same pixels the fast path searches). `support_sq_norms` is read only for the
-    pixels kept out of the search (EXCLUDED_SQ_NORM): their similarity is 0, as on the fast path."""
+    pixels kept out of the search (EXCLUDED_SQ_NORM): their similarity is 0, as on the fast path. `views`: as in
+    `best_prototypes`."""
     if zs.dim() == 3:
         zs = zs[None]
         support_sq_norms = None if support_sq_norms is None else support_sq_norms.reshape(1, *zs.shape[-2:])
-    return _over_views(_reference_in_view, zs, zq, binning, support_sq_norms, boxes)
+    return _over_views(_reference_in_view, zs, zq, binning, support_sq_norms, boxes, views)
 
 
 def _reference_in_view(zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: torch.Tensor | None,
@@ -363,12 +366,17 @@ def _reference_in_view(zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: to
 
 
 def _over_views(search, zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: torch.Tensor | None,
-                boxes: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Run a one-view search on each support view (in its box) and keep, per query pixel, the best view's match."""
+                boxes: torch.Tensor | None = None, views: Sequence[int] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Run a one-view search on each support view (in its box; only `views` when given) and keep, per query pixel,
+    the best view's match (indices v*H*W + pixel over the whole stack)."""
     H, W = zs.shape[-2:]
     n = H * W
-    best_i, best_s = search(zs[0], zq, binning, None if sq is None else sq[0], _box_of(boxes, 0, H, W))
-    for v in range(1, zs.shape[0]):
+    order = list(range(zs.shape[0])) if views is None else [int(v) for v in views]
+    v0 = order[0]
+    best_i, best_s = search(zs[v0], zq, binning, None if sq is None else sq[v0], _box_of(boxes, v0, H, W))
+    best_i = best_i + v0 * n
+    for v in order[1:]:
         i, s = search(zs[v], zq, binning, None if sq is None else sq[v], _box_of(boxes, v, H, W))
         better = s > best_s
         best_i = torch.where(better, i + v * n, best_i)

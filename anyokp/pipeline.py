@@ -332,25 +332,23 @@ class AnyOKP:
             keep = None
             if self.views is not None and protos.n_views > self.views:
                 keep = select_views(z, o, protos, self.views, self.nms_radius)
-            search = protos if keep is None else protos.select_views(keep)
             t1s = _sync_time(self.device)
             timings["select"] = t1s - t1
             if self.fast:
                 qc = None if coarse is None else (coarse, self.backbone.coarse_channels)
-                idx, sim = best_prototypes(search.support_features, z, self.binning, search.support_sq_norms,
-                                           search.support_boxes, query_coarse=qc)
+                idx, sim = best_prototypes(protos.support_features, z, self.binning, protos.support_sq_norms,
+                                           protos.support_boxes, query_coarse=qc, views=keep)
             else:
-                idx, sim = best_prototypes_reference(search.support_features, z, self.binning, search.support_boxes,
-                                                     search.support_sq_norms)
+                idx, sim = best_prototypes_reference(protos.support_features, z, self.binning, protos.support_boxes,
+                                                     protos.support_sq_norms, views=keep)
             t2 = _sync_time(self.device)
             timings["bpp"] = t2 - t1s
-            cands = candidate_keypoints(idx, sim, search.proto_identity(), search.n_kp, z.shape[-1], self.tau_kp,
+            cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp,
                                         self.nms_radius)
-            G = z.shape[-1]
-            cand_views = _candidate_views(idx, cands, G, keep)
+            cand_views = _candidate_views(idx, cands, z.shape[-1])
             t3 = _sync_time(self.device)
             timings["nms"] = t3 - t2
-            pairs, phi = self._candidate_edges(z, cands, search)
+            pairs, phi = self._candidate_edges(z, cands, protos, keep)
         t4 = time.perf_counter()
         timings["edges"] = t4 - t3
         cands_np = cands.cpu().numpy().astype(np.float64)
@@ -378,8 +376,10 @@ class AnyOKP:
                          backbone=self.backbone.name, timings=timings, objectness=o.cpu().numpy(), views=keep,
                          candidate_views=cand_views)
 
-    def _candidate_edges(self, z: torch.Tensor, cands: torch.Tensor, protos: Prototypes) -> tuple[np.ndarray, np.ndarray]:
-        """All candidate pairs whose identities have an edge prototype, with their eq. 8 similarity."""
+    def _candidate_edges(self, z: torch.Tensor, cands: torch.Tensor, protos: Prototypes,
+                         views: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """All candidate pairs whose identities have an edge prototype, with their eq. 8 similarity (the best over
+        the support views, or over `views` when given)."""
         ident = cands[:, 0].long()
         M, K = len(ident), protos.n_kp
         edge_of = torch.full((K, K), -1, dtype=torch.long, device=z.device)  # identity pair -> edge index
@@ -398,7 +398,8 @@ class AnyOKP:
         xy = cands[:, 1:3]
         desc = edge_descriptors(z, xy[a], xy[b], self.n_seg)
         # the best support view per pair: an instance turned like one view matches that view's edges
-        phi = torch.stack([edge_similarity(desc, ep[e]) for ep in protos.edge_prototypes]).amax(dim=0)
+        eps = protos.edge_prototypes if views is None else protos.edge_prototypes[torch.as_tensor(views, device=z.device)]
+        phi = torch.stack([edge_similarity(desc, ep[e]) for ep in eps]).amax(dim=0)
         return torch.stack([a, b], 1).cpu().numpy(), phi.cpu().numpy().astype(np.float64)
 
 
@@ -425,13 +426,12 @@ def search_box(pidx: torch.Tensor, fg: np.ndarray | None, grid: int, binning: bo
             max(0, int(xs.min()) - grow_x), min(grid, int(xs.max()) + 1 + grow_x))
 
 
-def _candidate_views(idx: torch.Tensor, cands: torch.Tensor, grid: int, keep: list[int] | None) -> np.ndarray:
+def _candidate_views(idx: torch.Tensor, cands: torch.Tensor, grid: int) -> np.ndarray:
     """(M,) the support view (index among all views) of each candidate's best prototype, read at the cell nearest it."""
     if not len(cands):
         return np.zeros(0, int)
     c = (cands[:, 1:3] - 0.5).round().long().clamp(0, grid - 1)  # the cell nearest the refined position
-    v = (idx[c[:, 1] * grid + c[:, 0]] // (grid * grid)).cpu().numpy()
-    return v if keep is None else np.asarray(keep, int)[v]
+    return (idx[c[:, 1] * grid + c[:, 0]] // (grid * grid)).cpu().numpy()
 
 
 def _sync_time(device: torch.device) -> float:

@@ -131,13 +131,14 @@ class Prototypes:
         """
         V, G = self.n_views, self.support_features.shape[-1]
         ident = torch.full((V, G * G), -1, dtype=torch.long, device=self.prototype_index.device)
-        ks = torch.arange(self.n_kp, device=ident.device)
-        for v in range(V):
-            for col in range(self.prototype_index.shape[2] - 1, -1, -1):
-                idx = self.prototype_index[v, :, col]
-                ok = idx >= 0
-                ident[v, idx[ok]] = ks[ok]
-        return ident.reshape(-1)
+        ks = torch.arange(self.n_kp, device=ident.device).expand(V, -1)
+        base = (torch.arange(V, device=ident.device) * (G * G))[:, None]
+        flat = ident.view(-1)
+        for col in range(self.prototype_index.shape[2] - 1, -1, -1):  # all views at once, column 0 written last
+            idx = self.prototype_index[:, :, col]
+            ok = idx >= 0
+            flat[(idx + base)[ok]] = ks[ok]
+        return flat
 
     def select_views(self, keep: Sequence[int]) -> "Prototypes":
         """A copy with only the support views `keep` (indices, in order; view 0 among them stays first). Edges are

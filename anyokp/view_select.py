@@ -1,7 +1,8 @@
 """View selection: rank a frame's support views cheaply, so the dense best-prototype search runs on the few it needs.
 
-Each support view's keypoint prototypes are held as one plain D-vector per keypoint (the feature at its pixel).
-Per frame, every foreground query pixel is compared with all of them in one matmul; per keypoint identity the
+Each support view's keypoint prototypes are held as one binned vector per keypoint (at its pixel), each of its 17
+parts projected to RANK_DIM channels (a PCA of the prototypes). Per frame, the foreground query cells (every
+STRIDE-th) are compared with all of them in one matmul; per keypoint identity the
 strongest responses (local maxima over the query grid, one per object region) each vote for the views that
 matched them best. The views with the most votes are searched densely (`AnyOKP.detect`, `views=`); the others
 are skipped. A retrieval step in the spirit of FoundPose / CNOS template retrieval, over features the frame has
@@ -12,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from .prototypes import binned_vectors
 
 #: Default number of support views searched densely per frame (`AnyOKP(views=...)`; None or "all": every view).
 #: Chosen from bench/view_selection.py's ranking recall on the tuning seed (docs/benchmarks.md).
@@ -24,15 +27,32 @@ VOTES_PER_PEAK = 2
 PEAK_MARGIN = 0.25
 
 
+#: The query grid is read every STRIDE cells for ranking (a 32 x 32 grid of the 64 x 64 map: a quarter of the cost).
+STRIDE = 2
+
+
+#: Channels kept per binned part for ranking (a PCA of the prototypes' features): 17 x 32 instead of 17 x D.
+RANK_DIM = 32
+
+
 class ViewIndex:
-    """The support views' keypoint vectors, normalised, for ranking: (V*K, D) and which of them exist."""
+    """The support views' binned keypoint vectors, projected to RANK_DIM channels per part and normalised, for
+    ranking: (17 d, V*K), a bias of -2 for the absent ones, and the projection (D, d)."""
 
     def __init__(self, keypoint_prototypes: torch.Tensor, prototype_index: torch.Tensor, feature_dim: int):
-        V, K = prototype_index.shape[:2]
-        vec = keypoint_prototypes[:, :, 0, :feature_dim].float()  # the keypoint pixel's own plain feature
-        self.present = (prototype_index[:, :, 0] >= 0)  # (V, K)
-        self.vectors = F.normalize(vec.reshape(V * K, feature_dim), dim=1)
-        self.n_views, self.n_kp = V, K
+        V, K, _, DB = keypoint_prototypes.shape
+        D = feature_dim
+        parts = DB // D
+        present = (prototype_index[:, :, 0] >= 0).reshape(-1)
+        x = keypoint_prototypes.float().reshape(-1, parts, D)
+        sample = x[(prototype_index >= 0).reshape(-1)].reshape(-1, D)  # every part of every existing prototype
+        d = min(RANK_DIM, D)
+        _, _, vt = torch.linalg.svd(sample - sample.mean(0), full_matrices=False)
+        self.projection = vt[:d].T.contiguous()  # (D, d)
+        vec = x.view(V, K, 5, parts, D)[:, :, 0] @ self.projection  # the keypoint pixel's own binned vector
+        self.vectors_t = F.normalize(vec.reshape(V * K, parts * d), dim=1).T.contiguous()
+        self.bias = torch.where(present, 0.0, -2.0).to(self.vectors_t.dtype)[None]
+        self.n_views, self.n_kp, self.binned = V, K, parts > 1
 
 
 def view_index(protos) -> ViewIndex:
@@ -49,41 +69,38 @@ def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     """(V,) float vote of each support view for this frame's features z (D, G, G): the summed responses of the
     keypoint peaks that matched it among their best VOTES_PER_PEAK views."""
     idx = view_index(protos)
-    D, G, _ = z.shape
     V, K = idx.n_views, idx.n_kp
-    q = F.normalize(z.reshape(D, -1).T, dim=1)  # (G*G, D)
-    fg = None if objectness is None else (objectness.reshape(-1) > 0)
-    if fg is not None and int(fg.sum()) >= 16:
-        cells = torch.nonzero(fg).flatten()
-    else:
-        cells = torch.arange(G * G, device=z.device)
-    s = (q[cells] @ idx.vectors.T).reshape(len(cells), V, K)
-    s = s.masked_fill(~idx.present[None].to(s.device), -2.0)
-    best, _ = s.max(dim=1)  # (n, K): each pixel's best response per identity
-    full = torch.full((K, G * G), -2.0, device=z.device)
+    D, G, _ = z.shape
+    g = -(-G // STRIDE)
+    fg = None if objectness is None else (objectness[::STRIDE, ::STRIDE].reshape(-1) > 0)
+    cells = torch.nonzero(fg).flatten() if fg is not None and int(fg.sum()) >= 16 else torch.arange(g * g)
+    zp = (idx.projection.T @ z.reshape(D, -1)).view(-1, G, G)  # (d, G, G)
+    ys, xs = (cells // g) * STRIDE, (cells % g) * STRIDE
+    q = binned_vectors(zp, ys, xs) if idx.binned else zp[:, ys, xs].T
+    s = torch.addmm(idx.bias, F.normalize(q, dim=1), idx.vectors_t).view(len(cells), V, K)
+    best = s.amax(dim=1)  # (n, K): each cell's best response per identity
+    full = torch.full((K, g * g), -2.0)
     full[:, cells] = best.T
-    full = full.view(K, 1, G, G)
-    peak = (full == F.max_pool2d(full, 2 * nms_radius + 1, stride=1, padding=nms_radius)) & (full > -1.5)
+    r = max(1, -(-nms_radius // STRIDE))
+    pooled = F.max_pool2d(full.view(K, 1, g, g), 2 * r + 1, stride=1, padding=r).view(K, -1)
+    peak = (full == pooled) & (full > -1.5) & (full >= full.amax(dim=1, keepdim=True) - PEAK_MARGIN)
+    pos_of = torch.full((g * g,), -1, dtype=torch.long)
+    pos_of[cells] = torch.arange(len(cells))
+    kk, pp = torch.nonzero(peak, as_tuple=True)
     votes = torch.zeros(V, dtype=torch.float64)
-    flat = full.view(K, -1)
-    top = flat.max(dim=1).values
-    pos_of = torch.full((G * G,), -1, dtype=torch.long)
-    pos_of[cells.cpu()] = torch.arange(len(cells))
-    for k in range(K):
-        pk = torch.nonzero(peak[k, 0].reshape(-1)).flatten()
-        if not len(pk):
-            continue
-        val = flat[k, pk]
-        order = torch.argsort(val, descending=True)[:PEAKS_PER_KEYPOINT]
-        pk, val = pk[order], val[order]
-        keep = val >= top[k] - PEAK_MARGIN
-        pk, val = pk[keep], val[keep]
-        if not len(pk):
-            continue
-        rows = s[pos_of[pk.cpu()].to(s.device), :, k]  # (P, V)
-        m = min(VOTES_PER_PEAK, V)
-        tv, ti = rows.topk(m, dim=1)
-        votes.index_add_(0, ti.reshape(-1).cpu(), tv.reshape(-1).double().clamp_min(0).cpu())
+    if not len(kk):
+        return votes.numpy()
+    # at most PEAKS_PER_KEYPOINT strongest peaks per identity
+    val = full[kk, pp]
+    order = torch.argsort(kk.double() * 4.0 - val.double())  # by identity, strongest first
+    kk, pp, val = kk[order], pp[order], val[order]
+    kn = kk.numpy()
+    rank = torch.from_numpy(np.arange(len(kn)) - np.searchsorted(kn, kn))  # rank within the identity
+    keep = rank < PEAKS_PER_KEYPOINT
+    kk, pp = kk[keep], pp[keep]
+    rows = s[pos_of[pp], :, kk]  # (P, V)
+    tv, ti = rows.topk(min(VOTES_PER_PEAK, V), dim=1)
+    votes.index_add_(0, ti.reshape(-1), tv.reshape(-1).double().clamp_min(0))
     return votes.numpy()
 
 
