@@ -2,6 +2,7 @@
 
 python bench/view_selection.py --onboarded DIR [--data DIR | --seed S] [--frames N] [--objects a,b] [--sets 1,8,64,all]
                                [--k 8] [--recall-k 1,2,4,8,16,32] [--tau-ins 0.55] [--json-out FILE] [--no-full]
+python bench/view_selection.py --stream OBJECT [--data DIR | --seed S] [--frames N] [--k 8]
 
 DIR holds robot.onboard folders per object (bench/onboarding.py --out DIR). For each set size n (1, 8, 64 or all
 of a card's support views; n views evenly spaced over the card's, view 0 first) every frame is detected with the
@@ -10,6 +11,11 @@ backbone runs once per frame; each row's ms is its detect() time plus that frame
 (the medians over all frames). The ranking recall is how often the full search's best view of a grouped keypoint
 (the candidates kept in instances) is among the top k ranked views. Merged instances (an output instance whose
 keypoints are true positives of two GT instances) are counted per row.
+
+--stream OBJECT: `anyokp stream --track` (anyokp.stream.run_stream) on a 640x480 MP4 of the dataset's OBJECT
+sequence with the sim pick's own prototypes (robot.tasks.sim_setup.learn_cached: the support and side views, each
+turned by SURVEY_ROTATIONS), every frame processed in order, `--views all` against `--views k`, alternated 3 times
+in one run: fps (frames processed / wall time) and latency (grab to detection) median and p95.
 """
 from __future__ import annotations
 
@@ -173,9 +179,64 @@ def table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def stream_bench(args) -> dict:
+    """fps and latency of the stream on the OBJECT sequence as a video file, full search against k views."""
+    import tempfile
+
+    import cv2
+
+    from anyokp.stream import SequentialSource, run_stream
+    from anyokp.track import TrackerConfig
+    from robot.tasks.sim_setup import learn_cached
+    from sim_scenes.dataset import load_dataset
+
+    data = Path(args.data) if args.data else cached_dataset(args.seed, args.frames, None)
+    cat = load_dataset(data).categories[args.stream]
+    okp = AnyOKP("effnet_lite0", views="all")
+    protos, _ = learn_cached(okp, args.stream, log=lambda *a: None)
+    frames = [load_rgb(f.image) for f in cat.frames[:args.frames]]
+    out: dict = {"object": args.stream, "views": protos.n_views, "k": args.k, "frames": len(frames),
+                 "size": f"{frames[0].shape[1]}x{frames[0].shape[0]}", "runs": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = str(Path(tmp) / "seq.mp4")
+        vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (frames[0].shape[1], frames[0].shape[0]))
+        for f in frames:
+            vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+        vw.release()
+        okp.detect(frames[0], protos)  # warm-up (compiled kernels, buffers)
+        for _ in range(3):
+            for label, views in (("all", None), (str(args.k), args.k)):
+                okp.views = views
+                cap = cv2.VideoCapture(path)
+                try:
+                    summ = run_stream(SequentialSource(cap, path), okp, protos, status_every=0,
+                                      track=TrackerConfig(), log=open(os.devnull, "w"))
+                finally:
+                    cap.release()
+                r = out["runs"].setdefault(label, {"fps": [], "latency_ms": []})
+                r["fps"].append(summ.fps)
+                r["latency_ms"] += summ.latencies_ms
+    for r in out["runs"].values():
+        lat = np.asarray(r.pop("latency_ms"))
+        r.update(fps_median=float(np.median(r["fps"])), latency_median_ms=float(np.median(lat)),
+                 latency_p95_ms=float(np.percentile(lat, 95)))
+    out["load"] = os.getloadavg()[0]
+    return out
+
+
+def stream_table(res: dict) -> str:
+    lines = [f"stream --track, {res['object']} sequence ({res['frames']} frames, {res['size']}), the sim pick's "
+             f"prototypes ({res['views']} views); load {res['load']:.2f} at the end", "",
+             "| --views | fps (median of 3) | latency median ms | latency p95 ms |", "|---|---:|---:|---:|"]
+    for label, r in res["runs"].items():
+        lines.append(f"| {label} | {r['fps_median']:.1f} | {r['latency_median_ms']:.0f} | {r['latency_p95_ms']:.0f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python bench/view_selection.py", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--onboarded", required=True, metavar="DIR")
+    ap.add_argument("--onboarded", default=None, metavar="DIR")
+    ap.add_argument("--stream", default=None, metavar="OBJECT", help="the stream's fps and latency instead (see above)")
     ap.add_argument("--data", default=None)
     ap.add_argument("--seed", type=int, default=REPORTED_SEED)
     ap.add_argument("--frames", type=int, default=25)
@@ -190,11 +251,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.frames < 1 or args.k < 1:
             raise AnyOKPError("--frames and --k must be at least 1")
-        res = run(args)
+        if args.stream:
+            res = stream_bench(args)
+        elif not args.onboarded:
+            raise AnyOKPError("give --onboarded DIR (bench/onboarding.py --out DIR) or --stream OBJECT")
+        else:
+            res = run(args)
     except AnyOKPError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(table(res))
+    print(stream_table(res) if args.stream else table(res))
     if args.json_out:
         atomic_write_json(args.json_out, json.loads(json.dumps(res, default=float)))
     return 0
