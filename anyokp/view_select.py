@@ -1,12 +1,12 @@
 """View selection: rank a frame's support views cheaply, so the dense best-prototype search runs on the few it needs.
 
-Each support view's keypoint prototypes are held as one binned vector per keypoint (at its pixel), each of its 17
-parts projected to RANK_DIM channels (a PCA of the prototypes). Per frame, the foreground query cells (every
-STRIDE-th) are compared with all of them in one matmul; per keypoint identity the
-strongest responses (local maxima over the query grid, one per object region) each vote for the views that
-matched them best. The views with the most votes are searched densely (`AnyOKP.detect`, `views=`); the others
-are skipped. A retrieval step in the spirit of FoundPose / CNOS template retrieval, over features the frame has
-already computed, so its cost (a few ms) does not grow with the backbone.
+Two steps over the features the frame has already computed. First, each support view's keypoint vector (the binned
+vector at the keypoint pixel, its 17 parts projected to RANK_DIM channels by a PCA of the prototypes) is compared
+with every foreground query cell in one matmul; per keypoint identity the strongest local maxima of the best
+response (one per object region) are kept. Second, at those few cells the exact binned vector is compared with
+every prototype of every view (the keypoint pixel and its 4 neighbours, as the search does): each peak votes for
+the view of its best prototype, with its similarity. The views with the most votes are searched densely
+(`AnyOKP.detect`, `views=`). A retrieval step in the spirit of FoundPose / CNOS template retrieval.
 """
 from __future__ import annotations
 
@@ -17,30 +17,24 @@ import torch.nn.functional as F
 from .prototypes import binned_vectors
 
 #: Default number of support views searched densely per frame (`AnyOKP(views=...)`; None or "all": every view).
-#: Chosen from bench/view_selection.py's ranking recall on the tuning seed (docs/benchmarks.md).
+#: Chosen from bench/view_selection.py's ranking recall and scores on the tuning seed (docs/benchmarks.md).
 DEFAULT_VIEWS = 8
 #: Response peaks kept per keypoint identity (instances in a frame, plus look-alikes).
-PEAKS_PER_KEYPOINT = 8
-#: Views each peak votes for (its best few: a turned or scaled copy next to the best matches as well).
-VOTES_PER_PEAK = 2
+PEAKS_PER_KEYPOINT = 4
+#: Views each peak votes for (its best; on the tuning seed a second vote lowered the recall at 8 views).
+VOTES_PER_PEAK = 1
 #: A peak votes only when its response is within this of its identity's strongest one (weak peaks are background).
 PEAK_MARGIN = 0.25
-
-
-#: The query grid is read every STRIDE cells for ranking (a 32 x 32 grid of the 64 x 64 map: a quarter of the cost).
-STRIDE = 2
-
-
-#: Channels kept per binned part for ranking (a PCA of the prototypes' features): 17 x 32 instead of 17 x D.
-RANK_DIM = 32
+#: Channels kept per binned part for the first step (a PCA of the prototypes' features): 17 x 16 instead of 17 x D (8 to 32 ranked alike on the tuning seed).
+RANK_DIM = 16
 
 
 class ViewIndex:
-    """The support views' binned keypoint vectors, projected to RANK_DIM channels per part and normalised, for
-    ranking: (17 d, V*K), a bias of -2 for the absent ones, and the projection (D, d)."""
+    """What ranking needs of a Prototypes, built once: the projected keypoint vectors (17 d, V*K) with a bias of -2
+    for the absent ones, the projection (D, d), and the inverse norms of all prototype vectors (V*K*5,)."""
 
     def __init__(self, keypoint_prototypes: torch.Tensor, prototype_index: torch.Tensor, feature_dim: int):
-        V, K, _, DB = keypoint_prototypes.shape
+        V, K, P, DB = keypoint_prototypes.shape
         D = feature_dim
         parts = DB // D
         present = (prototype_index[:, :, 0] >= 0).reshape(-1)
@@ -49,10 +43,12 @@ class ViewIndex:
         d = min(RANK_DIM, D)
         _, _, vt = torch.linalg.svd(sample - sample.mean(0), full_matrices=False)
         self.projection = vt[:d].T.contiguous()  # (D, d)
-        vec = x.view(V, K, 5, parts, D)[:, :, 0] @ self.projection  # the keypoint pixel's own binned vector
+        vec = x.view(V, K, P, parts, D)[:, :, 0] @ self.projection  # the keypoint pixel's own binned vector
         self.vectors_t = F.normalize(vec.reshape(V * K, parts * d), dim=1).T.contiguous()
         self.bias = torch.where(present, 0.0, -2.0).to(self.vectors_t.dtype)[None]
-        self.n_views, self.n_kp, self.binned = V, K, parts > 1
+        norms = keypoint_prototypes.reshape(V * K * P, DB).norm(dim=1)
+        self.inv_norms = torch.where(prototype_index.reshape(-1) >= 0, 1.0 / norms.clamp_min(1e-12), 0.0)
+        self.n_views, self.n_kp, self.n_proto, self.binned = V, K, P, parts > 1
 
 
 def view_index(protos) -> ViewIndex:
@@ -66,40 +62,40 @@ def view_index(protos) -> ViewIndex:
 
 
 def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3) -> np.ndarray:
-    """(V,) float vote of each support view for this frame's features z (D, G, G): the summed responses of the
-    keypoint peaks that matched it among their best VOTES_PER_PEAK views."""
+    """(V,) float vote of each support view for this frame's features z (D, G, G): the summed exact similarities of
+    the keypoint peaks whose best prototype lies in it."""
     idx = view_index(protos)
     V, K = idx.n_views, idx.n_kp
     D, G, _ = z.shape
-    g = -(-G // STRIDE)
-    fg = None if objectness is None else (objectness[::STRIDE, ::STRIDE].reshape(-1) > 0)
-    cells = torch.nonzero(fg).flatten() if fg is not None and int(fg.sum()) >= 16 else torch.arange(g * g)
+    fg = None if objectness is None else (objectness.reshape(-1) > 0)
+    cells = torch.nonzero(fg).flatten() if fg is not None and int(fg.sum()) >= 16 else torch.arange(G * G)
     zp = (idx.projection.T @ z.reshape(D, -1)).view(-1, G, G)  # (d, G, G)
-    ys, xs = (cells // g) * STRIDE, (cells % g) * STRIDE
+    ys, xs = cells // G, cells % G
     q = binned_vectors(zp, ys, xs) if idx.binned else zp[:, ys, xs].T
     s = torch.addmm(idx.bias, F.normalize(q, dim=1), idx.vectors_t).view(len(cells), V, K)
     best = s.amax(dim=1)  # (n, K): each cell's best response per identity
-    full = torch.full((K, g * g), -2.0)
+    full = torch.full((K, G * G), -2.0)
     full[:, cells] = best.T
-    r = max(1, -(-nms_radius // STRIDE))
-    pooled = F.max_pool2d(full.view(K, 1, g, g), 2 * r + 1, stride=1, padding=r).view(K, -1)
+    pooled = F.max_pool2d(full.view(K, 1, G, G), 2 * nms_radius + 1, stride=1, padding=nms_radius).view(K, -1)
     peak = (full == pooled) & (full > -1.5) & (full >= full.amax(dim=1, keepdim=True) - PEAK_MARGIN)
-    pos_of = torch.full((g * g,), -1, dtype=torch.long)
-    pos_of[cells] = torch.arange(len(cells))
     kk, pp = torch.nonzero(peak, as_tuple=True)
     votes = torch.zeros(V, dtype=torch.float64)
     if not len(kk):
         return votes.numpy()
-    # at most PEAKS_PER_KEYPOINT strongest peaks per identity
     val = full[kk, pp]
     order = torch.argsort(kk.double() * 4.0 - val.double())  # by identity, strongest first
-    kk, pp, val = kk[order], pp[order], val[order]
+    kk, pp = kk[order], pp[order]
     kn = kk.numpy()
-    rank = torch.from_numpy(np.arange(len(kn)) - np.searchsorted(kn, kn))  # rank within the identity
-    keep = rank < PEAKS_PER_KEYPOINT
+    keep = torch.from_numpy(np.arange(len(kn)) - np.searchsorted(kn, kn) < PEAKS_PER_KEYPOINT)
     kk, pp = kk[keep], pp[keep]
-    rows = s[pos_of[pp], :, kk]  # (P, V)
-    tv, ti = rows.topk(min(VOTES_PER_PEAK, V), dim=1)
+    # the exact binned cosine of each peak cell with every prototype of its identity, in every view
+    qb = binned_vectors(z, pp // G, pp % G) if idx.binned else z[:, pp // G, pp % G].T
+    qb = F.normalize(qb, dim=1)
+    allp = protos.keypoint_prototypes.reshape(V * K * idx.n_proto, -1)
+    sim = ((qb @ allp.T) * idx.inv_norms).view(len(kk), V, K, idx.n_proto)
+    sim = sim.masked_fill((idx.inv_norms == 0).view(1, V, K, idx.n_proto), -2.0).amax(dim=3)
+    sim = sim[torch.arange(len(kk)), :, kk]  # (P, V): each peak against its own identity's prototypes
+    tv, ti = sim.topk(min(VOTES_PER_PEAK, V), dim=1)
     votes.index_add_(0, ti.reshape(-1), tv.reshape(-1).double().clamp_min(0))
     return votes.numpy()
 

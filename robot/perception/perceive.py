@@ -27,8 +27,11 @@ class Observation:
         return [c.T_base_object for c in self.candidates if c.T_base_object is not None]
 
 
-#: The most a support view may be turned in-plane for the servo's close looks to detect with it (degrees).
+#: The most a support view may be turned in-plane for the servo's close looks to detect with it (degrees), when the
+#: detector searches every view it is given (no view selection, or SERVO_SELECTED_VIEWS off).
 SERVO_TURN_DEG = 45.0
+#: The servo detects with the selected views of all the prototypes (the survey's) when the detector selects views.
+SERVO_SELECTED_VIEWS = True
 
 
 class Perception:
@@ -52,8 +55,11 @@ class Perception:
         #: turned by at most SERVO_TURN_DEG (a survey sees objects at any yaw, a servo view sees its target upright)
         #: and, where the prototypes name them (meta "servo_sources", e.g. the sim's side views left out), only the
         #: real views taken from that viewpoint
+        #: With view selection on (okp.views, anyokp.view_select) and SERVO_SELECTED_VIEWS, the close looks also detect
+        #: with every view, each frame searching the ones it ranks first, instead of the near views alone.
         self.survey_protos = self.protos = protos
-        if hasattr(protos, "turned_at_most"):
+        selecting = SERVO_SELECTED_VIEWS and getattr(okp, "views", None) is not None
+        if hasattr(protos, "turned_at_most") and not selecting:
             near = protos.turned_at_most(SERVO_TURN_DEG)
             sources = getattr(protos, "meta", {}).get("servo_sources")
             if sources is not None:
