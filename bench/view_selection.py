@@ -2,7 +2,7 @@
 
 python bench/view_selection.py --onboarded DIR [--data DIR | --seed S] [--frames N] [--objects a,b] [--sets 1,8,64,all]
                                [--k 8] [--recall-k 1,2,4,8,16,32] [--tau-ins 0.55] [--json-out FILE] [--no-full]
-python bench/view_selection.py --stream OBJECT [--data DIR | --seed S] [--frames N] [--k 8]
+python bench/view_selection.py --stream OBJECT [--data DIR | --seed S] [--frames N] [--stream-views all,8,4]
 
 DIR holds robot.onboard folders per object (bench/onboarding.py --out DIR). For each set size n (1, 8, 64 or all
 of a card's support views; n views evenly spaced over the card's, view 0 first) every frame is detected with the
@@ -14,8 +14,8 @@ keypoints are true positives of two GT instances) are counted per row.
 
 --stream OBJECT: `anyokp stream --track` (anyokp.stream.run_stream) on a 640x480 MP4 of the dataset's OBJECT
 sequence with the sim pick's own prototypes (robot.tasks.sim_setup.learn_cached: the support and side views, each
-turned by SURVEY_ROTATIONS), every frame processed in order, `--views all` against `--views k`, alternated 3 times
-in one run: fps (frames processed / wall time) and latency (grab to detection) median and p95.
+turned by SURVEY_ROTATIONS), every frame processed in order, each of --stream-views (`--views all`, 8, 4),
+alternated 3 times in one run: fps (frames processed / wall time) and latency (grab to detection) median and p95.
 """
 from __future__ import annotations
 
@@ -130,6 +130,13 @@ def run(args) -> dict:
                     if mode == "full" and n is None and det.candidate_views is not None:
                         _ranking_recall(okp, memo, q, sub, det, recall)
                 print(f"{name} views {label} frame {f}", file=sys.stderr, flush=True)
+        if args.json_out:  # what is done so far, after each object
+            atomic_write_json(args.json_out, json.loads(json.dumps(_summary(args, ds, data, objects, rows, recall),
+                                                                    default=float)))
+    return _summary(args, ds, data, objects, rows, recall)
+
+
+def _summary(args, ds, data, objects, rows, recall) -> dict:
     out = {"dataset": str(data), "seed": ds.seed, "k": args.k, "objects": objects, "frames": args.frames,
            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load "
                       f"{os.getloadavg()[0]:.2f} at the end", "rows": [], "recall": {}}
@@ -205,7 +212,8 @@ def stream_bench(args) -> dict:
         vw.release()
         okp.detect(frames[0], protos)  # warm-up (compiled kernels, buffers)
         for _ in range(3):
-            for label, views in (("all", None), (str(args.k), args.k)):
+            for label in args.stream_views.split(","):
+                views = None if label == "all" else int(label)
                 okp.views = views
                 cap = cv2.VideoCapture(path)
                 try:
@@ -245,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=DEFAULT_VIEWS)
     ap.add_argument("--recall-k", default="1,2,4,8,16,32")
     ap.add_argument("--tau-ins", type=float, default=0.55)
+    ap.add_argument("--stream-views", default="all,8,4", help="with --stream: the --views settings compared")
     ap.add_argument("--no-full", action="store_true", help="selected views only (no full-search rows)")
     ap.add_argument("--json-out", default=None)
     args = ap.parse_args(argv)
