@@ -68,13 +68,16 @@ def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     V, K = idx.n_views, idx.n_kp
     D, G, _ = z.shape
     fg = None if objectness is None else (objectness.reshape(-1) > 0)
-    cells = torch.nonzero(fg).flatten() if fg is not None and int(fg.sum()) >= 16 else torch.arange(G * G)
+    if fg is not None and int(fg.sum()) >= 16:
+        cells = torch.nonzero(fg).flatten()
+    else:
+        cells = torch.arange(G * G, device=z.device)
     zp = (idx.projection.T @ z.reshape(D, -1)).view(-1, G, G)  # (d, G, G)
     ys, xs = cells // G, cells % G
     q = binned_vectors(zp, ys, xs) if idx.binned else zp[:, ys, xs].T
     s = torch.addmm(idx.bias, F.normalize(q, dim=1), idx.vectors_t).view(len(cells), V, K)
     best = s.amax(dim=1)  # (n, K): each cell's best response per identity
-    full = torch.full((K, G * G), -2.0)
+    full = torch.full((K, G * G), -2.0, device=z.device)
     full[:, cells] = best.T
     pooled = F.max_pool2d(full.view(K, 1, G, G), 2 * nms_radius + 1, stride=1, padding=nms_radius).view(K, -1)
     peak = (full == pooled) & (full > -1.5) & (full >= full.amax(dim=1, keepdim=True) - PEAK_MARGIN)
@@ -85,8 +88,8 @@ def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     val = full[kk, pp]
     order = torch.argsort(kk.double() * 4.0 - val.double())  # by identity, strongest first
     kk, pp = kk[order], pp[order]
-    kn = kk.numpy()
-    keep = torch.from_numpy(np.arange(len(kn)) - np.searchsorted(kn, kn) < PEAKS_PER_KEYPOINT)
+    kn = kk.cpu().numpy()
+    keep = torch.from_numpy(np.arange(len(kn)) - np.searchsorted(kn, kn) < PEAKS_PER_KEYPOINT).to(kk.device)
     kk, pp = kk[keep], pp[keep]
     # the exact binned cosine of each peak cell with every prototype of its identity, in every view
     qb = binned_vectors(z, pp // G, pp % G) if idx.binned else z[:, pp // G, pp % G].T
@@ -94,9 +97,9 @@ def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     allp = protos.keypoint_prototypes.reshape(V * K * idx.n_proto, -1)
     sim = ((qb @ allp.T) * idx.inv_norms).view(len(kk), V, K, idx.n_proto)
     sim = sim.masked_fill((idx.inv_norms == 0).view(1, V, K, idx.n_proto), -2.0).amax(dim=3)
-    sim = sim[torch.arange(len(kk)), :, kk]  # (P, V): each peak against its own identity's prototypes
+    sim = sim[torch.arange(len(kk), device=kk.device), :, kk]  # (P, V): each peak against its own identity's prototypes
     tv, ti = sim.topk(min(VOTES_PER_PEAK, V), dim=1)
-    votes.index_add_(0, ti.reshape(-1), tv.reshape(-1).double().clamp_min(0))
+    votes.index_add_(0, ti.reshape(-1).cpu(), tv.reshape(-1).double().clamp_min(0).cpu())
     return votes.numpy()
 
 
