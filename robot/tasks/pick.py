@@ -58,6 +58,12 @@ class Setup:
     truth_speed: Callable[[], list[float]] | None = None  # sim: each instance's linear speed (m/s), for the summary
 
 
+#: The pick's detector searches every support view (the sim pick's 32 = 4 views x 8 turns), as its success benches
+#: were run. With 8 selected per frame the drill demo (seed 0) took 12.6 s of robot time against 18.3 s, but its pose
+#: came out 5.0 mm off against 1.7 mm: not the default until the pick benches say so.
+PICK_VIEWS = "all"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m robot.pick", description=__doc__.splitlines()[0])
     p.add_argument("--object", required=True, help="sim object name (drill, paper_box, ...) or, with rtde, a label")
@@ -77,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rtde-upper-registers", action="store_true", help="rtde: use input registers 24-47 (when 0-23 "
                    "belong to a fieldbus adapter or URCap)")
     add_check_arg(p)
+    p.add_argument("--views", default=PICK_VIEWS, metavar="K|all", help="support views each frame searches densely, "
+                   f"ranked per frame (anyokp.view_select); all: the full search (default {PICK_VIEWS})")
     p.add_argument("--card", help="object card YAML with its prototypes (required for rtde; in sim it replaces the "
                                   "object's built-in card, e.g. a card from python -m robot.onboard)")
     p.add_argument("--camera", help="rtde: camera source (index, video file or URL)")
@@ -919,7 +927,7 @@ def main(argv: list[str] | None = None) -> int:
         recording = RobotRecording(rec) if rec is not None else None
         from anyokp import AnyOKP
 
-        okp = AnyOKP(backbone=args.backbone)
+        okp = AnyOKP(backbone=args.backbone, views=args.views)
         hooks = [h for h in (video.add if video else None, live.frame if live else None,
                              recording.frame if recording else None) if h is not None]
         if args.backend == "sim":
