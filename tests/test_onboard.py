@@ -140,7 +140,9 @@ def test_dry_run_prints_the_views_moves_nothing_writes_nothing(tmp_path):
     assert r.returncode == 0, r.stderr[-1500:]
     out = json.loads(r.stdout)
     views = out["planned_views"]
-    assert out["dry_run"] and [v["kind"] for v in views] == ["cap"] * 3 + ["working"] * 2
+    # of the 2 working views asked, the one at -45 deg is reached only with the upper arm through the table: left out
+    assert out["dry_run"] and [v["kind"] for v in views] == ["cap"] * 3 + ["working"]
+    assert "the view at azimuth -45 deg is left out: the arm would pass through the table" in r.stderr
     assert all(len(v["joints"]) == 6 for v in views) and "view 1: azimuth" in r.stderr and "working view 4" in r.stderr
     assert not (tmp_path / "h").exists()
     # the working views stand 1.35x farther from the object than the cap
