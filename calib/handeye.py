@@ -461,7 +461,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--nominal-handeye", help="a hand-eye file with a rough T_flange_camera to aim the first views")
     ap.add_argument("--safety-file", help="rtde: SafetyLimits YAML (default robot.safety's UR5 limits)")
     ap.add_argument("--dry-run", action="store_true", help="plan and print the moves, send none, write nothing")
-    from robot.io.preflight import add_check_arg
+    from robot.io.preflight import add_check_arg, check_check_arg
 
     add_check_arg(ap)
     ap.add_argument("--save-images", help="new folder for the view images + flange poses (for calib.intrinsics)")
@@ -481,8 +481,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_record_args(args)
         if args.views_dir and (args.record or args.foxglove is not None):
             raise AnyOKPError("--record/--foxglove record a robot's views: use them with --backend, not --views-dir")
-        if args.check and args.backend != "rtde":
-            raise AnyOKPError("--check runs the preflight of a real robot: use it with --backend rtde")
+        check_check_arg(args)
         if (args.backend is None) == (args.views_dir is None):
             raise AnyOKPError("give either --backend sim|rtde or --views-dir DIR")
         if args.board is None and args.backend != "sim":

@@ -454,6 +454,11 @@ class RTDEBackend(RobotBackend):
         if self._servoing:
             self.servo_stop()
 
+    def _motion_ended(self) -> None:
+        """No motion runs now; the camera's next frame must arrive after this (camera_frame)."""
+        self._moving = None
+        self._stopped_at = _time.monotonic()
+
     def _watch_move(self, kind: str, send: Callable[[], bool], error: Callable[[], float], tol: float,
                     stop_when: Callable[[], bool] | None = None, short_ok: bool = False) -> bool:
         """Send an asynchronous move and watch it to its end; any fault stops the arm and raises. With
@@ -473,8 +478,7 @@ class RTDEBackend(RobotBackend):
                 if stop_when is not None and self._clock() - t0 >= self.config.contact_grace_s and stop_when():
                     c.stopL(self.config.stop_linear_accel, False)
                     self._ready(kind, moving=True)
-                    self._moving = None
-                    self._stopped_at = _time.monotonic()
+                    self._motion_ended()
                     return True
                 st = c.getAsyncOperationProgressEx()
                 seen = seen or st.isAsyncOperationRunning() or st.operationId() != before
@@ -492,8 +496,7 @@ class RTDEBackend(RobotBackend):
             self._ready(kind, moving=True)  # a protective stop also ends the operation: it is no arrival
             err = error()
             if err > tol and short_ok:
-                self._moving = None
-                self._stopped_at = _time.monotonic()
+                self._motion_ended()
                 return True
             if err > tol:
                 raise RobotFault(f"{kind}: the move ended {err:.4f} away from its target (tolerance {tol}): "
@@ -501,8 +504,7 @@ class RTDEBackend(RobotBackend):
         except BaseException:
             self.stop()
             raise
-        self._moving = None
-        self._stopped_at = _time.monotonic()
+        self._motion_ended()
         return False
 
     def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:

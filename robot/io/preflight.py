@@ -138,6 +138,12 @@ def format_check(c: Check) -> str:
     return f"{'ok  ' if c[1] else 'FAIL'} {c[0]}: {c[2]}"
 
 
+def check_check_arg(args) -> None:
+    """--check runs a real robot's preflight: refused with any other backend (nothing there to check)."""
+    if getattr(args, "check", False) and getattr(args, "backend", None) != "rtde":
+        raise RobotError("--check runs the preflight of a real robot: use it with --backend rtde")
+
+
 def add_check_arg(p) -> None:
     """`--check` on a command that can drive a real robot."""
     p.add_argument("--check", action="store_true", help="rtde: run the preflight checks (python -m robot.preflight) "

@@ -195,7 +195,7 @@ class Onboarder:
             q_from = out[-1][0] if out else (q_first if q_start is None else q_start)  # where the arm comes from
             q_up = q_first.copy()  # the first view's elbow-up posture turned toward the eye
             q_up[0] += float(np.arctan2(eye[1], eye[0]) - np.arctan2(T_first[1, 3], T_first[0, 3]))
-            through_table = False
+            through_table = False  # a solution converged, but the arm would pass through the table to it
             # then pulled toward the first view's posture, then from that posture turned toward the eye
             for seed, posture in ((q_seed, None), (q_from, q_first), (q_up, q_up)):
                 res = self.ctrl.solve_ik(seed, T, "camera", q_posture=posture, max_steps=800)
@@ -203,13 +203,13 @@ class Onboarder:
                     continue
                 if self.clear_of_table(q_from, res.q):
                     out.append((res.q, T, daz))
-                    through_table = False
                     break
                 through_table = True
-            if through_table:  # left out, not replaced: the views asked stay the same whatever the IK finds
-                skipped += 1
-                self.log(f"  the view at azimuth {daz:+.0f} deg is left out: the arm would pass through the table "
-                         "to reach it")
+            else:
+                if through_table:  # left out, not replaced: the views asked stay the same whatever the IK finds
+                    skipped += 1
+                    self.log(f"  the view at azimuth {daz:+.0f} deg is left out: the arm would pass through the "
+                             "table to reach it")
         return out
 
     #: frames that must stay above the table top by their margin (m) at a view and on the joint move to it

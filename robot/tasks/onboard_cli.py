@@ -10,6 +10,7 @@ import os
 from pathlib import Path
 
 from robot.errors import RobotError
+from robot.io.preflight import add_check_arg, check_check_arg
 from robot.tasks.onboard import OnboardConfig, Onboarder, card_dict, parse_grasp, rigid_alignment_error, write_outputs
 from robot.tasks.onboard_setups import setup_rtde, setup_sim
 
@@ -58,8 +59,6 @@ def build_parser() -> argparse.ArgumentParser:
     from robot.arms.ur_models import add_robot_model_arg
 
     add_robot_model_arg(p)
-    from robot.io.preflight import add_check_arg
-
     add_check_arg(p)
     p.add_argument("--dry-run", action="store_true", help="print the planned views, move nothing, write nothing")
     p.add_argument("--overwrite", action="store_true", help="replace an existing, non-empty --out folder")
@@ -91,8 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         check_record_args(args)
         if args.views < 2:
             raise RobotError("--views must be at least 2 (a keypoint needs 2 views to be triangulated)")
-        if args.check and args.backend != "rtde":
-            raise RobotError("--check runs the preflight of a real robot: use it with --backend rtde")
+        check_check_arg(args)
         if args.placements < 1:
             raise RobotError(f"--placements {args.placements}: give 1 or more")
         if args.support and len(args.support) > args.placements:

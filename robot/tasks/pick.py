@@ -23,7 +23,7 @@ from robot.errors import RobotError
 from robot.geometry.footprint import may_cross, merge_radius
 from robot.geometry.pose import PoseEstimate, lean_deg
 from robot.io.cards import ObjectCard, load_camera_file, load_card, load_handeye_file, read_mapping
-from robot.io.preflight import add_check_arg, require_preflight
+from robot.io.preflight import add_check_arg, check_check_arg, require_preflight
 from robot.motion.controller import Controller, pose_error
 from robot.motion.kinematics import URKinematics, build_kinematics
 from robot.perception.perceive import Observation, Perception
@@ -194,12 +194,6 @@ def check_rtde_args(args) -> None:
                               ("--camera", args.camera)) if not v]
     if missing:
         raise RobotError(f"--backend rtde needs {', '.join(missing)}")
-
-
-def check_check_arg(args) -> None:
-    """--check runs a real robot's preflight: refused with the sim backend (nothing there to check)."""
-    if getattr(args, "check", False) and args.backend != "rtde":
-        raise RobotError("--check runs the preflight of a real robot: use it with --backend rtde")
 
 
 def check_input_files(args) -> None:
