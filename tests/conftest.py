@@ -13,15 +13,23 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import timm  # noqa: E402,F401  (see the docstring)
 
 
-@pytest.fixture(scope="module")
-def sim_pick_okp(tmp_path_factory):
-    """An effnet_lite0 model for sim picks, with the prototype cache in a fresh folder for the module."""
-    from anyokp import AnyOKP
-
+@pytest.fixture(scope="session", autouse=True)
+def okp_cache(tmp_path_factory):
+    """One fresh prototype cache for the whole session ($ANYOKP_SERVO_CACHE, inherited by the CLI subprocesses):
+    nothing is read from the user's cache, and each object's prototypes are learned once, not once per test."""
     old = os.environ.get("ANYOKP_SERVO_CACHE")
-    os.environ["ANYOKP_SERVO_CACHE"] = str(tmp_path_factory.mktemp("okp_cache"))
-    yield AnyOKP(backbone="effnet_lite0")
+    folder = tmp_path_factory.mktemp("okp_cache")
+    os.environ["ANYOKP_SERVO_CACHE"] = str(folder)
+    yield folder
     if old is None:
         os.environ.pop("ANYOKP_SERVO_CACHE", None)
     else:
         os.environ["ANYOKP_SERVO_CACHE"] = old
+
+
+@pytest.fixture(scope="module")
+def sim_pick_okp():
+    """An effnet_lite0 model for sim picks (prototypes in the session's cache)."""
+    from anyokp import AnyOKP
+
+    return AnyOKP(backbone="effnet_lite0")

@@ -120,9 +120,9 @@ def test_pick_lifts_the_chosen_instance(okp, obj, instances, seed, policy, tmp_p
 
 
 @pytest.mark.slow
-def test_scene_without_target_fails_cleanly(tmp_path):
+def test_scene_without_target_fails_cleanly():
     """CLI: only paper boxes in the scene, a drill wanted -> exit 1, JSON summary, nothing moved, arm at home."""
-    env = dict(os.environ, MUJOCO_GL="egl", ANYOKP_SERVO_CACHE=str(tmp_path))
+    env = dict(os.environ, MUJOCO_GL="egl")
     p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "drill", "--scene-object", "paper_box",
                         "--instances", "3", "--seed", "7"], capture_output=True, text=True, env=env, timeout=600)
     assert p.returncode == 1, p.stderr[-2000:]
@@ -189,7 +189,7 @@ def test_dry_run_plans_without_moving(tmp_path):
     import time
     import urllib.request
 
-    env = dict(os.environ, MUJOCO_GL="egl", ANYOKP_SERVO_CACHE=str(tmp_path))
+    env = dict(os.environ, MUJOCO_GL="egl")
     p = subprocess.Popen([sys.executable, "-m", "robot.pick", "--object", "paper_box", "--seed", "3", "--instances",
                           "2", "--dry-run", "--json", str(tmp_path / "s.json"), "--serve", "0"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)

@@ -8,7 +8,7 @@ import pytest
 
 from anyokp.types import Instance
 from robot.backends.base import CameraInfo
-from robot.geometry.multiview_pose import Sighting, fit_instances, lift, pool
+from robot.geometry.multiview_pose import Sighting, fit_instances, lift, pool, refine_from
 from robot.geometry.frames import look_at
 from robot.geometry.pose import PoseEstimate
 from robot.perception.select import Candidate
@@ -90,6 +90,33 @@ def test_pixel_noise_gives_millimetres():
     assert np.linalg.norm(m.T_base_object[:2, 3] - T_a[:2, 3]) < 0.005
     yaw = math.degrees(math.atan2(m.T_base_object[1, 0], m.T_base_object[0, 0]))
     assert yaw == pytest.approx(40.0, abs=2.0) and m.rms_px < 4.0
+
+
+def test_a_known_pose_refined_on_several_looks():
+    """refine_from: started 4 mm and 3 deg off, the exact looks (one holding the neighbour's keypoint 0) give the exact
+    pose and leave the stray keypoint out; with 3 px noise on each look the looks together land nearer the truth than
+    the looks' own single-view fits (started at the truth) do on average; too few agreeing observations give None."""
+    T_a, T_b, views = _scene()
+    seen = [[0, 1, 4, 5], [1, 2, 4], [0, 3, 4, 5]]
+    looks = [Sighting(_project(T, T_a, ids), T, v + 1) for v, (T, ids) in enumerate(zip(views, seen))]
+    looks[2].keypoints[0] = _project(views[2], T_b, [0])[0]
+    x0 = np.array([0.454, -0.098, math.radians(43.0)])
+    m = refine_from(x0, looks, KP3D, CAM.K, CAM.dist, TABLE_Z)
+    assert np.abs(m.T_base_object - T_a).max() < 1e-6 and m.rms_px < 1e-3
+    assert (2, 0) not in m.inliers and len(m.inliers) == 10 and m.views == [1, 2, 3]
+    rng = np.random.default_rng(5)
+    x_true = np.array([0.45, -0.10, math.radians(40.0)])  # each look's own fit, started at the truth
+    errs_fused, errs_single = [], []
+    for _ in range(20):
+        noisy = [Sighting({k: tuple(np.add(uv, rng.normal(0, 3.0, 2))) for k, uv in _project(T, T_a, range(6)).items()},
+                          T, v + 1) for v, T in enumerate(views)]
+        errs_fused.append(np.linalg.norm(refine_from(x0, noisy, KP3D, CAM.K, CAM.dist, TABLE_Z).T_base_object[:2, 3]
+                                         - T_a[:2, 3]))
+        errs_single += [np.linalg.norm(refine_from(x_true, [n], KP3D, CAM.K, CAM.dist, TABLE_Z).T_base_object[:2, 3]
+                                       - T_a[:2, 3]) for n in noisy]
+    assert np.mean(errs_fused) < 0.8 * np.mean(errs_single)
+    assert refine_from(x0, [Sighting(_project(views[0], T_a, [0, 1, 4]), views[0], 1)], KP3D, CAM.K, CAM.dist,
+                       TABLE_Z) is None
 
 
 def test_one_view_or_inconsistent_keypoints_give_no_pose():

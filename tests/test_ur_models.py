@@ -244,7 +244,7 @@ def test_sim_hand_eye_on_ur5e(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("model", ["ur5e", "ur3e", "ur10"])
-def test_pick_on_other_models(model, tmp_path, monkeypatch):
+def test_pick_on_other_models(model):
     """The e2e sim pick (as tests/test_pick.py on the UR5) on the e-Series UR5 (the same table), and on a short and
     a long arm (the table laid out for their size): same checks."""
     from types import SimpleNamespace
@@ -252,7 +252,6 @@ def test_pick_on_other_models(model, tmp_path, monkeypatch):
     from anyokp import AnyOKP
     from robot.tasks.pick import PickRun, setup_sim
 
-    monkeypatch.setenv("ANYOKP_SERVO_CACHE", str(tmp_path))
     args = SimpleNamespace(object="drill", card=None, scene_object=None, instances=3, seed=1001, distractors=0,
                            camera_file=None, handeye_file=None, dry_run=False, robot_model=model)
     lines = []

@@ -233,6 +233,35 @@ def fit_instances(sightings: list[Sighting], kp3d: np.ndarray, K: np.ndarray, di
     return out
 
 
+def refine_from(x0: np.ndarray, sightings: list[Sighting], kp3d: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
+                table_z: float, tol_px: float = 10.0, rounds: int = 3, min_observations: int = 4
+                ) -> MultiViewPose | None:
+    """An upright pose refined from a known one, x0 = (x, y, yaw), on every sighting's keypoints within tol_px of it
+    (one per viewpoint and keypoint, the inliers re-decided each round): several looks at one object posed together.
+    None when fewer than `min_observations` agree."""
+    K = np.asarray(K, float)
+    if not sightings:
+        return None
+    p = pool(sightings, K, dist)
+    x = np.asarray(x0, float)
+
+    def inliers(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r = residuals_px(x, p, kp3d, K, table_z)[0]
+        return r, _one_per_keypoint(r, p, r < tol_px)
+
+    r, inl = inliers(x)
+    for _ in range(rounds):
+        if int(inl.sum()) < min_observations:
+            return None
+        x = refine(x, p, inl, kp3d, K, table_z)
+        r, inl = inliers(x)
+    if int(inl.sum()) < min_observations:
+        return None
+    idx = np.flatnonzero(inl)
+    return MultiViewPose(upright_T(x, table_z), float(np.sqrt(np.mean(r[inl] ** 2))), sorted(set(p.view[idx].tolist())),
+                         sorted(set(p.ids[idx].tolist())), list(zip(p.sighting[idx].tolist(), p.ids[idx].tolist())))
+
+
 def _accept(x: np.ndarray, r: np.ndarray, inl: np.ndarray, p: Pooled, table_z: float, max_rms_px: float,
             min_keypoints: int, min_viewpoints: int, min_observations: int) -> MultiViewPose | None:
     """The refined pose as a MultiViewPose when enough viewpoints and keypoints agree on it closely enough."""

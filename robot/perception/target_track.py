@@ -24,7 +24,7 @@ import numpy as np
 
 from anyokp.track import instance_array, pair_costs
 from robot.geometry.footprint import may_cross, same_instance
-from robot.geometry.multiview_pose import Sighting, fit_instances
+from robot.geometry.multiview_pose import Sighting, fit_instances, refine_from, viewpoints
 from robot.geometry.pose import MIN_LEAN_DEG, PREFERRED_LEAN_PX, fit_leaning_looks, lean_deg
 from robot.perception.perceive import Observation, Perception
 
@@ -49,9 +49,49 @@ class TrackedTarget:
         #: camera pose, posed together once two looks hold them (one look's keypoints are 5-10 px off)
         self.leaning_looks: list[tuple[dict, np.ndarray]] = []
         self._last_inliers: dict = {}
+        #: the inlier keypoints and camera pose of every look that posed the target upright, and of the survey's
+        #: observations of it (`seed`): `fused` poses the target from all of them together
+        self.posed_looks: list[Sighting] = []
+        self.seed_looks: list[Sighting] = []
 
     def __call__(self) -> list[np.ndarray]:
         return self.observe().valid_poses()
+
+    def seed(self, observations: list) -> None:
+        """The survey's posed observations of the target (robot.perception.survey.Found.observations): their inlier
+        keypoints join the close looks in `fused`."""
+        for c in observations:
+            if c.T_base_object is None or not c.pose.ok:
+                continue
+            kps = {k: c.instance.keypoints[k] for k in c.pose.inliers if k in c.instance.keypoints}
+            T_bc = c.T_base_object @ np.linalg.inv(c.pose.T_camera_object)
+            self.seed_looks.append(Sighting(kps, T_bc, -1 - len(self.seed_looks), float(c.instance.score)))
+
+    def fused(self, T_est: np.ndarray, tol_px: float = 10.0, max_shift_m: float = 0.015,
+              max_turn_deg: float = 10.0) -> np.ndarray | None:
+        """The upright pose that the close looks and the survey's observations give together (one look's keypoints
+        are several pixels off, each look differently: the looks' poses differ by 2-5 mm and 3-8 deg), refined from
+        the servo's estimate T_est; None when the target is not posed upright on a known table, when fewer than two
+        viewpoints agree, or when the result strays from T_est (a stale or mixed observation)."""
+        p = self.perception
+        if (getattr(p, "table_z", None) is None or not getattr(p, "upright", True) or getattr(p, "lean", "auto")
+                == "require" or not self.posed_looks or lean_deg(T_est) > 1.0):
+            return None
+        looks = self.seed_looks + self.posed_looks
+        yaw = float(np.arctan2(T_est[1, 0], T_est[0, 0]))
+        m = refine_from(np.array([T_est[0, 3], T_est[1, 3], yaw]), looks, np.asarray(p.card.keypoints_3d, float),
+                        p.camera.K, p.camera.dist, p.table_z, tol_px=tol_px)
+        if m is None or not any(looks[s].view >= 0 for s, _ in m.inliers):  # no close look among them
+            return None
+        if len(set(viewpoints([looks[s].T_base_camera for s, _ in m.inliers]).tolist())) < 2:
+            return None
+        T = m.T_base_object
+        turn = abs(np.degrees(np.angle(np.exp(1j * (np.arctan2(T[1, 0], T[0, 0]) - yaw)))))
+        if np.linalg.norm(T[:2, 3] - T_est[:2, 3]) > max_shift_m or turn > max_turn_deg:
+            return None
+        self.log(f"  target track: posed from {len(m.views)} looks together ({len(m.inliers)} keypoints, "
+                 f"reproj {m.rms_px:.1f} px)")
+        return T
 
     def predict(self, obs: Observation, T_base_object: np.ndarray) -> np.ndarray:
         """(K, 2) pixels where the target's keypoints should be in this look (NaN behind the camera)."""
@@ -78,6 +118,8 @@ class TrackedTarget:
             obs = p.detect_frame(obs.rgb, obs.T_base_camera, survey=True)
             T = self._tracked(obs, T_base_object) if obs.candidates else None
         if T is not None:
+            if self._last_inliers and getattr(p, "lean", "auto") != "require":
+                self.posed_looks.append(Sighting(dict(self._last_inliers), obs.T_base_camera, self.looks))
             return [self._leaning_together(obs, T)]
         return self._looks_together(obs, self.predict(obs, T_base_object), T_base_object) if obs.candidates else []
 

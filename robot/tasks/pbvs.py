@@ -470,7 +470,11 @@ class PBVSPicker:
             if moved <= self.cfg.pose_tol_m and np.degrees(dr) <= self.cfg.grasp_tol_deg:
                 self.log(f"  the grasp point moved {1000 * moved:.1f} mm: close enough")
                 break
-        if len(steps) >= 2 and all(lean_deg(st.T_base_object) < 1.0 for st in steps):
+        fused = getattr(perceive, "fused", None)  # a tracked target (robot.perception.target_track): every look's
+        T_all = fused(T_est) if fused is not None and steps else None  # keypoints (and the survey's) posed together
+        if T_all is not None:
+            T_est = T_all
+        elif len(steps) >= 2 and all(lean_deg(st.T_base_object) < 1.0 for st in steps):
             T_est = mean_upright_pose([st.T_base_object for st in steps])  # the close looks' noise (a few deg of
             # yaw each) averaged out
         return T_est, steps

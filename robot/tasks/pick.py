@@ -551,9 +551,11 @@ class PickRun:
                 perc = self.s.perception
                 if may_cross(self.s.card) and self.table_z is not None:  # the servo fits its target as the survey
                     perc.lean = "require" if lies_across(chosen_T, self.table_z) else "never"  # saw it
+                target = TrackedTarget(self.observe, perc, log=self.log)
+                target.seed(next((f.observations for f, c in zip(res.found, cands) if c is chosen
+                                  and not f.multiview), []))
                 try:
-                    outcome = picker.pick(chosen_T, TrackedTarget(self.observe, perc, log=self.log),
-                                          carry=self.place is not None)
+                    outcome = picker.pick(chosen_T, target, carry=self.place is not None)
                     break
                 except TargetLost as e:
                     if isinstance(self.policy, (int, tuple)) or len(remaining) == 1:
