@@ -156,3 +156,40 @@ def test_a_target_the_close_views_miss_is_sought_in_the_same_frame_with_every_su
     got = tt.around(pose_at(0.005, 0.0))
     assert asked == [(True, True)]  # the same frame, with every view, once
     assert len(got) == 1 and np.allclose(got[0], A)
+
+
+def _looks_from(T_base_camera, T_base_object, shift_px=(0.0, 0.0)):
+    """A candidate seen from T_base_camera: the object's projection shifted by shift_px, posed upright from it."""
+    from robot.geometry.multiview_pose import Sighting, refine_from
+
+    T_co = np.linalg.inv(T_base_camera) @ T_base_object
+    Xc = KP3D @ T_co[:3, :3].T + T_co[:3, 3]
+    uv = (Xc[:, :2] / Xc[:, 2:]) * [600, 600] + [319.5, 239.5] + np.asarray(shift_px)
+    inst = Instance({k: (float(u), float(v)) for k, (u, v) in enumerate(uv)}, 1.0)
+    x0 = [T_base_object[0, 3], T_base_object[1, 3], np.arctan2(T_base_object[1, 0], T_base_object[0, 0])]
+    T = refine_from(x0, [Sighting(inst.keypoints, T_base_camera, 1)], KP3D, K, CAM.dist, 0.0).T_base_object
+    return Candidate(inst, PoseEstimate(np.linalg.inv(T_base_camera) @ T, 1.0, inliers=list(range(len(KP3D)))), T)
+
+
+def test_the_looks_and_the_survey_pose_the_target_together():
+    """fused: a close look whose keypoints are all 4 px off, with the survey's exact observation from another place,
+    lands nearer the truth than the look alone; a survey observation of an object that has since moved 4 cm is left
+    out, and with one viewpoint left there is no fused pose (the servo keeps its own estimate)."""
+    from robot.geometry.frames import look_at
+
+    truth = pose_at(0.0, 0.0)
+    T_side = look_at(np.array([0.25, 0.0, 0.3]), np.array([0.0, 0.0, 0.0]))
+    close = _looks_from(T_BASE_CAMERA, truth, (4.0, 0.0))
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), None, [close], T_BASE_CAMERA)
+    perception = SimpleNamespace(camera=CAM, card=SimpleNamespace(keypoints_3d=KP3D, size=np.array([0.1, 0.04, 0.03])),
+                                 table_z=0.0, upright=True, lean="never", survey_protos=None, protos=None,
+                                 pose_of=lambda kps, T: (None, None))
+    tt = TrackedTarget(lambda: obs, perception)
+    tt.seed([_looks_from(T_side, truth)])
+    T_look = tt.around(truth)[0]
+    T = tt.fused(T_look)
+    assert T is not None
+    assert np.linalg.norm(T[:2, 3] - truth[:2, 3]) < 0.7 * np.linalg.norm(T_look[:2, 3] - truth[:2, 3])
+    moved = TrackedTarget(lambda: obs, perception)
+    moved.seed([_looks_from(T_side, pose_at(0.04, 0.0))])
+    assert moved.fused(moved.around(truth)[0]) is None
