@@ -33,8 +33,10 @@ class Motion:
 
 
 #: rad/s: a settled arm also stands still, so that the frame rendered then shows the pose reported later (the sim
-#: backend renders and reads at one instant; a real UR's move ends at rest on its trajectory)
-SETTLED_QD = 0.005
+#: backend renders and reads at one instant; a real UR's move ends at rest on its trajectory). Within settle_tol of
+#: its target the sim's arm still creeps (30 mrad/s, then 0.8 mm and 0.12 deg at the tool over 0.5 s); at 5 mrad/s
+#: the frame and a pose read 0.25 s later still differed by 0.17 mm and 0.025 deg, at 0.2 mrad/s by under 0.02 mm.
+SETTLED_QD = 0.0002
 
 
 class SimArm:
