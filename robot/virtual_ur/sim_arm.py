@@ -32,11 +32,11 @@ class Motion:
     settle_until: float | None = None
 
 
-#: rad/s: a settled arm also stands still, so that the frame rendered then shows the pose reported later (the sim
-#: backend renders and reads at one instant; a real UR's move ends at rest on its trajectory). Within settle_tol of
-#: its target the sim's arm still creeps (30 mrad/s, then 0.8 mm and 0.12 deg at the tool over 0.5 s); at 5 mrad/s
-#: the frame and a pose read 0.25 s later still differed by 0.17 mm and 0.025 deg, at 0.2 mrad/s by under 0.02 mm.
-SETTLED_QD = 0.0002
+#: ARRIVAL: a move arrives where the sim backend's settle ends (within its settle_tol of the target) and the arm then stands
+#: still there, as a real UR's does at the end of its trajectory: the frame rendered then and the pose a client reads
+#: later are of one arm pose, and the same pose the sim backend renders and reads at once. (Left to its servos, the
+#: sim's arm creeps on from there at 30 mrad/s: 0.8 mm and 0.12 deg at the tool over 0.5 s; a frame rendered once
+#: it fell under 5 mrad/s still differed from the pose read 0.25 s later by 0.17 mm / 0.025 deg.)
 
 
 class SimArm:
@@ -131,17 +131,20 @@ class SimArm:
                 if m.step >= len(m.samples):
                     self.q_cmd = m.traj.q[-1]
                     m.settle_until = self.time + self.settle_s
+            if m is not None and m.settle_until is not None and not settled and (
+                    np.abs(self.b.joint_positions() - m.traj.q[-1]).max() <= self.b.settle_tol
+                    or self.time >= m.settle_until):
+                self.q_cmd = self.b.joint_positions()  # arrived: stand still here (see ARRIVAL)
+                self.b.data.qvel[self.b.scene._arm_dadr] = 0.0
+                settled = True
             self.b._step(self.q_cmd)
         if m is not None:
-            q = self.b.joint_positions()
-            if m.settle_until is None:
-                if m.kind == "movel":
-                    lag = np.linalg.norm(self.b.kin.fk(q, "tool0")[:3, 3] - self.b.kin.fk(self.q_cmd, "tool0")[:3, 3])
-                    self.contact_cycles = self.contact_cycles + 1 if lag > CONTACT_LAG_M else 0
-            elif self.time >= m.settle_until or (np.abs(q - m.traj.q[-1]).max() <= self.b.settle_tol and np.abs(
-                    self.b.data.qvel[self.b.scene._arm_dadr]).max() <= SETTLED_QD):
+            if settled:
                 self.motion = None
-                settled = True
+            elif m.settle_until is None and m.kind == "movel":
+                q = self.b.joint_positions()
+                lag = np.linalg.norm(self.b.kin.fk(q, "tool0")[:3, 3] - self.b.kin.fk(self.q_cmd, "tool0")[:3, 3])
+                self.contact_cycles = self.contact_cycles + 1 if lag > CONTACT_LAG_M else 0
         self.publish()
         return settled
 
