@@ -41,5 +41,5 @@ def test_hand_eye_through_ur_rtde(tmp_path):
     assert result["n_views"] == 8 and motions >= 8
     dm, dr = pose_error(load_handeye_file(info["handeye_file"]), load_handeye_file(out))
     # measured 0.08 mm / 0.012 deg with 8 views (16 views: 0.02 mm / 0.004 deg, as the sim backend's 0.03 / 0.004;
-    # 0.84 / 0.12 while the controller rendered a settled frame with the arm still creeping)
+    # 0.84 / 0.12 while the controller rendered an arrived arm's frame with the arm still creeping on)
     assert 1000 * dm < 0.5 and np.degrees(dr) < 0.06, (1000 * dm, np.degrees(dr))
