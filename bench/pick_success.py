@@ -13,8 +13,8 @@ trial succeeds when the pick is verified, the right instance rose and every othe
 Survey instance recall = target instances found with a pose / target instances present.
 
 Robot time (the sim clock) per pick, median and p90, beside the wall time: a first pick counts the survey before it.
-`--clear` runs each trial as a clear-the-table run (`--instance all --place bin`): every instance picked and put in
-the sim's bin, each pick its own row entry (first pick / further picks), with the place accuracy (sim ground truth:
+`--clear` runs each trial as a clear-the-table run (`--instance all --place bin+shelf`): every instance picked and put
+in the sim's bin, then on its shelf once the bin is full, each pick its own row entry (first pick / further picks), with the place accuracy (sim ground truth:
 at rest within 2 cm and 10 deg of the place pose, upright). `--save FILE` writes the table's numbers as JSON;
 `--check FILE` compares them with such a file (the last table) and exits 1 on a regression: a robot time median
 more than 15 % up, or success more than 5 points down.
@@ -38,6 +38,10 @@ CAUSES = ("not found", "pose refused", "grasp missed", "dropped", "place", "othe
 #: A wrong index between two instances standing this close across (one behind the other) is an index tie
 #: (robot.tasks.pick.PickRun.TIE_M: the pick warns about it); still a failure, counted apart in the table.
 TIE_M = 0.01
+
+
+#: Where a clear run puts what it picks: the sim's bin, then, once it is full, its shelf.
+CLEAR_PLACE = "bin+shelf"
 
 
 #: Another object moving this far (m) during a pick makes it a failure, whatever the pick itself reported.
@@ -80,6 +84,7 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
     from anyokp.cli_io import progress
     from robot.errors import RobotError
     from robot.tasks.pick import PickRun, setup_sim
+    from robot.tasks.place import parse_place
 
     out = []
     for t in progress(range(first, first + trials), desc=f"{obj}{' clutter' if clutter else ''}", unit="trial"):
@@ -94,7 +99,7 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
         if policy == "random":
             valid = valid_indices(setup.truth(), setup.card.size)
             pol = str(valid[int(np.random.default_rng(seed).integers(len(valid)))])
-        place = setup.places["bin"] if clear else None
+        place = parse_place(CLEAR_PLACE, setup.places) if clear else None
         try:
             s = PickRun(setup, "all" if clear else pol, 3, lambda s: None, place=place).run()
         finally:
@@ -257,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
                         "--first-trial 10")
     p.add_argument("--first-clutter-trial", type=int, default=0, help="the same for the clutter trials")
     p.add_argument("--clear", action="store_true", help="clear-the-table trials: every instance picked and put in "
-                   "the sim's bin (--instance all --place bin); per-pick times, first and further")
+                   "the sim's bin, then its shelf (--instance all --place bin+shelf); per-pick times, first and "
+                   "further")
     p.add_argument("--save", metavar="FILE", help="write the timing table's numbers (JSON) to FILE")
     p.add_argument("--check", metavar="FILE", help="compare with a --save file (the last table): exit 1 on a timing "
                    "or success regression")
@@ -307,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
              else "") + f", {time.perf_counter() - t0:.0f} s\n")
     print(table(results))
     rows = timing_rows(results)
-    print("\nRobot time per pick (sim clock; first = survey + pick" + (", each put in the bin" if args.clear else "")
+    print("\nRobot time per pick (sim clock; first = survey + pick" + (", each put in the bin or on the shelf" if args.clear else "")
           + "), wall time per trial on this machine:\n")
     print(timing_table(rows))
     if args.save:

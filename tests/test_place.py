@@ -177,3 +177,72 @@ def test_place_refusals_exit_2_before_anything_is_built():
                            text=True, timeout=120)
         assert p.returncode == 2, p.stderr[-800:]
         assert what in p.stderr and "Traceback" not in p.stderr and p.stdout == ""
+
+
+def test_places_joined_by_plus_are_filled_in_turn():
+    """'bin+shelf': the bin's three drill spots, then the shelf's; an unknown name in the list is refused."""
+    bin_ = Place("bin", np.array([0.0, -0.5, 0.0]), 0.0, (0.26, 0.32))
+    shelf = Place("shelf", np.array([0.0, 0.5, 0.1]), 0.0, (0.26, 0.26))
+    p = parse_place("bin+shelf", {"bin": bin_, "shelf": shelf})
+    spots = p.spots(np.array([0.226, 0.076, 0.2]))
+    assert [pl.name for pl, _ in spots] == ["bin"] * 3 + ["shelf"] * 2
+    assert np.allclose(spots[3][0].pose(0.0, spots[3][1])[:3, 3], [0.0, 0.5 - 0.053, 0.1])
+    assert "then 'shelf'" in p.describe()
+    assert [pl.name for pl, _ in bin_.spots(np.array([0.226, 0.076, 0.2]))] == ["bin"] * 3
+    with pytest.raises(RobotError, match="joined by"):
+        parse_place("bin+cupboard", {"bin": bin_, "shelf": shelf})
+
+
+def test_the_guard_lag_grows_with_the_speed_over_the_free_motion_lag():
+    """At and below 8 cm/s the configured lag; faster, 4 cm more per m/s (the sim's free lag: 4.8 mm at 0.15 m/s,
+    7.2 mm at 0.25 m/s, measured), so the margin over the free-motion lag stays about 4-5 mm."""
+    from robot.motion.trajectory import guard_lag_m
+
+    assert guard_lag_m(0.05, 0.006) == 0.006 and guard_lag_m(0.08, 0.006) == 0.006
+    assert guard_lag_m(0.15, 0.006) == pytest.approx(0.0088)
+    assert guard_lag_m(0.25, 0.006) == pytest.approx(0.0128)
+    for v, free in ((0.08, 0.0027), (0.15, 0.0048), (0.2, 0.006), (0.25, 0.0072)):
+        assert 0.003 <= guard_lag_m(v, 0.006) - free <= 0.006
+
+
+def test_a_free_yaw_grasp_keeps_wrist_3_where_it_is():
+    """A suction grasp's yaw about its approach axis is free: the pre-grasp keeps wrist 3 at its present angle (the
+    joint move there spared a wrist swing), with the TCP's position and approach axis as asked."""
+    from fakes.kinematic_arm import KinematicArm
+    from robot.motion.controller import Controller
+    from robot.motion.kinematics import URKinematics
+    from robot.tasks.pbvs import PBVSConfig, PBVSPicker
+
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = 0.12
+    kin = URKinematics(T_tool0_tcp=T_tcp)
+    ctrl = Controller(kin)
+
+    class Arm(KinematicArm):
+        def __init__(self, q):
+            self.kin, self.ctrl, self.q = kin, ctrl, np.array(q, float)
+
+        def move_joints(self, q, speed=0.5, accel=1.0): self.q = np.array(q, float)
+        def move_linear(self, T, speed=0.1, accel=0.5): ...
+        def camera_frame(self): ...
+        def camera_info(self): ...
+
+    q_now = np.array([np.pi + 0.6, -1.6, 1.6, -1.57, -1.57, 1.3])  # turned left, wrist 3 at 1.3 rad
+    picker = PBVSPicker(Arm(q_now), ctrl, SimpleNamespace(size=np.array([0.2, 0.07, 0.05])), PBVSConfig(),
+                        log=lambda s: None)
+    T_grasp = np.diag([1.0, -1.0, -1.0, 1.0])  # tool down over a point right of the base
+    T_grasp[:3, 3] = [0.45, -0.15, 0.05]
+    T = picker.least_turn_yaw(T_grasp)
+    assert np.allclose(T[:3, 3], T_grasp[:3, 3]) and np.allclose(T[:3, 2], T_grasp[:3, 2])
+    T_pre = T.copy()
+    T_pre[:3, 3] -= T[:3, 2] * picker.cfg.pregrasp_m
+    res = picker.ik(T_pre, "tcp")
+    assert res.converged
+    turn = abs((res.q[5] - q_now[5] + np.pi) % (2 * np.pi) - np.pi)
+    assert turn < 0.01
+    T_pre0 = T_grasp.copy()
+    T_pre0[:3, 3] -= T_grasp[:3, 2] * picker.cfg.pregrasp_m
+    res0 = picker.ik(T_pre0, "tcp")
+    assert abs((res0.q[5] - q_now[5] + np.pi) % (2 * np.pi) - np.pi) > 0.5  # the yaw as given: a wrist swing
+    picker.cfg.free_yaw = False
+    assert picker.least_turn_yaw(T_grasp) is T_grasp

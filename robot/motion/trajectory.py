@@ -69,3 +69,15 @@ def joint_move(q0: np.ndarray, q1: np.ndarray, speed: float, accel: float) -> Jo
     """Straight joint-space move timed so that the joint moving furthest obeys speed and accel (rad/s, rad/s^2)."""
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
     return JointTrajectory(np.vstack([q0, q1]), float(np.abs(q1 - q0).max()), speed, accel)
+
+
+#: Free-motion lag of the sim's position servos on a straight tool line grows with the speed (measured on vertical
+#: descents over the UR5 workspace, accel 0.5-1.2 m/s^2: 2.7 mm at 0.08 m/s, 4.8 at 0.15, 6.0 at 0.2, 7.2 at 0.25).
+GUARD_LAG_PER_M_S = 0.04
+GUARD_BASE_SPEED = 0.08
+
+
+def guard_lag_m(speed: float, lag_at_base: float) -> float:
+    """The lag (m) that stops a guarded line at `speed` (m/s): `lag_at_base` up to GUARD_BASE_SPEED, then growing by
+    GUARD_LAG_PER_M_S per m/s, so a faster line keeps the same margin over its free-motion lag."""
+    return float(lag_at_base + GUARD_LAG_PER_M_S * max(0.0, float(speed) - GUARD_BASE_SPEED))

@@ -17,6 +17,7 @@ from robot.geometry.frames import look_at, look_down_pose, rot4, rot_z
 from robot.geometry.pose import lean_deg
 from robot.io.cards import ObjectCard
 from robot.motion.controller import Controller, interpolate_pose, pose_error
+from robot.motion.trajectory import guard_lag_m
 from robot.perception.survey import unwrap_joints
 
 
@@ -92,10 +93,11 @@ class PBVSConfig:
     #: the servo stops once the grasp point moves less than pose_tol_m between two looks and the yaw less than this
     #: (a suction grasp's own yaw is free; the yaw matters for where the grasp point lies and for a place)
     grasp_tol_deg: float = 5.0
-    #: the guarded way down to a viewing pose: slower than linear_speed (at 15 cm/s the sim's position servos lag
-    #: over stop_lag_m in free motion in some re-look configurations, which reads as contact), faster than approach
-    view_descent_speed: float = 0.08
-    linear_accel: float = 0.5
+    #: the guarded way down to a viewing pose (and a grasp's approach down to slow_zone_m above it): slower than
+    #: linear_speed, faster than approach; its stop lag grows with the speed (robot.motion.trajectory.guard_lag_m:
+    #: 8.8 mm here against a free-motion lag of 4.8 mm; a fixed 6 mm read as contact at 0.15 m/s in some re-looks)
+    view_descent_speed: float = 0.15
+    linear_accel: float = 1.2  # URScript's moveL default (m/s^2)
     #: joint moves holding an object: URScript's moveJ defaults (measured in sim, a held drill slid on the pad 16 mm
     #: at 2 rad/s, 4 rad/s^2; 9-11 mm at these; 8 mm at 0.8 rad/s, 0.8 rad/s^2, taking 1 s longer: it creeps in time)
     carry_joint_speed: float = 1.05
@@ -220,6 +222,28 @@ class PBVSPicker:
                 T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
         return T
 
+    def least_turn_yaw(self, T_grasp: np.ndarray) -> np.ndarray:
+        """With free_yaw, the grasp turned about its approach axis to where the pre-grasp keeps wrist 3 as it is now
+        (its axis is the approach axis: the joint move there then spares a 1-2 rad wrist swing); else T_grasp."""
+        if not self.cfg.free_yaw:
+            return T_grasp
+        T_pre = T_grasp.copy()
+        T_pre[:3, 3] -= T_grasp[:3, 2] * self.cfg.pregrasp_m
+        res = self.ik(T_pre, "tcp")
+        if not res.converged:
+            return T_grasp
+        q = np.asarray(res.q, float).copy()
+        q[5] = self.backend.joint_positions()[5]
+        T = self.kin.fk(q, "tcp")
+        z = T_grasp[:3, 2]
+        if float(T[:3, 2] @ z) < 1.0 - 1e-5 or np.linalg.norm(T[:3, 3] - T_pre[:3, 3]) > 1e-3:
+            return T_grasp  # a TCP off wrist 3's axis: turning the wrist moves it
+        x = T[:3, 0] - z * float(T[:3, 0] @ z)  # the approach axis exactly as asked
+        x /= np.linalg.norm(x)
+        out = T_grasp.copy()
+        out[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+        return out
+
     # --- motions -----------------------------------------------------------------------------------------------
     def canonical_q(self, point: np.ndarray) -> np.ndarray:
         """An elbow-up configuration with the arm turned toward a base-frame point: IK seed and posture target."""
@@ -296,8 +320,9 @@ class PBVSPicker:
         res = self.ik(T_over, "tool0")
         if res.converged and self.arm_clear(res.q):
             self._cross(res.q, T_over, z, speed, accel)
-            if goal_low < z and not self.backend.move_linear_guarded(T_goal, self.cfg.view_descent_speed,
-                                                                    self.cfg.linear_accel, self.cfg.stop_lag_m):
+            if goal_low < z and not self.backend.move_linear_guarded(
+                    T_goal, self.cfg.view_descent_speed, self.cfg.linear_accel,
+                    guard_lag_m(self.cfg.view_descent_speed, self.cfg.stop_lag_m)):
                 dz = self.kin.fk(self.backend.joint_positions(), "tool0")[2, 3] - T_goal[2, 3]
                 self.log(f"the way down met something {100 * dz:.1f} cm above the goal: back up, that pose is skipped")
                 self.backend.move_linear(T_over, self.cfg.linear_speed, self.cfg.linear_accel)
@@ -379,9 +404,10 @@ class PBVSPicker:
         self.backend.move_linear(T_tool0, speed, self.cfg.linear_accel)
 
     def move_tcp_guarded(self, T_base_tcp: np.ndarray, speed: float, stop_lag_m: float | None = None) -> bool:
-        """Straight-line move of the TCP that stops where the arm meets something (`PBVSConfig.stop_lag_m`)."""
+        """Straight-line move of the TCP that stops where the arm meets something (`PBVSConfig.stop_lag_m`, grown
+        with the speed by robot.motion.trajectory.guard_lag_m, unless `stop_lag_m` is given)."""
         T_tool0 = T_base_tcp @ np.linalg.inv(self.kin.frame_offset("tcp"))
-        lag = self.cfg.stop_lag_m if stop_lag_m is None else stop_lag_m
+        lag = guard_lag_m(speed, self.cfg.stop_lag_m) if stop_lag_m is None else stop_lag_m
         return self.backend.move_linear_guarded(T_tool0, speed, self.cfg.linear_accel, lag)
 
     def hold(self, seconds: float, dt: float = 0.02) -> None:
@@ -516,7 +542,7 @@ class PBVSPicker:
         pose, None) when it got there or the suction holds, else (it, why) after backing off to the pre-grasp.
         `push`: after a first stop, go on once with the bounded push (an alternative does not: what stopped the
         first descent was pushed once already)."""
-        T_grasp = self.grasp_tcp_pose(T_base_object, grasp_pose)
+        T_grasp = self.least_turn_yaw(self.grasp_tcp_pose(T_base_object, grasp_pose))
         approach = T_grasp[:3, 2]
         T_pre = T_grasp.copy()
         T_pre[:3, 3] -= approach * self.cfg.pregrasp_m

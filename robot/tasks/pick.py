@@ -619,19 +619,20 @@ class PickRun:
         from robot.tasks.place import Placer, yaw_of
 
         self.phase("place", self.place.name)
-        spots = self.place.slots(self.s.card.size)
+        spots = self.place.spots(self.s.card.size)
         T_tcp_object = np.linalg.inv(picker.T_base_tcp_grasp) @ T_est
         placer = Placer(picker, self.log)
         if k >= len(spots):
-            reason = (f"the place '{self.place.name}' is full ({len(spots)} object(s) of this size): nothing more "
-                      "fits there")
+            names = "+".join(p.name for p in (self.place,) + tuple(self.place.more))
+            reason = (f"the place '{names}' is full ({len(spots)} object(s) of this size): nothing more fits there")
             self.log(f"{reason}; putting the object back where it stood")
-            return {"placed": False, "place": self.place.name, "reason": reason,
+            return {"placed": False, "place": names, "reason": reason,
                     "put_back": placer.place(T_est, T_tcp_object).placed}
-        T_obj = self.place.pose(yaw_of(T_est), spots[k])
+        pl, slot = spots[k]
+        T_obj = pl.pose(yaw_of(T_est), slot)
         res = placer.place(T_obj, T_tcp_object)
         self._place_T = T_obj
-        out = {"placed": res.placed, "place": self.place.name, "spot": k, "pose_base": _pose_json(T_obj)}
+        out = {"placed": res.placed, "place": pl.name, "spot": k, "pose_base": _pose_json(T_obj)}
         if not res.placed:
             out["reason"] = res.reason
             self.log(f"place failed: {res.reason}; putting the object back where it stood")

@@ -34,11 +34,18 @@ class Place:
     position: np.ndarray
     yaw_deg: float | None = None
     area: tuple[float, float] | None = None
+    more: tuple["Place", ...] = ()  # taken in turn once this one is full (`--place bin+shelf`)
 
     def describe(self) -> str:
         p = self.position
         return (f"'{self.name}' ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m"
-                + (f", yaw {self.yaw_deg:.0f} deg" if self.yaw_deg is not None else ""))
+                + (f", yaw {self.yaw_deg:.0f} deg" if self.yaw_deg is not None else "")
+                + "".join(f", then {m.describe()}" for m in self.more))
+
+    def spots(self, size: np.ndarray) -> list[tuple["Place", np.ndarray]]:
+        """(place, slot offset) of every spot for objects of footprint size[:2]: this place's `slots`, then those of
+        each place in `more`."""
+        return [(pl, s) for pl in (self,) + tuple(self.more) for s in pl.slots(size)]
 
     def slots(self, size: np.ndarray) -> list[np.ndarray]:
         """Base-frame offsets from `position` of the spots for successive objects of footprint size[:2]: with an
@@ -102,16 +109,23 @@ def load_places(path: str | Path) -> dict[str, Place]:
 
 
 def parse_place(text: str, places: dict[str, Place]) -> Place:
-    """'X,Y,Z[,YAW]' (base frame, metres, degrees) or the name of a known place -> Place; else a one-line RobotError."""
+    """'X,Y,Z[,YAW]' (base frame, metres, degrees), the name of a known place, or names joined by '+' (filled in
+    that order: 'bin+shelf') -> Place; else a one-line RobotError."""
     if text in places:
         return places[text]
+    names = text.split("+")
+    if len(names) > 1 and all(n in places for n in names):
+        first = places[names[0]]
+        return Place(first.name, first.position, first.yaw_deg, first.area,
+                     tuple(places[n] for n in names[1:]))
     parts = text.split(",")
     try:
         v = [float(t) for t in parts]
     except ValueError:
         v = []
     if len(v) not in (3, 4) or not np.isfinite(v).all():
-        known = f" or one of the places {', '.join(sorted(places))}" if places else " (or a name with --places FILE)"
+        known = (f" or one of the places {', '.join(sorted(places))} (several joined by '+', filled in turn)"
+                 if places else " (or a name with --places FILE)")
         raise RobotError(f"--place '{text}': give X,Y,Z[,YAW] in the base frame (metres, degrees){known}")
     return Place("pose", np.array(v[:3]), v[3] if len(v) == 4 else None)
 
@@ -205,15 +219,18 @@ def check_place(picker, place: Place, card, slots: int = 1) -> None:
     placer = Placer(picker)
     T_grasp = np.asarray(card.grasp_pose, float)
     size = np.asarray(card.size, float)
-    spots = place.slots(size)
+    spots = place.spots(size)
     if len(spots) < slots:
         raise RobotError(f"the place {place.describe()} holds {len(spots)} object(s) of this size, not {slots}: give a "
                          "larger area or another place")
-    yaws = [0.0] if place.yaw_deg is not None else [k * math.pi / 4 for k in range(8)]
-    for i, slot in enumerate(spots[:slots]):
+    for i, (pl, slot) in enumerate(spots):
+        first_there = i == 0 or pl is not spots[i - 1][0]
+        if i >= slots and not first_there:  # the first `slots` spots, and the first spot of each place
+            continue
+        yaws = [0.0] if pl.yaw_deg is not None else [k * math.pi / 4 for k in range(8)]
         ok = False
         for yaw in yaws:
-            T_obj = place.pose(yaw, slot)
+            T_obj = pl.pose(yaw, slot)
             for phi in np.radians(np.arange(0, 360, 45)):
                 T_tcp_object = np.linalg.inv(T_grasp @ rot_z(phi))
                 T_goal = placer.tcp_goal(T_obj, T_tcp_object)
@@ -226,7 +243,7 @@ def check_place(picker, place: Place, card, slots: int = 1) -> None:
             if ok:
                 break
         if not ok:
-            p = place.position + slot
-            raise RobotError(f"the place {place.describe()} is out of the arm's reach for this object"
+            p = pl.position + slot
+            raise RobotError(f"the place {pl.describe()} is out of the arm's reach for this object"
                              + (f" (spot {i + 1}, at ({p[0]:.3f}, {p[1]:.3f}) m)" if i else "")
                              + ": choose a place nearer the robot")
