@@ -246,3 +246,25 @@ def test_a_free_yaw_grasp_keeps_wrist_3_where_it_is():
     assert abs((res0.q[5] - q_now[5] + np.pi) % (2 * np.pi) - np.pi) > 0.5  # the yaw as given: a wrist swing
     picker.cfg.free_yaw = False
     assert picker.least_turn_yaw(T_grasp) is T_grasp
+
+
+def test_a_chained_joint_path_passes_its_waypoints_without_stopping():
+    """robot.motion.trajectory.joint_path: one profile through the waypoints (no stop at them), within speed and
+    accel, shorter than stopping at each; the backend default still stops at each."""
+    from robot.motion.trajectory import joint_move, joint_path
+
+    q0 = np.zeros(6)
+    qs = [np.array([0.3, 0.1, 0, 0, 0, 0]), np.array([0.6, 0.1, 0.1, 0, 0, 0]), np.array([0.9, 0.0, 0.1, 0, 0, 0])]
+    traj = joint_path(q0, qs, 2.0, 4.0)
+    t = np.linspace(0.0, traj.duration, 2001)
+    Q = traj.sample(t)
+    assert np.allclose(Q[0], q0) and np.allclose(Q[-1], qs[-1])
+    for q in qs[:-1]:  # passes each waypoint
+        assert np.linalg.norm(Q - q, axis=1).min() < 2e-3
+    v = np.abs(np.diff(Q, axis=0)).max(axis=1) / np.diff(t)
+    assert v.max() <= 2.0 + 1e-6
+    i = int(np.argmin(np.linalg.norm(Q - qs[0], axis=1)))
+    assert v[i] > 0.5  # moving at the first waypoint, not stopped there
+    stops = sum(joint_move(a, b, 2.0, 4.0).duration for a, b in zip([q0] + qs[:-1], qs))
+    assert traj.duration < 0.75 * stops
+    assert joint_path(q0, [q0], 2.0, 4.0).duration < 1e-3  # nothing to do

@@ -40,6 +40,14 @@ class RobotBackend(ABC):
     def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
         """Blocking joint-space move to q (rad) with joint speed (rad/s) and acceleration (rad/s^2) limits."""
 
+    def move_joints_path(self, qs: list[np.ndarray], speed: float = 0.5, accel: float = 1.0,
+                         blend_m: float = 0.02) -> None:
+        """Blocking joint moves through the waypoints qs (each reached in joint space; rad/s, rad/s^2), not
+        stopping at the ones between (blended within blend_m of them where the backend blends). This default, for
+        a backend that cannot chain moves, stops at each."""
+        for q in qs:
+            self.move_joints(q, speed, accel)
+
     @abstractmethod
     def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
         """Blocking straight-line Cartesian move of tool0 to a pose (4x4), speed in m/s, accel in m/s^2."""

@@ -518,6 +518,23 @@ class RTDEBackend(RobotBackend):
         self._watch_move("moveJ", lambda: self.rtde_c.moveJ(target, float(speed), float(accel), True),
                          lambda: float(np.abs(self.joint_positions() - q).max()), self.config.joint_tolerance)
 
+    def move_joints_path(self, qs: list[np.ndarray], speed: float = 0.5, accel: float = 1.0,
+                         blend_m: float = 0.02) -> None:
+        """Blocking moveJ through the waypoints (ur_rtde's moveJ(path): each [q, speed, accel, blend]), blended
+        within blend_m of each one but the last, watched to its end."""
+        path = [np.asarray(q, dtype=float).ravel() for q in qs]
+        if not path:
+            return
+        if any(q.shape != (6,) or not np.isfinite(q).all() for q in path):
+            raise RobotError("moveJ path: every waypoint must be 6 finite joint angles")
+        self._leave_servo()
+        self._ready("moveJ")
+        rows = [[float(v) for v in q] + [float(speed), float(accel), float(blend_m) if i < len(path) - 1 else 0.0]
+                for i, q in enumerate(path)]
+        q_end = path[-1]
+        self._watch_move("moveJ", lambda: self.rtde_c.moveJ(rows, True),
+                         lambda: float(np.abs(self.joint_positions() - q_end).max()), self.config.joint_tolerance)
+
     def _move_l(self, T_base_tool: np.ndarray, speed: float, accel: float, guarded: bool,
                 arrive_m: float | None = None) -> bool:
         """moveL of the TCP to T_base_tool @ T_tool0_tcp, watched to its end; `guarded`: stopped (True) where the

@@ -14,7 +14,7 @@ from robot.backends.base import CameraInfo, RobotBackend
 from robot.errors import RobotError
 from robot.motion.controller import Controller, pose_error
 from robot.motion.kinematics import URKinematics
-from robot.motion.trajectory import JointTrajectory, joint_move
+from robot.motion.trajectory import JointTrajectory, joint_move, joint_path
 
 FrameHook = Callable[[np.ndarray], None]
 
@@ -104,6 +104,18 @@ class SimBackend(RobotBackend):
         self._check_limits(q)
         speed = min(speed, float(self.kin.velocity_limit.min()))
         self._run(joint_move(self.joint_positions(), q, speed, accel))
+
+    def move_joints_path(self, qs: list[np.ndarray], speed: float = 0.5, accel: float = 1.0,
+                         blend_m: float = 0.02) -> None:
+        """The waypoints as one streamed joint path (robot.motion.trajectory.joint_path: one trapezoidal profile,
+        no stop between them), then settle at the last. The sim follows the polyline itself (blend_m unused)."""
+        qs = [np.asarray(q, float).ravel() for q in qs]
+        for q in qs:
+            self._check_limits(q)
+        if not qs:
+            return
+        speed = min(speed, float(self.kin.velocity_limit.min()))
+        self._run(joint_path(self.joint_positions(), qs, speed, accel))
 
     def _linear(self, T_base_tool: np.ndarray, speed: float, accel: float) -> JointTrajectory:
         """The straight tool0 line by IK of interpolated poses (1 cm apart), timed to the speed and joint limits."""

@@ -65,6 +65,23 @@ class JointTrajectory:
         return out[0] if np.ndim(t) == 0 else out
 
 
+def joint_path(q0: np.ndarray, qs: list[np.ndarray], speed: float, accel: float, per_segment: int = 16
+               ) -> JointTrajectory:
+    """Through joint waypoints without stopping at them: the polyline q0 -> qs[0] -> ... resampled equally spaced
+    along its length (the largest joint change of each segment, summed), timed by one trapezoidal profile on it, so
+    that no joint exceeds speed and accel (rad/s, rad/s^2) along it."""
+    Q = np.vstack([np.asarray(q0, float)] + [np.asarray(q, float) for q in qs])
+    seg = np.abs(np.diff(Q, axis=0)).max(axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    Q, seg = Q[keep], seg[seg > 1e-9]
+    if not len(seg):
+        return JointTrajectory(np.vstack([Q[0], Q[0]]), 0.0, speed, accel)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    su = np.linspace(0.0, s[-1], per_segment * len(seg) + 1)
+    W = np.column_stack([np.interp(su, s, Q[:, j]) for j in range(Q.shape[1])])
+    return JointTrajectory(W, float(s[-1]), speed, accel)
+
+
 def joint_move(q0: np.ndarray, q1: np.ndarray, speed: float, accel: float) -> JointTrajectory:
     """Straight joint-space move timed so that the joint moving furthest obeys speed and accel (rad/s, rad/s^2)."""
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)

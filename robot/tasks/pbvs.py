@@ -85,6 +85,9 @@ class PBVSConfig:
     # they run at a UR's working speed (its limit is 3.14 rad/s; URScript's moveJ default 1.05 rad/s, 1.4 rad/s^2).
     joint_speed: float = 2.0
     joint_accel: float = 4.0
+    #: a chained joint move (the crossing round the base) blends within this of its waypoints (a real UR's moveJ
+    #: path; they lie a few cm apart at the clearance height, where nothing is near)
+    blend_m: float = 0.02
     linear_speed: float = 0.25  # straight moves away from the objects (rises, lifts): URScript's moveL default
     approach_speed: float = 0.05
     #: the guarded approach to a grasp runs at view_descent_speed down to this far above the grasp, then at
@@ -358,8 +361,9 @@ class PBVSPicker:
     def _cross(self, q_over: np.ndarray, T_over: np.ndarray, z: float, speed: float, accel: float) -> None:
         """The crossing between two poses at the clearance height z: a joint move where its path stays up there;
         else (the joints' straight path can swing the tool far down between two high poses: 13 cm, onto a 22 cm
-        extinguisher, between two survey views either side of the base) joint moves through `arc_waypoints`, each
-        checked to stay up, when they all reach; else the direct joint move."""
+        extinguisher, between two survey views either side of the base) one chained joint move through
+        `arc_waypoints` (RobotBackend.move_joints_path), each checked to stay up, when they all reach; else the
+        direct joint move."""
         q0 = self.backend.joint_positions()
         if self.path_min_z(q0, q_over) >= z - 0.005:
             self.backend.move_joints(q_over, speed, accel)
@@ -374,8 +378,7 @@ class PBVSPicker:
                 return
             qs.append(res.q)
             q = res.q
-        for q in qs:
-            self.backend.move_joints(q, speed, accel)
+        self.backend.move_joints_path(qs, speed, accel, self.cfg.blend_m)  # one motion, not a stop at each
 
     def move_frame(self, T_base_frame: np.ndarray | list[np.ndarray], frame: str, what: str) -> np.ndarray:
         """Joint-space move putting `frame` at the first reachable pose (see `ik`); returns it.
