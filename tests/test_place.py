@@ -268,3 +268,47 @@ def test_a_chained_joint_path_passes_its_waypoints_without_stopping():
     stops = sum(joint_move(a, b, 2.0, 4.0).duration for a, b in zip([q0] + qs[:-1], qs))
     assert traj.duration < 0.75 * stops
     assert joint_path(q0, [q0], 2.0, 4.0).duration < 1e-3  # nothing to do
+
+
+def test_a_survey_view_below_the_clearance_height_moves_back_along_its_axis():
+    """A small object's survey view stands the tool below clear_z: PickRun._reach_survey backs the camera off along
+    its optical axis (same direction, up to SURVEY_BACK_M) until the arm keeps clear_z; a view already clear is
+    left as it is."""
+    from fakes.kinematic_arm import KinematicArm
+    from robot.motion.controller import Controller
+    from robot.motion.kinematics import URKinematics
+    from robot.tasks.pbvs import PBVSConfig, PBVSPicker
+    from robot.tasks.pick import SURVEY_BACK_M, PickRun
+
+    T_tcp, T_cam = np.eye(4), np.eye(4)
+    T_tcp[2, 3] = 0.12
+    T_cam[:3, 3] = [0.0, -0.08, 0.03]
+    kin = URKinematics(T_tool0_tcp=T_tcp, T_tool0_camera=T_cam)
+    ctrl = Controller(kin)
+
+    class Arm(KinematicArm):
+        def __init__(self, q):
+            self.kin, self.ctrl, self.q = kin, ctrl, np.array(q, float)
+
+        def move_joints(self, q, speed=0.5, accel=1.0): self.q = np.array(q, float)
+        def move_linear(self, T, speed=0.1, accel=0.5): ...
+        def camera_frame(self): ...
+        def camera_info(self): ...
+
+    run = object.__new__(PickRun)
+    run.s = SimpleNamespace(backend=Arm([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]),
+                            card=SimpleNamespace(size=np.array([0.16, 0.11, 0.08])))
+    run.ctrl, run.log = ctrl, (lambda s: None)
+    run.cfg = PBVSConfig(clear_z=0.30)
+    picker = PBVSPicker(run.s.backend, ctrl, run.s.card, run.cfg, log=run.log)
+    T = look_at(np.array([0.40, 0.0, 0.38]), np.array([0.55, 0.0, 0.0]))
+    q = run._reach(T)
+    assert q is not None and picker.lowest(q) < 0.30
+    q2 = run._reach_survey(T)
+    assert picker.lowest(q2) >= 0.30
+    T2 = kin.fk(q2, "camera")
+    assert np.allclose(T2[:3, :3], T[:3, :3], atol=2e-3)  # the same view direction
+    d = T[:3, 3] - T2[:3, 3]
+    assert 0.0 < d @ T[:3, 2] <= SURVEY_BACK_M and np.linalg.norm(np.cross(d, T[:3, 2])) < 2e-3  # back on the axis
+    high = look_at(np.array([0.40, 0.0, 0.55]), np.array([0.55, 0.0, 0.0]))
+    assert np.allclose(run._reach_survey(high), run._reach(high))

@@ -71,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "at:X,Y (the instance nearest that base-frame point, metres) | all (clear the table: every "
                    "instance, in --order; with --place, each put there)")
     p.add_argument("--place", help="put the picked object down there: X,Y,Z[,YAW] (base frame, metres; YAW in degrees, "
-                   "default the yaw it stood at) or a place's name (the sim has bin and shelf; others from --places)")
+                   "default the yaw it stood at) or a place's name (the sim has bin and shelf; others from --places); "
+                   "names joined by + are filled in turn (bin+shelf)")
     p.add_argument("--places", metavar="FILE", help="places file (YAML/JSON: places: {NAME: {position: [x, y, z], "
                    "yaw_deg: Y, area: [ax, ay]}}) for --place NAME")
     p.add_argument("--order", choices=ORDERS, default="left-to-right", help="--instance all: the order the "
@@ -298,6 +299,8 @@ SURVEY_FILL = 0.55
 #: Re-looks the survey may spend, each only where a detection with at least RELOOK_MIN_KEYPOINTS keypoints was
 #: seen and no posed estimate explains it (Surveyor's re-look rules).
 RELOOK_BUDGET = 3
+#: A survey view that stands the arm below the clearance height moves back along its axis by up to this (m).
+SURVEY_BACK_M = 0.08
 RELOOK_MIN_KEYPOINTS = 3
 
 
@@ -408,6 +411,24 @@ class PickRun:
                 res = full
         return res.q if res.converged and picker.arm_clear(res.q) else None
 
+    def _reach_survey(self, T_base_camera: np.ndarray) -> np.ndarray | None:
+        """`_reach` for a survey view; one that stands the arm below the clearance height (a small object's views
+        are close) is moved back along its optical axis until it does not, up to SURVEY_BACK_M: what it saw whole it
+        still sees whole, smaller, and the joint moves between views need no rise and guarded descent."""
+        q = self._reach(T_base_camera)
+        z = self.cfg.clear_z
+        if q is None or z is None or T_base_camera[2, 2] > -0.2:
+            return q
+        picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
+        low = z + 0.005 - picker.lowest(q)
+        back = low / -float(T_base_camera[2, 2])  # the camera looks along its z, down at the table
+        if low <= 0 or back > SURVEY_BACK_M:
+            return q
+        T = T_base_camera.copy()
+        T[:3, 3] -= back * T[:3, 2]
+        q2 = self._reach(T)
+        return q2 if q2 is not None and picker.lowest(q2) >= z else q
+
     def _keeps_out(self, q: np.ndarray) -> bool:
         """Whether joints q keep the arm out of where objects stand (PBVSConfig.keepout)."""
         return PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log).arm_clear(q, keepout=True)
@@ -425,10 +446,10 @@ class PickRun:
         if self.s.workspace is None:
             return list(self.s.observe_joints)
         more = {"elevations": tuple(self.s.survey_elevations)} if self.s.survey_elevations is not None else {}
-        self.plan = plan_survey(self._reach, self.s.perception.camera, self.s.perception.tool_mask, self.s.workspace,
+        self.plan = plan_survey(self._reach_survey, self.s.perception.camera, self.s.perception.tool_mask, self.s.workspace,
                                 self.s.card.size, self.s.observe_joints[0], log=self.log, fill=self.survey_fill, **more,
                                 context=(self.s.robot_model, self.s.perception.T_tool0_camera.round(6).tobytes(),
-                                         np.asarray(self.s.T_tool0_tcp).round(6).tobytes()))
+                                         np.asarray(self.s.T_tool0_tcp).round(6).tobytes(), self.cfg.clear_z))
         return list(self.plan.joints)
 
     def survey(self) -> tuple[list[Candidate], int]:
