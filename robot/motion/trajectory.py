@@ -65,7 +65,36 @@ class JointTrajectory:
         return out[0] if np.ndim(t) == 0 else out
 
 
+def joint_path(q0: np.ndarray, qs: list[np.ndarray], speed: float, accel: float, per_segment: int = 16
+               ) -> JointTrajectory:
+    """Through joint waypoints without stopping at them: the polyline q0 -> qs[0] -> ... resampled equally spaced
+    along its length (the largest joint change of each segment, summed), timed by one trapezoidal profile on it, so
+    that no joint exceeds speed and accel (rad/s, rad/s^2) along it."""
+    Q = np.vstack([np.asarray(q0, float)] + [np.asarray(q, float) for q in qs])
+    seg = np.abs(np.diff(Q, axis=0)).max(axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    Q, seg = Q[keep], seg[seg > 1e-9]
+    if not len(seg):
+        return JointTrajectory(np.vstack([Q[0], Q[0]]), 0.0, speed, accel)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    su = np.linspace(0.0, s[-1], per_segment * len(seg) + 1)
+    W = np.column_stack([np.interp(su, s, Q[:, j]) for j in range(Q.shape[1])])
+    return JointTrajectory(W, float(s[-1]), speed, accel)
+
+
 def joint_move(q0: np.ndarray, q1: np.ndarray, speed: float, accel: float) -> JointTrajectory:
     """Straight joint-space move timed so that the joint moving furthest obeys speed and accel (rad/s, rad/s^2)."""
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
     return JointTrajectory(np.vstack([q0, q1]), float(np.abs(q1 - q0).max()), speed, accel)
+
+
+#: Free-motion lag of the sim's position servos on a straight tool line grows with the speed (measured on vertical
+#: descents over the UR5 workspace, accel 0.5-1.2 m/s^2: 2.7 mm at 0.08 m/s, 4.8 at 0.15, 6.0 at 0.2, 7.2 at 0.25).
+GUARD_LAG_PER_M_S = 0.04
+GUARD_BASE_SPEED = 0.08
+
+
+def guard_lag_m(speed: float, lag_at_base: float) -> float:
+    """The lag (m) that stops a guarded line at `speed` (m/s): `lag_at_base` up to GUARD_BASE_SPEED, then growing by
+    GUARD_LAG_PER_M_S per m/s, so a faster line keeps the same margin over its free-motion lag."""
+    return float(lag_at_base + GUARD_LAG_PER_M_S * max(0.0, float(speed) - GUARD_BASE_SPEED))
