@@ -14,10 +14,11 @@ import numpy as np
 
 from robot.backends.rtde import pose_to_ur, ur_to_pose
 from robot.errors import RobotError
-from robot.motion.trajectory import JointTrajectory, joint_move
+from robot.motion.trajectory import JointTrajectory, guard_lag_m, joint_move
 from .state import ControllerState
 
-CONTACT_LAG_M = 0.006  # robot.pbvs.PBVSConfig.stop_lag_m: what the sim backend's guarded descent stops on
+CONTACT_LAG_M = 0.006  # robot.pbvs.PBVSConfig.stop_lag_m: what the sim backend's guarded descent stops on (at up to
+# 8 cm/s; faster lines lag more in free motion, and the threshold grows with them: robot.motion.trajectory.guard_lag_m)
 
 
 @dataclass
@@ -54,6 +55,7 @@ class SimArm:
         self.motion: Motion | None = None
         self.q_cmd = self.b.joint_positions()
         self.contact_cycles = 0  # control periods since the flange first lagged (0: no contact)
+        self.contact_lag_m = CONTACT_LAG_M  # the running movel's (its speed's) contact lag
         self._suction = False
         self.history: list[np.ndarray] = []
         self.publish()
@@ -81,6 +83,7 @@ class SimArm:
         """Start a straight move of the TCP to `pose` ([x, y, z, rx, ry, rz], base frame)."""
         T_tool0 = ur_to_pose(pose) @ np.linalg.inv(self.T_tool0_tcp)
         self._start("movel", self.b._linear(T_tool0, float(speed), float(accel)))
+        self.contact_lag_m = guard_lag_m(float(speed), CONTACT_LAG_M)
 
     def _start(self, kind: str, traj: JointTrajectory) -> None:
         n = int(np.ceil(traj.duration / self.b.dt))
@@ -144,7 +147,7 @@ class SimArm:
             elif m.settle_until is None and m.kind == "movel":
                 q = self.b.joint_positions()
                 lag = np.linalg.norm(self.b.kin.fk(q, "tool0")[:3, 3] - self.b.kin.fk(self.q_cmd, "tool0")[:3, 3])
-                self.contact_cycles = self.contact_cycles + 1 if lag > CONTACT_LAG_M else 0
+                self.contact_cycles = self.contact_cycles + 1 if lag > self.contact_lag_m else 0
         self.publish()
         return settled
 
