@@ -298,14 +298,15 @@ class Scene:
         self.has_robot = config.with_robot
         self.T_tool0_camera = make_pose(_wrist_camera_R(), WRIST_CAMERA_OFFSET)
         self.T_tool0_tcp = make_pose(np.eye(3), [0.0, 0.0, TCP_OFFSET])
+        root = m.body_rootid
         if self.has_robot:
             self._arm_qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
             self._arm_dadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
             self._arm_act = np.array([m.actuator(f"{j}_pos").id for j in ARM_JOINTS])
             self._suction_act = m.actuator("suction").id
             self._pad_body = m.body("suction_pad").id
+            self._robot_geom = root[m.geom_bodyid] == root[self._pad_body]  # geom id -> part of the robot
         self._free_dadr = np.array([m.jnt_dofadr[m.body_jntadr[i.body_id]] for i in self.instances], int)
-        root = m.body_rootid
         inst_of_root = np.full(m.nbody, -1, np.int32)
         for k, inst in enumerate(self.instances):
             inst_of_root[inst.body_id] = k
@@ -320,7 +321,8 @@ class Scene:
             raise AnyOKPError("this scene was built with with_robot=False: build it with the robot to move the arm")
 
     def set_arm_qpos(self, q) -> None:
-        """Teleport the arm joints and set the servo targets to match (scene setup and datasets only)."""
+        """Teleport the arm joints and set the servo targets to match (scene setup and datasets; the last
+        millimetre of an arrived move, robot.backends.sim.SimBackend._run)."""
         self._need_robot()
         q = np.asarray(q, float).ravel()
         if q.shape != (6,):
@@ -347,6 +349,14 @@ class Scene:
         """Switch the suction cup's adhesion on or off."""
         self._need_robot()
         self.data.ctrl[self._suction_act] = 1.0 if on else 0.0
+
+    def arm_touches(self) -> bool:
+        """Whether any part of the robot (arm, tool, camera) is in contact with anything now."""
+        self._need_robot()
+        n = self.data.ncon
+        if n == 0:
+            return False
+        return bool(np.any(self._robot_geom[self.data.contact.geom1[:n]] | self._robot_geom[self.data.contact.geom2[:n]]))
 
     def pad_contacts(self) -> list[int]:
         """Instance indices whose geoms touch the suction pad (within the adhesion gap)."""

@@ -96,7 +96,16 @@ class SimBackend(RobotBackend):
         t_end = self.data.time + settle_s
         while self.data.time < t_end and np.abs(self.joint_positions() - q_end).max() > self.settle_tol:
             self._step(q_end)
+        self.arrive(q_end)
         return True
+
+    def arrive(self, q_end: np.ndarray) -> None:
+        """End a move at rest on its target, as a real UR's ends on its trajectory: within settle_tol (2 mrad) the
+        sim's servos would creep on for 0.5 s (0.8 mm, 0.12 deg at the tool); with nothing touching the robot the arm
+        is put on the target at rest, so that a camera pose (and the virtual controller's, robot.virtual_ur) does not
+        depend on how the move got there. Held or pressing (a contact), it stays where the servos hold it."""
+        if np.abs(self.joint_positions() - q_end).max() <= self.settle_tol and not self.scene.arm_touches():
+            self.scene.set_arm_qpos(q_end)
 
     def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
         """Trapezoidal joint move streamed to the actuators, then settle at the target."""

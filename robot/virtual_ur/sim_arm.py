@@ -33,11 +33,12 @@ class Motion:
     settle_until: float | None = None
 
 
-#: ARRIVAL: a move arrives where the sim backend's settle ends (within its settle_tol of the target) and the arm then stands
-#: still there, as a real UR's does at the end of its trajectory: the frame rendered then and the pose a client reads
-#: later are of one arm pose, and the same pose the sim backend renders and reads at once. (Left to its servos, the
-#: sim's arm creeps on from there at 30 mrad/s: 0.8 mm and 0.12 deg at the tool over 0.5 s; a frame rendered once
-#: it fell under 5 mrad/s still differed from the pose read 0.25 s later by 0.17 mm / 0.025 deg.)
+#: ARRIVAL: a move arrives where the sim backend's settle ends (within its settle_tol of the target), is put on its
+#: target at rest there as the sim backend's is (SimBackend.arrive: with nothing touching the robot), and stands still,
+#: as a real UR's does at the end of its trajectory: the frame rendered then and the pose a client reads later are of
+#: one arm pose, the pose the sim backend looks from. (Left to its servos, the sim's arm creeps on from there at
+#: 30 mrad/s: 0.8 mm and 0.12 deg at the tool over 0.5 s; a frame rendered once it fell under 5 mrad/s still differed
+#: from the pose read 0.25 s later by 0.17 mm / 0.025 deg.)
 
 
 class SimArm:
@@ -137,7 +138,8 @@ class SimArm:
             if m is not None and m.settle_until is not None and not settled and (
                     np.abs(self.b.joint_positions() - m.traj.q[-1]).max() <= self.b.settle_tol
                     or self.time >= m.settle_until):
-                self.q_cmd = self.b.joint_positions()  # arrived: stand still here (see ARRIVAL)
+                self.b.arrive(m.traj.q[-1])  # the sim backend's arrival: on the target at rest when free (ARRIVAL)
+                self.q_cmd = self.b.joint_positions()
                 self.b.data.qvel[self.b.scene._arm_dadr] = 0.0
                 settled = True
             self.b._step(self.q_cmd)
