@@ -2,14 +2,16 @@
 and pick success with the onboarded card + prototypes next to the exact card, on the same seeds.
 
     python bench/onboarding.py [--objects drill hammer] [--views 6] [--placements 2] [--scales 1,0.75] [--rotations 0,-45,45] [--working-views 6] [--trials 20] [--seed0 1000]
-                               [--out DIR] [--scene-seeds 0 23 41] [--no-picks] [--cards both|exact|onboarded] [--reuse]
+                               [--out DIR] [--scene-seeds 0 23 41] [--no-picks] [--cards both|exact|onboarded] [--reuse] [--own-grasp]
 
 Each --scene-seeds value onboards the object once more in that scene (its yaw and appearance); picks use the first.
 
 Onboarding uses only the first view's projected keypoints (the stand-in for a user's clicks), with
 --drop-unconfirmed (a keypoint no second view confirms is left out, as a user told so would rerun); the grasp handed to
 the onboarded card is the exact card's grasp expressed in the onboarded frame (through the same rigid alignment),
-so the pick columns compare keypoints and prototypes, not a different choice of grasp point.
+so the pick columns compare keypoints and prototypes, not a different choice of grasp point (`--own-grasp`: the
+onboarded card's own grasp). The picks' pose errors are measured in the object's true frame: the onboarded card's
+frame is mapped to it by the rigid alignment of its keypoints to the true ones, so both cards' errors compare.
 """
 from __future__ import annotations
 
@@ -31,22 +33,40 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 OBJECTS = ("drill", "watering_can", "paper_box", "screwdriver", "extinguisher", "hammer")
 
 
-def aligned_grasp(card_path: Path, obj: str) -> str:
-    """The exact card's grasp position mapped into the onboarded frame (Kabsch on the keypoints), as 'x,y,z'."""
-    import yaml
-
+def true_alignment(card: dict, obj: str) -> tuple[np.ndarray, object]:
+    """T_true_card (the card's keypoints rigidly aligned to the object's true ones, Kabsch) and the object model."""
+    from robot.tasks.onboard import rigid_alignment
     from robot.tasks.sim_setup import object_model
 
-    card = yaml.safe_load(card_path.read_text())
     model = object_model(obj)
     idx = [list(model.keypoint_names).index(n) for n in card["keypoint_names"]]
-    est, true = np.asarray(card["keypoints_3d"]), np.asarray(model.keypoints_3d)[idx]
-    ce, ct = est.mean(0), true.mean(0)
-    U, _, Vt = np.linalg.svd((true - ct).T @ (est - ce))
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1, 1, d]) @ U.T  # true -> est
-    p = R @ (np.asarray(model.grasp_pose)[:3, 3] - ct) + ce
-    return ",".join(f"{v:.5f}" for v in p)
+    return rigid_alignment(np.asarray(card["keypoints_3d"], float), np.asarray(model.keypoints_3d)[idx]), model
+
+
+def pose_matrix(p: dict) -> np.ndarray:
+    """A card / summary pose {position, quaternion} as 4x4."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Rotation.from_quat(p["quaternion"]).as_matrix(), p["position"]
+    return T
+
+
+def pick_errors(summaries: list[dict], T_true_card: np.ndarray, grasp_card: np.ndarray) -> list[dict]:
+    """Per pick with an estimate, its frame-consistent errors (robot.tasks.onboard.frame_consistent_error) against
+    the target instance nearest the mapped estimate."""
+    from robot.tasks.onboard import frame_consistent_error
+
+    out = []
+    for s in summaries:
+        if not s.get("estimate_base") or not s.get("truth_targets_base"):
+            continue
+        T_est = pose_matrix(s["estimate_base"])
+        origin = (T_est @ np.linalg.inv(T_true_card))[:3, 3]
+        truths = [np.asarray(T) for T in s["truth_targets_base"]]
+        T_true = min(truths, key=lambda T: np.linalg.norm(T[:3, 3] - origin))
+        out.append(frame_consistent_error(T_est, T_true, T_true_card, grasp_card))
+    return out
 
 
 def gt_row(summary: dict) -> tuple[float, float]:
@@ -79,6 +99,8 @@ def main() -> int:
     ap.add_argument("--cards", choices=("both", "exact", "onboarded"), default="both",
                     help="which cards pick (default both; one of them to rerun just that column)")
     ap.add_argument("--reuse", action="store_true", help="keep objects already onboarded in --out (their summary JSON)")
+    ap.add_argument("--own-grasp", action="store_true",
+                    help="pick with the onboarded card's own grasp (default: the exact card's, mapped into its frame)")
     args = ap.parse_args()
     from anyokp import AnyOKP
     from anyokp.cli_io import log
@@ -108,6 +130,19 @@ def main() -> int:
         print(f"| {r['object']} | {r['seed']} | {r['keypoints']} | {r['views']} | {r['mean_mm']:.2f} | {r['max_mm']:.2f} "
               f"| {pct(r['exact'])} | {pct(r['onboarded'])} | {r['seconds']:.0f} |")
     print(f"\nwithin mean <= 2 mm and max <= 5 mm: {met} of {len(rows)} onboardings")
+    picked = [r for r in rows if r.get("exact_errors") or r.get("onboarded_errors")]
+    if picked:
+        print("\nPose error of the picks' final estimates in the object's true frame (the onboarded card's frame "
+              "mapped by the rigid alignment of its keypoints), mean / max over the picks with an estimate:\n")
+        print("| object | card | picks | position mm | rotation deg | grasp point mm |")
+        print("|---|---|---:|---:|---:|---:|")
+        for r in picked:
+            for col in ("exact", "onboarded"):
+                e = r.get(f"{col}_errors") or []
+                if e:
+                    f = lambda k: f"{np.mean([x[k] for x in e]):.1f} / {np.max([x[k] for x in e]):.1f}"  # noqa: E731
+                    print(f"| {r['object']} | {col} | {len(e)} | {f('position_mm')} | {f('rotation_deg')} "
+                          f"| {f('grasp_mm')} |")
     return 0
 
 
@@ -141,17 +176,24 @@ def bench_one(args, okp, root: Path, obj: str, scene_seed: int, picks: bool, onb
            "mean_mm": gt_row(summ)[0], "max_mm": gt_row(summ)[1], "exact": float("nan"), "onboarded": float("nan"),
            "seconds": t_on}
     if picks:
-        # the exact grasp mapped into the onboarded frame (the pick compares perception, not grasps): a bench card
+        # the exact card's grasp mapped into the onboarded frame (the pick compares perception, not grasps), unless
+        # --own-grasp: then the onboarded card's own grasp
         import yaml
 
         card = yaml.safe_load((d / "card.yaml").read_text())
-        card["grasp"]["position"] = [float(v) for v in aligned_grasp(d / "card.yaml", obj).split(",")]
+        T_true_card, model = true_alignment(card, obj)
+        exact_grasp = np.asarray(model.grasp_pose, float)
+        if not args.own_grasp:
+            card["grasp"]["position"] = np.round((np.linalg.inv(T_true_card) @ exact_grasp)[:3, 3], 5).tolist()
         bench_card = d / "card_bench_grasp.yaml"  # beside card.yaml: its paths are relative to the card
         bench_card.write_text(yaml.safe_dump(card, sort_keys=False))
-        for col, card in (("exact", None), ("onboarded", str(bench_card))):
+        cols = (("exact", None, np.eye(4), exact_grasp[:3, 3]),
+                ("onboarded", str(bench_card), T_true_card, pose_matrix(card["grasp"])[:3, 3]))
+        for col, path, T_tc, g in cols:
             if args.cards in ("both", col):
-                rs = run_trials(okp, obj, args.trials, args.seed0, "nearest", (0, 0), False, log, card=card)
+                rs = run_trials(okp, obj, args.trials, args.seed0, "nearest", (0, 0), False, log, card=path)
                 row[col] = float(np.mean([s["cause"] is None for s in rs]))
+                row[f"{col}_errors"] = pick_errors(rs, T_tc, g)
     return row
 
 

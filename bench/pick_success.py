@@ -95,6 +95,7 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
             valid = valid_indices(setup.truth(), setup.card.size)
             pol = str(valid[int(np.random.default_rng(seed).integers(len(valid)))])
         place = setup.places["bin"] if clear else None
+        targets0 = [T for T, is_t in setup.truth() if is_t]  # the true poses before the pick (frame-consistent errors)
         try:
             s = PickRun(setup, "all" if clear else pol, 3, lambda s: None, place=place).run()
         finally:
@@ -102,6 +103,7 @@ def run_trials(okp, obj: str, trials: int, seed0: int, policy: str, distractors:
                 close()
         s["cause"], s["policy_asked"] = failure_cause(s), "all" if clear else pol
         s["seed"] = seed
+        s["truth_targets_base"] = [np.asarray(T).tolist() for T in targets0]
         out.append(s)
         if clear:
             for pk in s.get("picks", []):

@@ -788,15 +788,42 @@ def report_dict(result: dict) -> dict:
                                                     for i, v in enumerate(result["views"])],
            "views_without_detections": result["skipped_views"], "dropped_keypoints": result["dropped"],
            "placements": result.get("placements", [])}
+    if "posability" in result:
+        rep["posability"] = result["posability"]
     if "truth" in result:
         rep["ground_truth"] = result["truth"]
     return rep
 
 
+def rigid_alignment(est: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """4x4 T_true_est: the best rigid map (Kabsch, no scale) of the est points onto the true ones."""
+    ce, ct = est.mean(0), true.mean(0)
+    U, _, Vt = np.linalg.svd((est - ce).T @ (true - ct))
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    T = np.eye(4)
+    T[:3, :3] = Vt.T @ np.diag([1, 1, d]) @ U.T
+    T[:3, 3] = ct - T[:3, :3] @ ce
+    return T
+
+
 def rigid_alignment_error(est: np.ndarray, true: np.ndarray) -> np.ndarray:
     """Per-point distances after the best rigid alignment (Kabsch, no scale) of est onto true; (N,) metres."""
-    a, b = est - est.mean(0), true - true.mean(0)
-    U, _, Vt = np.linalg.svd(a.T @ b)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1, 1, d]) @ U.T
-    return np.linalg.norm(a @ R.T - b, axis=1)
+    T = rigid_alignment(est, true)
+    return np.linalg.norm(est @ T[:3, :3].T + T[:3, 3] - true, axis=1)
+
+
+def frame_consistent_error(T_base_est: np.ndarray, T_base_true: np.ndarray, T_true_card: np.ndarray,
+                           grasp_card: np.ndarray) -> dict:
+    """A pick's pose error in the object's true frame: the estimate of the card's frame (T_base_est) mapped to the
+    true frame through T_true_card (the rigid alignment of the card's keypoints to the true ones), against the
+    truth: position (mm) at the true frame's origin, rotation (deg), and the grasp point's error (mm): where the
+    estimate puts the card's grasp against where it is on the object."""
+    T_est_true = T_base_est @ np.linalg.inv(T_true_card)
+    from scipy.spatial.transform import Rotation
+
+    angle = float(np.degrees(Rotation.from_matrix(T_base_true[:3, :3].T @ T_est_true[:3, :3]).magnitude()))
+    g = np.asarray(grasp_card, float)[:3]
+    g_est = T_base_est[:3, :3] @ g + T_base_est[:3, 3]
+    g_true = (T_base_true @ T_true_card)[:3, :3] @ g + (T_base_true @ T_true_card)[:3, 3]
+    return {"position_mm": 1000 * float(np.linalg.norm(T_est_true[:3, 3] - T_base_true[:3, 3])), "rotation_deg": angle,
+            "grasp_mm": 1000 * float(np.linalg.norm(g_est - g_true))}

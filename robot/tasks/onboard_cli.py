@@ -12,6 +12,7 @@ from pathlib import Path
 from robot.errors import RobotError
 from robot.io.preflight import add_check_arg, check_check_arg
 from robot.tasks.onboard import OnboardConfig, Onboarder, card_dict, parse_grasp, rigid_alignment_error, write_outputs
+from robot.tasks.onboard_posability import SIGMA_PX, card_posability
 from robot.tasks.onboard_setups import setup_rtde, setup_sim
 
 
@@ -29,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "by + (straight down onto them); default: over the keypoints' "
                                                  "centroid at the highest keypoint")
     p.add_argument("--mass", type=float, default=None, help="the object's mass in kg (for the card)")
+    p.add_argument("--max-lean-deg", type=float, default=0.0,
+                   help="the card's max_lean_deg: > 0 when the object may lie across another of its kind (the pick "
+                        "then also fits leaning poses, and the card's keypoints must fix a full rotation; default 0)")
     p.add_argument("--rotations", default=None,
                    help="also learn every view turned in-plane by these angles, e.g. 0,-45,45 (the final prototypes "
                         "only; each copy costs detect time)")
@@ -113,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         recording = RobotRecording(rec) if rec is not None else None
         setup = (setup_sim(args, log, recording.frame if recording else None) if args.backend == "sim"
                  else setup_rtde(args, log))
+        if not 0.0 <= args.max_lean_deg <= 45.0:
+            raise RobotError(f"--max-lean-deg {args.max_lean_deg}: give 0 (always upright) to 45 degrees")
         if args.working_views < 0:
             raise RobotError(f"--working-views {args.working_views}: give 0 or more")
         cfg = OnboardConfig(views=args.views, drop_unconfirmed=args.drop_unconfirmed, placements=args.placements,
@@ -124,9 +130,17 @@ def main(argv: list[str] | None = None) -> int:
         grasp, how = parse_grasp(args.grasp, result["names"], result["keypoints_3d"])
         log(f"grasp: {how}")
         card = card_dict(args.object, result, grasp, args.mass)
+        if args.max_lean_deg > 0:
+            card["max_lean_deg"] = float(args.max_lean_deg)
+        pos = card_posability(card, setup.camera)
+        log(f"posability: upright fit {pos.upright_mm:.1f} mm / {pos.upright_deg:.1f} deg at the grasp, full rotation "
+            f"{pos.full_deg:.1f} deg (1 sigma at {SIGMA_PX:.0f} px, the servo's distance, worst view)")
+        if not pos.ok:
+            raise RobotError(f"{pos.problem}; nothing written")
+        result["posability"] = pos.to_json()
         summary = {"object": args.object, "out": str(out), "views": len(result["views"]),
                    "keypoints": {n: result["report"][n] for n in result["names"]}, "grasp": how,
-                   "placements": result["placements"]}
+                   "placements": result["placements"], "posability": pos.to_json()}
         if setup.truth_keypoints is not None:
             true = setup.truth_keypoints()
             from robot.tasks.sim_setup import object_model
