@@ -75,6 +75,11 @@ class OnboardConfig:
     drop_unconfirmed: bool = False  # leave out keypoints no second view confirms (else: an error, exit 2)
     placements: int = 1  # the object shown this many times, turned on the table in between (its other sides)
     register_m: float = 0.005  # a later placement's shared keypoints must fit the first's within this
+    #: where one view cannot fix a keypoint's depth, ask for its position in a second view (setup.second_click) and
+    #: place it by the two exact rays; in up to this many views, those whose ray meets the first's at an angle in
+    #: second_click_deg, nearest 40 deg first (0: never ask)
+    second_click_views: int = 3
+    second_click_deg: tuple[float, float] = (15.0, 70.0)
 
 
 @dataclass
@@ -94,6 +99,9 @@ class OnboardSetup:
     #: before placement p (1, 2, ...): the object is turned on the table (sim: the stand-in does it; a robot: the
     #: user, asked to); gets the keypoint names placed so far
     next_placement: Callable[[int, list[str]], None] | None = None
+    #: a second click: (keypoint name, a view already taken, its index) -> the keypoint's pixel there (distorted, as
+    #: seen), or None when it cannot be seen there (sim: the stand-in answers from the view's ground truth)
+    second_click: Callable[[str, "View", int], np.ndarray | None] | None = None
 
 
 @dataclass
@@ -446,6 +454,12 @@ class Onboarder:
                                 min_z=self.s.table_z + self.cfg.min_keypoint_height_m)
             sees = [] if fit is None else [i + 1 for i, c in enumerate(fit.per_view) if c >= self.cfg.view_ncc]
             why = self._unconfirmed_why(fit, t is not None, sees, len(obs))
+            two = None if why is None else self.second_click(name, why, visited, uv0, X0)
+            if two is not None:
+                points[name], seen[name] = two[0], [0, two[1]]
+                report[name] = {"method": "second click", "asked_because": why, "second_view": two[1],
+                                "views": [0, two[1]], "detected_in": [i for i, _ in obs], "residual_px": two[2]}
+                continue
             if why is not None:
                 if not self.cfg.drop_unconfirmed:
                     raise RobotError(f"keypoint '{name}': {why}; click it where it is clearly visible and seen face-on, "
@@ -596,6 +610,42 @@ class Onboarder:
         self.log(f"placement {p + 1}: turned {ang:+.1f} deg on the table, registered on "
                  f"{', '.join(pl.registration['shared'])} (at most {1000 * err[inl].max():.2f} mm off)")
         return G
+
+    def second_click(self, name: str, why: str, visited: list[View], uv0: np.ndarray, X0: np.ndarray
+                     ) -> tuple[np.ndarray, int, float] | None:
+        """(point, view index, rms px) of a keypoint placed by the first click's ray and a second click in another
+        view (setup.second_click), tried in the views whose ray meets the first's at a good angle; None without."""
+        if self.s.second_click is None or self.cfg.second_click_views <= 0:
+            return None
+        T0 = visited[0].T_base_camera
+        d0 = T0[:3, :3] @ (np.linalg.inv(self.K) @ np.r_[uv0, 1.0])
+        d0 /= np.linalg.norm(d0)
+        lo, hi = self.cfg.second_click_deg
+        cands = []
+        for i, v in enumerate(visited[1:], 1):
+            d = X0 - v.T_base_camera[:3, 3]
+            ang = float(np.degrees(np.arccos(np.clip(d0 @ d / np.linalg.norm(d), -1.0, 1.0))))
+            uv = self.project_distorted(X0[None], v.T_base_camera)
+            if lo <= ang <= hi and _in_image(uv, v.rgb)[0]:
+                cands.append((abs(ang - 40.0), i))
+        for _, i in sorted(cands)[:self.cfg.second_click_views]:
+            uv = self.s.second_click(name, visited[i], i)
+            if uv is None:
+                continue
+            uv1 = self.undistort(np.asarray(uv, float).reshape(1, 2))[0]
+            try:
+                t = triangulate([self.K] * 2, [T0, visited[i].T_base_camera], np.array([uv0, uv1]),
+                                self.cfg.triangulate_px, self.cfg.min_angle_deg, name)
+            except TriangulationError as e:
+                self.log(f"{name}: the second click in view {i} does not meet the first's ray ({e})")
+                continue
+            if len(t.inliers) < 2 or t.point[2] < self.s.table_z + self.cfg.min_keypoint_height_m:
+                continue
+            self.log(f"keypoint '{name}': {why}; placed by a second click in view {i} (two rays, "
+                     f"{t.rms_px:.2f} px)")
+            return t.point, i, round(float(t.rms_px), 3)
+        self.log(f"keypoint '{name}': no second click placed it ({len(cands)} view(s) at a good angle)")
+        return None
 
     def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
         """Why a keypoint's ray fit cannot place it (None when it can). The fit alone decides: a triangulation of

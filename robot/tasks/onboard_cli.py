@@ -66,6 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_check_arg(p)
     p.add_argument("--dry-run", action="store_true", help="print the planned views, move nothing, write nothing")
     p.add_argument("--overwrite", action="store_true", help="replace an existing, non-empty --out folder")
+    p.add_argument("--second-click-views", type=int, default=OnboardConfig.second_click_views,
+                   help="where one view cannot fix a keypoint's depth, ask for its position in up to this many other "
+                        "views (sim: the stand-in user answers; rtde: OUT_second_NAME_vNN.json or the annotator page) "
+                        f"and place it by the two rays (default {OnboardConfig.second_click_views}; 0: never ask)")
     p.add_argument("--drop-unconfirmed", action="store_true",
                    help="leave out a clicked keypoint no second view confirms (default: stop with exit 2)")
     from anyokp.cli_io import add_json_argument
@@ -119,10 +123,13 @@ def main(argv: list[str] | None = None) -> int:
                  else setup_rtde(args, log))
         if not 0.0 <= args.max_lean_deg <= 45.0:
             raise RobotError(f"--max-lean-deg {args.max_lean_deg}: give 0 (always upright) to 45 degrees")
+        if args.second_click_views < 0:
+            raise RobotError(f"--second-click-views {args.second_click_views}: give 0 or more")
         if args.working_views < 0:
             raise RobotError(f"--working-views {args.working_views}: give 0 or more")
         cfg = OnboardConfig(views=args.views, drop_unconfirmed=args.drop_unconfirmed, placements=args.placements,
-                            scales=scales, rotations=rotations, working_views=args.working_views)
+                            scales=scales, rotations=rotations, working_views=args.working_views,
+                            second_click_views=args.second_click_views)
         result = Onboarder(setup, okp, cfg, log, args.dry_run, recording).run()
         if args.dry_run:
             emit_result({"object": args.object, **result}, args.json)
@@ -140,7 +147,9 @@ def main(argv: list[str] | None = None) -> int:
         result["posability"] = pos.to_json()
         summary = {"object": args.object, "out": str(out), "views": len(result["views"]),
                    "keypoints": {n: result["report"][n] for n in result["names"]}, "grasp": how,
-                   "placements": result["placements"], "posability": pos.to_json()}
+                   "placements": result["placements"], "posability": pos.to_json(),
+                   "second_click": [n for n in result["names"] if result["report"][n]["method"] == "second click"],
+                   "dropped": result["dropped"]}
         if setup.truth_keypoints is not None:
             true = setup.truth_keypoints()
             from robot.tasks.sim_setup import object_model

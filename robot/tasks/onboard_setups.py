@@ -65,8 +65,14 @@ def setup_sim(args, log, frame_hook=None) -> OnboardSetup:
         turn = show_object(world, shared, turns=turns, prefer_deg=step)
         log(f"placement {p + 1}: the object is turned {turn:+.0f} deg more on the table, to show another side")
 
+    def second_click(name: str, view, index: int) -> np.ndarray | None:
+        """The stand-in user clicks the keypoint in an earlier view where a person could see it (its ground truth)."""
+        uv = (view.truth or {}).get(name)
+        log(f"second click: '{name}' in view {index}: " + ("clicked" if uv is not None else "not visible there"))
+        return None if uv is None else np.asarray(uv, float)
+
     return OnboardSetup(backend, world.backend.camera_info(), scene.T_tool0_camera, table_z, q_first, clicks,
-                        [world.backend.close], truth, visible, arm, next_placement)
+                        [world.backend.close], truth, visible, arm, next_placement, second_click)
 
 
 def clickable_keypoints(world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -219,5 +225,36 @@ def setup_rtde(args, log) -> OnboardSetup:
             raise RobotError(f"support keypoints '{path}' lie outside the {w}x{h} camera image")
         return list(ann.names), ann.keypoints
 
+    def second_click(name: str, view, index: int) -> np.ndarray | None:
+        """The user's click of `name` in an earlier view: OUT_second_NAME_vNN.json (support JSON naming it; written
+        beforehand by a script, or now by the annotator page on that view's image); None if they leave it out."""
+        from anyokp.annotate import serve
+        from anyokp.fileio import atomic_write_image
+
+        out = Path(args.out)
+        path = out.with_name(f"{out.name}_second_{name}_v{index:02d}.json")
+        if not path.is_file():
+            image = path.with_suffix(".png")
+            atomic_write_image(image, view.rgb)
+            log(f"keypoint '{name}': one view cannot fix its depth: click it in view {index} ({image}) in the browser "
+                f"(saving to {path}), or save it without '{name}' where it cannot be seen")
+            try:
+                if serve(view.rgb, path, host="127.0.0.1", port=args.annotate_port) is None:
+                    return None
+            except AnyOKPError as e:
+                raise RobotError(str(e)) from None
+        try:
+            ann = load_support_keypoints(path)
+        except AnyOKPError as e:
+            raise RobotError(str(e)) from None
+        if name not in ann.names:
+            return None
+        uv = ann.keypoints[list(ann.names).index(name)]
+        h, w = view.rgb.shape[:2]
+        if not (0 <= uv[0] <= w - 1 and 0 <= uv[1] <= h - 1):
+            raise RobotError(f"second click '{path}': '{name}' lies outside the {w}x{h} camera image")
+        return np.asarray(uv, float)
+
     return OnboardSetup(backend, camera, T_tool0_camera, float(args.table_z), inner.joint_positions(), clicks,
-                        [backend.close, cam.close], robot_model=cfg.robot_model, next_placement=next_placement)
+                        [backend.close, cam.close], robot_model=cfg.robot_model, next_placement=next_placement,
+                        second_click=second_click)
