@@ -105,7 +105,7 @@ def test_the_onboarding_refuses_a_card_it_cannot_pose_writes_nothing_exit_2(tmp_
     m = object_model("hammer")
     P = np.asarray(m.keypoints_3d)[1:]
     cam = CameraInfo(640, 480, K, np.zeros(5))
-    setup = SimpleNamespace(camera=cam, truth_keypoints=None, closers=[], backend=SimpleNamespace(stop=lambda: None))
+    setup = SimpleNamespace(camera=cam, truth_keypoints=None, closers=[], table_z=0.0, backend=SimpleNamespace(stop=lambda: None))
     result = {"names": list(m.keypoint_names[1:]), "keypoints_3d": P, "views": [], "report": {}, "placements": [],
               "view_pose": np.eye(4)}
     monkeypatch.setattr(onboard_cli, "setup_sim", lambda args, log, frame=None: setup)

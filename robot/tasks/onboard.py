@@ -838,8 +838,9 @@ def report_dict(result: dict) -> dict:
                                                     for i, v in enumerate(result["views"])],
            "views_without_detections": result["skipped_views"], "dropped_keypoints": result["dropped"],
            "placements": result.get("placements", [])}
-    if "posability" in result:
-        rep["posability"] = result["posability"]
+    for key in ("posability", "surface_grasps"):
+        if key in result:
+            rep[key] = result[key]
     if "truth" in result:
         rep["ground_truth"] = result["truth"]
     return rep

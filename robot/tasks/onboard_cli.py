@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import os
+
+import numpy as np
 from pathlib import Path
 
 from robot.errors import RobotError
@@ -27,8 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "lower (elevation 45 deg, some 70), as the pick and a fixed camera see the object (default "
                         f"{OnboardConfig.working_views}; each view costs detect time)")
     p.add_argument("--grasp", default=None, help="suction grasp: x,y,z (object frame, m) or keypoint names joined "
-                                                 "by + (straight down onto them); default: over the keypoints' "
-                                                 "centroid at the highest keypoint")
+                                                 "by + (straight down onto them); default: the flat patches of the "
+                                                 "object's top measured from the views, nearest its centre-of-mass "
+                                                 "estimate first (else over the keypoints' centroid, with a warning)")
     p.add_argument("--mass", type=float, default=None, help="the object's mass in kg (for the card)")
     p.add_argument("--max-lean-deg", type=float, default=0.0,
                    help="the card's max_lean_deg: > 0 when the object may lie across another of its kind (the pick "
@@ -134,9 +137,30 @@ def main(argv: list[str] | None = None) -> int:
         if args.dry_run:
             emit_result({"object": args.object, **result}, args.json)
             return 0
-        grasp, how = parse_grasp(args.grasp, result["names"], result["keypoints_3d"])
+        alternatives, surface = [], []
+        if args.grasp is None:  # suction grasps on the object's own flat top, nearest its centre of mass first
+            from robot.tasks.onboard_grasp import grasps_from_views
+
+            surface = grasps_from_views(result, setup.camera, setup.table_z)
+        if surface:
+            poses = [parse_grasp(",".join(f"{v:.6f}" for v in g.point), result["names"], result["keypoints_3d"])[0]
+                     for g in surface]
+            grasp, alternatives = poses[0], poses[1:]
+            how = (f"on the measured top surface: a flat patch ({surface[0].flat_mm:.1f} mm) "
+                   f"{1000 * surface[0].com_m:.0f} mm from the centre-of-mass estimate, {len(alternatives)} "
+                   "alternative(s)")
+        else:
+            grasp, how = parse_grasp(args.grasp, result["names"], result["keypoints_3d"])
+            if args.grasp is None:
+                log("warning: no flat patch as large as the suction pad was measured on the object's top: the grasp "
+                    "falls back to the keypoints' centroid, which may not hold; give --grasp")
         log(f"grasp: {how}")
         card = card_dict(args.object, result, grasp, args.mass)
+        if alternatives:
+            card["grasp_alternatives"] = [card_dict(args.object, result, T, None)["grasp"] for T in alternatives]
+        result["surface_grasps"] = [{"position": np.round(g.point, 5).tolist(), "flat_mm": round(g.flat_mm, 2),
+                                     "from_com_mm": round(1000 * g.com_m, 1), "patch_points": g.n_points}
+                                    for g in surface]
         if args.max_lean_deg > 0:
             card["max_lean_deg"] = float(args.max_lean_deg)
         pos = card_posability(card, setup.camera)
@@ -148,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = {"object": args.object, "out": str(out), "views": len(result["views"]),
                    "keypoints": {n: result["report"][n] for n in result["names"]}, "grasp": how,
                    "placements": result["placements"], "posability": pos.to_json(),
+                   "surface_grasps": result["surface_grasps"],
                    "second_click": [n for n in result["names"] if result["report"][n]["method"] == "second click"],
                    "dropped": result["dropped"]}
         if setup.truth_keypoints is not None:
