@@ -111,23 +111,26 @@ def main() -> int:
     root = Path(args.out or tempfile.mkdtemp(prefix="onboard_bench_"))
     root.mkdir(parents=True, exist_ok=True)
     rows = []
-    for obj in args.objects:
-        for k, scene_seed in enumerate(args.scene_seeds):
+    for k, scene_seed in enumerate(args.scene_seeds):  # seed by seed: a run stopped early covers every object
+        for obj in args.objects:
             rows.append(bench_one(args, okp, root, obj, scene_seed, picks=not args.no_picks and k == 0,
                                   onboard=onboard, run_trials=run_trials, log=log))
+            log(f"bench row: {json.dumps({k: v for k, v in rows[-1].items() if not k.endswith('_errors')})}")
     print(f"\nOnboarding ({args.backbone}, {args.views} views asked x {args.placements} placement(s), picks on seeds {args.seed0}.."
           f"{args.seed0 + args.trials - 1}, nearest policy)\n")
-    print("| object | scene seed | keypoints | views used | kp3d mean mm | kp3d max mm | pick exact card | pick onboarded "
-          "| onboard s |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| object | scene seed | keypoints | second click | left out | views used | kp3d mean mm | kp3d max mm "
+          "| written > 5 mm off | pick exact card | pick onboarded | onboard s |")
+    print("|---|---:|---:|---|---|---:|---:|---:|---|---:|---:|---:|")
     met = 0
     for r in rows:
         if "error" in r:
-            print(f"| {r['object']} | {r['seed']} | exit {r['rc']}: {r['error']} | | | | | | |")
+            print(f"| {r['object']} | {r['seed']} | exit {r['rc']}: {r['error']} | | | | | | | | | |")
             continue
         met += r["mean_mm"] <= 2.0 and r["max_mm"] <= 5.0
         pct = lambda v: "" if np.isnan(v) else f"{100 * v:.0f} %"  # noqa: E731
-        print(f"| {r['object']} | {r['seed']} | {r['keypoints']} | {r['views']} | {r['mean_mm']:.2f} | {r['max_mm']:.2f} "
+        print(f"| {r['object']} | {r['seed']} | {r['keypoints']} | {', '.join(r['second']) or '-'} "
+              f"| {', '.join(r['dropped']) or '-'} | {r['views']} | {r['mean_mm']:.2f} | {r['max_mm']:.2f} "
+              f"| {', '.join(r['off']) or '-'} "
               f"| {pct(r['exact'])} | {pct(r['onboarded'])} | {r['seconds']:.0f} |")
     print(f"\nwithin mean <= 2 mm and max <= 5 mm: {met} of {len(rows)} onboardings")
     picked = [r for r in rows if r.get("exact_errors") or r.get("onboarded_errors")]
@@ -174,7 +177,8 @@ def bench_one(args, okp, root: Path, obj: str, scene_seed: int, picks: bool, onb
     summ = json.loads(js.read_text())
     row = {"object": obj, "seed": scene_seed, "keypoints": len(summ["keypoints"]), "views": summ["views"],
            "mean_mm": gt_row(summ)[0], "max_mm": gt_row(summ)[1], "exact": float("nan"), "onboarded": float("nan"),
-           "seconds": t_on}
+           "seconds": t_on, "second": summ.get("second_click", []), "dropped": summ.get("dropped", []),
+           "off": [n for n, e in summ["ground_truth"]["per_keypoint_mm"].items() if e > 5.0]}
     if picks:
         # the exact card's grasp mapped into the onboarded frame (the pick compares perception, not grasps), unless
         # --own-grasp: then the onboarded card's own grasp
