@@ -6,14 +6,14 @@ import numpy as np
 from robot.geometry.frames import look_at
 from robot.tasks.onboard_grasp import PATCH_M, height_sweep, propose_grasps, surface_points
 
-K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+K = np.array([[250.0, 0, 160], [0, 250.0, 120], [0, 0, 1]])  # a 320 x 240 camera: small images, fast tests
 
 
 def _render(T_base_camera: np.ndarray, texture: np.ndarray, slab_z: float) -> np.ndarray:
     """A grey image of a textured level slab at slab_z (texture 1 px = 0.5 mm, centred at the origin) over a
     differently textured table at z 0 (the same texture, shifted): each pixel's ray meets the slab's plane or the
     table's, whichever it hits first."""
-    h, w = 480, 640
+    h, w = 240, 320
     v, u = np.mgrid[0:h, 0:w].astype(float)
     d = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T @ T_base_camera[:3, :3].T
     C = T_base_camera[:3, 3]
@@ -36,9 +36,9 @@ def test_the_level_plane_sweep_finds_a_textured_slabs_height():
                               np.sin(np.radians(60))])
         T = look_at(eye, np.zeros(3))
         views.append((_render(T, texture, 0.03), T))
-    zmap, score, margin = height_sweep(K, views, np.arange(0.005, 0.06, 0.001))
-    assert abs(float(zmap[240, 320]) - 0.03) <= 0.001 and score[240, 320] > 0.9 and margin[240, 320] > 0.05
-    P = surface_points(K, views, np.array([0, 0, 639, 479]), (0.006, 0.06))
+    zmap, score, margin = height_sweep(K, views, np.arange(0.015, 0.045, 0.001))
+    assert abs(float(zmap[120, 160]) - 0.03) <= 0.001 and score[120, 160] > 0.9 and margin[120, 160] > 0.05
+    P = surface_points(K, views, np.array([0, 0, 319, 239]), (0.006, 0.045), step_px=2)
     top = P[(np.abs(P[:, 0]) < 0.035) & (np.abs(P[:, 1]) < 0.035)]
     assert len(top) > 200 and np.median(np.abs(top[:, 2] - 0.03)) <= 0.001
     assert (np.abs(P[:, 2] - 0.03) < 0.002).mean() > 0.9  # the table (below the range) gives no points
@@ -69,3 +69,28 @@ def test_a_bumpy_or_tilted_surface_holds_no_grasp():
     g = propose_grasps(flat, 0.0, 0.003)
     assert g and np.linalg.norm(g[0].point[:2]) < 0.005 and abs(g[0].point[2] - 0.03) < 1e-9  # the centre of a level slab
     assert PATCH_M >= 0.015  # the sim's pad is 3 x 3 cm
+
+
+def test_an_onboardings_views_give_its_grasps_in_the_object_frame():
+    from robot.backends.base import CameraInfo
+    from robot.tasks.onboard import View
+    from robot.tasks.onboard_grasp import grasps_from_views
+
+    rng = np.random.default_rng(1)
+    texture = cv2.GaussianBlur(rng.random((2000, 2000)).astype(np.float32), (0, 0), 2.0)
+    views = []
+    for az in (0, 25, -25, 50):
+        a = np.radians(az)
+        eye = 0.3 * np.array([-np.cos(a) * np.cos(np.radians(60)), np.sin(a) * np.cos(np.radians(60)),
+                              np.sin(np.radians(60))])
+        T = look_at(eye, np.zeros(3))
+        g = np.clip(255 * _render(T, texture, 0.03), 0, 255).astype(np.uint8)
+        views.append(View(np.repeat(g[..., None], 3, axis=2), T, np.zeros(6), {}, "detected"))
+    T_bo = np.eye(4)
+    T_bo[:3, 3] = [0.01, -0.005, 0.0]  # the card's frame: on the table, shifted
+    result = {"views": views, "T_base_object": T_bo, "keypoints_3d": np.array([[0.0, 0.0, 0.015]] * 4)}
+    g = grasps_from_views(result, CameraInfo(320, 240, K, np.zeros(5)), table_z=0.0)
+    assert 1 <= len(g) <= 3 and abs(g[0].point[2] - 0.03) <= 0.001
+    on_slab = g[0].point[:2] + T_bo[:2, 3]  # back in the base frame: the whole pad on the 8 x 8 cm slab
+    assert np.abs(on_slab).max() <= 0.04 - 0.014
+    assert grasps_from_views({**result, "views": views[:2]}, CameraInfo(320, 240, K, np.zeros(5)), 0.0) == []

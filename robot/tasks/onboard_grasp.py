@@ -72,7 +72,8 @@ def height_sweep(K: np.ndarray, views: list[tuple[np.ndarray, np.ndarray]], z_va
             inside = _box(ok.astype(np.float32), win) > 0.999
             each.append(np.where(inside & (v0 > 1e-5) & (v1 > 1e-5), ncc, -1.0))
         if each:
-            scores[j] = -np.sort(-np.stack(each), axis=0)[:k].mean(axis=0)
+            e = np.stack(each, axis=-1)  # (h, w, V): the views last, where partitioning is fast
+            scores[j] = e.mean(-1) if k >= e.shape[-1] else -np.partition(-e, k - 1, axis=-1)[..., :k].mean(-1)
     best = np.argmax(scores, axis=0)
     top = np.take_along_axis(scores, best[None], 0)[0]
     far = np.abs(z_values[:, None, None] - z_values[best][None]) > 0.005
@@ -110,20 +111,12 @@ def propose_grasps(points: np.ndarray, table_z: float, spacing_m: float, n: int 
     h = np.clip(P[:, 2] - table_z, 0.0, None)
     com = (P[:, :2] * h[:, None]).sum(0) / max(h.sum(), 1e-9)
     full = np.pi * PATCH_M ** 2 / spacing_m ** 2
-    d2 = ((P[:, None, :2] - P[None, :, :2]) ** 2).sum(-1)
+    stats = [_patches(P[k:k + 256], P, full) for k in range(0, len(P), 256)]  # (256, N) blocks bound the memory
+    ok, cnt, c, normal, dev = (np.concatenate(a) for a in zip(*stats))
     cands = []
-    for i in range(len(P)):
-        nb = P[d2[i] <= PATCH_M ** 2]
-        if len(nb) < max(3, MIN_COVER * full) or not _all_round(nb[:, :2] - P[i, :2]):
-            continue
-        c = nb.mean(0)
-        _, _, Vt = np.linalg.svd(nb - c)
-        normal = Vt[2] * np.sign(Vt[2][2] or 1.0)
-        dev = np.abs((nb - c) @ normal).max()
-        if dev > FLAT_M or np.degrees(np.arccos(min(1.0, abs(normal[2])))) > MAX_TILT_DEG:
-            continue
-        z = c[2] - ((P[i, :2] - c[:2]) @ normal[:2]) / normal[2]  # the patch plane under the point
-        cands.append(SurfaceGrasp(np.array([P[i, 0], P[i, 1], z]), len(nb), 1000 * float(dev),
+    for i in np.flatnonzero(ok):
+        z = c[i, 2] - ((P[i, :2] - c[i, :2]) @ normal[i, :2]) / normal[i, 2]  # the patch plane under the point
+        cands.append(SurfaceGrasp(np.array([P[i, 0], P[i, 1], z]), int(cnt[i]), 1000 * float(dev[i]),
                                   float(np.linalg.norm(P[i, :2] - com))))
     cands.sort(key=lambda g: g.com_m)
     chosen: list[SurfaceGrasp] = []
@@ -133,14 +126,6 @@ def propose_grasps(points: np.ndarray, table_z: float, spacing_m: float, n: int 
         if len(chosen) == n:
             break
     return chosen
-
-
-def _all_round(offsets: np.ndarray) -> bool:
-    """Whether points at these (N, 2) offsets from a patch centre reach its rim in every direction."""
-    r = np.linalg.norm(offsets, axis=1)
-    rim = offsets[r >= RIM_M]
-    sectors = np.floor((np.arctan2(rim[:, 1], rim[:, 0]) + np.pi) / (2 * np.pi) * N_SECTORS).astype(int) % N_SECTORS
-    return len(np.unique(sectors)) == N_SECTORS
 
 
 def grasps_from_views(result: dict, camera, table_z: float, n: int = 3) -> list[SurfaceGrasp]:
@@ -163,3 +148,24 @@ def grasps_from_views(result: dict, camera, table_z: float, n: int = 3) -> list[
     Po = (P - T_bo[:3, 3]) @ T_bo[:3, :3]
     dist_m = float(np.linalg.norm(views[0].T_base_camera[:3, 3] - T_bo[:3, 3]))
     return propose_grasps(Po, 0.0, 4 * dist_m / float(K[0, 0]), n=n)
+
+
+def _patches(A: np.ndarray, P: np.ndarray, full: float) -> tuple[np.ndarray, ...]:
+    """For each point of A, its patch among P: (ok, point count, centroid, upward normal, largest deviation)."""
+    off = P[None, :, :] - A[:, None, :]  # (a, N, 3): point j seen from point i
+    r = np.linalg.norm(off[..., :2], axis=-1)
+    M = r <= PATCH_M
+    n = M.sum(1)
+    c = (M[..., None] * P[None]).sum(1) / np.maximum(n, 1)[:, None]
+    Q = np.where(M[..., None], P[None] - c[:, None], 0.0)
+    _, vecs = np.linalg.eigh(np.einsum("nji,njk->nik", Q, Q))
+    normal = vecs[:, :, 0] * np.where(vecs[:, 2:3, 0] < 0, -1.0, 1.0)  # the least-spread direction, pointing up
+    dev = np.where(M, np.abs(np.einsum("nji,ni->nj", Q, normal)), 0.0).max(1)
+    tilt = np.degrees(np.arccos(np.clip(np.abs(normal[:, 2]), 0.0, 1.0)))
+    rim_i, rim_j = np.nonzero(M & (r >= RIM_M))
+    sector = (np.floor((np.arctan2(off[rim_i, rim_j, 1], off[rim_i, rim_j, 0]) + np.pi) / (2 * np.pi) * N_SECTORS)
+              .astype(int) % N_SECTORS)
+    hit = np.zeros((len(A), N_SECTORS), bool)
+    hit[rim_i, sector] = True
+    ok = (n >= max(3, MIN_COVER * full)) & (dev <= FLAT_M) & (tilt <= MAX_TILT_DEG) & hit.all(1)
+    return ok, n, c, normal, dev
