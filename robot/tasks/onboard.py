@@ -71,6 +71,9 @@ class OnboardConfig:
     chain_views: bool = True  # a view so found serves in turn as the reference for its own neighbours
     min_keypoint_height_m: float = 0.004  # keypoints lie on the object, at least this far above the table
     lone_depth_margin: float = 0.1  # a keypoint no two detections triangulate needs a ray fit this clear of rivals
+    #: a ray fit lower than this above the table, of a keypoint no other view detects, is not trusted (measured: the
+    #: screwdriver's butt_end, clicked on its rounded end, placed 6-9 mm above the table, 2 cm under its true height)
+    low_unconfirmed_m: float = 0.01
     min_depth_margin: float = 0.05  # the ray fit must beat any other depth along the ray (> 5 mm away) by this
     drop_unconfirmed: bool = False  # leave out keypoints no second view confirms (else: an error, exit 2)
     placements: int = 1  # the object shown this many times, turned on the table in between (its other sides)
@@ -454,6 +457,9 @@ class Onboarder:
                                 min_z=self.s.table_z + self.cfg.min_keypoint_height_m)
             sees = [] if fit is None else [i + 1 for i, c in enumerate(fit.per_view) if c >= self.cfg.view_ncc]
             why = self._unconfirmed_why(fit, t is not None, sees, len(obs))
+            if why is None and len(obs) < 2 and fit.point[2] < self.s.table_z + self.cfg.low_unconfirmed_m:
+                why = (f"its depth fit lies {1000 * (fit.point[2] - self.s.table_z):.0f} mm above the table and no "
+                       "other view detects it: the click's patch may show the table past the object's outline")
             two = None if why is None else self.second_click(name, why, visited, uv0, X0)
             if two is not None:
                 points[name], seen[name] = two[0], [0, two[1]]
