@@ -7,11 +7,14 @@ from __future__ import annotations
 
 import argparse
 import os
+
+import numpy as np
 from pathlib import Path
 
 from robot.errors import RobotError
 from robot.io.preflight import add_check_arg, check_check_arg
 from robot.tasks.onboard import OnboardConfig, Onboarder, card_dict, parse_grasp, rigid_alignment_error, write_outputs
+from robot.tasks.onboard_posability import SIGMA_PX, card_posability
 from robot.tasks.onboard_setups import setup_rtde, setup_sim
 
 
@@ -26,9 +29,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "lower (elevation 45 deg, some 70), as the pick and a fixed camera see the object (default "
                         f"{OnboardConfig.working_views}; each view costs detect time)")
     p.add_argument("--grasp", default=None, help="suction grasp: x,y,z (object frame, m) or keypoint names joined "
-                                                 "by + (straight down onto them); default: over the keypoints' "
-                                                 "centroid at the highest keypoint")
+                                                 "by + (straight down onto them); default: the flat patches of the "
+                                                 "object's top measured from the views, nearest its centre-of-mass "
+                                                 "estimate first (else over the keypoints' centroid, with a warning)")
     p.add_argument("--mass", type=float, default=None, help="the object's mass in kg (for the card)")
+    p.add_argument("--max-lean-deg", type=float, default=0.0,
+                   help="the card's max_lean_deg: > 0 when the object may lie across another of its kind (the pick "
+                        "then also fits leaning poses, and the card's keypoints must fix a full rotation; default 0)")
     p.add_argument("--rotations", default=None,
                    help="also learn every view turned in-plane by these angles, e.g. 0,-45,45 (the final prototypes "
                         "only; each copy costs detect time)")
@@ -62,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_check_arg(p)
     p.add_argument("--dry-run", action="store_true", help="print the planned views, move nothing, write nothing")
     p.add_argument("--overwrite", action="store_true", help="replace an existing, non-empty --out folder")
+    p.add_argument("--second-click-views", type=int, default=OnboardConfig.second_click_views,
+                   help="where one view cannot fix a keypoint's depth, ask for its position in up to this many other "
+                        "views (sim: the stand-in user answers; rtde: OUT_second_NAME_vNN.json or the annotator page) "
+                        f"and place it by the two rays (default {OnboardConfig.second_click_views}; 0: never ask)")
     p.add_argument("--drop-unconfirmed", action="store_true",
                    help="leave out a clicked keypoint no second view confirms (default: stop with exit 2)")
     from anyokp.cli_io import add_json_argument
@@ -113,20 +124,57 @@ def main(argv: list[str] | None = None) -> int:
         recording = RobotRecording(rec) if rec is not None else None
         setup = (setup_sim(args, log, recording.frame if recording else None) if args.backend == "sim"
                  else setup_rtde(args, log))
+        if not 0.0 <= args.max_lean_deg <= 45.0:
+            raise RobotError(f"--max-lean-deg {args.max_lean_deg}: give 0 (always upright) to 45 degrees")
+        if args.second_click_views < 0:
+            raise RobotError(f"--second-click-views {args.second_click_views}: give 0 or more")
         if args.working_views < 0:
             raise RobotError(f"--working-views {args.working_views}: give 0 or more")
         cfg = OnboardConfig(views=args.views, drop_unconfirmed=args.drop_unconfirmed, placements=args.placements,
-                            scales=scales, rotations=rotations, working_views=args.working_views)
+                            scales=scales, rotations=rotations, working_views=args.working_views,
+                            second_click_views=args.second_click_views)
         result = Onboarder(setup, okp, cfg, log, args.dry_run, recording).run()
         if args.dry_run:
             emit_result({"object": args.object, **result}, args.json)
             return 0
-        grasp, how = parse_grasp(args.grasp, result["names"], result["keypoints_3d"])
+        alternatives, surface = [], []
+        if args.grasp is None:  # suction grasps on the object's own flat top, nearest its centre of mass first
+            from robot.tasks.onboard_grasp import grasps_from_views
+
+            surface = grasps_from_views(result, setup.camera, setup.table_z)
+        if surface:
+            poses = [parse_grasp(",".join(f"{v:.6f}" for v in g.point), result["names"], result["keypoints_3d"])[0]
+                     for g in surface]
+            grasp, alternatives = poses[0], poses[1:]
+            how = (f"on the measured top surface: a flat patch ({surface[0].flat_mm:.1f} mm) "
+                   f"{1000 * surface[0].com_m:.0f} mm from the centre-of-mass estimate, {len(alternatives)} "
+                   "alternative(s)")
+        else:
+            grasp, how = parse_grasp(args.grasp, result["names"], result["keypoints_3d"])
+            if args.grasp is None:
+                log("warning: no flat patch as large as the suction pad was measured on the object's top: the grasp "
+                    "falls back to the keypoints' centroid, which may not hold; give --grasp")
         log(f"grasp: {how}")
         card = card_dict(args.object, result, grasp, args.mass)
+        if alternatives:
+            card["grasp_alternatives"] = [card_dict(args.object, result, T, None)["grasp"] for T in alternatives]
+        result["surface_grasps"] = [{"position": np.round(g.point, 5).tolist(), "flat_mm": round(g.flat_mm, 2),
+                                     "from_com_mm": round(1000 * g.com_m, 1), "patch_points": g.n_points}
+                                    for g in surface]
+        if args.max_lean_deg > 0:
+            card["max_lean_deg"] = float(args.max_lean_deg)
+        pos = card_posability(card, setup.camera)
+        log(f"posability: upright fit {pos.upright_mm:.1f} mm / {pos.upright_deg:.1f} deg at the grasp, full rotation "
+            f"{pos.full_deg:.1f} deg (1 sigma at {SIGMA_PX:.0f} px, the servo's distance, worst view)")
+        if not pos.ok:
+            raise RobotError(f"{pos.problem}; nothing written")
+        result["posability"] = pos.to_json()
         summary = {"object": args.object, "out": str(out), "views": len(result["views"]),
                    "keypoints": {n: result["report"][n] for n in result["names"]}, "grasp": how,
-                   "placements": result["placements"]}
+                   "placements": result["placements"], "posability": pos.to_json(),
+                   "surface_grasps": result["surface_grasps"],
+                   "second_click": [n for n in result["names"] if result["report"][n]["method"] == "second click"],
+                   "dropped": result["dropped"]}
         if setup.truth_keypoints is not None:
             true = setup.truth_keypoints()
             from robot.tasks.sim_setup import object_model
