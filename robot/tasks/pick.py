@@ -572,11 +572,8 @@ class PickRun:
                 perc = self.s.perception
                 if may_cross(self.s.card) and self.table_z is not None:  # the servo fits its target as the survey
                     perc.lean = "require" if lies_across(chosen_T, self.table_z) else "never"  # saw it
-                target = TrackedTarget(self.observe, perc, log=self.log)
-                target.seed(next((f.observations for f, c in zip(res.found, cands) if c is chosen
-                                  and not f.multiview), []))
                 try:
-                    outcome = picker.pick(chosen_T, target, carry=self.place is not None)
+                    outcome = picker.pick(chosen_T, self._target(chosen, cands), carry=self.place is not None)
                     break
                 except TargetLost as e:
                     if isinstance(self.policy, (int, tuple)) or len(remaining) == 1:
@@ -685,6 +682,15 @@ class PickRun:
             summary["reason"] = (f"ground truth: the object came to rest {1000 * dm:.0f} mm, {dyaw:.0f} deg (yaw) from "
                                  f"the place, leaning {lean:.0f} deg" + (", still moving" if speed >= 0.01 else ""))
 
+    def _target(self, chosen: Candidate, cands: list[Candidate]) -> TrackedTarget:
+        """The servo's tracked target, seeded with the survey's observations of it when `chosen` is one of the
+        survey's `cands` (before anything on the table has moved: later picks pass none)."""
+        target = TrackedTarget(self.observe, self.s.perception, log=self.log)
+        res = self.survey_result
+        if res is not None:
+            target.seed(next((f.observations for f, c in zip(res.found, cands) if c is chosen and not f.multiview), []))
+        return target
+
     def _clear(self, summary: dict, cands: list[Candidate], picker: PBVSPicker, truth0) -> dict:
         """`--instance all`: pick (and place) every instance in the run's order from the one survey; each pick's
         servo looks refresh its target's estimate. A failed pick is reported and the run goes on."""
@@ -719,7 +725,7 @@ class PickRun:
             if may_cross(self.s.card) and self.table_z is not None:
                 perc.lean = "require" if lies_across(c.T_base_object, self.table_z) else "never"
             try:
-                outcome = picker.pick(c.T_base_object, TrackedTarget(self.observe, perc, log=self.log),
+                outcome = picker.pick(c.T_base_object, self._target(c, cands if n == 0 else []),
                                       carry=self.place is not None)
                 T_est = outcome.T_base_object
                 rec.update(servo_iterations=len(outcome.steps), estimate_base=_pose_json(T_est),
