@@ -37,14 +37,29 @@ setInterval(showTracks, 500);
 """
 
 
+def jpeg_params(quality: int, full_chroma: bool = False) -> list[int]:
+    """OpenCV's JPEG encoder settings of the stream: the quality and, with full_chroma, 4:4:4 (no chroma
+    subsampling: the default 4:2:0 shifts colour edges by up to a pixel)."""
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    if full_chroma:
+        params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
+    return params
+
+
+def jpeg_round_trip(rgb: np.ndarray, quality: int, full_chroma: bool = True) -> np.ndarray:
+    """An RGB frame as a client of the stream decodes it (encoded with `jpeg_params`, decoded by OpenCV)."""
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), jpeg_params(quality, full_chroma))
+    if not ok:
+        raise AnyOKPError("cannot JPEG-encode the frame")
+    return np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+
+
 class FrameBoard:
     """The latest JPEG frame and JSON, shared between the producer and every HTTP client thread."""
 
     def __init__(self, quality: int = 80, full_chroma: bool = False) -> None:
         self.quality = int(quality)
-        self._params = [cv2.IMWRITE_JPEG_QUALITY, self.quality]
-        if full_chroma:  # 4:4:4: no chroma subsampling (the default 4:2:0 shifts colour edges by up to a pixel)
-            self._params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
+        self._params = jpeg_params(quality, full_chroma)
         self._cond = threading.Condition()
         self._jpeg: bytes | None = None
         self._json: bytes = b"{}"

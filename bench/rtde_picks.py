@@ -3,6 +3,8 @@ backend's pick on the same scene: success and pose error of each, the rtde path'
 truth (its control endpoint, never seen by the pick).
 
 `python -m bench.rtde_picks [--scenes drill:3:0:0,hammer:2:1:1] [--out results.json]`: OBJECT:INSTANCES:SEED:INDEX.
+Each scene is also picked by the sim backend with its frames through the stream's JPEG (`--camera-jpeg`), so that
+the rtde path can be compared with the sim on the same pixels as well (`--no-jpeg` leaves that out).
 """
 from __future__ import annotations
 
@@ -58,12 +60,15 @@ def judge(truth0: dict, truth1: dict, summary: dict, index: int) -> dict:
     return out
 
 
-def sim_pick(obj: str, n: int, seed: int, idx: int, folder: Path) -> dict:
-    """The sim backend's pick on the scene (its own ground truth)."""
-    out = folder / "sim.json"
+def sim_pick(obj: str, n: int, seed: int, idx: int, folder: Path, jpeg: int | None = None) -> dict:
+    """The sim backend's pick on the scene (its own ground truth); with `jpeg`, its frames through JPEG at that
+    quality as the virtual controller's camera stream sends them (robot.pick --camera-jpeg)."""
+    tag = "sim" if jpeg is None else "sim_jpeg"
+    out = folder / f"{tag}.json"
     subprocess.run([sys.executable, "-m", "robot.pick", "--object", obj, "--instances", str(n), "--seed", str(seed),
-                    "--instance", str(idx), "--json", str(out)], stdout=subprocess.DEVNULL,
-                   stderr=open(folder / "sim.err", "w"), timeout=PICK_TIMEOUT_S, check=False)
+                    "--instance", str(idx), "--json", str(out)] + ([] if jpeg is None else ["--camera-jpeg", str(jpeg)]),
+                   stdout=subprocess.DEVNULL, stderr=open(folder / f"{tag}.err", "w"), timeout=PICK_TIMEOUT_S,
+                   check=False)
     s = json.loads(out.read_text()) if out.is_file() else {}
     gt = s.get("ground_truth", {})
     return {"success": bool(s.get("success")), "pose_error_mm": gt.get("pose_error_mm"),
@@ -105,31 +110,41 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", default=",".join(SCENES), help="OBJECT:INSTANCES:SEED:INDEX,...")
     p.add_argument("--host", default="127.0.0.61", help="loopback address of the virtual controller")
     p.add_argument("--out", help="write the results JSON here (atomically)")
+    p.add_argument("--no-jpeg", dest="jpeg", action="store_false",
+                   help="leave out the sim pick with its frames through the camera stream's JPEG")
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from anyokp.fileio import atomic_write_json
+    from robot.virtual_ur.controller import Options  # its camera stream's JPEG quality
 
     rows = []
     work = Path(tempfile.mkdtemp(prefix="rtde_picks_"))
-    print("| scene | sim | sim pose err mm | rtde | rtde pose err mm | diff mm |")
-    print("|---|---|---|---|---|---|")
+    print("| scene | sim | sim pose err mm | sim, frames through JPEG: pose err mm | rtde | rtde pose err mm | "
+          "diff to sim mm | diff to sim through JPEG mm |")
+    print("|---|---|---:|---:|---|---:|---:|---:|")
+    fmt = lambda v: "" if v is None else round(v, 2)  # noqa: E731
     for spec in args.scenes.split(","):
         obj, n, seed, idx = parse_scene(spec)
         folder = work / spec.replace(":", "_")
         folder.mkdir()
         sim = sim_pick(obj, n, seed, idx, folder)
+        sim_jpeg = sim_pick(obj, n, seed, idx, folder, Options.jpeg_quality) if args.jpeg else {}
         rt = rtde_pick(obj, n, seed, idx, folder, args.host)
-        diff = (abs(rt["pose_error_mm"] - sim["pose_error_mm"]) if None not in (rt.get("pose_error_mm"),
-                                                                                sim.get("pose_error_mm")) else None)
-        rows.append({"scene": spec, "sim": sim, "rtde": rt, "pose_error_diff_mm": diff})
+        diff, diff_jpeg = (None if None in (rt.get("pose_error_mm"), s.get("pose_error_mm"))
+                           else abs(rt["pose_error_mm"] - s["pose_error_mm"]) for s in (sim, sim_jpeg))
+        rows.append({"scene": spec, "sim": sim, "sim_jpeg": sim_jpeg, "rtde": rt, "pose_error_diff_mm": diff,
+                     "pose_error_diff_jpeg_mm": diff_jpeg})
         print(f"| {spec} | {'ok' if sim['success'] else 'FAIL'} | {sim.get('pose_error_mm')} | "
-              f"{'ok' if rt['success'] else 'FAIL'} | {rt.get('pose_error_mm')} | "
-              f"{'' if diff is None else round(diff, 2)} |", flush=True)
+              f"{sim_jpeg.get('pose_error_mm', '')} | {'ok' if rt['success'] else 'FAIL'} | {rt.get('pose_error_mm')} | "
+              f"{fmt(diff)} | {fmt(diff_jpeg)} |", flush=True)
     if args.out:
         atomic_write_json(args.out, {"scenes": rows})
     both = [r for r in rows if r["sim"]["success"]]
-    print(f"rtde picked {sum(r['rtde']['success'] for r in both)}/{len(both)} of the scenes the sim picked; "
-          f"worst pose-error difference {max([r['pose_error_diff_mm'] or 0 for r in both], default=0):.2f} mm")
+    within = lambda key: sum(r[key] is not None and r[key] <= 1.0 for r in both)  # noqa: E731
+    print(f"rtde picked {sum(r['rtde']['success'] for r in both)}/{len(both)} of the scenes the sim picked; pose "
+          f"error within 1 mm of the sim's on {within('pose_error_diff_mm')}/{len(both)}"
+          + (f", of the sim's through the same JPEG on {within('pose_error_diff_jpeg_mm')}/{len(both)}" if args.jpeg
+             else ""))
     return 0
 
 

@@ -21,3 +21,16 @@ def test_full_chroma_keeps_colour_edges():
     err420 = np.abs(_round_trip(FrameBoard(100), rgb).astype(int) - rgb).max()
     err444 = np.abs(_round_trip(FrameBoard(100, full_chroma=True), rgb).astype(int) - rgb).max()
     assert err444 <= 8 < err420, (err444, err420)
+
+
+def test_the_sim_camera_through_the_streams_jpeg_sees_what_a_stream_client_decodes():
+    """jpeg_round_trip is the board's own encoding, decoded: the same pixels a client of the board gets; the sim
+    backend's frames go through it with --camera-jpeg (bench.rtde_picks compares the two paths on them)."""
+    from anyokp.mjpeg import jpeg_round_trip
+
+    rng = np.random.default_rng(1)
+    rgb = cv2.GaussianBlur((rng.random((48, 64, 3)) * 255).astype(np.uint8), (5, 5), 1.5)
+    assert np.array_equal(jpeg_round_trip(rgb, 100), _round_trip(FrameBoard(100, full_chroma=True), rgb))
+    assert 0 < np.abs(jpeg_round_trip(rgb, 100).astype(int) - rgb).mean() < 1.0
+    assert np.abs(jpeg_round_trip(rgb, 30).astype(int) - rgb).mean() > np.abs(jpeg_round_trip(rgb, 100).astype(int)
+                                                                                - rgb).mean()

@@ -141,6 +141,14 @@ def test_bad_policy_exits_2():
     assert len(p.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("extra", [["--camera-jpeg", "0"], ["--camera-jpeg", "90", "--backend", "rtde"]])
+def test_camera_jpeg_out_of_range_or_on_a_real_camera_exits_2(extra):
+    p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "drill"] + extra,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().startswith("error: --camera-jpeg") and len(p.stderr.strip().splitlines()) == 1
+
+
 def test_rtde_without_files_exits_2():
     p = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "drill", "--backend", "rtde"],
                        capture_output=True, text=True, timeout=120)

@@ -33,6 +33,9 @@ class SimBackend(RobotBackend):
         if self._tool0 < 0 or not getattr(scene, "has_robot", True):
             raise RobotError("the sim scene has no robot: build it with SceneConfig(with_robot=True)")
         self.width, self.height, self.camera = int(width), int(height), camera
+        #: frames through JPEG at this quality (4:4:4) as the virtual UR's camera stream sends them (None: raw), so
+        #: that the two paths can be compared on the same pixels (bench.rtde_picks)
+        self.jpeg_quality: int | None = None
         self.renderer = Renderer(scene, width=self.width, height=self.height)
         self.robot_model = getattr(scene, "robot_model", "ur5")
         self.kin = URKinematics(T_tool0_tcp=scene.T_tool0_tcp, T_tool0_camera=scene.T_tool0_camera,
@@ -65,8 +68,13 @@ class SimBackend(RobotBackend):
                           np.zeros(5))
 
     def camera_frame(self) -> np.ndarray:
-        """Render the wrist camera now."""
-        return self.renderer.rgb(self.camera)
+        """Render the wrist camera now (through JPEG at `jpeg_quality`, 4:4:4, when set: the virtual UR's stream)."""
+        rgb = self.renderer.rgb(self.camera)
+        if self.jpeg_quality is None:
+            return rgb
+        from anyokp.mjpeg import jpeg_round_trip
+
+        return jpeg_round_trip(rgb, self.jpeg_quality)
 
     # --- stepping ------------------------------------------------------------------------------------------------
     def _step(self, q_target: np.ndarray) -> None:

@@ -91,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", help="rtde: camera source (index, video file or URL)")
     p.add_argument("--camera-file", help="camera intrinsics YAML/JSON {width, height, K, dist} (overrides the sim's)")
     p.add_argument("--handeye-file", help="hand-eye YAML with T_flange_camera (overrides the sim's exact mount)")
+    p.add_argument("--camera-jpeg", type=int, metavar="QUALITY", help="sim: the wrist camera's frames through JPEG at "
+                   "this quality (4:4:4), as robot.virtual_ur streams them (to compare the sim with the rtde path)")
     p.add_argument("--seed", type=int, default=0, help="sim: scene seed")
     p.add_argument("--instances", type=int, default=3, help="sim: number of instances of the object")
     p.add_argument("--distractors", type=int, default=0, help="sim: number of other objects")
@@ -144,6 +146,7 @@ def setup_sim(args, okp, log: Callable[[str], None], frame_hook=None) -> Setup:
     object_model(scene_object)
     world = SimWorld(scene_object, args.instances, args.seed, args.distractors, frame_hook=frame_hook,
                      clutter=bool(getattr(args, "clutter", False)), robot_model=model)
+    world.backend.jpeg_quality = getattr(args, "camera_jpeg", None)
     q_obs = world.observation_joints(float(card.size[2]))
     try:
         q_extra = world.observation_joints(float(card.size[2]), 70.0, 0.45, EXTRA_TARGETS_BASE)
@@ -909,6 +912,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.instances < 1:
             raise RobotError("--instances must be at least 1")
+        if args.camera_jpeg is not None and (args.backend != "sim" or not 1 <= args.camera_jpeg <= 100):
+            raise RobotError(f"--camera-jpeg {args.camera_jpeg}: give a JPEG quality 1-100, with --backend sim only "
+                             "(a real camera's stream is what it is)")
         parse_policy(args.instance)
         if args.workspace:
             parse_workspace(args.workspace)
