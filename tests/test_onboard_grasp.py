@@ -26,8 +26,9 @@ def _render(T_base_camera: np.ndarray, texture: np.ndarray, slab_z: float) -> np
     return cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
-def test_the_level_plane_sweep_finds_a_textured_slabs_height():
-    rng = np.random.default_rng(0)
+def _slab_views(seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Four views (rendered image, camera pose) of a textured slab 3 cm high, 0.3 m away at 60 deg elevation."""
+    rng = np.random.default_rng(seed)
     texture = cv2.GaussianBlur(rng.random((2000, 2000)).astype(np.float32), (0, 0), 2.0)
     views = []
     for az in (0, 25, -25, 50):
@@ -36,6 +37,11 @@ def test_the_level_plane_sweep_finds_a_textured_slabs_height():
                               np.sin(np.radians(60))])
         T = look_at(eye, np.zeros(3))
         views.append((_render(T, texture, 0.03), T))
+    return views
+
+
+def test_the_level_plane_sweep_finds_a_textured_slabs_height():
+    views = _slab_views(0)
     zmap, score, margin = height_sweep(K, views, np.arange(0.015, 0.045, 0.001))
     assert abs(float(zmap[120, 160]) - 0.03) <= 0.001 and score[120, 160] > 0.9 and margin[120, 160] > 0.05
     P = surface_points(K, views, np.array([0, 0, 319, 239]), (0.006, 0.045), step_px=2)
@@ -76,15 +82,9 @@ def test_an_onboardings_views_give_its_grasps_in_the_object_frame():
     from robot.tasks.onboard import View
     from robot.tasks.onboard_grasp import grasps_from_views
 
-    rng = np.random.default_rng(1)
-    texture = cv2.GaussianBlur(rng.random((2000, 2000)).astype(np.float32), (0, 0), 2.0)
     views = []
-    for az in (0, 25, -25, 50):
-        a = np.radians(az)
-        eye = 0.3 * np.array([-np.cos(a) * np.cos(np.radians(60)), np.sin(a) * np.cos(np.radians(60)),
-                              np.sin(np.radians(60))])
-        T = look_at(eye, np.zeros(3))
-        g = np.clip(255 * _render(T, texture, 0.03), 0, 255).astype(np.uint8)
+    for img, T in _slab_views(1):
+        g = np.clip(255 * img, 0, 255).astype(np.uint8)
         views.append(View(np.repeat(g[..., None], 3, axis=2), T, np.zeros(6), {}, "detected"))
     T_bo = np.eye(4)
     T_bo[:3, 3] = [0.01, -0.005, 0.0]  # the card's frame: on the table, shifted

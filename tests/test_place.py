@@ -21,6 +21,22 @@ from robot.tasks.place import Place, Placer, load_places, parse_place
 CAM = CameraInfo(640, 480, np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]), np.zeros(5))
 
 
+def _jumping_arm(kin, ctrl, q):
+    """A kinematic arm whose joint moves jump to the target and whose other motions do nothing."""
+    from fakes.kinematic_arm import KinematicArm
+
+    class Arm(KinematicArm):
+        def __init__(self, q):
+            self.kin, self.ctrl, self.q = kin, ctrl, np.array(q, float)
+
+        def move_joints(self, q, speed=0.5, accel=1.0): self.q = np.array(q, float)
+        def move_linear(self, T, speed=0.1, accel=0.5): ...
+        def camera_frame(self): ...
+        def camera_info(self): ...
+
+    return Arm(q)
+
+
 def test_place_from_a_pose_or_a_name():
     bin_ = Place("bin", np.array([0.1, -0.5, 0.0]), 0.0, (0.26, 0.32))
     p = parse_place("0.4,0.1,0.02,90", {"bin": bin_})
@@ -208,7 +224,6 @@ def test_the_guard_lag_grows_with_the_speed_over_the_free_motion_lag():
 def test_a_free_yaw_grasp_keeps_wrist_3_where_it_is():
     """A suction grasp's yaw about its approach axis is free: the pre-grasp keeps wrist 3 at its present angle (the
     joint move there spared a wrist swing), with the TCP's position and approach axis as asked."""
-    from fakes.kinematic_arm import KinematicArm
     from robot.motion.controller import Controller
     from robot.motion.kinematics import URKinematics
     from robot.tasks.pbvs import PBVSConfig, PBVSPicker
@@ -217,18 +232,8 @@ def test_a_free_yaw_grasp_keeps_wrist_3_where_it_is():
     T_tcp[2, 3] = 0.12
     kin = URKinematics(T_tool0_tcp=T_tcp)
     ctrl = Controller(kin)
-
-    class Arm(KinematicArm):
-        def __init__(self, q):
-            self.kin, self.ctrl, self.q = kin, ctrl, np.array(q, float)
-
-        def move_joints(self, q, speed=0.5, accel=1.0): self.q = np.array(q, float)
-        def move_linear(self, T, speed=0.1, accel=0.5): ...
-        def camera_frame(self): ...
-        def camera_info(self): ...
-
     q_now = np.array([np.pi + 0.6, -1.6, 1.6, -1.57, -1.57, 1.3])  # turned left, wrist 3 at 1.3 rad
-    picker = PBVSPicker(Arm(q_now), ctrl, SimpleNamespace(size=np.array([0.2, 0.07, 0.05])), PBVSConfig(),
+    picker = PBVSPicker(_jumping_arm(kin, ctrl, q_now), ctrl, SimpleNamespace(size=np.array([0.2, 0.07, 0.05])), PBVSConfig(),
                         log=lambda s: None)
     T_grasp = np.diag([1.0, -1.0, -1.0, 1.0])  # tool down over a point right of the base
     T_grasp[:3, 3] = [0.45, -0.15, 0.05]
@@ -274,7 +279,6 @@ def test_a_survey_view_below_the_clearance_height_moves_back_along_its_axis():
     """A small object's survey view stands the tool below clear_z: PickRun._reach_survey backs the camera off along
     its optical axis (same direction, up to SURVEY_BACK_M) until the arm keeps clear_z; a view already clear is
     left as it is."""
-    from fakes.kinematic_arm import KinematicArm
     from robot.motion.controller import Controller
     from robot.motion.kinematics import URKinematics
     from robot.tasks.pbvs import PBVSConfig, PBVSPicker
@@ -285,18 +289,8 @@ def test_a_survey_view_below_the_clearance_height_moves_back_along_its_axis():
     T_cam[:3, 3] = [0.0, -0.08, 0.03]
     kin = URKinematics(T_tool0_tcp=T_tcp, T_tool0_camera=T_cam)
     ctrl = Controller(kin)
-
-    class Arm(KinematicArm):
-        def __init__(self, q):
-            self.kin, self.ctrl, self.q = kin, ctrl, np.array(q, float)
-
-        def move_joints(self, q, speed=0.5, accel=1.0): self.q = np.array(q, float)
-        def move_linear(self, T, speed=0.1, accel=0.5): ...
-        def camera_frame(self): ...
-        def camera_info(self): ...
-
     run = object.__new__(PickRun)
-    run.s = SimpleNamespace(backend=Arm([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]),
+    run.s = SimpleNamespace(backend=_jumping_arm(kin, ctrl, [np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]),
                             card=SimpleNamespace(size=np.array([0.16, 0.11, 0.08])))
     run.ctrl, run.log = ctrl, (lambda s: None)
     run.cfg = PBVSConfig(clear_z=0.30)
