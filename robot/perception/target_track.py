@@ -26,6 +26,7 @@ from anyokp.track import instance_array, pair_costs
 from robot.geometry.footprint import may_cross, same_instance
 from robot.geometry.multiview_pose import Sighting, fit_instances, refine_from, viewpoints
 from robot.geometry.pose import MIN_LEAN_DEG, PREFERRED_LEAN_PX, fit_leaning_looks, lean_deg
+from robot.motion.controller import pose_error
 from robot.perception.perceive import Observation, Perception
 
 
@@ -86,8 +87,8 @@ class TrackedTarget:
         if len(set(viewpoints([looks[s].T_base_camera for s, _ in m.inliers]).tolist())) < 2:
             return None
         T = m.T_base_object
-        turn = abs(np.degrees(np.angle(np.exp(1j * (np.arctan2(T[1, 0], T[0, 0]) - yaw)))))
-        if np.linalg.norm(T[:2, 3] - T_est[:2, 3]) > max_shift_m or turn > max_turn_deg:
+        shift, turn = pose_error(T_est, T)
+        if shift > max_shift_m or np.degrees(turn) > max_turn_deg:
             return None
         self.log(f"  target track: posed from {len(m.views)} looks together ({len(m.inliers)} keypoints, "
                  f"reproj {m.rms_px:.1f} px)")
