@@ -37,6 +37,22 @@ setInterval(showTracks, 500);
 """
 
 
+LOSSLESS = "lossless"  # a stream quality: lossless JPEG (SOF3), bit-exact frames (the virtual UR's wrist camera)
+
+
+def parse_quality(text: str | int) -> int | str:
+    """A stream quality from the command line: 1-100 or 'lossless'; anything else is one line of AnyOKPError."""
+    if str(text).strip().lower() == LOSSLESS:
+        return LOSSLESS
+    try:
+        q = int(text)
+    except (TypeError, ValueError):
+        q = 0
+    if not 1 <= q <= 100:
+        raise AnyOKPError(f"JPEG quality '{text}': give 1-100 or '{LOSSLESS}'")
+    return q
+
+
 def jpeg_params(quality: int, full_chroma: bool = False) -> list[int]:
     """OpenCV's JPEG encoder settings of the stream: the quality and, with full_chroma, 4:4:4 (no chroma
     subsampling: the default 4:2:0 shifts colour edges by up to a pixel)."""
@@ -46,20 +62,33 @@ def jpeg_params(quality: int, full_chroma: bool = False) -> list[int]:
     return params
 
 
-def jpeg_round_trip(rgb: np.ndarray, quality: int, full_chroma: bool = True) -> np.ndarray:
-    """An RGB frame as a client of the stream decodes it (encoded with `jpeg_params`, decoded by OpenCV)."""
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), jpeg_params(quality, full_chroma))
+def encode_jpeg(rgb: np.ndarray, quality: int | str, full_chroma: bool = False) -> bytes:
+    """One RGB uint8 frame as JPEG bytes: OpenCV's baseline encoder at `quality` 1-100, or with `LOSSLESS`
+    libjpeg-turbo's lossless mode (through imagecodecs; RGB kept, left predictor), which libjpeg-turbo 3 and
+    FFmpeg decode bit-exactly (browsers do not show it)."""
+    rgb = np.ascontiguousarray(rgb)
+    if quality == LOSSLESS:
+        import imagecodecs
+
+        return bytes(imagecodecs.jpeg8_encode(rgb, lossless=True, predictor=1))
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), jpeg_params(int(quality), full_chroma))
     if not ok:
         raise AnyOKPError("cannot JPEG-encode the frame")
+    return buf.tobytes()
+
+
+def jpeg_round_trip(rgb: np.ndarray, quality: int | str, full_chroma: bool = True) -> np.ndarray:
+    """An RGB frame as a client of the stream decodes it (encoded with `encode_jpeg`, decoded by OpenCV)."""
+    buf = np.frombuffer(encode_jpeg(rgb, quality, full_chroma), np.uint8)
     return np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
 
 
 class FrameBoard:
     """The latest JPEG frame and JSON, shared between the producer and every HTTP client thread."""
 
-    def __init__(self, quality: int = 80, full_chroma: bool = False) -> None:
-        self.quality = int(quality)
-        self._params = jpeg_params(quality, full_chroma)
+    def __init__(self, quality: int | str = 80, full_chroma: bool = False) -> None:
+        self.quality = quality if quality == LOSSLESS else int(quality)
+        self.full_chroma = full_chroma
         self._cond = threading.Condition()
         self._jpeg: bytes | None = None
         self._json: bytes = b"{}"
@@ -68,12 +97,7 @@ class FrameBoard:
 
     def publish(self, rgb: np.ndarray | None, latest: dict | None = None) -> None:
         """Encode and post a new frame (RGB uint8) and/or the latest JSON; wakes waiting clients."""
-        jpeg = None
-        if rgb is not None:
-            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), self._params)
-            if not ok:
-                raise AnyOKPError("cannot JPEG-encode the frame for the MJPEG stream")
-            jpeg = buf.tobytes()
+        jpeg = None if rgb is None else encode_jpeg(rgb, self.quality, self.full_chroma)
         data = json.dumps(latest).encode() if latest is not None else None
         with self._cond:
             if jpeg is not None:
@@ -82,6 +106,13 @@ class FrameBoard:
             if data is not None:
                 self._json = data
             self._cond.notify_all()
+
+    def republish(self) -> None:
+        """Post the last frame again, not encoded again (a still camera's stream stays fresh for its readers)."""
+        with self._cond:
+            if self._jpeg is not None:
+                self._seq += 1
+                self._cond.notify_all()
 
     def wait_frame(self, after: int, timeout: float) -> tuple[int, bytes | None]:
         """The newest frame with sequence number > `after` (waiting up to `timeout` s), or (after, None)."""
@@ -182,7 +213,7 @@ class LocalHTTPServer:
 class MJPEGServer:
     """Serve a `FrameBoard` over HTTP in a background thread; `publish` new frames, `close` when done."""
 
-    def __init__(self, port: int = 0, host: str = "127.0.0.1", title: str = "", quality: int = 80,
+    def __init__(self, port: int = 0, host: str = "127.0.0.1", title: str = "", quality: int | str = 80,
                  full_chroma: bool = False) -> None:
         self.board = FrameBoard(quality, full_chroma)
         self._http = LocalHTTPServer(_handler(self.board, title), host, port)
@@ -202,6 +233,10 @@ class MJPEGServer:
     def publish(self, rgb: np.ndarray | None, latest: dict | None = None) -> None:
         """Post the newest annotated frame (RGB uint8) and/or detection JSON to every viewer."""
         self.board.publish(rgb, latest)
+
+    def republish(self) -> None:
+        """Send the last frame again to every viewer without encoding it again."""
+        self.board.republish()
 
     def close(self) -> None:
         """Stop serving: open streams end, the port is released."""

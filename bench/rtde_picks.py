@@ -2,9 +2,11 @@
 backend's pick on the same scene: success and pose error of each, the rtde path's judged by the controller's ground
 truth (its control endpoint, never seen by the pick).
 
-`python -m bench.rtde_picks [--scenes drill:3:0:0,hammer:2:1:1] [--out results.json]`: OBJECT:INSTANCES:SEED:INDEX.
-Each scene is also picked by the sim backend with its frames through the stream's JPEG (`--camera-jpeg`), so that
-the rtde path can be compared with the sim on the same pixels as well (`--no-jpeg` leaves that out).
+`python -m bench.rtde_picks [--scenes drill:3:0:0,hammer:2:1:1] [--camera-quality Q] [--out results.json]`:
+OBJECT:INSTANCES:SEED:INDEX. The virtual controller's wrist camera streams lossless JPEG by default (the pixels the
+sim backend sees); with `--camera-quality 1-100` it streams lossy JPEG, as an IP camera would, and each scene is
+also picked by the sim backend with its frames through the same JPEG (`robot.pick --camera-jpeg`), so that the
+codec's share of a difference shows apart from the hardware path's.
 """
 from __future__ import annotations
 
@@ -75,12 +77,14 @@ def sim_pick(obj: str, n: int, seed: int, idx: int, folder: Path, jpeg: int | No
             "pose_error_deg": gt.get("pose_error_deg"), "reason": s.get("reason"), "time_s": s.get("sim_time_s")}
 
 
-def rtde_pick(obj: str, n: int, seed: int, idx: int, folder: Path, host: str) -> dict:
-    """Start the virtual controller on `host`, pick through ur_rtde, judge by the controller's truth."""
+def rtde_pick(obj: str, n: int, seed: int, idx: int, folder: Path, host: str, quality: int | str) -> dict:
+    """Start the virtual controller on `host` (its camera at JPEG `quality`), pick through ur_rtde, judge by the
+    controller's truth."""
     from robot.virtual_ur.control import send
 
     vc = subprocess.Popen([sys.executable, "-m", "robot.virtual_ur", "--host", host, "--out", str(folder), "--card",
-                           "--object", obj, "--instances", str(n), "--seed", str(seed)],
+                           "--object", obj, "--instances", str(n), "--seed", str(seed),
+                           "--camera-quality", str(quality)],
                           stdout=subprocess.PIPE, stderr=open(folder / "vc.err", "w"), text=True)
     try:
         ready = json.loads(vc.stdout.readline())
@@ -110,12 +114,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", default=",".join(SCENES), help="OBJECT:INSTANCES:SEED:INDEX,...")
     p.add_argument("--host", default="127.0.0.61", help="loopback address of the virtual controller")
     p.add_argument("--out", help="write the results JSON here (atomically)")
-    p.add_argument("--no-jpeg", dest="jpeg", action="store_false",
-                   help="leave out the sim pick with its frames through the camera stream's JPEG")
+    p.add_argument("--camera-quality", default="lossless", metavar="Q",
+                   help="the virtual camera's stream: lossless (default) or a JPEG quality 1-100 (then the sim is "
+                        "also run through the same JPEG)")
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from anyokp.errors import AnyOKPError
     from anyokp.fileio import atomic_write_json
-    from robot.virtual_ur.controller import Options  # its camera stream's JPEG quality
+    from anyokp.mjpeg import LOSSLESS, parse_quality
+
+    try:
+        quality = parse_quality(args.camera_quality)
+    except AnyOKPError as e:
+        p.error(str(e))
+    lossy = quality != LOSSLESS
 
     rows = []
     work = Path(tempfile.mkdtemp(prefix="rtde_picks_"))
@@ -128,8 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         folder = work / spec.replace(":", "_")
         folder.mkdir()
         sim = sim_pick(obj, n, seed, idx, folder)
-        sim_jpeg = sim_pick(obj, n, seed, idx, folder, Options.jpeg_quality) if args.jpeg else {}
-        rt = rtde_pick(obj, n, seed, idx, folder, args.host)
+        sim_jpeg = sim_pick(obj, n, seed, idx, folder, quality) if lossy else {}
+        rt = rtde_pick(obj, n, seed, idx, folder, args.host, quality)
         diff, diff_jpeg = (None if None in (rt.get("pose_error_mm"), s.get("pose_error_mm"))
                            else abs(rt["pose_error_mm"] - s["pose_error_mm"]) for s in (sim, sim_jpeg))
         rows.append({"scene": spec, "sim": sim, "sim_jpeg": sim_jpeg, "rtde": rt, "pose_error_diff_mm": diff,
@@ -138,13 +150,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{sim_jpeg.get('pose_error_mm', '')} | {'ok' if rt['success'] else 'FAIL'} | {rt.get('pose_error_mm')} | "
               f"{fmt(diff)} | {fmt(diff_jpeg)} |", flush=True)
     if args.out:
-        atomic_write_json(args.out, {"scenes": rows})
+        atomic_write_json(args.out, {"camera_quality": quality, "scenes": rows})
     both = [r for r in rows if r["sim"]["success"]]
     within = lambda key: sum(r[key] is not None and r[key] <= 1.0 for r in both)  # noqa: E731
     print(f"rtde picked {sum(r['rtde']['success'] for r in both)}/{len(both)} of the scenes the sim picked; pose "
           f"error within 1 mm of the sim's on {within('pose_error_diff_mm')}/{len(both)}"
-          + (f", of the sim's through the same JPEG on {within('pose_error_diff_jpeg_mm')}/{len(both)}" if args.jpeg
-             else ""))
+          + (f", of the sim's through the same JPEG on {within('pose_error_diff_jpeg_mm')}/{len(both)}" if lossy
+             else "") + f" (camera stream: {'JPEG quality ' + str(quality) if lossy else 'lossless JPEG'})")
     return 0
 
 

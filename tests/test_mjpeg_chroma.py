@@ -34,3 +34,43 @@ def test_the_sim_camera_through_the_streams_jpeg_sees_what_a_stream_client_decod
     assert 0 < np.abs(jpeg_round_trip(rgb, 100).astype(int) - rgb).mean() < 1.0
     assert np.abs(jpeg_round_trip(rgb, 30).astype(int) - rgb).mean() > np.abs(jpeg_round_trip(rgb, 100).astype(int)
                                                                                 - rgb).mean()
+
+
+def test_lossless_stream_reaches_an_opencv_url_client_bit_exact():
+    """The virtual UR's default camera stream: lossless JPEG over multipart HTTP, read by the camera-by-URL path
+    (OpenCV's FFmpeg), gives back exactly the rendered pixels, and a republished frame is not encoded again."""
+    import time
+
+    from anyokp.mjpeg import LOSSLESS, MJPEGServer, jpeg_round_trip
+    from robot.io.camera import CameraSource
+
+    rng = np.random.default_rng(2)
+    rgb = cv2.resize((rng.random((30, 40, 3)) * 255).astype(np.uint8), (160, 120), interpolation=cv2.INTER_CUBIC)
+    assert np.array_equal(jpeg_round_trip(rgb, LOSSLESS), rgb)
+    with MJPEGServer(0, "127.0.0.1", quality=LOSSLESS) as srv:
+        srv.publish(rgb)
+        seq, first = srv.board.wait_frame(0, 1.0)
+        srv.republish()
+        seq2, again = srv.board.wait_frame(seq, 1.0)
+        assert seq2 == seq + 1 and again is first
+        cam = CameraSource(srv.url.rstrip("/") + "/stream.mjpg", read_timeout_s=5.0)
+        try:
+            for _ in range(3):
+                srv.republish()
+                time.sleep(0.1)
+            assert np.array_equal(cam.read(), rgb)
+        finally:
+            srv.close()  # the reader's blocked read returns, then the camera closes at once
+            cam.close()
+
+
+def test_stream_quality_is_1_to_100_or_lossless():
+    import pytest
+
+    from anyokp.errors import AnyOKPError
+    from anyokp.mjpeg import LOSSLESS, parse_quality
+
+    assert parse_quality("Lossless") == LOSSLESS and parse_quality("95") == 95
+    for bad in ("0", "101", "high", ""):
+        with pytest.raises(AnyOKPError, match="give 1-100 or 'lossless'"):
+            parse_quality(bad)

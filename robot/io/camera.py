@@ -133,19 +133,29 @@ class CameraSource:
                          f"attempts failed: check the cable or the stream")
 
     def _reader(self) -> None:
-        while not self._closed:
-            try:
-                frame = self._read_with_reconnect()
-            except RobotError as e:
+        try:
+            while not self._closed:
+                try:
+                    frame = self._read_with_reconnect()
+                except RobotError as e:
+                    with self._cond:
+                        self._error = str(e)
+                        self._cond.notify_all()
+                    return
                 with self._cond:
-                    self._error = str(e)
+                    self._frame = frame
+                    self._frame_id += 1
+                    self._frame_t = time.monotonic()
                     self._cond.notify_all()
-                return
-            with self._cond:
-                self._frame = frame
-                self._frame_id += 1
-                self._frame_t = time.monotonic()
-                self._cond.notify_all()
+        finally:
+            if self._closed:
+                self._release()
+
+    def _release(self) -> None:
+        with self._lock:
+            cap, self._cap = self._cap, None
+        if cap is not None:
+            cap.release()
 
     def read_after(self, t: float) -> np.ndarray:
         """The newest frame that arrived after time.monotonic() `t` (waiting for one): after a move, a frame that
@@ -188,9 +198,9 @@ class CameraSource:
         self._closed = True
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=self.read_timeout_s + self.reconnect_delay_s)
-        if self._cap is not None:
-            self._cap.release()
-            self._cap = None
+            if self._thread.is_alive():
+                return  # still blocked inside the capture's read: the reader releases it when that returns
+        self._release()
 
     def __enter__(self) -> "CameraSource":
         return self

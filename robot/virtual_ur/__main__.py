@@ -58,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--unlock-delay", type=float, default=5.0, help="seconds after a protective stop before "
                    "`unlock protective stop` is accepted (5 on a real UR)")
     p.add_argument("--control-port", type=int, default=0, help="port of the control endpoint (0: any free)")
+    p.add_argument("--camera-quality", default="lossless", metavar="Q",
+                   help="the wrist camera's MJPEG: 'lossless' (default: the exact rendered pixels, as the sim backend "
+                        "sees them; FFmpeg/OpenCV decode it, browsers do not) or a JPEG quality 1-100 (a browser can "
+                        "watch it; a real IP camera's loss)")
     return p
 
 
@@ -69,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="virtual_ur: %(message)s", stream=sys.stderr)
     from anyokp.cli_io import error_line
     from anyokp.errors import AnyOKPError
+    from anyokp.mjpeg import parse_quality
 
     from robot.errors import RobotError
     from robot.arms.ur_models import resolve_robot_model
@@ -93,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                        firmware=Firmware.parse(args.firmware), faults=Faults.parse(args.fault), out=out,
                        card=args.card, backbone=args.backbone, unlock_delay_s=args.unlock_delay,
                        control_port=args.control_port, board=args.board,
-                       onboard=args.onboard)
+                       onboard=args.onboard, jpeg_quality=parse_quality(args.camera_quality))
         vc = VirtualController(opts)
         print(ready_line(vc.ready_info()), flush=True)
         vc.run(stop)

@@ -77,7 +77,7 @@ class Options:
     card: bool = False
     backbone: str = "effnet_lite0"
     unlock_delay_s: float = 5.0
-    jpeg_quality: int = 100
+    jpeg_quality: int | str = "lossless"  # the wrist camera's stream: lossless JPEG, or a quality 1-100
     control_port: int = 0
     board: str | None = None  # a calibration board on the table instead of the objects (calib.handeye)
     onboard: bool = False  # the object alone, shown to the arm's first view (robot.onboard)
@@ -342,7 +342,7 @@ class VirtualController:
             self._render()
         elif now - self._last_publish > REPUBLISH_S:
             self._last_publish = now
-            self.camera.publish(self._frame)
+            self.camera.republish()
         report = False
         if self._report_at is not None and now >= self._report_at:
             self._report_at = None
