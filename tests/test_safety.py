@@ -36,6 +36,10 @@ class Recorder(RobotBackend):
     def move_linear(self, T, speed=0.1, accel=0.5):
         self.calls.append(("move_linear", np.array(T), speed, accel))
 
+    def move_joints_path(self, qs, speed=0.5, accel=1.0, blend_m=0.02):
+        self.calls.append(("move_joints_path", [np.array(q) for q in qs], speed, accel, blend_m))
+        self.q = np.array(qs[-1], float)
+
     def servo_joints(self, q, dt):
         self.calls.append(("servo_joints", np.array(q), dt))
         self.q = np.array(q, float)
@@ -125,6 +129,25 @@ def test_joint_path_through_the_table_is_refused_although_both_ends_are_above_it
     with pytest.raises(SafetyError):
         be.move_joints(q_b)
     assert be.inner.calls == []
+
+
+def test_a_joint_path_is_checked_leg_by_leg_then_sent_as_one_motion():
+    """SafeBackend.move_joints_path: a leg through the table or a waypoint out of the joint limits refuses the whole
+    path before anything moves; a good one goes to the backend as one chained move, speeds clamped."""
+    lim = limits(workspace_min=[-1.2, -1.2, 0.0], workspace_max=[1.2, 1.2, 1.0])
+    q_a = np.array([-0.5, -1.1, -1.5, 0.3, 1.7, -1.9])
+    q_b = np.array([-0.5, 1.8, 2.3, 0.3, 1.7, -1.9])  # reached from q_a only through the table
+    be = SafeBackend(Recorder(), lim, fk=KIN.fk)
+    be.inner.q = q_a
+    with pytest.raises(SafetyError, match="on z .* of the joint move"):
+        be.move_joints_path([q_a + 0.05, q_b])
+    with pytest.raises(SafetyError):
+        be.move_joints_path([q_a + 0.05, [0, 0, 7.0, 0, 0, 0]])
+    assert be.inner.calls == []
+    be.move_joints_path([q_a + 0.05, q_a + 0.1], speed=3.0, accel=0.5, blend_m=0.03)
+    (name, qs, speed, accel, blend), = be.inner.calls
+    assert name == "move_joints_path" and len(qs) == 2 and np.allclose(qs[-1], q_a + 0.1)
+    assert (speed, accel, blend) == (lim.max_joint_speed, 0.5, 0.03)
 
 
 def test_limits_yaml_round_trip_and_errors(tmp_path):

@@ -261,6 +261,28 @@ def test_script_parser_fails_loudly_on_a_changed_script():
         parse_control_script("def other():\n  movej([0,0,0,0,0,0])\nend\n")
 
 
+def test_injected_move_path_is_read_move_by_move_and_anything_else_refused():
+    from robot.virtual_ur.urscript import parse_move_path
+
+    body = """        textmsg("exec_move_path")
+        # inject move path
+\tsignal_async_progress(0)
+\tmovej([2.52351,-2.53783,2.24671,-1.91229,-1.00774,-0.629323],a=1,v=0.5,r=0.02)
+\tsignal_async_progress(1)
+\tmovej([2.52351,-2.43783,2.24671,-1.91229,-1.00774,-0.6],a=1.4,v=1.05,r=0)
+"""
+    moves = parse_move_path(body)
+    assert [m.kind for m in moves] == ["movej", "movej"]
+    assert moves[0].target[0] == 2.52351 and moves[0].r == 0.02 and (moves[1].a, moves[1].v) == (1.4, 1.05)
+    assert parse_move_path('textmsg("exec_move_path")\n# inject move path\n') == []
+    with pytest.raises(ScriptError, match="does not carry out: 'set_digital_out"):
+        parse_move_path(body + "\tset_digital_out(0, True)\n")
+    with pytest.raises(ScriptError, match="does not carry out"):
+        parse_move_path("\tmovej(p[0.1,0.2,0.3,0,3.14,0],a=1,v=0.5,r=0)\n")  # a pose given to movej
+    with pytest.raises(ScriptError, match="has 5 values"):
+        parse_move_path("\tmovej([1,2,3,4,5],a=1,v=0.5,r=0)\n")
+
+
 def test_progress_word_layout():
     assert progress_word(3, 5, 0) == 3 * 65536 + 5 * 16777216 + 32768  # started: running bit
     assert progress_word(4, 5, -1) == 4 * 65536 + 5 * 16777216  # finished

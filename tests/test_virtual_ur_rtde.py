@@ -4,6 +4,7 @@ unlock."""
 from __future__ import annotations
 
 import struct
+import threading
 import time
 
 import numpy as np
@@ -90,6 +91,44 @@ def test_moves_and_suction_through_ur_rtde(vur):
         b._set_output(0, False)
         b.move_joints(q0, 0.5, 1.0)
     finally:
+        b.close()
+
+
+def test_a_joint_path_runs_as_one_motion_and_keeps_the_tcp(vur):
+    """RobotBackend.move_joints_path through SafeBackend and ur_rtde's moveJ(path) (a re-uploaded script with the
+    path injected): it passes the middle waypoint without stopping, ends on the last, and the TCP set before is set
+    again for the new script (tcp_pose stays the flange's)."""
+    from robot.backends.safety import SafeBackend, SafetyLimits
+
+    b = _backend()
+    r = rtde_receive.RTDEReceiveInterface(HOST)
+    try:
+        q0 = b.joint_positions()
+        qs = [q0 + np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0]), q0 + np.array([0.4, 0.1, 0.0, 0.0, 0.0, 0.0])]
+        safe = SafeBackend(b, SafetyLimits.for_model("ur10e", table_z=-1.0), fk=b.fk)
+        speeds = []
+        done = threading.Event()
+
+        def watch():
+            while not done.is_set():
+                speeds.append((np.asarray(r.getActualQ())[0], float(np.abs(r.getActualQd()).max())))
+                time.sleep(0.01)
+
+        t = threading.Thread(target=watch)
+        t.start()
+        try:
+            safe.move_joints_path(qs, 0.8, 2.0, 0.02)
+        finally:
+            done.set()
+            t.join()
+        assert np.abs(b.joint_positions() - qs[-1]).max() < 0.005
+        near_mid = [v for q, v in speeds if abs(q - qs[0][0]) < 0.02]
+        assert near_mid and min(near_mid) > 0.1, near_mid  # no stop at the middle waypoint
+        assert np.linalg.norm(b.fk(b.joint_positions())[:3, 3] - b.tcp_pose()[:3, 3]) < 0.002
+        b.move_joints(q0, 0.8, 2.0)  # the next command runs on the path's script
+        assert np.abs(b.joint_positions() - q0).max() < 0.005
+    finally:
+        r.disconnect()
         b.close()
 
 

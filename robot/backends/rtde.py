@@ -532,8 +532,13 @@ class RTDEBackend(RobotBackend):
         rows = [[float(v) for v in q] + [float(speed), float(accel), float(blend_m) if i < len(path) - 1 else 0.0]
                 for i, q in enumerate(path)]
         q_end = path[-1]
-        self._watch_move("moveJ", lambda: self.rtde_c.moveJ(rows, True),
+        self._watch_move("moveJ path", lambda: self.rtde_c.moveJ(rows, True),
                          lambda: float(np.abs(self.joint_positions() - q_end).max()), self.config.joint_tolerance)
+        # ur_rtde runs a path by stopping its control script and uploading it again with the path injected: the TCP
+        # set by the old program ended with it
+        if not self.rtde_c.setTcp(pose_to_ur(self.config.T_tool0_tcp)):
+            raise RobotFault("moveJ path: the robot refused setTcp after the path's control script started")
+        self._check_fk()
 
     def _move_l(self, T_base_tool: np.ndarray, speed: float, accel: float, guarded: bool,
                 arrive_m: float | None = None) -> bool:

@@ -121,6 +121,25 @@ class Program:
                 self._progress(0)
             else:
                 self.pending_done = True
+        elif name == "move_path":
+            asynchronous = self._args(name)[0]
+            moves = self.script.move_path
+            if not moves or any(m.kind != "movej" for m in moves):
+                raise ValueError("move_path: the injected path is empty or holds movel moves (only movej paths are "
+                                 "carried out)")
+            if self.on_move is not None:
+                self.on_move("movej")
+            if not self.state.movable():
+                return True
+            if self.async_running:
+                self.async_running = False
+                self._progress(-1)
+            a.movej_path([m.target for m in moves], min(m.v for m in moves), min(m.a for m in moves))
+            if asynchronous == 1:
+                self.async_running = True
+                self._progress(0)
+            else:
+                self.pending_done = True
         elif name == "servoj":
             q = self._args(name)[0]
             if self.state.movable():
@@ -157,8 +176,8 @@ class Program:
             a.stop()
             self.stop_program()
             return False
-        else:
-            log.warning("control script: command %d is not carried out by the virtual controller", cmd)
+        else:  # done would tell the client it happened: stop instead, as a runtime error stops a real program
+            raise ValueError(f"command {cmd} is not carried out by the virtual controller")
         return True
 
     def stop_program(self) -> None:

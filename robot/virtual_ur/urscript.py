@@ -17,13 +17,15 @@ MARKERS = {"movej": 'textmsg("movej")', "movel": 'textmsg("movel")', "servoj": "
            "set_payload": 'textmsg("set_payload")', "tool_contact": "# tool_contact",
            "get_steptime": "# get_steptime", "joint_history": "# get_actual_joint_positions_history",
            "set_tcp": 'textmsg("set_tcp")', "stopl": '"stopl async="', "stopj": '"stopj async="',
-           "protective_stop": 'textmsg("protective_stop")', "stop_script": "Received stop script!"}
+           "protective_stop": 'textmsg("protective_stop")', "stop_script": "Received stop script!",
+           "move_path": 'textmsg("move_path")'}
+OPTIONAL = {"move_path"}  # ur_rtde's moveJ(path): carried out where the script has it (the path is injected later)
 
 #: the arguments each command we carry out must read, in order: q/p = 6 float registers from a base, f = one float
 #: register, i = one int register
 EXPECTED = {"movej": "qffi", "movel": "pffi", "servoj": "qfffff", "servo_stop": "f", "speed_stop": "f",
             "set_payload": "ffff", "tool_contact": "p", "get_steptime": "", "joint_history": "i", "set_tcp": "p",
-            "stopl": "fi", "stopj": "fi", "protective_stop": "", "stop_script": ""}
+            "stopl": "fi", "stopj": "fi", "protective_stop": "", "stop_script": "", "move_path": "i"}
 
 _READ = re.compile(r"\b(q_from_input_float_registers|pose_from_input_float_registers|read_input_float_reg|"
                    r"read_input_integer_reg)\((\d+)\)")
@@ -59,10 +61,47 @@ class ControlScript:
     int_offset: int  # reg_offset_int: 0, or 24 with ur_rtde's upper-range flag
     float_offset: int
     known_ids: set[int] = field(default_factory=set)
+    move_path: list["PathMove"] = field(default_factory=list)  # the path injected into exec_move_path(), if any
 
     def by_id(self) -> dict[int, Command]:
         """Commands by id."""
         return {c.id: c for c in self.commands.values()}
+
+
+@dataclass
+class PathMove:
+    """One move of an injected path (ur_rtde's Path::toScriptCode): movej of joints or movel of a pose, with its
+    acceleration, speed and blend radius."""
+
+    kind: str
+    target: list[float]
+    a: float
+    v: float
+    r: float
+
+
+_PATH_MOVE = re.compile(r"^\s*(movej|movel)\((p?)\[([^\]]*)\]\s*,\s*a\s*=\s*([-\d.eE+]+)\s*,\s*v\s*=\s*([-\d.eE+]+)"
+                        r"\s*,\s*r\s*=\s*([-\d.eE+]+)\s*\)\s*$")
+
+
+def parse_move_path(body: str) -> list[PathMove]:
+    """The moves of exec_move_path()'s body: its movej/movel lines (signal_async_progress, textmsg and comments
+    between them are the script's own); any other statement is ScriptError, as a path this controller would
+    misread."""
+    moves = []
+    for line in body.splitlines():
+        t = line.strip()
+        if not t or t.startswith("#") or t.startswith("textmsg(") or t.startswith("signal_async_progress("):
+            continue
+        m = _PATH_MOVE.match(t)
+        if not m or (m.group(1) == "movej") == bool(m.group(2)):
+            raise ScriptError(f"the injected move path has a statement the virtual controller does not carry out: "
+                              f"'{t[:80]}'")
+        target = [float(v) for v in m.group(3).split(",")]
+        if len(target) != 6:
+            raise ScriptError(f"the injected move path's {m.group(1)} has {len(target)} values, not 6")
+        moves.append(PathMove(m.group(1), target, float(m.group(4)), float(m.group(5)), float(m.group(6))))
+    return moves
 
 
 def _def_body(text: str, name: str) -> str:
@@ -106,11 +145,13 @@ def parse_control_script(text: str) -> ControlScript:
                 args = [(_KIND[f], int(r)) for f, r in _READ.findall(full)]
                 results = [("i" if kind == "integer" else "f", int(r)) for kind, r in _WRITE.findall(block)]
                 commands[name] = Command(name, cid, args, results)
-    missing = [n for n in MARKERS if n not in commands]
+    missing = [n for n in MARKERS if n not in commands and n not in OPTIONAL]
     if missing:
         raise ScriptError(f"the control script has no block for {', '.join(missing)}: this ur_rtde version is not "
                           "supported by the virtual controller")
     for name, want in EXPECTED.items():
+        if name not in commands:
+            continue
         got = "".join(k for k, _ in commands[name].args)
         if got != want:
             raise ScriptError(f"the control script's {name} (command {commands[name].id}) reads registers "
@@ -132,8 +173,9 @@ def parse_control_script(text: str) -> ControlScript:
     p = re.search(r"write_output_integer_reg\((\d+),\s*reg_value\)", _def_body(text, "write_async_progress_register"))
     if not p:
         raise ScriptError("the control script writes no async progress register")
+    path = parse_move_path(_def_body(text, "exec_move_path")) if "move_path" in commands else []
     return ControlScript(commands, realtime, int(m.group(1)), signal("signal_ready"), signal("signal_done_with_cmd"),
-                         int(p.group(1)), _offset(text, "int"), _offset(text, "float"), known)
+                         int(p.group(1)), _offset(text, "int"), _offset(text, "float"), known, path)
 
 
 def progress_word(wr_count: int, op_id: int, value: int) -> int:
