@@ -106,12 +106,18 @@ def _write_view(tmp_path, name, rgb, kps: dict):
     return tmp_path / f"{name}.png", tmp_path / f"{name}.json"
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "anyokp", *map(str, args)], capture_output=True, text=True)
-
-
 @pytest.mark.slow
-def test_cli_learns_several_views_and_adds_one(tmp_path):
+def test_cli_learns_several_views_and_adds_one(tmp_path, capsys):
+    """`anyokp learn` with several views, --add-view, scales and rotations; bad input is one line, exit 2. Run
+    in-process (anyokp.__main__.main: the CLI's own parsing and exit codes, one backbone load for all of them)."""
+    from anyokp.__main__ import main
+
+    def _cli(*args):
+        capsys.readouterr()
+        code = main([str(a) for a in args])
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(args, code, out, err)
+
     rgb0, kps0 = support_scene()
     rgb1, kps1 = second_view()
     a = _write_view(tmp_path, "a", rgb0, dict(zip(NAMES, kps0.tolist())))

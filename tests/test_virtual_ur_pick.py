@@ -1,6 +1,7 @@
 """End to end: `python -m robot.pick --backend rtde` through the real ur_rtde library and the virtual controller (its
 own process), with nothing of the sim backend in the pick's process; judged by the controller's ground truth. A
-fault first: one line naming the fix, exit 1, nothing written."""
+fault first: one line naming the fix, exit 1, nothing written. The pick's pose error is the sim backend's on the same
+scene, within 1 mm."""
 from __future__ import annotations
 
 import json
@@ -82,4 +83,12 @@ def test_pick_through_ur_rtde(vur, tmp_path):
     assert "robot_time_s" in summary and "ground_truth" not in summary  # the pick saw a robot, not a sim
     res = judge(truth0, truth1, summary, 1)
     assert res["success"] and res["chosen_left_to_right"] == 1 and res["chosen_lift_m"] > 0.1
-    assert res["pose_error_mm"] < 10.0
+    # the sim backend's pick of the same scene: the camera stream's lossless frames are its pixels, so the hardware
+    # path must reach the same pose (bench.rtde_picks: 12 scenes)
+    sim_out = tmp_path / "sim.json"
+    s = subprocess.run([sys.executable, "-m", "robot.pick", "--object", "paper_box", "--instances", "2", "--seed", "0",
+                        "--instance", "1", "--json", str(sim_out)], capture_output=True, text=True, timeout=900,
+                       cwd=ROOT)
+    sim = json.loads(sim_out.read_text())
+    assert s.returncode == 0 and sim["success"], s.stderr[-3000:]
+    assert abs(res["pose_error_mm"] - sim["ground_truth"]["pose_error_mm"]) <= 1.0, (res, sim["ground_truth"])
