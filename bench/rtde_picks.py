@@ -117,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camera-quality", default="lossless", metavar="Q",
                    help="the virtual camera's stream: lossless (default) or a JPEG quality 1-100 (then the sim is "
                         "also run through the same JPEG)")
+    p.add_argument("--sim-results", metavar="JSON",
+                   help="take the sim column from an earlier run's results of the same code (the sim pick is "
+                        "deterministic: same scene, same code, same result); scenes it lacks are picked in sim")
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from anyokp.errors import AnyOKPError
@@ -128,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     except AnyOKPError as e:
         p.error(str(e))
     lossy = quality != LOSSLESS
+    earlier = {}
+    if args.sim_results:
+        earlier = {r["scene"]: r["sim"] for r in json.loads(Path(args.sim_results).read_text())["scenes"]}
 
     rows = []
     work = Path(tempfile.mkdtemp(prefix="rtde_picks_"))
@@ -139,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         obj, n, seed, idx = parse_scene(spec)
         folder = work / spec.replace(":", "_")
         folder.mkdir()
-        sim = sim_pick(obj, n, seed, idx, folder)
+        sim = dict(earlier[spec], reused=True) if spec in earlier else sim_pick(obj, n, seed, idx, folder)
         sim_jpeg = sim_pick(obj, n, seed, idx, folder, quality) if lossy else {}
         rt = rtde_pick(obj, n, seed, idx, folder, args.host, quality)
         diff, diff_jpeg = (None if None in (rt.get("pose_error_mm"), s.get("pose_error_mm"))
