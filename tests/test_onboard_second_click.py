@@ -12,10 +12,10 @@ K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 X = np.array([0.5, 0.05, 0.06])  # the keypoint, base frame; the table at z = 0
 
 
-def _onboarder(answer, asked: list) -> Onboarder:
+def _onboarder(answer, asked: list, aimed_views: int = 0) -> Onboarder:
     ob = Onboarder.__new__(Onboarder)  # only what second_click needs: intrinsics, the setup's answer, the config
     ob.K = K
-    ob.cfg = OnboardConfig()
+    ob.cfg = OnboardConfig(aimed_views=aimed_views)
     ob.log = lambda s: None
 
     def second_click(name, view, index):
@@ -77,3 +77,75 @@ def test_without_a_second_click_source_nothing_is_asked():
     ob.s.second_click = None
     views = _views()
     assert ob.second_click("tip", "why", views, _pixel(ob, views[0]), X) is None
+
+
+class _Arm:
+    """A kinematic arm that is where it was last moved to, and a blank camera: what the aimed views need."""
+
+    def __init__(self, kin, q):
+        self.kin, self.q, self.moves = kin, np.asarray(q, float), []
+
+    def move_joints(self, q, speed, acc):
+        self.q = np.asarray(q, float)
+        self.moves.append(self.q)
+
+    def joint_positions(self):
+        return self.q.copy()
+
+    def tcp_pose(self):
+        return self.kin.fk(self.q, "tool0")
+
+    def camera_frame(self):
+        return np.zeros((480, 640, 3), np.uint8)
+
+
+def test_where_no_view_taken_shows_it_a_new_view_aimed_at_it_places_it_and_the_arm_comes_back():
+    from robot.motion.controller import Controller
+    from robot.motion.kinematics import build_kinematics
+
+    T_tool0_camera = np.eye(4)
+    T_tool0_camera[:3, 3] = [0.0, -0.05, 0.03]
+    kin = build_kinematics("ur5", T_tool0_camera=T_tool0_camera)
+    ctrl = Controller(kin)
+    target = np.array([0.45, 0.1, 0.05])
+    T_first = look_at(target + 0.3 * np.array([-0.5, 0.0, 0.866]), target)
+    res = ctrl.solve_ik(np.array([0.0, -1.9, 1.9, -1.6, -1.57, 0.0]), T_first, "camera", max_steps=800)
+    assert res.converged
+    asked: list[int] = []
+    ob = _onboarder(lambda v, i: None if v.source != "aimed" else _pixel(ob, v), asked, aimed_views=2)
+    ob.kin, ob.ctrl = kin, ctrl
+    arm = _Arm(kin, res.q)
+    ob.s.backend, ob.s.T_tool0_camera, ob.s.table_z, ob.s.truth_view = arm, T_tool0_camera, -0.2, None
+    ob.cfg.min_elevation_deg = 20.0
+    global X
+    X_saved, X = X, target
+    try:
+        first = View(np.zeros((480, 640, 3), np.uint8), T_first, res.q, {}, "user")
+        others = [View(first.rgb, look_at(target + 0.3 * np.array([0.0, 0.0, 1.0]) + [0.1, 0.0, 0.0], target),
+                       res.q, {}, "detected")]  # a view at a good angle, where the user cannot see it
+        uv0 = _pixel(ob, first)
+        d = target - T_first[:3, 3]
+        X0 = target + 0.02 * d / np.linalg.norm(d)  # the wide fit's guess, 2 cm behind: the new view aims there
+        got = ob.second_click("butt_end", "its depth fit is not sharp", [first] + others, uv0, X0)
+    finally:
+        X = X_saved
+    assert got is not None and np.linalg.norm(got[0] - target) < 1e-5
+    assert got[1] == 2  # past the views taken: a new one
+    assert asked[0] == 1 and asked[-1] == 2
+    assert len(arm.moves) >= 2 and np.allclose(arm.q, res.q)  # moved there, and back where it started
+    aimed = kin.fk(arm.moves[0], "camera")
+    ray = (aimed[:3, 3] - X0) / np.linalg.norm(aimed[:3, 3] - X0)
+    back = -d / np.linalg.norm(d)
+    assert abs(np.degrees(np.arccos(ray @ back)) - 40.0) < 1.0  # 40 deg from the first view's ray
+
+
+def test_a_wide_depth_fit_no_second_click_placed_is_refused_while_enough_keypoints_remain():
+    ob = _onboarder(lambda v, i: None, [])
+    pts = {n: np.zeros(3) for n in "abcde"}
+    seen, report = {n: [0] for n in pts}, {n: {"method": "ray photo-consistency"} for n in pts}
+    dropped: list[str] = []
+    refused = ob.settle_uncertain({"e": "not sharp"}, pts, seen, report, dropped, need=4)
+    assert refused == {"e": "not sharp"} and dropped == ["e"] and "e" not in pts and "e" not in report
+    # with only 4 keypoints the card needs it: kept, and the report says its depth is uncertain
+    refused = ob.settle_uncertain({"d": "not sharp"}, pts, seen, report, dropped, need=4)
+    assert refused == {} and "d" in pts and report["d"]["depth_uncertain"] == "not sharp"

@@ -78,3 +78,32 @@ def test_point_view_ncc_says_which_views_show_a_known_point():
                          [(render_plane(Ts[1], tex), Ts[1]), (render_plane(Ts[2], other), Ts[2])], X, radius=6)
     assert ncc.shape == (2,) and ncc[0] > 0.9 and ncc[1] < 0.5
     assert point_view_ncc(K, Ts[0], render_plane(Ts[0], tex), uv0, [], X).shape == (0,)
+
+
+def test_peak_width_is_the_run_within_the_drop_of_the_best():
+    from robot.geometry.ray_refine import peak_width
+
+    depths = np.arange(8) * 0.001
+    prof = np.array([0.0, 0.5, 0.9, 0.96, 1.0, 0.99, 0.97, 0.5])
+    assert abs(peak_width(depths, prof, 4, 0.05) - 0.003) < 1e-12  # samples 3..6
+    assert peak_width(depths, prof, 4, 0.005) == 0.0
+    assert abs(peak_width(depths, np.r_[prof[:4], np.inf * -1, prof[5:]], 3, 0.1) - 0.001) < 1e-12  # a gap ends it
+
+
+def test_a_texture_along_the_epipolar_lines_gives_a_wide_peak_a_random_one_a_sharp_one():
+    """Cameras side by side along y: their epipolar lines meet the plane along its y. A texture that varies only
+    along x cannot fix the depth (the patch slides along itself): the fit's peak is wide; random texture: sharp."""
+    centre = np.array([0.5, 0.0, 0.0])
+    Ts = [look_at(np.array([0.2, y, 0.35]), centre) for y in (0.0, 0.1, -0.1)]
+    X = np.array([0.52, 0.03, 0.0])
+    uv0 = project(projection_matrix(K, Ts[0]), X[None])[0]
+    rng = np.random.default_rng(2)
+    random = cv2.GaussianBlur(rng.uniform(0, 255, (600, 600)).astype(np.float32), (0, 0), 2.0)
+    row = cv2.GaussianBlur(rng.uniform(0, 255, (1, 600)).astype(np.float32), (0, 0), 2.0)
+    along_y = np.tile(row, (600, 1))  # texture columns run along the plane's x: constant along y
+    widths = {}
+    for name, tex in (("random", random), ("along_y", along_y)):
+        imgs = [render_plane(T, tex) for T in Ts]
+        fit = refine_on_ray(K, Ts[0], imgs[0], uv0, list(zip(imgs[1:], Ts[1:])), X + [0.0, 0.0, 0.01], radius=6)
+        widths[name] = fit.peak_width_m
+    assert widths["random"] < 0.003 and widths["along_y"] >= 0.006, widths

@@ -25,6 +25,9 @@ class RayFit:
     per_view: np.ndarray  # (V,) NCC of each view at the best hypothesis (-1 where the patch left the image)
     rival_ncc: float = -1.0  # the best score of another peak along the ray (see refine_on_ray), -1 if none
     rival_depth_m: float = float("nan")
+    #: how far along the ray (m) the score stays within `width_drop` of its best around the fit: a wide peak means
+    #: the views cannot fix the depth (a patch on an outline, or an edge along the epipolar lines)
+    peak_width_m: float = 0.0
 
 
 def _normals(n: int = 40, max_tilt_deg: float = 70.0) -> np.ndarray:
@@ -45,7 +48,7 @@ def refine_on_ray(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref
                   others: Sequence[tuple[np.ndarray, np.ndarray]], X_init: np.ndarray, radius: int = 10,
                   span_m: float = 0.03, step_m: float = 0.001, fine_step_m: float = 0.0001,
                   keep_frac: float = 0.5, min_z: float | None = None, rival_m: float = 0.005,
-                  rival_dip: float = 0.02) -> RayFit | None:
+                  rival_dip: float = 0.02, width_drop: float = 0.02) -> RayFit | None:
     """Best depth on the reference ray through uv_ref: grey images (float32) and camera poses (base frame) of the
     other views in `others`; X_init (base frame) seeds the search within +-span_m. Each hypothesis scores the mean
     NCC of its best `keep_frac` of the views (views that do not see the point must not decide). Depths whose point lies
@@ -90,7 +93,8 @@ def refine_on_ray(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref
     rival = _rival_peak(coarse, prof, d, rival_m, rival_dip)
     return RayFit(C0 + d * rc, float(ncc_f[dj, mj]), len(others), d, pv,
                   float(prof[rival]) if rival is not None else -1.0,
-                  float(coarse[rival]) if rival is not None else float("nan"))
+                  float(coarse[rival]) if rival is not None else float("nan"),
+                  peak_width(coarse, prof, int(di), width_drop))
 
 
 class _PlaneSweep:
@@ -159,6 +163,17 @@ def point_view_ncc(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_re
         return np.full(len(others), -1.0)
     d = float((np.asarray(X, float) - sweep.C0) @ sweep.rc)
     return sweep.scores(np.array([d]), sweep.normals, per_view=True)[:, 0].max(axis=1)
+
+
+def peak_width(depths: np.ndarray, prof: np.ndarray, best: int, drop: float) -> float:
+    """The extent (same unit as depths) of the run of samples around index `best` whose score stays within `drop`
+    of prof[best]: 0 for a one-sample peak."""
+    ok = np.isfinite(prof) & (prof >= prof[best] - drop)
+    below = np.flatnonzero(~ok[:best + 1])
+    above = np.flatnonzero(~ok[best:])
+    lo = below[-1] + 1 if len(below) else 0
+    hi = best + above[0] - 1 if len(above) else len(prof) - 1
+    return float(depths[hi] - depths[lo])
 
 
 def _rival_peak(depths: np.ndarray, prof: np.ndarray, best: float, min_gap: float, min_dip: float) -> int | None:

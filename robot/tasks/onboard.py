@@ -83,6 +83,12 @@ class OnboardConfig:
     #: second_click_deg, nearest 40 deg first (0: never ask)
     second_click_views: int = 3
     second_click_deg: tuple[float, float] = (15.0, 70.0)
+    #: a ray fit whose score stays within 0.02 of its best over this much of the ray (m) does not fix the depth (an
+    #: outline, or an edge along the epipolar lines; set on seeds 101-505 and 0: 16 of the 18 keypoints placed > 4 mm
+    #: off reach 5 mm, and 26 % of those within 2.5 mm): it is asked a second click, else refused
+    wide_peak_m: float = 0.005
+    #: where no view taken shows the keypoint for a second click, up to this many new views aimed at it are taken
+    aimed_views: int = 2
 
 
 @dataclass
@@ -134,6 +140,7 @@ class Placement:
     dropped: list[str]
     skipped: list[int]
     registration: dict = field(default_factory=lambda: {"placement": 0})
+    refused: dict = field(default_factory=dict)  # keypoints left out because their depth was not fixed: why
     G: np.ndarray = field(default_factory=lambda: np.eye(4))  # its base frame -> the first placement's
 
 
@@ -439,6 +446,7 @@ class Onboarder:
         grays = [self.gray(v.rgb) for v in visited]
         T0 = visited[0].T_base_camera
         points, seen, report, dropped = {}, {}, {}, []
+        uncertain: dict[str, str] = {}  # keypoints whose ray fit is wide and that no second click placed: why
         for name in names:
             obs = [(i, v) for i, v in enumerate(visited) if name in v.keypoints]
             t = None
@@ -460,12 +468,22 @@ class Onboarder:
             if why is None and len(obs) < 2 and fit.point[2] < self.s.table_z + self.cfg.low_unconfirmed_m:
                 why = (f"its depth fit lies {1000 * (fit.point[2] - self.s.table_z):.0f} mm above the table and no "
                        "other view detects it: the click's patch may show the table past the object's outline")
-            two = None if why is None else self.second_click(name, why, visited, uv0, X0)
+            wide = why is None and fit.peak_width_m >= self.cfg.wide_peak_m - 1e-9
+            if wide:
+                why = (f"its depth fit is not sharp (NCC within 0.02 of its best over {1000 * fit.peak_width_m:.0f} mm "
+                       "of the ray): it lies on an outline or on an edge the views slide along")
+            two = None if why is None else self.second_click(name, why, visited, uv0, fit.point if wide else X0)
             if two is not None:
                 points[name], seen[name] = two[0], [0, two[1]]
                 report[name] = {"method": "second click", "asked_because": why, "second_view": two[1],
                                 "views": [0, two[1]], "detected_in": [i for i, _ in obs], "residual_px": two[2]}
+                if two[1] >= len(visited):
+                    report[name]["second_view"] = "aimed"
+                    report[name]["views"] = seen[name] = [0]
                 continue
+            if wide:
+                uncertain[name] = why
+                why = None
             if why is not None:
                 if not self.cfg.drop_unconfirmed:
                     raise RobotError(f"keypoint '{name}': {why}; click it where it is clearly visible and seen face-on, "
@@ -475,7 +493,8 @@ class Onboarder:
                 continue
             points[name], seen[name] = fit.point, [0] + sees
             rep = {"method": "ray photo-consistency", "ncc": round(fit.ncc, 3),
-                   "depth_margin": round(fit.ncc - fit.rival_ncc, 3), "view_ncc": np.round(fit.per_view, 3).tolist()}
+                   "depth_margin": round(fit.ncc - fit.rival_ncc, 3), "peak_width_mm": round(1000 * fit.peak_width_m, 1),
+                   "view_ncc": np.round(fit.per_view, 3).tolist()}
             X = points[name]
             det = [(i, v.keypoints[name]) for i, v in obs]
             res = [float(np.linalg.norm(project(projection_matrix(self.K, visited[i].T_base_camera), X[None])[0]
@@ -483,11 +502,32 @@ class Onboarder:
             rep.update(views=seen[name], detected_in=[i for i, _ in det],
                        residual_px=round(float(np.sqrt(np.mean(np.square(res)))), 3) if res else None)
             report[name] = rep
+        refused = self.settle_uncertain(uncertain, points, seen, report, dropped, need)
         if len(points) < need:
             raise RobotError(f"only {len(points)} keypoints could be placed in 3D: "
                              + ("a pose needs 4" if need == 4 else f"registering a placement needs {need}"))
         skipped_idx = [i for i, v in enumerate(visited) if any(v is w for w in skipped)]
-        return Placement(list(names), visited, grays, points, seen, report, dropped, skipped_idx)
+        return Placement(list(names), visited, grays, points, seen, report, dropped, skipped_idx, refused=refused)
+
+    def settle_uncertain(self, uncertain: dict[str, str], points: dict, seen: dict, report: dict, dropped: list,
+                         need: int) -> dict[str, str]:
+        """Keypoints whose depth fit is wide and that no second click placed: refused (left out, reported) while
+        `need` keypoints remain, else kept with a warning and `depth_uncertain` in the report; returns the refused."""
+        refused = {}
+        keep = len(points) - len(uncertain) < need
+        for name, why in uncertain.items():
+            if keep:
+                self.log(f"warning: keypoint '{name}' kept with an uncertain depth: {why}, no second click placed it, "
+                         f"and the card needs {need} keypoints; it may be several mm off")
+                report[name]["depth_uncertain"] = why
+                continue
+            self.log(f"warning: keypoint '{name}' refused: {why}, and no second click placed it; left out of the "
+                     "card (click it again where another view shows it)")
+            del points[name], seen[name]
+            report.pop(name)
+            dropped.append(name)
+            refused[name] = why
+        return refused
 
     def assemble(self, placements: list[Placement]) -> dict:
         """The placements in the first one's base frame (each registered on the keypoints it shares with those
@@ -552,6 +592,7 @@ class Onboarder:
         return {"names": order, "keypoints_3d": kp3, "T_base_object": T_base_object, "views": final,
                 "support": support, "prototypes": protos, "report": report, "skipped_views": skipped,
                 "dropped": [n for n in dropped if n not in points],
+                "refused": {n: w for pl in placements for n, w in pl.refused.items() if n not in points},
                 "placements": [pl.registration for pl in placements],
                 "view_pose": np.linalg.inv(T_base_object) @ final[0].T_base_camera}
 
@@ -650,8 +691,69 @@ class Onboarder:
             self.log(f"keypoint '{name}': {why}; placed by a second click in view {i} (two rays, "
                      f"{t.rms_px:.2f} px)")
             return t.point, i, round(float(t.rms_px), 3)
+        aimed = self.aimed_poses(X0, T0, d0)
+        if aimed:
+            q_back = self.s.backend.joint_positions()
+            try:
+                return self._aimed_click(name, why, aimed, visited, uv0, T0)
+            finally:  # back where the survey left the arm, along the path checked on the way out
+                for q, _ in aimed[-2::-1]:
+                    self.s.backend.move_joints(q, 0.5, 1.0)
+                self.s.backend.move_joints(q_back, 0.5, 1.0)
         self.log(f"keypoint '{name}': no second click placed it ({len(cands)} view(s) at a good angle)")
         return None
+
+    def _aimed_click(self, name: str, why: str, aimed: list, visited: list[View], uv0: np.ndarray, T0: np.ndarray
+                     ) -> tuple[np.ndarray, int, float] | None:
+        """The second click asked in new views aimed at the keypoint (moving there in turn), as in second_click."""
+        for k, (q, T) in enumerate(aimed):
+            self.s.backend.move_joints(q, 0.5, 1.0)
+            rgb = self.s.backend.camera_frame()
+            T = self.s.backend.tcp_pose() @ self.s.T_tool0_camera
+            v = View(rgb, T, self.s.backend.joint_positions(), {}, "aimed", self._truth(rgb), visited[0].placement)
+            uv = self.s.second_click(name, v, len(visited) + k)
+            if uv is None:
+                continue
+            uv1 = self.undistort(np.asarray(uv, float).reshape(1, 2))[0]
+            try:
+                t = triangulate([self.K] * 2, [T0, T], np.array([uv0, uv1]), self.cfg.triangulate_px,
+                                self.cfg.min_angle_deg, name)
+            except TriangulationError as e:
+                self.log(f"{name}: the second click in a view aimed at it does not meet the first's ray ({e})")
+                continue
+            if len(t.inliers) < 2 or t.point[2] < self.s.table_z + self.cfg.min_keypoint_height_m:
+                continue
+            self.log(f"keypoint '{name}': {why}; placed by a second click in a new view aimed at it (two rays, "
+                     f"{t.rms_px:.2f} px)")
+            return t.point, len(visited) + k, round(float(t.rms_px), 3)
+        self.log(f"keypoint '{name}': no second click placed it, in {len(aimed)} new view(s) aimed at it either")
+        return None
+
+    def aimed_poses(self, X: np.ndarray, T0: np.ndarray, d0: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Up to `aimed_views` reachable camera poses (joints, T_base_camera) looking at X from the first view's
+        distance, their rays 40 deg from the first view's, above the table and reached clear of it."""
+        if self.cfg.aimed_views <= 0:
+            return []
+        r = float(np.linalg.norm(X - T0[:3, 3]))
+        back = -d0 / np.linalg.norm(d0)  # from X towards the first camera
+        a = np.cross(back, [0.0, 0.0, 1.0])
+        a = a / np.linalg.norm(a) if np.linalg.norm(a) > 1e-6 else np.array([1.0, 0.0, 0.0])
+        b = np.cross(back, a)
+        q_from = self.s.backend.joint_positions()
+        out, tilt = [], np.radians(40.0)
+        for phi in np.radians([0.0, 180.0, 90.0, -90.0, 45.0, -45.0, 135.0, -135.0]):
+            u = np.cos(tilt) * back + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
+            eye = X + r * u
+            if eye[2] < self.s.table_z + 0.15 or u[2] < np.sin(np.radians(self.cfg.min_elevation_deg)):
+                continue
+            T = look_at(eye, X)
+            res = self.ctrl.solve_ik(q_from, T, "camera", max_steps=800)
+            if res.converged and self.kin.within_limits(res.q) and self.clear_of_table(q_from, res.q):
+                out.append((res.q, T))
+                q_from = res.q
+                if len(out) >= self.cfg.aimed_views:
+                    break
+        return out
 
     def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
         """Why a keypoint's ray fit cannot place it (None when it can). The fit alone decides: a triangulation of
@@ -843,6 +945,7 @@ def report_dict(result: dict) -> dict:
     rep = {"keypoints": result["report"], "views": [{"index": i, "source": v.source, "keypoints": len(v.keypoints)}
                                                     for i, v in enumerate(result["views"])],
            "views_without_detections": result["skipped_views"], "dropped_keypoints": result["dropped"],
+           "refused_keypoints": result.get("refused", {}),
            "placements": result.get("placements", [])}
     for key in ("posability", "surface_grasps"):
         if key in result:
