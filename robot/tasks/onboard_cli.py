@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
                    "placements": result["placements"], "posability": pos.to_json(),
                    "surface_grasps": result["surface_grasps"],
                    "second_click": [n for n in result["names"] if result["report"][n]["method"] == "second click"],
-                   "dropped": result["dropped"]}
+                   "dropped": result["dropped"], "refused": result.get("refused", {})}
         if setup.truth_keypoints is not None:
             true = setup.truth_keypoints()
             from robot.tasks.sim_setup import object_model
