@@ -60,10 +60,10 @@ def test_place_pose_keeps_the_yaw_it_stood_at_unless_the_place_names_one():
 def test_an_area_takes_objects_side_by_side_in_a_grid():
     bin_ = Place("bin", np.array([0.0, -0.5, 0.0]), 0.0, (0.26, 0.32))
     spots = bin_.slots(np.array([0.226, 0.076, 0.2]))  # drills: one row along x, three along y
-    assert len(spots) == 3
-    assert np.allclose([s[1] for s in spots], [-0.106, 0.0, 0.106]) and np.allclose([s[0] for s in spots], 0.0)
-    turned = Place("bin", np.zeros(3), 90.0, (0.26, 0.32)).slots(np.array([0.226, 0.076, 0.2]))
-    assert np.allclose([s[0] for s in turned], [0.106, 0.0, -0.106], atol=1e-9)  # the grid turns with the place
+    assert len(spots) == 3  # nearest the robot's base first
+    assert np.allclose([s[1] for s in spots], [0.106, 0.0, -0.106]) and np.allclose([s[0] for s in spots], 0.0)
+    turned = Place("bin", np.array([0.5, 0.0, 0.0]), 90.0, (0.26, 0.32)).slots(np.array([0.226, 0.076, 0.2]))
+    assert np.allclose([s[0] for s in turned], [-0.106, 0.0, 0.106], atol=1e-9)  # the grid turns with the place
     assert len(Place("p", np.zeros(3)).slots(np.array([0.2, 0.1, 0.1]))) == 1
 
 
@@ -306,3 +306,38 @@ def test_a_survey_view_below_the_clearance_height_moves_back_along_its_axis():
     assert 0.0 < d @ T[:3, 2] <= SURVEY_BACK_M and np.linalg.norm(np.cross(d, T[:3, 2])) < 2e-3  # back on the axis
     high = look_at(np.array([0.40, 0.0, 0.55]), np.array([0.55, 0.0, 0.0]))
     assert np.allclose(run._reach_survey(high), run._reach(high))
+
+
+def test_a_spot_out_of_reach_is_passed_over_and_left_free(monkeypatch):
+    """PickRun._place_held puts each object at the first free spot the arm reaches with it as held: a place 1.4 m
+    out is passed over for the bin's spots, nearest the base first; with every reachable spot taken the object goes
+    back where it stood, with a one-line reason."""
+    from robot.motion.controller import Controller
+    from robot.motion.kinematics import URKinematics
+    from robot.tasks.pbvs import PBVSConfig, PBVSPicker
+    from robot.tasks.pick import PickRun
+
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = 0.12
+    kin = URKinematics(T_tool0_tcp=T_tcp)
+    ctrl = Controller(kin)
+    card = SimpleNamespace(size=np.array([0.226, 0.076, 0.2]))
+    picker = PBVSPicker(_jumping_arm(kin, ctrl, [np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]), ctrl, card,
+                        PBVSConfig(clear_z=0.28), log=lambda s: None)
+    G = np.diag([1.0, -1.0, -1.0, 1.0])
+    G[:3, 3] = [-0.035, 0.0, 0.217]  # the drill card's grasp: the TCP in the object frame
+    T_est = np.eye(4)
+    T_est[:3, 3] = [0.5, 0.0, 0.0]
+    picker.T_base_tcp_grasp = T_est @ G
+    run = object.__new__(PickRun)
+    run.s = SimpleNamespace(card=card)
+    run.log, run.phase, run._spots_used = (lambda s: None), (lambda *a: None), set()
+    run.place = Place("far", np.array([1.4, 0.0, 0.0]), 0.0,
+                      more=(Place("bin", np.array([0.0, -0.5, 0.0]), 0.0, (0.26, 0.22)),))
+    put = []
+    monkeypatch.setattr(Placer, "place", lambda self, T, T_tcp_object: put.append(T[:3, 3].copy())
+                        or SimpleNamespace(placed=True, reason=""))
+    first, second, third = (run._place_held(picker, T_est) for _ in range(3))
+    assert (first["place"], first["spot"], second["spot"]) == ("bin", 1, 2)
+    assert np.allclose(put[0], [0.0, -0.447, 0.0]) and np.allclose(put[1], [0.0, -0.553, 0.0])
+    assert not third["placed"] and "no free spot" in third["reason"] and np.allclose(put[2], [0.5, 0.0, 0.0])

@@ -318,6 +318,7 @@ class PickRun:
         self.place = place  # robot.tasks.place.Place: where each picked object is put (None: held up)
         self.order = order  # a clear-the-table run's order (robot.perception.select.ORDERS)
         self._place_T: np.ndarray | None = None
+        self._spots_used: set[int] = set()  # the place's spots objects were put at
         from anyokp.cli_io import log as stderr_log
 
         self.log = log or stderr_log
@@ -595,7 +596,7 @@ class PickRun:
             if not outcome.success:
                 summary["reason"] = outcome.reason
             elif self.place is not None:
-                summary["place"] = self._place_held(picker, outcome.T_base_object, 0)
+                summary["place"] = self._place_held(picker, outcome.T_base_object)
                 if not summary["place"]["placed"]:
                     summary["success"] = False
                     summary["reason"] = summary["place"]["reason"]
@@ -636,25 +637,35 @@ class PickRun:
             check_place(PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log), self.place,
                         self.s.card)
 
-    def _place_held(self, picker: PBVSPicker, T_est: np.ndarray, k: int) -> dict:
-        """Put the object just picked (estimated at T_est) at the k-th spot of the run's place; when the way there
-        fails, put it back where it stood. The place's JSON."""
+    def _place_held(self, picker: PBVSPicker, T_est: np.ndarray) -> dict:
+        """Put the object just picked (estimated at T_est) at the run's place's next free spot the arm reaches with it
+        as it is held (spots it does not reach are passed over, left free); when the way there fails, put it back
+        where it stood. The place's JSON."""
         from robot.tasks.place import Placer, yaw_of
 
         self.phase("place", self.place.name)
         spots = self.place.spots(self.s.card.size)
         T_tcp_object = np.linalg.inv(picker.T_base_tcp_grasp) @ T_est
         placer = Placer(picker, self.log)
-        if k >= len(spots):
+        free = [j for j in range(len(spots)) if j not in self._spots_used]
+        k = next((j for j in free if placer.can_place(spots[j][0].pose(yaw_of(T_est), spots[j][1]), T_tcp_object)),
+                 None)
+        if k is None:
             names = "+".join(p.name for p in (self.place,) + tuple(self.place.more))
-            reason = (f"the place '{names}' is full ({len(spots)} object(s) of this size): nothing more fits there")
+            reason = (f"the place '{names}' is full ({len(spots)} object(s) of this size): nothing more fits there"
+                      if not free else f"no free spot of the place '{names}' is in the arm's reach with the object "
+                                       "as it is held")
             self.log(f"{reason}; putting the object back where it stood")
             return {"placed": False, "place": names, "reason": reason,
                     "put_back": placer.place(T_est, T_tcp_object).placed}
+        if k != free[0]:
+            self.log(f"spot {free[0] + 1} of the place is out of reach with the object as it is held: spot {k + 1}")
         pl, slot = spots[k]
         T_obj = pl.pose(yaw_of(T_est), slot)
         res = placer.place(T_obj, T_tcp_object)
         self._place_T = T_obj
+        if res.placed:
+            self._spots_used.add(k)
         out = {"placed": res.placed, "place": pl.name, "spot": k, "pose_base": _pose_json(T_obj)}
         if not res.placed:
             out["reason"] = res.reason
@@ -736,7 +747,7 @@ class PickRun:
                 if not outcome.success:
                     rec["reason"] = outcome.reason
                 elif self.place is not None:
-                    rec["place"] = self._place_held(picker, T_est, placed)
+                    rec["place"] = self._place_held(picker, T_est)
                     if rec["place"]["placed"]:
                         placed += 1
                     else:

@@ -49,8 +49,8 @@ class Place:
 
     def slots(self, size: np.ndarray) -> list[np.ndarray]:
         """Base-frame offsets from `position` of the spots for successive objects of footprint size[:2]: with an
-        area, a grid (rows along the place's x, columns along its y) centred on the position, as many as fit; without
-        one, the position only."""
+        area, a grid (rows along the place's x, columns along its y) centred on the position, as many as fit, nearest
+        the robot's base first (the easiest reach); without one, the position only."""
         if self.area is None:
             return [np.zeros(3)]
         px, py = float(size[0]) + PLACE_GAP_M, float(size[1]) + PLACE_GAP_M
@@ -62,7 +62,7 @@ class Place:
             for c in range(cols):
                 local = np.array([(r - (rows - 1) / 2) * px, (c - (cols - 1) / 2) * py, 0.0])
                 out.append(R @ local)
-        return out
+        return sorted(out, key=lambda s: float(np.linalg.norm((self.position + s)[:2])))  # nearest the base first
 
     def pose(self, yaw_rad: float, slot: np.ndarray | None = None) -> np.ndarray:
         """The object's pose at rest there (upright), at `yaw_rad` unless the place names its own yaw."""
@@ -173,6 +173,15 @@ class Placer:
         res = self.p.ctrl.solve_ik(q0, T_tcp, "tcp", q_posture=self.p.canonical_q(T_tcp[:3, 3]), max_steps=400)
         return res.q if res.converged and self.p.arm_clear(res.q) else None
 
+    def can_place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> bool:
+        """Whether the arm reaches T_place_object with the object as it is held, at the place and at the carry
+        height over it (`place`'s own check, nothing moves)."""
+        T_goal = self.tcp_goal(T_place_object, T_tcp_object)
+        T_over = T_goal.copy()
+        T_over[2, 3] = max(self.carry_z(T_tcp_object), float(T_goal[2, 3]) + self.cfg.pregrasp_m)
+        q_over = self.reachable(T_over)
+        return q_over is not None and self.reachable(T_goal, q_over) is not None
+
     def place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> PlaceResult:
         """Carry the held object over T_place_object, lower it under the guard, release it, rise."""
         b, cfg = self.p.backend, self.cfg
@@ -180,8 +189,7 @@ class Placer:
         z_carry = max(self.carry_z(T_tcp_object), float(T_goal[2, 3]) + cfg.pregrasp_m)
         T_over = T_goal.copy()
         T_over[2, 3] = z_carry
-        q_over = self.reachable(T_over)
-        if q_over is None or self.reachable(T_goal, q_over) is None:
+        if not self.can_place(T_place_object, T_tcp_object):
             return PlaceResult(False, T_place_object, "the place is out of the arm's reach with the object as it is "
                                                       "held")
         T_now = self.kin.fk(b.joint_positions(), "tcp")
