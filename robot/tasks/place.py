@@ -189,7 +189,8 @@ class Placer:
         z_carry = max(self.carry_z(T_tcp_object), float(T_goal[2, 3]) + cfg.pregrasp_m)
         T_over = T_goal.copy()
         T_over[2, 3] = z_carry
-        if not self.can_place(T_place_object, T_tcp_object):
+        q_over = self.reachable(T_over)
+        if q_over is None or self.reachable(T_goal, q_over) is None:
             return PlaceResult(False, T_place_object, "the place is out of the arm's reach with the object as it is "
                                                       "held")
         T_now = self.kin.fk(b.joint_positions(), "tcp")
