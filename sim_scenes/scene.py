@@ -121,7 +121,8 @@ class SimPlace:
 
 #: The sim's places, beside the robot's base right and left as it looks at the workspace: a tray with 6 cm walls
 #: and a 10 cm high shelf, clear of where `_place` may stand objects (distractors up to 10 cm outside the workspace,
-#: plus half their diagonal) and within the UR5's reach with a held drill at its carry height.
+#: plus half their diagonal) and within the UR5's reach with a held drill at its carry height (the bin's nearer three
+#: of its four drill spots; it is 44 cm deep, two hammers side by side, its near wall where it stood before).
 PLACES = (SimPlace("bin", (-0.08, -0.59), (0.30, 0.44), 0.0, 0.06),
           SimPlace("shelf", (-0.08, 0.55), (0.30, 0.30), 0.10, 0.0))
 PLACE_WALL = 0.008  # wall thickness (m)

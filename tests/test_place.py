@@ -341,3 +341,15 @@ def test_a_spot_out_of_reach_is_passed_over_and_left_free(monkeypatch):
     assert (first["place"], first["spot"], second["spot"]) == ("bin", 1, 2)
     assert np.allclose(put[0], [0.0, -0.447, 0.0]) and np.allclose(put[1], [0.0, -0.553, 0.0])
     assert not third["placed"] and "no free spot" in third["reason"] and np.allclose(put[2], [0.5, 0.0, 0.0])
+
+
+def test_the_sim_bin_and_shelf_hold_three_hammers():
+    """The sim's bin (30 x 44 cm inside) takes two hammers (24.8 x 17.6 cm) side by side and the shelf one, so a
+    clear run of three hammers has a spot for each; the bin's drill spots come nearest the base first."""
+    from robot.tasks.sim_setup import SimWorld
+
+    places = SimWorld.places(SimpleNamespace(layout=SimpleNamespace(scale=1.0, table_z=0.0)))
+    hammers = parse_place("bin+shelf", places).spots(np.array([0.248, 0.176, 0.043]))
+    assert [pl.name for pl, _ in hammers] == ["bin", "bin", "shelf"]
+    drills = [np.linalg.norm((pl.position + s)[:2]) for pl, s in places["bin"].spots(np.array([0.226, 0.076, 0.217]))]
+    assert len(drills) == 4 and drills == sorted(drills)
