@@ -60,10 +60,10 @@ def test_place_pose_keeps_the_yaw_it_stood_at_unless_the_place_names_one():
 def test_an_area_takes_objects_side_by_side_in_a_grid():
     bin_ = Place("bin", np.array([0.0, -0.5, 0.0]), 0.0, (0.26, 0.32))
     spots = bin_.slots(np.array([0.226, 0.076, 0.2]))  # drills: one row along x, three along y
-    assert len(spots) == 3  # nearest the robot's base first
-    assert np.allclose([s[1] for s in spots], [0.106, 0.0, -0.106]) and np.allclose([s[0] for s in spots], 0.0)
-    turned = Place("bin", np.array([0.5, 0.0, 0.0]), 90.0, (0.26, 0.32)).slots(np.array([0.226, 0.076, 0.2]))
-    assert np.allclose([s[0] for s in turned], [-0.106, 0.0, 0.106], atol=1e-9)  # the grid turns with the place
+    assert len(spots) == 3
+    assert np.allclose([s[1] for s in spots], [-0.106, 0.0, 0.106]) and np.allclose([s[0] for s in spots], 0.0)
+    turned = Place("bin", np.zeros(3), 90.0, (0.26, 0.32)).slots(np.array([0.226, 0.076, 0.2]))
+    assert np.allclose([s[0] for s in turned], [0.106, 0.0, -0.106], atol=1e-9)  # the grid turns with the place
     assert len(Place("p", np.zeros(3)).slots(np.array([0.2, 0.1, 0.1]))) == 1
 
 
@@ -310,8 +310,8 @@ def test_a_survey_view_below_the_clearance_height_moves_back_along_its_axis():
 
 def test_a_spot_out_of_reach_is_passed_over_and_left_free(monkeypatch):
     """PickRun._place_held puts each object at the first free spot the arm reaches with it as held: a place 1.4 m
-    out is passed over for the bin's spots, nearest the base first; with every reachable spot taken the object goes
-    back where it stood, with a one-line reason."""
+    out is passed over for the bin's spots; with every reachable spot taken the object goes back where it stood,
+    with a one-line reason."""
     from robot.motion.controller import Controller
     from robot.motion.kinematics import URKinematics
     from robot.tasks.pbvs import PBVSConfig, PBVSPicker
@@ -339,17 +339,16 @@ def test_a_spot_out_of_reach_is_passed_over_and_left_free(monkeypatch):
                         or SimpleNamespace(placed=True, reason=""))
     first, second, third = (run._place_held(picker, T_est) for _ in range(3))
     assert (first["place"], first["spot"], second["spot"]) == ("bin", 1, 2)
-    assert np.allclose(put[0], [0.0, -0.447, 0.0]) and np.allclose(put[1], [0.0, -0.553, 0.0])
+    assert np.allclose(put[0], [0.0, -0.553, 0.0]) and np.allclose(put[1], [0.0, -0.447, 0.0])
     assert not third["placed"] and "no free spot" in third["reason"] and np.allclose(put[2], [0.5, 0.0, 0.0])
 
 
 def test_the_sim_bin_and_shelf_hold_three_hammers():
     """The sim's bin (30 x 44 cm inside) takes two hammers (24.8 x 17.6 cm) side by side and the shelf one, so a
-    clear run of three hammers has a spot for each; the bin's drill spots come nearest the base first."""
+    clear run of three hammers has a spot for each."""
     from robot.tasks.sim_setup import SimWorld
 
     places = SimWorld.places(SimpleNamespace(layout=SimpleNamespace(scale=1.0, table_z=0.0)))
     hammers = parse_place("bin+shelf", places).spots(np.array([0.248, 0.176, 0.043]))
     assert [pl.name for pl, _ in hammers] == ["bin", "bin", "shelf"]
-    drills = [np.linalg.norm((pl.position + s)[:2]) for pl, s in places["bin"].spots(np.array([0.226, 0.076, 0.217]))]
-    assert len(drills) == 4 and drills == sorted(drills)
+    assert len(places["bin"].spots(np.array([0.226, 0.076, 0.217]))) == 4  # four drills side by side

@@ -49,8 +49,8 @@ class Place:
 
     def slots(self, size: np.ndarray) -> list[np.ndarray]:
         """Base-frame offsets from `position` of the spots for successive objects of footprint size[:2]: with an
-        area, a grid (rows along the place's x, columns along its y) centred on the position, as many as fit, nearest
-        the robot's base first (the easiest reach); without one, the position only."""
+        area, a grid (rows along the place's x, columns along its y) centred on the position, as many as fit; without
+        one, the position only."""
         if self.area is None:
             return [np.zeros(3)]
         px, py = float(size[0]) + PLACE_GAP_M, float(size[1]) + PLACE_GAP_M
@@ -62,7 +62,7 @@ class Place:
             for c in range(cols):
                 local = np.array([(r - (rows - 1) / 2) * px, (c - (cols - 1) / 2) * py, 0.0])
                 out.append(R @ local)
-        return sorted(out, key=lambda s: float(np.linalg.norm((self.position + s)[:2])))  # nearest the base first
+        return out
 
     def pose(self, yaw_rad: float, slot: np.ndarray | None = None) -> np.ndarray:
         """The object's pose at rest there (upright), at `yaw_rad` unless the place names its own yaw."""
