@@ -55,8 +55,9 @@ def test_clear_three_drills_into_the_bin(okp):
             close()
     assert s["success"], s.get("reason")
     assert len(s["picks"]) == 3 and s["picked"] == 3 and s["ground_truth"]["left_on_table"] == 0
-    for k, p in enumerate(s["picks"]):
-        assert p["success"] and p["place"]["spot"] == k and p["place"]["ground_truth"]["ok"]
+    assert [p["place"]["spot"] for p in s["picks"]] == [1, 2, 3]  # spot 0, the bin's far corner, is out of reach
+    for p in s["picks"]:
+        assert p["success"] and p["place"]["ground_truth"]["ok"]
         assert p["ground_truth"]["pose_error_mm"] < 25 and p["robot_time_s"] > 0
         assert set(p["times_s"]) >= {"servo", "grasp", "lift", "place"}
     assert s["picks"][0]["with_survey_s"] > s["picks"][0]["robot_time_s"]
