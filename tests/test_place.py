@@ -306,3 +306,49 @@ def test_a_survey_view_below_the_clearance_height_moves_back_along_its_axis():
     assert 0.0 < d @ T[:3, 2] <= SURVEY_BACK_M and np.linalg.norm(np.cross(d, T[:3, 2])) < 2e-3  # back on the axis
     high = look_at(np.array([0.40, 0.0, 0.55]), np.array([0.55, 0.0, 0.0]))
     assert np.allclose(run._reach_survey(high), run._reach(high))
+
+
+def test_a_spot_out_of_reach_is_passed_over_and_left_free(monkeypatch):
+    """PickRun._place_held puts each object at the first free spot the arm reaches with it as held: a place 1.4 m
+    out is passed over for the bin's spots; with every reachable spot taken the object goes back where it stood,
+    with a one-line reason."""
+    from robot.motion.controller import Controller
+    from robot.motion.kinematics import URKinematics
+    from robot.tasks.pbvs import PBVSConfig, PBVSPicker
+    from robot.tasks.pick import PickRun
+
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = 0.12
+    kin = URKinematics(T_tool0_tcp=T_tcp)
+    ctrl = Controller(kin)
+    card = SimpleNamespace(size=np.array([0.226, 0.076, 0.2]))
+    picker = PBVSPicker(_jumping_arm(kin, ctrl, [np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]), ctrl, card,
+                        PBVSConfig(clear_z=0.28), log=lambda s: None)
+    G = np.diag([1.0, -1.0, -1.0, 1.0])
+    G[:3, 3] = [-0.035, 0.0, 0.217]  # the drill card's grasp: the TCP in the object frame
+    T_est = np.eye(4)
+    T_est[:3, 3] = [0.5, 0.0, 0.0]
+    picker.T_base_tcp_grasp = T_est @ G
+    run = object.__new__(PickRun)
+    run.s = SimpleNamespace(card=card)
+    run.log, run.phase, run._spots_used = (lambda s: None), (lambda *a: None), set()
+    run.place = Place("far", np.array([1.4, 0.0, 0.0]), 0.0,
+                      more=(Place("bin", np.array([0.0, -0.5, 0.0]), 0.0, (0.26, 0.22)),))
+    put = []
+    monkeypatch.setattr(Placer, "place", lambda self, T, T_tcp_object: put.append(T[:3, 3].copy())
+                        or SimpleNamespace(placed=True, reason=""))
+    first, second, third = (run._place_held(picker, T_est) for _ in range(3))
+    assert (first["place"], first["spot"], second["spot"]) == ("bin", 1, 2)
+    assert np.allclose(put[0], [0.0, -0.553, 0.0]) and np.allclose(put[1], [0.0, -0.447, 0.0])
+    assert not third["placed"] and "no free spot" in third["reason"] and np.allclose(put[2], [0.5, 0.0, 0.0])
+
+
+def test_the_sim_bin_and_shelf_hold_three_hammers():
+    """The sim's bin (30 x 44 cm inside) takes two hammers (24.8 x 17.6 cm) side by side and the shelf one, so a
+    clear run of three hammers has a spot for each."""
+    from robot.tasks.sim_setup import SimWorld
+
+    places = SimWorld.places(SimpleNamespace(layout=SimpleNamespace(scale=1.0, table_z=0.0)))
+    hammers = parse_place("bin+shelf", places).spots(np.array([0.248, 0.176, 0.043]))
+    assert [pl.name for pl, _ in hammers] == ["bin", "bin", "shelf"]
+    assert len(places["bin"].spots(np.array([0.226, 0.076, 0.217]))) == 4  # four drills side by side

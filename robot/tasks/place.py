@@ -173,6 +173,15 @@ class Placer:
         res = self.p.ctrl.solve_ik(q0, T_tcp, "tcp", q_posture=self.p.canonical_q(T_tcp[:3, 3]), max_steps=400)
         return res.q if res.converged and self.p.arm_clear(res.q) else None
 
+    def can_place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> bool:
+        """Whether the arm reaches T_place_object with the object as it is held, at the place and at the carry
+        height over it (`place`'s own check, nothing moves)."""
+        T_goal = self.tcp_goal(T_place_object, T_tcp_object)
+        T_over = T_goal.copy()
+        T_over[2, 3] = max(self.carry_z(T_tcp_object), float(T_goal[2, 3]) + self.cfg.pregrasp_m)
+        q_over = self.reachable(T_over)
+        return q_over is not None and self.reachable(T_goal, q_over) is not None
+
     def place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> PlaceResult:
         """Carry the held object over T_place_object, lower it under the guard, release it, rise."""
         b, cfg = self.p.backend, self.cfg
