@@ -676,17 +676,9 @@ class Onboarder:
             if lo <= ang <= hi and _in_image(uv, v.rgb)[0]:
                 cands.append((abs(ang - 40.0), i))
         for _, i in sorted(cands)[:self.cfg.second_click_views]:
-            uv = self.s.second_click(name, visited[i], i)
-            if uv is None:
-                continue
-            uv1 = self.undistort(np.asarray(uv, float).reshape(1, 2))[0]
-            try:
-                t = triangulate([self.K] * 2, [T0, visited[i].T_base_camera], np.array([uv0, uv1]),
-                                self.cfg.triangulate_px, self.cfg.min_angle_deg, name)
-            except TriangulationError as e:
-                self.log(f"{name}: the second click in view {i} does not meet the first's ray ({e})")
-                continue
-            if len(t.inliers) < 2 or t.point[2] < self.s.table_z + self.cfg.min_keypoint_height_m:
+            t = self._two_rays(name, uv0, T0, self.s.second_click(name, visited[i], i), visited[i].T_base_camera,
+                               f"in view {i}")
+            if t is None:
                 continue
             self.log(f"keypoint '{name}': {why}; placed by a second click in view {i} (two rays, "
                      f"{t.rms_px:.2f} px)")
@@ -703,6 +695,22 @@ class Onboarder:
         self.log(f"keypoint '{name}': no second click placed it ({len(cands)} view(s) at a good angle)")
         return None
 
+    def _two_rays(self, name: str, uv0: np.ndarray, T0: np.ndarray, uv, T: np.ndarray, where: str):
+        """The keypoint where the first click's ray (uv0 from T0) meets a second click's (uv from T, distorted
+        pixels; None: not clicked): the triangulation, or None where the rays do not meet or meet under the table."""
+        if uv is None:
+            return None
+        uv1 = self.undistort(np.asarray(uv, float).reshape(1, 2))[0]
+        try:
+            t = triangulate([self.K] * 2, [T0, T], np.array([uv0, uv1]), self.cfg.triangulate_px,
+                            self.cfg.min_angle_deg, name)
+        except TriangulationError as e:
+            self.log(f"{name}: the second click {where} does not meet the first's ray ({e})")
+            return None
+        if len(t.inliers) < 2 or t.point[2] < self.s.table_z + self.cfg.min_keypoint_height_m:
+            return None
+        return t
+
     def _aimed_click(self, name: str, why: str, aimed: list, visited: list[View], uv0: np.ndarray, T0: np.ndarray
                      ) -> tuple[np.ndarray, int, float] | None:
         """The second click asked in new views aimed at the keypoint (moving there in turn), as in second_click."""
@@ -711,17 +719,9 @@ class Onboarder:
             rgb = self.s.backend.camera_frame()
             T = self.s.backend.tcp_pose() @ self.s.T_tool0_camera
             v = View(rgb, T, self.s.backend.joint_positions(), {}, "aimed", self._truth(rgb), visited[0].placement)
-            uv = self.s.second_click(name, v, len(visited) + k)
-            if uv is None:
-                continue
-            uv1 = self.undistort(np.asarray(uv, float).reshape(1, 2))[0]
-            try:
-                t = triangulate([self.K] * 2, [T0, T], np.array([uv0, uv1]), self.cfg.triangulate_px,
-                                self.cfg.min_angle_deg, name)
-            except TriangulationError as e:
-                self.log(f"{name}: the second click in a view aimed at it does not meet the first's ray ({e})")
-                continue
-            if len(t.inliers) < 2 or t.point[2] < self.s.table_z + self.cfg.min_keypoint_height_m:
+            t = self._two_rays(name, uv0, T0, self.s.second_click(name, v, len(visited) + k), T,
+                               "in a view aimed at it")
+            if t is None:
                 continue
             self.log(f"keypoint '{name}': {why}; placed by a second click in a new view aimed at it (two rays, "
                      f"{t.rms_px:.2f} px)")
