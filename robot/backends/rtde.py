@@ -399,6 +399,11 @@ class RTDEBackend(RobotBackend):
             raise RobotFault(f"{what}: the robot's safety mode is '{SAFETY_MODES.get(mode, mode)}': clear it on the "
                              f"pendant, then rerun")
 
+    def _restore_tcp(self, what: str) -> None:
+        """A TCP set by a program ends with it: set it again for the control script that runs now."""
+        if not self.rtde_c.setTcp(pose_to_ur(self.config.T_tool0_tcp)):
+            raise RobotFault(f"{what}: the robot refused setTcp after the control script restarted")
+
     def _ready(self, what: str, moving: bool = False) -> None:
         """Connection (reconnect only when not moving), safety status, and a running control script."""
         if self.read_only:
@@ -419,9 +424,7 @@ class RTDEBackend(RobotBackend):
                                  f"{self.config.script_start_timeout_s:.0f} s: check Remote Control mode and popups "
                                  "on the pendant")
             self._script_stopped = False
-            # a TCP set by a program ends with it: set it again for the new one
-            if not self.rtde_c.setTcp(pose_to_ur(self.config.T_tool0_tcp)):
-                raise RobotFault(f"{what}: the robot refused setTcp after restarting the control script")
+            self._restore_tcp(what)
         elif moving and not self.rtde_c.isProgramRunning():
             # a protective or emergency stop also ends the script; the receive stream may show it a period later
             for _ in range(max(1, int(0.1 / self.config.poll_s))):
@@ -534,10 +537,8 @@ class RTDEBackend(RobotBackend):
         q_end = path[-1]
         self._watch_move("moveJ path", lambda: self.rtde_c.moveJ(rows, True),
                          lambda: float(np.abs(self.joint_positions() - q_end).max()), self.config.joint_tolerance)
-        # ur_rtde runs a path by stopping its control script and uploading it again with the path injected: the TCP
-        # set by the old program ended with it
-        if not self.rtde_c.setTcp(pose_to_ur(self.config.T_tool0_tcp)):
-            raise RobotFault("moveJ path: the robot refused setTcp after the path's control script started")
+        # ur_rtde runs a path by stopping its control script and uploading it again with the path injected
+        self._restore_tcp("moveJ path")
         self._check_fk()
 
     def _move_l(self, T_base_tool: np.ndarray, speed: float, accel: float, guarded: bool,

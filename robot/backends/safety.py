@@ -233,23 +233,10 @@ class SafeBackend(RobotBackend):
     def tcp_pose(self) -> np.ndarray:
         return self.inner.tcp_pose()
 
-    def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
-        """Joint move after the joint-limit (and, with fk, path-in-box) checks, speeds clamped."""
-        q = check_joints(q, self.limits)
-        speed = _clamp(speed, self.limits.max_joint_speed, "joint speed (rad/s)", self._warned)
-        accel = _clamp(accel, self.limits.max_joint_accel, "joint acceleration (rad/s^2)", self._warned)
-        if self.fk is not None:
-            check_joint_path(self.inner.joint_positions(), q, self.limits, self.fk, self.path_samples)
-        self._servo_q = None
-        self.inner.move_joints(q, speed, accel)
-
-    def move_joints_path(self, qs: list[np.ndarray], speed: float = 0.5, accel: float = 1.0,
-                         blend_m: float = 0.02) -> None:
-        """A chained joint move after move_joints' checks of every waypoint and of each leg between them (the blend
-        cuts a corner by at most blend_m, inside the legs' hull), speeds clamped; one motion, no stop at each."""
+    def _joints(self, qs: list[np.ndarray], speed: float, accel: float) -> tuple[list[np.ndarray], float, float]:
+        """The joint-limit check of every waypoint and, with fk, the box check along each joint-space leg from
+        here; the speeds clamped to the limits."""
         qs = [check_joints(q, self.limits) for q in qs]
-        if not qs:
-            return
         speed = _clamp(speed, self.limits.max_joint_speed, "joint speed (rad/s)", self._warned)
         accel = _clamp(accel, self.limits.max_joint_accel, "joint acceleration (rad/s^2)", self._warned)
         if self.fk is not None:
@@ -258,7 +245,20 @@ class SafeBackend(RobotBackend):
                 check_joint_path(prev, q, self.limits, self.fk, self.path_samples)
                 prev = q
         self._servo_q = None
-        self.inner.move_joints_path(qs, speed, accel, blend_m)
+        return qs, speed, accel
+
+    def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
+        """Joint move after the joint-limit (and, with fk, path-in-box) checks, speeds clamped (`_joints`)."""
+        (q,), speed, accel = self._joints([q], speed, accel)
+        self.inner.move_joints(q, speed, accel)
+
+    def move_joints_path(self, qs: list[np.ndarray], speed: float = 0.5, accel: float = 1.0,
+                         blend_m: float = 0.02) -> None:
+        """A chained joint move after move_joints' checks of every waypoint and of each leg between them (the blend
+        cuts a corner by at most blend_m, inside the legs' hull), speeds clamped; one motion, no stop at each."""
+        if len(qs):
+            qs, speed, accel = self._joints(list(qs), speed, accel)
+            self.inner.move_joints_path(qs, speed, accel, blend_m)
 
     def _line(self, T_base_tool: np.ndarray, speed: float, accel: float) -> tuple[float, float]:
         """The box check of a straight line's target (the box is convex, so the line stays inside) and its speeds

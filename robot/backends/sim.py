@@ -115,24 +115,27 @@ class SimBackend(RobotBackend):
         if np.abs(self.joint_positions() - q_end).max() <= self.settle_tol and not self.scene.arm_touches():
             self.scene.set_arm_qpos(q_end)
 
-    def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
-        """Trapezoidal joint move streamed to the actuators, then settle at the target."""
-        q = np.asarray(q, float).ravel()
-        self._check_limits(q)
-        speed = min(speed, float(self.kin.velocity_limit.min()))
-        self._run(joint_move(self.joint_positions(), q, speed, accel))
-
-    def move_joints_path(self, qs: list[np.ndarray], speed: float = 0.5, accel: float = 1.0,
-                         blend_m: float = 0.02) -> None:
-        """The waypoints as one streamed joint path (robot.motion.trajectory.joint_path: one trapezoidal profile,
-        no stop between them), then settle at the last. The sim follows the polyline itself (blend_m unused)."""
+    def _joint_path(self, qs: list[np.ndarray], speed: float, accel: float, chained: bool = True) -> JointTrajectory:
+        """The joint move from here through the waypoints (robot.motion.trajectory.joint_path: one trapezoidal
+        profile, no stop between them; chained=False: joint_move to the one target), speed capped at the slowest
+        joint's limit; RobotError for a waypoint outside the joint limits. Shared with the virtual UR's arm."""
         qs = [np.asarray(q, float).ravel() for q in qs]
         for q in qs:
             self._check_limits(q)
-        if not qs:
-            return
-        speed = min(speed, float(self.kin.velocity_limit.min()))
-        self._run(joint_path(self.joint_positions(), qs, speed, accel))
+        speed = min(float(speed), float(self.kin.velocity_limit.min()))
+        q0 = self.joint_positions()
+        return joint_path(q0, qs, speed, float(accel)) if chained else joint_move(q0, qs[0], speed, float(accel))
+
+    def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
+        """Trapezoidal joint move streamed to the actuators, then settle at the target."""
+        self._run(self._joint_path([q], speed, accel, chained=False))
+
+    def move_joints_path(self, qs: list[np.ndarray], speed: float = 0.5, accel: float = 1.0,
+                         blend_m: float = 0.02) -> None:
+        """The waypoints as one streamed joint path (`_joint_path`), then settle at the last. The sim follows the
+        polyline itself (blend_m unused)."""
+        if len(qs):
+            self._run(self._joint_path(list(qs), speed, accel))
 
     def _linear(self, T_base_tool: np.ndarray, speed: float, accel: float) -> JointTrajectory:
         """The straight tool0 line by IK of interpolated poses (1 cm apart), timed to the speed and joint limits."""

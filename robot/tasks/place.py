@@ -173,26 +173,31 @@ class Placer:
         res = self.p.ctrl.solve_ik(q0, T_tcp, "tcp", q_posture=self.p.canonical_q(T_tcp[:3, 3]), max_steps=400)
         return res.q if res.converged and self.p.arm_clear(res.q) else None
 
-    def can_place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> bool:
-        """Whether the arm reaches T_place_object with the object as it is held, at the place and at the carry
-        height over it (`place`'s own check, nothing moves)."""
+    def _reach(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray):
+        """(T_goal, T_over, q_over): the TCP at the place and at the carry height over it, and the joints over it;
+        None where the arm reaches either not with the object as it is held (nothing moves)."""
         T_goal = self.tcp_goal(T_place_object, T_tcp_object)
         T_over = T_goal.copy()
         T_over[2, 3] = max(self.carry_z(T_tcp_object), float(T_goal[2, 3]) + self.cfg.pregrasp_m)
         q_over = self.reachable(T_over)
-        return q_over is not None and self.reachable(T_goal, q_over) is not None
+        if q_over is None or self.reachable(T_goal, q_over) is None:
+            return None
+        return T_goal, T_over, q_over
+
+    def can_place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> bool:
+        """Whether the arm reaches T_place_object with the object as it is held, at the place and at the carry
+        height over it (`place`'s own check, nothing moves)."""
+        return self._reach(T_place_object, T_tcp_object) is not None
 
     def place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> PlaceResult:
         """Carry the held object over T_place_object, lower it under the guard, release it, rise."""
         b, cfg = self.p.backend, self.cfg
-        T_goal = self.tcp_goal(T_place_object, T_tcp_object)
-        z_carry = max(self.carry_z(T_tcp_object), float(T_goal[2, 3]) + cfg.pregrasp_m)
-        T_over = T_goal.copy()
-        T_over[2, 3] = z_carry
-        q_over = self.reachable(T_over)
-        if q_over is None or self.reachable(T_goal, q_over) is None:
+        reach = self._reach(T_place_object, T_tcp_object)
+        if reach is None:
             return PlaceResult(False, T_place_object, "the place is out of the arm's reach with the object as it is "
                                                       "held")
+        T_goal, T_over, q_over = reach
+        z_carry = float(T_over[2, 3])
         T_now = self.kin.fk(b.joint_positions(), "tcp")
         if T_now[2, 3] < z_carry - 1e-3:  # straight up first: the held object hangs below the tool
             T_up = T_now.copy()

@@ -104,42 +104,36 @@ class Program:
             self.stop_program()
             return False
 
+    def _move(self, kind: str, start: Callable[[], None], asynchronous: int) -> None:
+        """A motion command as the script runs one: told to on_move, nothing while the arm may not move, a running
+        async move stopped first, then started; async=1 reports through the progress word, else done on settling."""
+        if self.on_move is not None:
+            self.on_move(kind)
+        if not self.state.movable():
+            return
+        if self.async_running:  # stop_async_move
+            self.async_running = False
+            self._progress(-1)
+        start()
+        if asynchronous == 1:
+            self.async_running = True
+            self._progress(0)
+        else:
+            self.pending_done = True
+
     def _do(self, name: str | None, cmd: int) -> bool:
         a = self.arm
         if name in ("movej", "movel"):
             target, speed, accel, asynchronous = self._args(name)
-            if self.on_move is not None:
-                self.on_move(name)
-            if not self.state.movable():
-                return True
-            if self.async_running:  # stop_async_move
-                self.async_running = False
-                self._progress(-1)
-            (a.movej if name == "movej" else a.movel)(target, speed, accel)
-            if asynchronous == 1:
-                self.async_running = True
-                self._progress(0)
-            else:
-                self.pending_done = True
+            self._move(name, lambda: (a.movej if name == "movej" else a.movel)(target, speed, accel), asynchronous)
         elif name == "move_path":
             asynchronous = self._args(name)[0]
             moves = self.script.move_path
             if not moves or any(m.kind != "movej" for m in moves):
                 raise ValueError("move_path: the injected path is empty or holds movel moves (only movej paths are "
                                  "carried out)")
-            if self.on_move is not None:
-                self.on_move("movej")
-            if not self.state.movable():
-                return True
-            if self.async_running:
-                self.async_running = False
-                self._progress(-1)
-            a.movej_path([m.target for m in moves], min(m.v for m in moves), min(m.a for m in moves))
-            if asynchronous == 1:
-                self.async_running = True
-                self._progress(0)
-            else:
-                self.pending_done = True
+            self._move("movej", lambda: a.movej_path([m.target for m in moves], min(m.v for m in moves),
+                                                     min(m.a for m in moves)), asynchronous)
         elif name == "servoj":
             q = self._args(name)[0]
             if self.state.movable():

@@ -14,7 +14,7 @@ import numpy as np
 
 from robot.backends.rtde import pose_to_ur, ur_to_pose
 from robot.errors import RobotError
-from robot.motion.trajectory import JointTrajectory, guard_lag_m, joint_move, joint_path
+from robot.motion.trajectory import JointTrajectory, guard_lag_m
 from .state import ControllerState
 
 CONTACT_LAG_M = 0.006  # robot.pbvs.PBVSConfig.stop_lag_m: what the sim backend's guarded descent stops on (at up to
@@ -74,21 +74,12 @@ class SimArm:
     # -- commands ------------------------------------------------------------------------------------------------
     def movej(self, q, speed: float, accel: float) -> None:
         """Start a joint move (the sim backend's trapezoid, speed capped at the slowest joint's limit)."""
-        q = np.asarray(q, float).ravel()
-        if not self.b.kin.within_limits(q):
-            raise RobotError(f"movej target {np.round(q, 3).tolist()} is outside the joint limits")
-        speed = min(float(speed), float(self.b.kin.velocity_limit.min()))
-        self._start("movej", joint_move(self.b.joint_positions(), q, speed, float(accel)))
+        self._start("movej", self.b._joint_path([q], speed, accel, chained=False))
 
     def movej_path(self, qs: list, speed: float, accel: float) -> None:
         """Start a joint move through the waypoints without a stop at them (ur_rtde's moveJ(path)): the sim
-        backend's move_joints_path profile (robot.motion.trajectory.joint_path)."""
-        qs = [np.asarray(q, float).ravel() for q in qs]
-        for q in qs:
-            if not self.b.kin.within_limits(q):
-                raise RobotError(f"movej path waypoint {np.round(q, 3).tolist()} is outside the joint limits")
-        speed = min(float(speed), float(self.b.kin.velocity_limit.min()))
-        self._start("movej", joint_path(self.b.joint_positions(), qs, speed, float(accel)))
+        backend's move_joints_path profile."""
+        self._start("movej", self.b._joint_path(qs, speed, accel))
 
     def movel(self, pose, speed: float, accel: float) -> None:
         """Start a straight move of the TCP to `pose` ([x, y, z, rx, ry, rz], base frame)."""
