@@ -130,6 +130,17 @@ def test_dashboard_replies():
         assert srv.answer("robotmode") == "Robotmode: IDLE"
         srv.answer("brake release")
         assert srv.answer("robotmode") == "Robotmode: RUNNING"
+        # no control loop runs here: what a reply says is already in the RTDE stream's snapshot
+        state.safety_mode = 7
+        state.refresh()
+        state.safety_mode = 1
+        assert state.snapshot(0.0)["safety_status_bits"] & 1 << 7
+        srv.answer("power off")
+        snap = state.snapshot(0.0)
+        assert snap["robot_mode"] == 3 and snap["safety_mode"] == 1 and not snap["safety_status_bits"] & 1 << 7
+        srv.answer("power on")
+        srv.answer("brake release")
+        assert state.snapshot(0.0)["robot_mode"] == 7
         import socket
 
         with socket.create_connection(("127.0.0.1", srv.listener.port), timeout=5) as s:

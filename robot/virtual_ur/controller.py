@@ -223,6 +223,7 @@ class VirtualController:
             with s.lock:
                 if s.safety_mode == SAFETY_ESTOP:
                     s.safety_mode = SAFETY_NORMAL
+                s.refresh()
             return {"ok": True}
         if cmd == "drop-sockets":
             return {"ok": True, "dropped": self._drop()}

@@ -48,7 +48,14 @@ class DashboardServer:
                 return
 
     def answer(self, cmd: str) -> str:
-        """The reply line to one command."""
+        """The reply line to one command. What it changed is in the RTDE stream before the reply goes out, as on a
+        controller (the stream would otherwise wait for the control loop's next period, late when a render stalls
+        it)."""
+        reply = self._answer(cmd)
+        self.state.refresh()
+        return reply
+
+    def _answer(self, cmd: str) -> str:
         s = self.state
         low = cmd.lower()
         with s.lock:

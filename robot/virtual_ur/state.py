@@ -113,8 +113,10 @@ class ControllerState:
         return v
 
     def refresh(self) -> None:
-        """Take a snapshot of every output (the control loop calls this once a period; RTDE streams from it)."""
-        self._snapshot = self.output_values(self.t0)
+        """Take a snapshot of every output (the control loop calls this once a period, and whatever changes the state
+        between periods; RTDE streams from it). Under the lock, so an older snapshot never replaces a newer one."""
+        with self.lock:
+            self._snapshot = self.output_values(self.t0)
 
     def snapshot(self, now: float) -> dict[str, object]:
         """The latest snapshot with the timestamp of `now` (taken fresh when none exists yet)."""
