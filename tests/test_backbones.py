@@ -2,6 +2,7 @@
 import json
 import time
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -46,6 +47,20 @@ def packaged_effnet(n: int = 0) -> dict:
 
 class NotATensor:
     pass
+
+
+@contextmanager
+def first_block_only(*backbones):
+    """Run the ViTs' forward passes through their first block only: the token grid, the map's geometry and the
+    weights' path into it are the same, at a twelfth of the CPU time (64x64 tokens cost ~5 s a block here)."""
+    full = [b._model.blocks for b in backbones]
+    for b in backbones:
+        b._model.blocks = b._model.blocks[:1]
+    try:
+        yield
+    finally:
+        for b, blocks in zip(backbones, full):
+            b._model.blocks = blocks
 
 
 # ------------------------------------------------------------------ registry, offline behaviour
@@ -275,13 +290,15 @@ def test_bad_weight_files_give_one_line_errors(tmp_path):
 def test_dino_vits8_checkpoint_round_trip_gives_identical_features(tmp_path, empty_caches, monkeypatch):
     rnd = get_backbone("dino_vits8", device="cpu", weights="random")
     x = torch.rand(1, 3, 260, 260, generator=torch.Generator().manual_seed(1))
-    z = rnd.extract(x)
-    assert z.shape == (1, 384, 64, 64) and z.dtype == torch.float32 and torch.isfinite(z).all()
     st = save_safetensors(rnd._model, tmp_path / "s8.safetensors")
     pth = tmp_path / "s8.pth"
     torch.save(rnd._model.state_dict(), pth)
     from_st = get_backbone("dino_vits8", device="cpu", weights=st)
-    assert torch.equal(from_st.extract(x), z)
+    assert state_equal(from_st._model, rnd._model)
+    with first_block_only(rnd, from_st):
+        z = rnd.extract(x)
+        assert z.shape == (1, 384, 64, 64) and z.dtype == torch.float32 and torch.isfinite(z).all()
+        assert torch.equal(from_st.extract(x), z)
     from_pth = get_backbone("dino_vits8", device="cpu", weights=pth)
     monkeypatch.setenv("ANYOKP_WEIGHTS_DINO_VITS8", str(pth))
     from_env = get_backbone("dino_vits8", device="cpu")
@@ -295,7 +312,8 @@ def test_dino_vits8_checkpoint_round_trip_gives_identical_features(tmp_path, emp
 def test_dino_vitb8_geometry_and_env_loading(tmp_path, empty_caches, monkeypatch):
     rnd = get_backbone("dino_vitb8", device="cpu", weights="random")
     assert rnd.input_size == 260 and rnd.objectness_default
-    z = rnd.extract(torch.rand(1, 3, 260, 260))
+    with first_block_only(rnd):
+        z = rnd.extract(torch.rand(1, 3, 260, 260))
     assert z.shape == (1, 768, 64, 64) and torch.isfinite(z).all()
     path = save_safetensors(rnd._model, tmp_path / "b8.safetensors")
     monkeypatch.setenv("ANYOKP_DINO_WEIGHTS", str(path))
@@ -310,5 +328,6 @@ def test_dino_vitb8_geometry_and_env_loading(tmp_path, empty_caches, monkeypatch
 def test_other_vits_give_a_64x64_map(name, size, dim, objectness):
     b = get_backbone(name, device="cpu", weights="random")
     assert (b.input_size, b.feature_dim, b.objectness_default) == (size, dim, objectness)
-    z = b.extract(torch.rand(1, 3, size, size))
+    with first_block_only(b):
+        z = b.extract(torch.rand(1, 3, size, size))
     assert z.shape == (1, dim, 64, 64) and torch.isfinite(z).all()
