@@ -316,8 +316,9 @@ class AnyOKP:
                 "box": torch.tensor(box, dtype=torch.long, device=self.device)}
 
     # -- detection ----------------------------------------------------------------------------------------
-    def detect(self, query_rgb: np.ndarray, protos: Prototypes) -> Detection:
-        """Candidates by best-prototype pairs + NMS, then edge-based grouping into instances (query pixels)."""
+    def detect(self, query_rgb: np.ndarray, protos: Prototypes, prior_views: Sequence[int] | None = None) -> Detection:
+        """Candidates by best-prototype pairs + NMS, then edge-based grouping into instances (query pixels).
+        `prior_views` (e.g. the views that held a track's keypoints): searched instead of ranking, at most `views`."""
         self.check_compatible(protos)
         t0 = time.perf_counter()
         rgb = to_rgb_uint8(query_rgb, "query image")
@@ -331,7 +332,8 @@ class AnyOKP:
         with torch.inference_mode():
             keep = None
             if self.views is not None and protos.n_views > self.views:
-                keep = select_views(z, o, protos, self.views, self.nms_radius)
+                keep = (sorted(int(v) for v in prior_views[:self.views]) if prior_views is not None and len(prior_views)
+                        else select_views(z, o, protos, self.views, self.nms_radius))
             t1s = _sync_time(self.device)
             timings["select"] = t1s - t1
             if self.fast:

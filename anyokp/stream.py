@@ -478,6 +478,12 @@ def _loop(source, detector, protos, json_out, video_out, server, period, status_
     from . import viz
 
     tracker = None
+    # tracked and selecting views: the views that held the last frame's keypoints are searched (anyokp.view_select)
+    prior = None
+    if track is not None and getattr(detector, "views", None) is not None:
+        from .view_select import TrackPrior
+
+        prior = TrackPrior()
 
     t_start = next_start = time.perf_counter()
     next_status = t_start + status_every if status_every > 0 else float("inf")
@@ -492,7 +498,8 @@ def _loop(source, detector, protos, json_out, video_out, server, period, status_
         if frame is None:
             break
         t0 = time.perf_counter()
-        det = detector.detect(frame.rgb, protos)
+        views = prior.next() if prior is not None else None
+        det = detector.detect(frame.rgb, protos) if views is None else detector.detect(frame.rgb, protos, prior_views=views)
         t1 = time.perf_counter()
         latency = (t1 - frame.grabbed) * 1000.0
         summ.processed += 1
@@ -504,6 +511,8 @@ def _loop(source, detector, protos, json_out, video_out, server, period, status_
 
                 tracker = Tracker(len(det.names), track)
             tracked = tracker.update(det)
+            if prior is not None:
+                prior.update(det)
             track_ms = (time.perf_counter() - t1) * 1000.0
         rec = frame_record(frame, det, latency, (t1 - t0) * 1000.0, source.dropped, tracked, track_ms)
         if json_out is not None:

@@ -21,12 +21,15 @@ from .prototypes import binned_vectors
 DEFAULT_VIEWS = 8
 #: Response peaks kept per keypoint identity (instances in a frame, plus look-alikes).
 PEAKS_PER_KEYPOINT = 4
-#: Views each peak votes for (its best; on the tuning seed a second vote lowered the recall at 8 views).
-VOTES_PER_PEAK = 1
 #: A peak votes only when its response is within this of its identity's strongest one (weak peaks are background).
 PEAK_MARGIN = 0.25
 #: Channels kept per binned part for the first step (a PCA of the prototypes' features): 17 x 16 instead of 17 x D (8 to 32 ranked alike on the tuning seed).
 RANK_DIM = 16
+#: Views searched beyond the top k: each keypoint identity's best-voted view not among them (on the tuning seed 8 + at
+#: most 4 searched 8.4 views a frame on average and lifted R_KP 0.920 -> 0.923, R_INS same; 12 by votes alone: 0.921).
+IDENTITY_EXTRA = 4
+#: A tracked stream searches the views that held the previous frame's keypoints and ranks afresh every this many frames.
+RERANK_EVERY = 5
 
 
 class ViewIndex:
@@ -61,12 +64,14 @@ def view_index(protos) -> ViewIndex:
     return idx
 
 
-def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3) -> np.ndarray:
-    """(V,) float vote of each support view for this frame's features z (D, G, G): the summed exact similarities of
-    the keypoint peaks whose best prototype lies in it."""
+def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The keypoint peaks of this frame's features z (D, G, G) and their votes: (identity (P,), best view (P,),
+    exact similarity to that view's best prototype of the identity (P,)), strongest peak of each identity first."""
     idx = view_index(protos)
     V, K = idx.n_views, idx.n_kp
     D, G, _ = z.shape
+    empty = (np.zeros(0, int), np.zeros(0, int), np.zeros(0))
     fg = None if objectness is None else (objectness.reshape(-1) > 0)
     if fg is not None and int(fg.sum()) >= 16:
         cells = torch.nonzero(fg).flatten()
@@ -82,9 +87,8 @@ def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     pooled = F.max_pool2d(full.view(K, 1, G, G), 2 * nms_radius + 1, stride=1, padding=nms_radius).view(K, -1)
     peak = (full == pooled) & (full > -1.5) & (full >= full.amax(dim=1, keepdim=True) - PEAK_MARGIN)
     kk, pp = torch.nonzero(peak, as_tuple=True)
-    votes = torch.zeros(V, dtype=torch.float64)
     if not len(kk):
-        return votes.numpy()
+        return empty
     val = full[kk, pp]
     order = torch.argsort(kk.double() * 4.0 - val.double())  # by identity, strongest first
     kk, pp = kk[order], pp[order]
@@ -98,19 +102,64 @@ def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     sim = ((qb @ allp.T) * idx.inv_norms).view(len(kk), V, K, idx.n_proto)
     sim = sim.masked_fill((idx.inv_norms == 0).view(1, V, K, idx.n_proto), -2.0).amax(dim=3)
     sim = sim[torch.arange(len(kk), device=kk.device), :, kk]  # (P, V): each peak against its own identity's prototypes
-    tv, ti = sim.topk(min(VOTES_PER_PEAK, V), dim=1)
-    votes.index_add_(0, ti.reshape(-1).cpu(), tv.reshape(-1).double().clamp_min(0).cpu())
-    return votes.numpy()
+    tv, ti = sim.max(dim=1)
+    return kk.cpu().numpy(), ti.cpu().numpy(), tv.double().clamp_min(0).cpu().numpy()
 
 
-def select_views(z: torch.Tensor, objectness: torch.Tensor | None, protos, k: int, nms_radius: int = 3) -> list[int]:
-    """The k support views to search densely for this frame, in ascending index (all of them when k >= V)."""
+def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3) -> np.ndarray:
+    """(V,) float vote of each support view for this frame's features z (D, G, G): the summed exact similarities of
+    the keypoint peaks whose best prototype lies in it."""
+    _, view, sim = peak_votes(z, objectness, protos, nms_radius)
+    return np.bincount(view, weights=sim, minlength=protos.n_views).astype(np.float64)
+
+
+def select_views(z: torch.Tensor, objectness: torch.Tensor | None, protos, k: int, nms_radius: int = 3,
+                 extra: int | None = None) -> list[int]:
+    """The support views to search densely for this frame, in ascending index (all of them when k >= V): the k most
+    voted views, then each keypoint identity's best-voted view not among them (strongest identity first, at most
+    `extra`, default IDENTITY_EXTRA, more), so identities best matched in different views are all searched."""
     V = protos.n_views
     if k >= V:
         return list(range(V))
-    votes = view_votes(z, objectness, protos, nms_radius)
-    order = np.lexsort((np.arange(V), -votes))  # most votes first, ties by index
-    return sorted(int(v) for v in order[:k])
+    ident, view, sim = peak_votes(z, objectness, protos, nms_radius)
+    votes = np.bincount(view, weights=sim, minlength=V)
+    chosen = [int(v) for v in np.lexsort((np.arange(V), -votes))[:k]]
+    per_id = np.zeros((protos.n_kp, V))
+    np.add.at(per_id, (ident, view), sim)
+    strength = per_id.max(axis=1)
+    firsts = [int(np.argmax(per_id[i])) for i in np.argsort(-strength, kind="stable") if strength[i] > 0]
+    extra = [v for v in dict.fromkeys(firsts) if v not in chosen][:IDENTITY_EXTRA if extra is None else extra]
+    return sorted(chosen + extra)
+
+
+def held_views(det) -> list[int]:
+    """The support views whose prototypes gave a Detection's grouped keypoints, those holding the most first."""
+    if det.candidate_views is None or not len(det.candidates) or not det.instances:
+        return []
+    held = np.array([(k, u, v) for inst in det.instances for k, (u, v) in inst.keypoints.items()])
+    same = (held[:, None, :] == det.candidates[None, :, :3]).all(axis=2)  # (N, M): exact, both from one array
+    rows = same.any(axis=1)
+    views = np.asarray(det.candidate_views)[same.argmax(axis=1)[rows]]
+    count = np.bincount(views, minlength=1)
+    return [int(v) for v in np.lexsort((np.arange(len(count)), -count)) if count[v] > 0]
+
+
+class TrackPrior:
+    """The views a tracked stream searches next (`AnyOKP.detect(prior_views=...)`): those that held the previous
+    frame's grouped keypoints; None (rank afresh) every RERANK_EVERY frames and whenever none were grouped."""
+
+    def __init__(self, every: int | None = None) -> None:
+        self.every = max(1, int(RERANK_EVERY if every is None else every))
+        self.frames, self.views = 0, []
+
+    def next(self) -> list[int] | None:
+        """The prior views for the next frame, or None to rank them afresh."""
+        return None if self.frames % self.every == 0 or not self.views else list(self.views)
+
+    def update(self, det) -> None:
+        """Take the views of this frame's detection."""
+        self.frames += 1
+        self.views = held_views(det)
 
 
 def parse_views(text: str | int | None) -> int | None:

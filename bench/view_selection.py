@@ -2,20 +2,23 @@
 
 python bench/view_selection.py --onboarded DIR [--data DIR | --seed S] [--frames N] [--objects a,b] [--sets 1,8,64,all]
                                [--k 8] [--recall-k 1,2,4,8,16,32] [--tau-ins 0.55] [--json-out FILE] [--no-full]
-python bench/view_selection.py --stream OBJECT [--data DIR | --seed S] [--frames N] [--stream-views all,8,4]
+python bench/view_selection.py --stream OBJECT [--data DIR | --seed S] [--frames N] [--stream-views all,8/rank,8,4]
 
 DIR holds robot.onboard folders per object (bench/onboarding.py --out DIR). For each set size n (1, 8, 64 or all
 of a card's support views; n views evenly spaced over the card's, view 0 first) every frame is detected with the
 full search over those views (`views="all"`) and with the k views anyokp.view_select ranks first (`views=k`). The
 backbone runs once per frame; each row's ms is its detect() time plus that frame's backbone + objectness time
 (the medians over all frames). The ranking recall is how often the full search's best view of a grouped keypoint
-(the candidates kept in instances) is among the top k ranked views. Merged instances (an output instance whose
+(the candidates kept in instances) is among the top k ranked views ("selected": among the views searched with k,
+the top k and each identity's own). Merged instances (an output instance whose
 keypoints are true positives of two GT instances) are counted per row.
 
 --stream OBJECT: `anyokp stream --track` (anyokp.stream.run_stream) on a 640x480 MP4 of the dataset's OBJECT
 sequence with the sim pick's own prototypes (robot.tasks.sim_setup.learn_cached: the support and side views, each
-turned by SURVEY_ROTATIONS), every frame processed in order, each of --stream-views (`--views all`, 8, 4),
-alternated 3 times in one run: fps (frames processed / wall time) and latency (grab to detection) median and p95.
+turned by SURVEY_ROTATIONS), every frame processed in order, each of --stream-views (`--views all`, k = 8 ranked on
+every frame without the track's prior views "8/rank", 8 and 4 with it), alternated 3 times in one run: fps (frames
+processed / wall time), latency (grab to detection) median and p95, the views searched per frame, the four
+metrics of the frames' detections against the dataset's truth and the merged instances.
 """
 from __future__ import annotations
 
@@ -41,7 +44,7 @@ from anyokp.errors import AnyOKPError  # noqa: E402
 from anyokp.fileio import atomic_write_json  # noqa: E402
 from anyokp.imageio import load_rgb  # noqa: E402
 from anyokp.metrics import SCORES, image_metrics, mean_metrics  # noqa: E402
-from anyokp.view_select import DEFAULT_VIEWS, view_votes  # noqa: E402
+from anyokp.view_select import DEFAULT_VIEWS, select_views, view_votes  # noqa: E402
 from bench.sim_accuracy import REPORTED_SEED, cached_dataset, onboarded_prototypes, remap_gt  # noqa: E402
 
 
@@ -104,7 +107,8 @@ def run(args) -> dict:
     memo = FeatureMemo(okp)
     modes = (["full"] if not args.no_full else []) + ["selected"]
     rows: dict = {}
-    recall = {k: [0, 0] for k in recall_k}
+    recall: dict = {k: [0, 0] for k in recall_k}
+    recall["selected"] = [0, 0]  # in the set select_views searches (the top k and the identities' own views)
     for name in objects:
         cat = ds.categories[name]
         protos, kept = onboarded_prototypes(okp, Path(args.onboarded), cat)
@@ -112,7 +116,8 @@ def run(args) -> dict:
             sub = protos.select_views(subset(protos.n_views, n))
             label = "all" if n is None else str(n)
             for mode in modes:
-                rows.setdefault((label, mode), {"per_cat": {}, "ms": [], "merged": 0, "instances": 0})
+                rows.setdefault((label, mode), {"per_cat": {}, "ms": [], "merged": 0, "instances": 0, "stages": [],
+                                                "searched": []})
                 rows[(label, mode)]["per_cat"][name] = []
             for f, frame in enumerate(cat.frames[:args.frames]):
                 q = load_rgb(frame.image)
@@ -123,12 +128,16 @@ def run(args) -> dict:
                     det = okp.detect(q, sub)
                     r = rows[(label, mode)]
                     r["ms"].append(1000 * (det.timings["total"] + memo.seconds))
+                    r["stages"].append({k: 1000 * v for k, v in det.timings.items() if k not in ("letterbox", "backbone",
+                                                                                                 "objectness", "total")})
+                    r["stages"][-1]["features"] = 1000 * memo.seconds
+                    r["searched"].append(sub.n_views if det.views is None else len(det.views))
                     pred = [i.keypoints for i in det.instances]
                     r["per_cat"][name].append(image_metrics(pred, gt, len(kept), W, covisible=protos.max_covisible()))
                     r["merged"] += merged_instances(pred, gt, W)
                     r["instances"] += len(pred)
                     if mode == "full" and n is None and det.candidate_views is not None:
-                        _ranking_recall(okp, memo, q, sub, det, recall)
+                        _ranking_recall(okp, memo, q, sub, det, recall, args.k)
                 print(f"{name} views {label} frame {f}", file=sys.stderr, flush=True)
         if args.json_out:  # what is done so far, after each object
             atomic_write_json(args.json_out, json.loads(json.dumps(_summary(args, ds, data, objects, rows, recall),
@@ -145,6 +154,9 @@ def _summary(args, ds, data, objects, rows, recall) -> dict:
         m = {k: v for k, v in mean_metrics(per_cat).items() if k in SCORES}
         out["rows"].append({"views": label, "mode": mode, "ms_median": float(np.median(r["ms"])),
                             "ms_mean": float(np.mean(r["ms"])), "merged": r["merged"], "instances": r["instances"],
+                            "views_searched_mean": float(np.mean(r["searched"])),
+                            "stage_ms_median": {k: float(np.median([st.get(k, 0.0) for st in r["stages"]]))
+                                                for k in r["stages"][0]},
                             **m, "per_category": {c: {k: mean_metrics(v)[k] for k in SCORES}
                                                   for c, v in r["per_cat"].items()}})
     out["recall"] = {str(k): (h / t if t else float("nan")) for k, (h, t) in recall.items()}
@@ -152,10 +164,12 @@ def _summary(args, ds, data, objects, rows, recall) -> dict:
     return out
 
 
-def _ranking_recall(okp: AnyOKP, memo: FeatureMemo, q: np.ndarray, protos, det, recall: dict) -> None:
-    """Add this frame's grouped candidates: is the full search's best view of each among the top k ranked?"""
+def _ranking_recall(okp: AnyOKP, memo: FeatureMemo, q: np.ndarray, protos, det, recall: dict, k_sel: int) -> None:
+    """Add this frame's grouped candidates: is the full search's best view of each among the top k ranked, and
+    among the views select_views(k_sel) searches?"""
     z, o, _, _ = memo.value
     votes = view_votes(z, o, protos, okp.nms_radius)
+    searched = set(select_views(z, o, protos, k_sel, okp.nms_radius))
     order = np.lexsort((np.arange(len(votes)), -votes))
     rank = np.empty(len(order), int)
     rank[order] = np.arange(len(order))
@@ -166,19 +180,22 @@ def _ranking_recall(okp: AnyOKP, memo: FeatureMemo, q: np.ndarray, protos, det, 
             hit = np.flatnonzero((cands[:, 0] == k) & (cands[:, 1] == u) & (cands[:, 2] == v))
             used.update(int(h) for h in hit[:1])
     for c in used:
-        r = rank[int(det.candidate_views[c])]
+        v = int(det.candidate_views[c])
         for k in recall:
-            recall[k][0] += int(r < k)
+            recall[k][0] += int(v in searched) if k == "selected" else int(rank[v] < k)
             recall[k][1] += 1
 
 
 def table(res: dict) -> str:
     lines = [f"views x search, onboarded cards, dataset seed {res['seed']}, {res['frames']} frames per object, "
              f"selected k = {res['k']}; {res['machine']}", "",
-             "| support views | search | detect ms (median) | R_KP | P_KP | R_INS | P_INS | merged / instances |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
+             "| support views | search | views searched (mean) | detect ms (median) | features / select / bpp ms | R_KP "
+             "| P_KP | R_INS | P_INS | merged / instances |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["rows"]:
-        lines.append(f"| {r['views']} | {r['mode']} | {r['ms_median']:.0f} | {r['R_KP']:.3f} | {r['P_KP']:.3f} | "
+        st = r["stage_ms_median"]
+        lines.append(f"| {r['views']} | {r['mode']} | {r['views_searched_mean']:.1f} | {r['ms_median']:.0f} | "
+                     f"{st['features']:.0f} / {st.get('select', 0.0):.0f} / {st['bpp']:.0f} | {r['R_KP']:.3f} | {r['P_KP']:.3f} | "
                      f"{r['R_INS']:.3f} | {r['P_INS']:.3f} | {r['merged']} / {r['instances']} |")
     if res["recall"]:
         lines += ["", "ranking recall (full search's best view of a grouped keypoint in the top k): " + ", ".join(
@@ -192,6 +209,7 @@ def stream_bench(args) -> dict:
 
     import cv2
 
+    from anyokp import view_select
     from anyokp.stream import SequentialSource, run_stream
     from anyokp.track import TrackerConfig
     from robot.tasks.sim_setup import learn_cached
@@ -202,6 +220,15 @@ def stream_bench(args) -> dict:
     okp = AnyOKP("effnet_lite0", views="all")
     protos, _ = learn_cached(okp, args.stream, log=lambda *a: None)
     frames = [load_rgb(f.image) for f in cat.frames[:args.frames]]
+    kept = np.array([cat.keypoint_names.index(n) for n in protos.names])
+    gts = [remap_gt(f.instances, kept) for f in cat.frames[:args.frames]]
+    dets: list = []
+    detect = okp.detect
+
+    def kept_detect(rgb, p, **kw):  # each frame's detection, for the scores (the stream runs every frame in order)
+        dets.append(detect(rgb, p, **kw))
+        return dets[-1]
+
     out: dict = {"object": args.stream, "views": protos.n_views, "k": args.k, "frames": len(frames),
                  "size": f"{frames[0].shape[1]}x{frames[0].shape[0]}", "runs": {}}
     with tempfile.TemporaryDirectory() as tmp:
@@ -210,24 +237,38 @@ def stream_bench(args) -> dict:
         for f in frames:
             vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
         vw.release()
-        okp.detect(frames[0], protos)  # warm-up (compiled kernels, buffers)
+        detect(frames[0], protos)  # warm-up (compiled kernels, buffers)
+        okp.detect = kept_detect
+        rerank = view_select.RERANK_EVERY
         for _ in range(3):
             for label in args.stream_views.split(","):
-                views = None if label == "all" else int(label)
-                okp.views = views
+                n, _, how = label.partition("/")  # "8/rank": every frame ranked, no track prior
+                okp.views = None if n == "all" else int(n)
+                view_select.RERANK_EVERY = 1 if how == "rank" else rerank
                 cap = cv2.VideoCapture(path)
+                dets.clear()
                 try:
                     summ = run_stream(SequentialSource(cap, path), okp, protos, status_every=0,
                                       track=TrackerConfig(), log=open(os.devnull, "w"))
                 finally:
                     cap.release()
-                r = out["runs"].setdefault(label, {"fps": [], "latency_ms": []})
+                r = out["runs"].setdefault(label, {"fps": [], "latency_ms": [], "scores": [], "merged": 0,
+                                                   "instances": 0, "views_searched": []})
                 r["fps"].append(summ.fps)
                 r["latency_ms"] += summ.latencies_ms
+                W = frames[0].shape[1]
+                for d, gt in zip(dets, gts):
+                    pred = [i.keypoints for i in d.instances]
+                    r["scores"].append(image_metrics(pred, gt, len(kept), W, covisible=protos.max_covisible()))
+                    r["merged"] += merged_instances(pred, gt, W)
+                    r["instances"] += len(pred)
+                    r["views_searched"].append(protos.n_views if d.views is None else len(d.views))
     for r in out["runs"].values():
         lat = np.asarray(r.pop("latency_ms"))
+        m = mean_metrics(r.pop("scores"))
         r.update(fps_median=float(np.median(r["fps"])), latency_median_ms=float(np.median(lat)),
-                 latency_p95_ms=float(np.percentile(lat, 95)))
+                 latency_p95_ms=float(np.percentile(lat, 95)), views_mean=float(np.mean(r.pop("views_searched"))),
+                 **{k: m[k] for k in SCORES})
     out["load"] = os.getloadavg()[0]
     return out
 
@@ -235,9 +276,12 @@ def stream_bench(args) -> dict:
 def stream_table(res: dict) -> str:
     lines = [f"stream --track, {res['object']} sequence ({res['frames']} frames, {res['size']}), the sim pick's "
              f"prototypes ({res['views']} views); load {res['load']:.2f} at the end", "",
-             "| --views | fps (median of 3) | latency median ms | latency p95 ms |", "|---|---:|---:|---:|"]
+             "| --views | views searched (mean) | fps (median of 3) | latency median ms | latency p95 ms | R_KP | P_KP | "
+             "R_INS | P_INS | merged / instances |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for label, r in res["runs"].items():
-        lines.append(f"| {label} | {r['fps_median']:.1f} | {r['latency_median_ms']:.0f} | {r['latency_p95_ms']:.0f} |")
+        lines.append(f"| {label} | {r['views_mean']:.1f} | {r['fps_median']:.1f} | {r['latency_median_ms']:.0f} | "
+                     f"{r['latency_p95_ms']:.0f} | {r['R_KP']:.3f} | {r['P_KP']:.3f} | {r['R_INS']:.3f} | {r['P_INS']:.3f} | "
+                     f"{r['merged']} / {r['instances']} |")
     return "\n".join(lines)
 
 
@@ -253,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=DEFAULT_VIEWS)
     ap.add_argument("--recall-k", default="1,2,4,8,16,32")
     ap.add_argument("--tau-ins", type=float, default=0.55)
-    ap.add_argument("--stream-views", default="all,8,4", help="with --stream: the --views settings compared")
+    ap.add_argument("--stream-views", default="all,8/rank,8,4", help="with --stream: the --views settings compared")
     ap.add_argument("--no-full", action="store_true", help="selected views only (no full-search rows)")
     ap.add_argument("--json-out", default=None)
     args = ap.parse_args(argv)

@@ -15,7 +15,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from anyokp import AnyOKP  # noqa: E402
 from anyokp.errors import AnyOKPError  # noqa: E402
 from anyokp.matching import best_prototypes, best_prototypes_reference  # noqa: E402
-from anyokp.view_select import parse_views, select_views, view_votes  # noqa: E402
+from anyokp import view_select  # noqa: E402
+from anyokp.types import Detection, Instance  # noqa: E402
+from anyokp.view_select import TrackPrior, held_views, parse_views, select_views, view_votes  # noqa: E402
 from photo_scenes import NAMES, support_scene  # noqa: E402
 
 ROTATIONS = (0.0, 90.0, 180.0, -90.0)
@@ -46,7 +48,8 @@ def test_the_view_turned_like_the_query_ranks_first(turned, turn):
     votes = view_votes(z, o, protos)
     want = turn  # ROTATIONS[turn] is 90 * turn wrapped to (-180, 180]
     assert int(np.argmax(votes)) == want, votes
-    assert select_views(z, o, protos, 1) == [want]
+    assert select_views(z, o, protos, 1, extra=0) == [want]
+    assert select_views(z, o, protos, 1) == [want]  # every identity's best view is that one: nothing added
     assert select_views(z, o, protos, 9) == [0, 1, 2, 3]
 
 
@@ -86,3 +89,99 @@ def test_detect_with_enough_views_is_the_full_search(turned):
     # the view the query is turned like finds every keypoint of the one instance, as the full search does
     assert len(two.instances) == len(full.instances) == 1
     assert set(two.instances[0].keypoints) == set(full.instances[0].keypoints) == {0, 1, 2, 3}
+
+
+class _Protos:
+    """What select_views reads of a Prototypes when the peaks are given."""
+
+    def __init__(self, n_views: int, n_kp: int) -> None:
+        self.n_views, self.n_kp = n_views, n_kp
+
+
+def test_each_identitys_best_view_is_added_to_the_top_k(monkeypatch):
+    """Identities 0 and 1 vote for view 2 (1.7 in all), identity 2 for view 5 (0.3) and view 4 (0.2): k = 1 keeps
+    view 2 and adds identity 2's best, view 5; at most `extra` views are added, none when extra = 0."""
+    peaks = (np.array([0, 1, 2, 2]), np.array([2, 2, 5, 4]), np.array([0.9, 0.8, 0.3, 0.2]))
+    monkeypatch.setattr(view_select, "peak_votes", lambda *a, **k: peaks)
+    p = _Protos(6, 3)
+    assert select_views(None, None, p, 1) == [2, 5]
+    assert select_views(None, None, p, 1, extra=0) == [2]
+    assert select_views(None, None, p, 2) == [2, 5]  # view 5 is already among the top 2
+    assert select_views(None, None, p, 6) == list(range(6))
+
+
+def _detection(views_of: dict[int, int]) -> Detection:
+    """Two instances of keypoints 0-2; candidate c's best view is views_of[c] (candidates 6, 7 are not grouped)."""
+    cands = np.array([[k, 10.0 * k + 100 * i, 5.0, 0.9] for i in range(2) for k in range(3)] +
+                     [[0, 300.0, 300.0, 0.5], [1, 310.0, 300.0, 0.5]])
+    insts = [Instance({k: (10.0 * k + 100 * i, 5.0) for k in range(3)}, 0.9, id=i) for i in range(2)]
+    return Detection(insts, cands, 640, 480, ["a", "b", "c"], "test",
+                     candidate_views=np.array([views_of.get(c, 9) for c in range(8)]))
+
+
+def test_held_views_are_those_of_the_grouped_keypoints_most_held_first():
+    det = _detection({0: 4, 1: 4, 2: 1, 3: 4, 4: 7, 5: 7, 6: 3, 7: 3})
+    assert held_views(det) == [4, 7, 1]  # 3 keypoints, 2, 1; view 3 only held ungrouped candidates
+    assert held_views(Detection([], np.zeros((0, 4)), 640, 480, ["a"], "test")) == []
+
+
+def test_track_prior_ranks_afresh_every_n_frames_and_when_nothing_was_held():
+    prior = TrackPrior(every=3)
+    det = _detection({c: 2 for c in range(6)})
+    seen = []
+    for _ in range(7):
+        seen.append(prior.next())
+        prior.update(det)
+    assert seen == [None, [2], [2], None, [2], [2], None]
+    prior.update(Detection([], np.zeros((0, 4)), 640, 480, ["a"], "test"))
+    assert prior.next() is None
+
+
+def test_detect_with_prior_views_searches_them_only(turned):
+    okp, protos, s = turned
+    q = np.ascontiguousarray(np.rot90(s, k=1))
+    sel = AnyOKP("effnet_lite0", device="cpu", views=2)
+    ranked = sel.detect(q, protos)
+    held = held_views(ranked)
+    assert held[0] == 1
+    det = sel.detect(q, protos, prior_views=held)
+    assert det.views == sorted(held[:2]) and set(det.candidate_views.tolist()) <= set(det.views)
+    assert [i.keypoints for i in det.instances] == [i.keypoints for i in ranked.instances]
+    assert sel.detect(q, protos, prior_views=[3]).views == [3]
+
+
+def test_tracked_stream_searches_the_views_held_in_the_last_frame(tmp_path):
+    """A stand-in detector that selects views: frame 0 and every RERANK_EVERY-th are ranked, the others get the
+    views that held the last frame's keypoints; without --track, never."""
+    from test_stream import MarkerDetector, write_video
+
+    from anyokp import stream
+    from anyokp.track import TrackerConfig
+
+    path = tmp_path / "v.avi"
+    write_video(path, 8)
+
+    class Selecting(MarkerDetector):
+        views = 2
+
+        def __init__(self):
+            super().__init__()
+            self.priors = []
+
+        def detect(self, rgb, protos, prior_views=None):
+            self.priors.append(prior_views)
+            det = super().detect(rgb, protos)
+            rows = [[k, u, v, 1.0] for inst in det.instances for k, (u, v) in inst.keypoints.items()]
+            cands = np.array(rows).reshape(-1, 4)
+            return Detection(det.instances, cands, det.width, det.height, det.names, det.backbone,
+                             candidate_views=np.full(len(cands), 3))
+
+    for track in (TrackerConfig(), None):
+        d = Selecting()
+        src = stream.open_source(str(path))
+        try:
+            stream.run_stream(src, d, None, status_every=0, track=track)
+        finally:
+            src.close()
+        want = [None if track is None or i % view_select.RERANK_EVERY == 0 else [3] for i in range(8)]
+        assert d.priors == want
