@@ -5,8 +5,10 @@ vector at the keypoint pixel, its 17 parts projected to RANK_DIM channels by a P
 with every foreground query cell in one matmul; per keypoint identity the strongest local maxima of the best
 response (one per object region) are kept. Second, at those few cells the exact binned vector is compared with
 every prototype of every view (the keypoint pixel and its 4 neighbours, as the search does): each peak votes for
-the view of its best prototype, with its similarity. The views with the most votes are searched densely
-(`AnyOKP.detect`, `views=`). A retrieval step in the spirit of FoundPose / CNOS template retrieval.
+the view of its best prototype, with its similarity. The k views with the most votes are searched densely
+(`AnyOKP.detect`, `views=`), and with them each keypoint identity's own best-voted view (identities best matched in
+different views are all searched). A retrieval step in the spirit of FoundPose / CNOS template retrieval. A tracked
+stream searches the views that held the last frame's keypoints instead (`TrackPrior`), ranking afresh now and then.
 """
 from __future__ import annotations
 
