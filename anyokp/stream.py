@@ -35,7 +35,8 @@ class SourceError(AnyOKPError):
 
 
 class Detector(Protocol):
-    """What the stream needs of a model: `AnyOKP`, or anything with the same `detect`."""
+    """What the stream needs of a model: `AnyOKP`, or anything with the same `detect` (one whose `views` is set, i.e.
+    that selects views, is also given `prior_views=` when tracking)."""
 
     def detect(self, rgb: np.ndarray, protos: Any) -> Detection: ...
 
