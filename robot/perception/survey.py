@@ -501,7 +501,7 @@ class Surveyor:
                  keeps_out: Callable[[np.ndarray], bool] | None = None,
                  crossing_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]] | None = None,
                  crossing_tries: int = 2, observe_leaning: Callable[[], "object"] | None = None,
-                 relook_posed: bool = True, relook_min_keypoints: int = 0) -> None:
+                 relook_posed: bool = True, relook_min_keypoints: int = 0, moves_keep_clear: bool = False) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
         #: the crossing looks: the views to take them from, how many per instance at most, and their observation
         #: (leaning poses preferred wherever one fits, Perception.lean: a leaning hammer's keypoints are
@@ -519,6 +519,9 @@ class Surveyor:
         #: merge radius, or on its footprint), even a partial one, gets no re-look (the servo refines the one picked);
         #: a detection with fewer than relook_min_keypoints keypoints is no evidence of an instance there
         self.relook_posed, self.relook_min_keypoints = relook_posed, relook_min_keypoints
+        #: move_to keeps the tool above the clearance height on its own (PBVSPicker.move_joints_clear): no return
+        #: to a survey view between re-looks or after them (the servo's first view follows the last one directly)
+        self.moves_keep_clear = moves_keep_clear
         self.size = np.asarray(card.size, float)
         self.radius = merge_radius(self.size)
         #: the object may lie across another (its card's max_lean_deg): crossing estimates are two objects
@@ -545,25 +548,40 @@ class Surveyor:
     def _explained(self, c: Candidate, T_base_camera: np.ndarray, found: list[Found], max_px: float = 25.0) -> bool:
         """Whether some posed estimate (whole or partial) accounts for a detection: its own pose, or the detection's
         keypoints lying within `max_px` (median, at least 2 shared) of that estimate's keypoints projected into the
-        view that saw it (two detections of one object, or a look-alike on it)."""
+        view that saw it (two detections of one object, or a look-alike on it), or at least 2 of them within half
+        that and all of them on the estimate's projected box (one object's detection with some keypoints misplaced:
+        drill seed 0's view 4, 4 and 6 px off for two keypoints, 50 and 90 px for the other two)."""
         if c.T_base_object is not None:
             return True
         ids = [k for k in c.instance.keypoints if k < len(self.card.keypoints_3d)]
         if len(ids) < 2:
             return False
         uv = np.array([c.instance.keypoints[k] for k in ids], float)
-        K = np.asarray(self.camera.K, float)
         X_obj = np.asarray(self.card.keypoints_3d, float)[ids]
+        hx, hy, hz = 0.5 * float(self.size[0]), 0.5 * float(self.size[1]), float(self.size[2])
+        box = np.array([[sx * hx, sy * hy, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, hz)])
         T_cb = np.linalg.inv(T_base_camera)
         for f in found:
             T = T_cb @ f.cand.T_base_object
-            X = X_obj @ T[:3, :3].T + T[:3, 3]
-            if (X[:, 2] <= 0.05).any():
+            proj = self._project(X_obj, T)
+            if proj is None:
                 continue
-            proj = np.stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]], axis=1)
-            if float(np.median(np.linalg.norm(proj - uv, axis=1))) < max_px:
+            d = np.linalg.norm(proj - uv, axis=1)
+            if float(np.median(d)) < max_px:
                 return True
+            if (d < 0.5 * max_px).sum() >= 2 and (corners := self._project(box, T)) is not None:
+                lo, hi = corners.min(axis=0) - max_px, corners.max(axis=0) + max_px
+                if ((uv >= lo) & (uv <= hi)).all():
+                    return True
         return False
+
+    def _project(self, X_obj: np.ndarray, T_camera_object: np.ndarray) -> np.ndarray | None:
+        """Pixels of object-frame points in a view (None when one lies behind or at the camera)."""
+        X = X_obj @ T_camera_object[:3, :3].T + T_camera_object[:3, 3]
+        if (X[:, 2] <= 0.05).any():
+            return None
+        K = np.asarray(self.camera.K, float)
+        return np.stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]], axis=1)
 
     def _posed_by_views(self, found: list[Found]) -> list[Found]:
         """Instances no single view posed, posed by the views' unexplained keypoints together (multiview_pose); one
@@ -749,26 +767,35 @@ class Surveyor:
                 relooks += 1
                 self.log(f"re-look {relooks} at ({spot[0]:.2f}, {spot[1]:.2f}) m "
                          + (f"from its support view: {why}" if not attempt else "from another view: still no pose there"))
-                if relooks > 1:
+                if relooks > 1 and not self.moves_keep_clear:
                     self.move_to(q_seen)
                 if self.move_to(q) is False:
                     self.log(f"re-look {relooks} skipped: the way down to it is blocked")
                     blocked += 1
                     q_high = q_seen
                     continue
-                _, n = self._look(n_views + relooks, found, True)
+                seen, n = self._look(n_views + relooks, found, True)
                 n_det += n
                 q_high = q_seen
                 if any(not f.partial and np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius
                        for f in found):
                     break
+                if not self.relook_posed and not any(
+                        len(p[1].instance.keypoints) >= self.relook_min_keypoints
+                        and np.linalg.norm(p[0][:2] - spot[:2]) < float(max(self.size[:2]))
+                        and not self._explained(p[1], p[2], found) for p in seen):
+                    self.log(f"no second re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: this look saw no evidence there "
+                             "that a posed estimate does not explain")
+                    break
             if not any(not f.partial and np.linalg.norm(f.cand.T_base_object[:2, 3] - spot[:2]) < self.radius
                        for f in found):
                 unresolved.append(spot)
+        if self.moves_keep_clear:
+            q_high = None
         if self.may_cross:
             n, b = self._settle_crossings(found, q_high)
             relooks, blocked = relooks + n, blocked + b
-            q_high = q_high if not n else (views[-1] if views else None)
+            q_high = q_high if not n or self.moves_keep_clear else (views[-1] if views else None)
         if relooks and q_high is not None:
             self.move_to(q_high)
         found = drop_overlapping(found, self.size, log=self.log)

@@ -481,7 +481,7 @@ class PickRun:
                       getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out,
                       crossing_poses=lambda T_bo, T_ov: self._relook_poses(T_bo, T_ov, None),
                       observe_leaning=observe_leaning, max_relooks=self.relook_budget, relook_posed=False,
-                      relook_min_keypoints=RELOOK_MIN_KEYPOINTS)
+                      relook_min_keypoints=RELOOK_MIN_KEYPOINTS, moves_keep_clear=True)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res
         T_ref = self.kin.fk(self.s.observe_joints[0], "camera")
