@@ -510,3 +510,82 @@ def test_crossing_estimates_no_close_look_sees_lying_across_are_left_to_the_over
     res, logged = _crossing_surveyor(*[[_yawed(0.5, 0.0, 30.0)]] * 4)
     assert len(res.found) == 1 and res.found[0].covered_by is None and res.relooks == 4
     assert any("neither is seen lying across the other" in line for line in logged)
+
+
+def _box_card():
+    """A small test card (10 x 6 x 5 cm, four keypoints on its top) and its keypoints' pixels in a view."""
+    from types import SimpleNamespace
+
+    kp3d = np.array([[0.03, 0.02, 0.05], [-0.03, 0.02, 0.05], [-0.03, -0.02, 0.05], [0.03, -0.02, 0.05]])
+    card = SimpleNamespace(size=np.array([0.1, 0.06, 0.05]), keypoints_3d=kp3d)
+
+    def project(T_bc, T_bo):
+        T = np.linalg.inv(T_bc) @ T_bo
+        X = kp3d @ T[:3, :3].T + T[:3, 3]
+        return {k: (float(CAM.K[0, 0] * x / z + CAM.K[0, 2]), float(CAM.K[1, 1] * y / z + CAM.K[1, 2]))
+                for k, (x, y, z) in enumerate(X)}
+    return card, project
+
+
+def _refused(kps: dict) -> Candidate:
+    return Candidate(Instance(keypoints=kps, score=0.5), PoseEstimate(None, 40.0, [], "the pose is -14 cm off the "
+                                                                      "support surface"), None)
+
+
+def test_a_detection_with_two_keypoints_on_a_posed_estimate_and_all_on_its_box_is_explained():
+    """Drill seed 0's false spot: a detection of a posed instance with two keypoints where the pose puts them and
+    two misplaced (still on its box) is that instance; with one of them off its box, or only one keypoint where
+    the pose puts it, it is not."""
+    from robot.perception.survey import Surveyor
+
+    card, project = _box_card()
+    T_bc, T_a = _down(0.5, 0.0, 0.5), np.eye(4)
+    T_a[:3, 3] = [0.5, 0.02, 0.0]
+    uv = project(T_bc, T_a)  # the box spans about 111 x 67 px here
+    sv = Surveyor(lambda: None, lambda q: None, lambda T: None, lambda T_bo, T_ov: [], CAM, None, card, 0.0)
+    found = [Found(_cand(uv, T_a), [1], "")]
+    misplaced = {0: uv[0], 1: (uv[1][0] + 3.0, uv[1][1]), 2: (uv[2][0] + 50.0, uv[2][1]), 3: (uv[3][0], uv[3][1] - 40)}
+    assert sv._explained(_refused(misplaced), T_bc, found)
+    off_box = {**misplaced, 3: (uv[3][0], uv[3][1] + 150.0)}
+    assert not sv._explained(_refused(off_box), T_bc, found)
+    one = {**misplaced, 1: (uv[1][0] + 30.0, uv[1][1])}
+    assert not sv._explained(_refused(one), T_bc, found)
+
+
+def _evidence_run(again: bool, moves_keep_clear: bool = False):
+    """The pick's re-look rules on one unexplained refused detection; the re-look from its support view sees it
+    again (`again`) or nothing, one from the other view a whole instance there. Returns (result, joint moves, log)."""
+    from types import SimpleNamespace
+
+    from robot.perception.survey import Surveyor
+
+    card, project = _box_card()
+    T_bc, T_bc2, T_a = _down(0.5, 0.0, 0.5), _down(0.45, 0.0, 0.5), np.eye(4)
+    T_a[:3, 3] = [0.5, 0.0, 0.0]
+    looks = iter([[_refused(project(T_bc, T_a))], [_refused(project(T_bc, T_a))] if again else [],
+                  [_cand(project(T_bc, T_a), T_a)]])
+    moves, lines = [], []
+    sv = Surveyor(lambda: SimpleNamespace(candidates=next(looks), T_base_camera=T_bc), lambda q: moves.append(q[0]),
+                  lambda T: np.full(6, 9.0 if T[0, 3] == 0.5 else 8.0), lambda T_bo, T_ov: [T_bc, T_bc2], CAM, None,
+                  card, 0.0, log=lines.append, relook_posed=False, relook_min_keypoints=3,
+                  moves_keep_clear=moves_keep_clear)
+    return sv.run([np.zeros(6)]), moves, lines
+
+
+def test_a_refused_spot_gets_a_second_relook_only_with_new_evidence_there():
+    """The first re-look sees nothing at the spot: no second one, the spot stays unresolved; it sees the refused
+    detection again: the second re-look from the other view finds the instance."""
+    res, moves, lines = _evidence_run(False)
+    assert res.relooks == 1 and not res.found and len(res.unresolved) == 1
+    assert any("no second re-look at (0.50, 0.00) m" in s for s in lines)
+    res, moves, lines = _evidence_run(True)
+    assert res.relooks == 2 and len(res.found) == 1
+    assert moves == [0.0, 9.0, 0.0, 8.0, 0.0]  # survey, support re-look, up, other view, up
+
+
+def test_with_moves_that_keep_the_clearance_relooks_do_not_return_to_the_survey_view():
+    """move_to keeps the tool above the clearance itself (the pick's move_joints_clear): from one re-look straight
+    to the next, and the last one is where the survey ends (the servo's first view follows from there)."""
+    res, moves, _ = _evidence_run(True, moves_keep_clear=True)
+    assert res.relooks == 2 and len(res.found) == 1
+    assert moves == [0.0, 9.0, 8.0]
