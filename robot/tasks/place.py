@@ -227,9 +227,10 @@ class Placer:
 
 
 def check_place(picker, place: Place, card, slots: int = 1) -> None:
-    """Refuse (RobotError, before anything moves) a place the arm cannot put this object at: the TCP over its first
-    `slots` spots at the card's grasp, for some grasp yaw (suction: free about the approach axis), at the place and
-    at the carry height above it."""
+    """Refuse (RobotError, before anything moves) a place the arm cannot put this object at: none of a place's spots
+    (or fewer than `slots` of them all) reachable with the TCP at the card's grasp, for some grasp yaw (suction: free
+    about the approach axis), at the spot and at the carry height above it. A spot out of reach is passed over at
+    the place itself (the drill does not reach the sim bin's far corner)."""
     placer = Placer(picker)
     T_grasp = np.asarray(card.grasp_pose, float)
     size = np.asarray(card.size, float)
@@ -237,27 +238,24 @@ def check_place(picker, place: Place, card, slots: int = 1) -> None:
     if len(spots) < slots:
         raise RobotError(f"the place {place.describe()} holds {len(spots)} object(s) of this size, not {slots}: give a "
                          "larger area or another place")
-    for i, (pl, slot) in enumerate(spots):
-        first_there = i == 0 or pl is not spots[i - 1][0]
-        if i >= slots and not first_there:  # the first `slots` spots, and the first spot of each place
-            continue
-        yaws = [0.0] if pl.yaw_deg is not None else [k * math.pi / 4 for k in range(8)]
-        ok = False
-        for yaw in yaws:
-            T_obj = pl.pose(yaw, slot)
+
+    def reachable(pl: Place, slot: np.ndarray) -> bool:
+        for yaw in [0.0] if pl.yaw_deg is not None else [k * math.pi / 4 for k in range(8)]:
             for phi in np.radians(np.arange(0, 360, 45)):
-                T_tcp_object = np.linalg.inv(T_grasp @ rot_z(phi))
-                T_goal = placer.tcp_goal(T_obj, T_tcp_object)
-                T_over = T_goal.copy()
-                T_over[2, 3] = max(placer.carry_z(T_tcp_object), T_goal[2, 3] + picker.cfg.pregrasp_m)
-                q = placer.reachable(T_over)
-                if q is not None and placer.reachable(T_goal, q) is not None:
-                    ok = True
-                    break
-            if ok:
-                break
-        if not ok:
-            p = pl.position + slot
+                if placer.can_place(pl.pose(yaw, slot), np.linalg.inv(T_grasp @ rot_z(phi))):
+                    return True
+        return False
+
+    n_ok = 0
+    for pl in (place,) + tuple(place.more):
+        mine = [slot for p, slot in spots if p is pl]
+        n = sum(reachable(pl, slot) for slot in mine)
+        if not n:
+            p = pl.position
             raise RobotError(f"the place {pl.describe()} is out of the arm's reach for this object"
-                             + (f" (spot {i + 1}, at ({p[0]:.3f}, {p[1]:.3f}) m)" if i else "")
-                             + ": choose a place nearer the robot")
+                             + (f" (none of its {len(mine)} spots, around ({p[0]:.3f}, {p[1]:.3f}) m)"
+                                if len(mine) > 1 else "") + ": choose a place nearer the robot")
+        n_ok += n
+    if n_ok < slots:
+        raise RobotError(f"the place {place.describe()} has {n_ok} spot(s) in the arm's reach for this object, not "
+                         f"{slots}: give a larger area or another place")
