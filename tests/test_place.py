@@ -352,3 +352,61 @@ def test_the_sim_bin_and_shelf_hold_three_hammers():
     hammers = parse_place("bin+shelf", places).spots(np.array([0.248, 0.176, 0.043]))
     assert [pl.name for pl, _ in hammers] == ["bin", "bin", "shelf"]
     assert len(places["bin"].spots(np.array([0.226, 0.076, 0.217]))) == 4  # four drills side by side
+
+
+def _drill_picker():
+    """A PBVSPicker on a kinematic arm with a drill-like card (its grasp: the TCP in the object frame)."""
+    from robot.motion.controller import Controller
+    from robot.motion.kinematics import URKinematics
+    from robot.tasks.pbvs import PBVSConfig, PBVSPicker
+
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = 0.12
+    kin = URKinematics(T_tool0_tcp=T_tcp)
+    ctrl = Controller(kin)
+    G = np.diag([1.0, -1.0, -1.0, 1.0])
+    G[:3, 3] = [-0.035, 0.0, 0.217]
+    card = SimpleNamespace(size=np.array([0.226, 0.076, 0.2]), grasp_pose=G)
+    return PBVSPicker(_jumping_arm(kin, ctrl, [np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]), ctrl, card,
+                      PBVSConfig(clear_z=0.28), log=lambda s: None), card
+
+
+def test_a_place_is_refused_only_when_none_of_its_spots_is_in_reach(monkeypatch):
+    """check_place, with an arm that reaches 0.8 m out: a row whose first spot lies beyond and whose second lies
+    within is accepted (the place passes the first over); a place 1.4 m out, alone or after one in reach, is
+    refused with one line naming it."""
+    from robot.tasks.place import check_place
+
+    picker, card = _drill_picker()
+    monkeypatch.setattr(Placer, "can_place", lambda self, T, T_tcp_object: T[0, 3] < 0.8)
+    row = Place("row", np.array([0.75, 0.0, 0.0]), 180.0, (0.6, 0.1))
+    spots = [row.position + s for s in row.slots(card.size)]
+    assert len(spots) == 2 and spots[0][0] > 0.8 > spots[1][0]
+    check_place(picker, row, card)
+    far = Place("far", np.array([1.4, 0.0, 0.0]), 0.0)
+    with pytest.raises(RobotError, match=r"^the place 'far' .* is out of the arm's reach for this object: choose"):
+        check_place(picker, far, card)
+    with pytest.raises(RobotError, match=r"^the place 'far' .* is out of the arm's reach"):
+        check_place(picker, Place("row", row.position, 180.0, row.area, (far,)), card)
+    with pytest.raises(RobotError, match=r"has 1 spot\(s\) in the arm's reach for this object, not 2"):
+        check_place(picker, row, card, slots=2)
+
+
+def test_the_sim_releases_as_soon_as_the_pad_is_clear_and_nothing_moves():
+    """SimBackend.gripper_open ends its wait (at most 0.3 s) once the pad touches nothing and what it held is at
+    rest: with nothing held, after 0.04 s; with the suction already off, at once."""
+    from robot.backends.sim import SimBackend
+    from sim_scenes.scene import SceneConfig, build_scene
+
+    b = SimBackend(build_scene(SceneConfig(object="paper_box", n_instances=1, seed=3)))
+    try:
+        b.reset_arm(np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
+        b.gripper_close()
+        t0 = b.time()
+        b.gripper_open()
+        assert 0.03 < b.time() - t0 < 0.06
+        t0 = b.time()
+        b.gripper_open()
+        assert b.time() == t0
+    finally:
+        b.close()

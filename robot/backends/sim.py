@@ -175,13 +175,25 @@ class SimBackend(RobotBackend):
         for _ in range(int(seconds / self.dt)):
             self._step(q)
 
-    def gripper_open(self) -> None:
-        """Suction off; wait 0.3 s for release (none when it was off already)."""
+    def gripper_open(self, rest_speed: float = 0.005, rest_s: float = 0.04) -> None:
+        """Suction off; wait for the release: at most 0.3 s, less once the pad touches nothing and what it held has
+        moved slower than rest_speed (m/s) for rest_s (a drill let go 2 mm above a place: at rest after 0.1 s).
+        No wait when it was off already."""
         was_on = self._suction
+        held = sorted(self.held_instances()) if was_on else []
         self._suction = False
         self.scene.set_suction(False)
-        if was_on:
-            self._settle_gripper(0.3)
+        if not was_on:
+            return
+        q, sc = self.joint_positions(), self.scene
+        still = 0.0
+        for _ in range(int(0.3 / self.dt)):
+            self._step(q)
+            v = max((float(np.linalg.norm(sc.data.qvel[sc._free_dadr[i]:sc._free_dadr[i] + 3])) for i in held),
+                    default=0.0)
+            still = still + self.dt if v < rest_speed and not sc.pad_contacts() else 0.0
+            if still >= rest_s:
+                break
 
     def gripper_close(self) -> None:
         """Suction on; wait 0.5 s for the adhesion to hold."""
