@@ -199,7 +199,8 @@ class Placer:
         T_goal, T_over, q_over = reach
         z_carry = float(T_over[2, 3])
         T_now = self.kin.fk(b.joint_positions(), "tcp")
-        if T_now[2, 3] < z_carry - 1e-3:  # straight up first: the held object hangs below the tool
+        if T_now[2, 3] < z_carry - 0.005:  # straight up first: the held object hangs below the tool (the lift ends
+            # at the carry height, a few mm under it with the load: no second move for those)
             T_up = T_now.copy()
             T_up[2, 3] = z_carry
             self.p.move_tcp_linear(T_up, cfg.linear_speed)
