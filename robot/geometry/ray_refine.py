@@ -28,6 +28,10 @@ class RayFit:
     #: how far along the ray (m) the score stays within `width_drop` of its best around the fit: a wide peak means
     #: the views cannot fix the depth (a patch on an outline, or an edge along the epipolar lines)
     peak_width_m: float = 0.0
+    #: how far (m) the best depth of a smaller patch (radius `small_radius`) lies from this fit, and its score: a
+    #: patch across an outline or a depth step fits the larger patch's dominant structure, its centre another depth
+    small_shift_m: float = 0.0
+    small_ncc: float = -1.0
 
 
 def _normals(n: int = 40, max_tilt_deg: float = 70.0) -> np.ndarray:
@@ -48,14 +52,17 @@ def refine_on_ray(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref
                   others: Sequence[tuple[np.ndarray, np.ndarray]], X_init: np.ndarray, radius: int = 10,
                   span_m: float = 0.03, step_m: float = 0.001, fine_step_m: float = 0.0001,
                   keep_frac: float = 0.5, min_z: float | None = None, rival_m: float = 0.005,
-                  rival_dip: float = 0.02, width_drop: float = 0.02) -> RayFit | None:
+                  rival_dip: float = 0.02, width_drop: float = 0.02, small_radius: int = 3,
+                  small_span_m: float = 0.015) -> RayFit | None:
     """Best depth on the reference ray through uv_ref: grey images (float32) and camera poses (base frame) of the
     other views in `others`; X_init (base frame) seeds the search within +-span_m. Each hypothesis scores the mean
     NCC of its best `keep_frac` of the views (views that do not see the point must not decide). Depths whose point lies
     below `min_z` (base z; the table top plus a margin) are not considered: a patch on the object's outline that
     shows the table correlates best where it lies on the table. The best other peak (more than `rival_m` away and
     `rival_dip` above the valley between) is returned too: a score close to it means the depth is ambiguous (a ray
-    that grazes a surface, a repeated texture). None when no view can score."""
+    that grazes a surface, a repeated texture). The best depth of a patch of `small_radius` within +-small_span_m of
+    the fit is returned too (small_shift_m): far from the fit, the patch's centre lies at another depth than most of
+    the patch. None when no view can score."""
     if not others:
         return None
     sweep = _PlaneSweep(K, T_ref, gray_ref, uv_ref, others, radius, keep_frac)
@@ -91,10 +98,20 @@ def refine_on_ray(K: np.ndarray, T_ref: np.ndarray, gray_ref: np.ndarray, uv_ref
     pv = scores(np.array([d]), normals[mj:mj + 1], per_view=True)[:, 0, 0]
     prof = sc.max(axis=1)  # the coarse score profile along the ray, best normal per depth
     rival = _rival_peak(coarse, prof, d, rival_m, rival_dip)
+    small_shift, small_ncc = 0.0, -1.0
+    if 0 < small_radius < radius:
+        small = _PlaneSweep(K, T_ref, gray_ref, uv_ref, others, small_radius, keep_frac)
+        near = d + np.arange(-small_span_m, small_span_m + 1e-12, step_m / 2)
+        near = near[near > 0.05]
+        if small.ok and len(near):
+            ps = small.scores(near, small.normals).max(axis=1) - penalty(near)
+            k = int(np.argmax(ps))
+            if np.isfinite(ps[k]):
+                small_shift, small_ncc = abs(float(near[k]) - d), float(ps[k])
     return RayFit(C0 + d * rc, float(ncc_f[dj, mj]), len(others), d, pv,
                   float(prof[rival]) if rival is not None else -1.0,
                   float(coarse[rival]) if rival is not None else float("nan"),
-                  peak_width(coarse, prof, int(di), width_drop))
+                  peak_width(coarse, prof, int(di), width_drop), small_shift, small_ncc)
 
 
 class _PlaneSweep:

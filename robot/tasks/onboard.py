@@ -87,8 +87,19 @@ class OnboardConfig:
     #: outline, or an edge along the epipolar lines; set on seeds 101-505 and 0: 16 of the 18 keypoints placed > 4 mm
     #: off reach 5 mm, and 26 % of those within 2.5 mm): it is asked a second click, else refused
     wide_peak_m: float = 0.005
-    #: where no view taken shows the keypoint for a second click, up to this many new views aimed at it are taken
-    aimed_views: int = 2
+    #: where no view taken shows the keypoint for a second click, up to this many new views aimed at it are taken,
+    #: one at each of these angles from the first view's ray in turn (a rounded end hides from some, not all)
+    aimed_views: int = 3
+    aimed_tilts_deg: tuple[float, ...] = (40.0, 25.0, 55.0)
+    #: a ray fit whose smaller patch (ray_refine's small_radius, 3 px) fits this far (m) from it along the ray, with
+    #: an NCC of small_patch_ncc at least, is asked a second click, else refused (set on seeds 101-1111 and 0, views
+    #: saved by the bench: 22 of the 29 keypoints placed > 4 mm off reach 2 mm, 21 of the 180 within 2.5 mm)
+    small_patch_shift_m: float = 0.002
+    small_patch_ncc: float = 0.5
+    #: as is a ray fit against_views of whose views correlate below against_ncc at it (the extinguisher's gauge: 2
+    #: of the 29 > 4 mm off, 1 of the 180 within 2.5 mm)
+    against_ncc: float = -0.3
+    against_views: int = 2
 
 
 @dataclass
@@ -446,7 +457,7 @@ class Onboarder:
         grays = [self.gray(v.rgb) for v in visited]
         T0 = visited[0].T_base_camera
         points, seen, report, dropped = {}, {}, {}, []
-        uncertain: dict[str, str] = {}  # keypoints whose ray fit is wide and that no second click placed: why
+        uncertain: dict[str, str] = {}  # keypoints whose ray fit is in doubt and that no second click placed: why
         for name in names:
             obs = [(i, v) for i, v in enumerate(visited) if name in v.keypoints]
             t = None
@@ -468,11 +479,9 @@ class Onboarder:
             if why is None and len(obs) < 2 and fit.point[2] < self.s.table_z + self.cfg.low_unconfirmed_m:
                 why = (f"its depth fit lies {1000 * (fit.point[2] - self.s.table_z):.0f} mm above the table and no "
                        "other view detects it: the click's patch may show the table past the object's outline")
-            wide = why is None and fit.peak_width_m >= self.cfg.wide_peak_m - 1e-9
-            if wide:
-                why = (f"its depth fit is not sharp (NCC within 0.02 of its best over {1000 * fit.peak_width_m:.0f} mm "
-                       "of the ray): it lies on an outline or on an edge the views slide along")
-            two = None if why is None else self.second_click(name, why, visited, uv0, fit.point if wide else X0)
+            doubt = None if why is not None else self._uncertain_why(fit)
+            why = why or doubt
+            two = None if why is None else self.second_click(name, why, visited, uv0, fit.point if doubt else X0)
             if two is not None:
                 points[name], seen[name] = two[0], [0, two[1]]
                 report[name] = {"method": "second click", "asked_because": why, "second_view": two[1],
@@ -481,7 +490,7 @@ class Onboarder:
                     report[name]["second_view"] = "aimed"
                     report[name]["views"] = seen[name] = [0]
                 continue
-            if wide:
+            if doubt:
                 uncertain[name] = why
                 why = None
             if why is not None:
@@ -494,6 +503,7 @@ class Onboarder:
             points[name], seen[name] = fit.point, [0] + sees
             rep = {"method": "ray photo-consistency", "ncc": round(fit.ncc, 3),
                    "depth_margin": round(fit.ncc - fit.rival_ncc, 3), "peak_width_mm": round(1000 * fit.peak_width_m, 1),
+                   "small_patch_mm": round(1000 * fit.small_shift_m, 1),
                    "view_ncc": np.round(fit.per_view, 3).tolist()}
             X = points[name]
             det = [(i, v.keypoints[name]) for i, v in obs]
@@ -511,8 +521,8 @@ class Onboarder:
 
     def settle_uncertain(self, uncertain: dict[str, str], points: dict, seen: dict, report: dict, dropped: list,
                          need: int) -> dict[str, str]:
-        """Keypoints whose depth fit is wide and that no second click placed: refused (left out, reported) while
-        `need` keypoints remain, else kept with a warning and `depth_uncertain` in the report; returns the refused."""
+        """Keypoints whose depth fit is in doubt (_uncertain_why) and that no second click placed: refused (left out,
+        reported) while `need` keypoints remain, else kept with a warning and `depth_uncertain` in the report; returns the refused."""
         refused = {}
         keep = len(points) - len(uncertain) < need
         for name, why in uncertain.items():
@@ -731,7 +741,7 @@ class Onboarder:
 
     def aimed_poses(self, X: np.ndarray, T0: np.ndarray, d0: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Up to `aimed_views` reachable camera poses (joints, T_base_camera) looking at X from the first view's
-        distance, their rays 40 deg from the first view's, above the table and reached clear of it."""
+        distance, one per tilt of aimed_tilts_deg from the first view's ray, above the table and reached clear of it."""
         if self.cfg.aimed_views <= 0:
             return []
         r = float(np.linalg.norm(X - T0[:3, 3]))
@@ -740,20 +750,37 @@ class Onboarder:
         a = a / np.linalg.norm(a) if np.linalg.norm(a) > 1e-6 else np.array([1.0, 0.0, 0.0])
         b = np.cross(back, a)
         q_from = self.s.backend.joint_positions()
-        out, tilt = [], np.radians(40.0)
-        for phi in np.radians([0.0, 180.0, 90.0, -90.0, 45.0, -45.0, 135.0, -135.0]):
-            u = np.cos(tilt) * back + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
-            eye = X + r * u
-            if eye[2] < self.s.table_z + 0.15 or u[2] < np.sin(np.radians(self.cfg.min_elevation_deg)):
-                continue
-            T = look_at(eye, X)
-            res = self.ctrl.solve_ik(q_from, T, "camera", max_steps=800)
-            if res.converged and self.kin.within_limits(res.q) and self.clear_of_table(q_from, res.q):
-                out.append((res.q, T))
-                q_from = res.q
-                if len(out) >= self.cfg.aimed_views:
+        out = []
+        for tilt in np.radians(self.cfg.aimed_tilts_deg):  # one view per tilt, the first reachable way round
+            for phi in np.radians([0.0, 180.0, 90.0, -90.0, 45.0, -45.0, 135.0, -135.0]):
+                u = np.cos(tilt) * back + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
+                eye = X + r * u
+                if eye[2] < self.s.table_z + 0.15 or u[2] < np.sin(np.radians(self.cfg.min_elevation_deg)):
+                    continue
+                T = look_at(eye, X)
+                res = self.ctrl.solve_ik(q_from, T, "camera", max_steps=800)
+                if res.converged and self.kin.within_limits(res.q) and self.clear_of_table(q_from, res.q):
+                    out.append((res.q, T))
+                    q_from = res.q
                     break
+            if len(out) >= self.cfg.aimed_views:
+                break
         return out
+
+    def _uncertain_why(self, fit) -> str | None:
+        """Why a ray fit that passed _unconfirmed_why may still be several mm off (None when none): its peak is wide,
+        a smaller patch fits elsewhere on the ray, or several views show the patch inverted at it."""
+        if fit.peak_width_m >= self.cfg.wide_peak_m - 1e-9:
+            return (f"its depth fit is not sharp (NCC within 0.02 of its best over {1000 * fit.peak_width_m:.0f} mm "
+                    "of the ray): it lies on an outline or on an edge the views slide along")
+        if fit.small_ncc >= self.cfg.small_patch_ncc and fit.small_shift_m >= self.cfg.small_patch_shift_m - 1e-9:
+            return (f"a smaller patch around the click fits {1000 * fit.small_shift_m:.1f} mm away along the ray: the "
+                    "patch straddles an outline or a step, and its centre may lie at another depth")
+        against = int(((fit.per_view < self.cfg.against_ncc) & (fit.per_view > -0.999)).sum())  # -1: left the image
+        if against >= self.cfg.against_views:
+            return (f"{against} views show the inverse of the patch at the fit (NCC < {self.cfg.against_ncc:.1f}): "
+                    "they see another surface there, and the depth may be wrong")
+        return None
 
     def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
         """Why a keypoint's ray fit cannot place it (None when it can). The fit alone decides: a triangulation of
