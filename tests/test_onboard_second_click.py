@@ -137,6 +137,13 @@ def test_where_no_view_taken_shows_it_a_new_view_aimed_at_it_places_it_and_the_a
     ray = (aimed[:3, 3] - X0) / np.linalg.norm(aimed[:3, 3] - X0)
     back = -d / np.linalg.norm(d)
     assert abs(np.degrees(np.arccos(ray @ back)) - 40.0) < 1.0  # 40 deg from the first view's ray
+    # without an answer there, the next views are at 25 and 55 deg, each reachable and looking at the guess
+    ob.cfg.aimed_views = 3
+    poses = ob.aimed_poses(X0, T_first, d / np.linalg.norm(d))
+    tilts = [np.degrees(np.arccos((T[:3, 3] - X0) @ back / np.linalg.norm(T[:3, 3] - X0))) for _, T in poses]
+    assert np.allclose(tilts, [40.0, 25.0, 55.0], atol=1.0), tilts
+    assert all(np.allclose(kin.fk(q, "camera")[:3, :3] @ [0, 0, 1], (X0 - T[:3, 3]) / np.linalg.norm(X0 - T[:3, 3]),
+                           atol=1e-3) for q, T in poses)
 
 
 def test_a_wide_depth_fit_no_second_click_placed_is_refused_while_enough_keypoints_remain():
@@ -149,3 +156,23 @@ def test_a_wide_depth_fit_no_second_click_placed_is_refused_while_enough_keypoin
     # with only 4 keypoints the card needs it: kept, and the report says its depth is uncertain
     refused = ob.settle_uncertain({"d": "not sharp"}, pts, seen, report, dropped, need=4)
     assert refused == {} and "d" in pts and report["d"]["depth_uncertain"] == "not sharp"
+
+
+def _fit(**kw):
+    from robot.geometry.ray_refine import RayFit
+
+    base = dict(point=X, ncc=0.95, n_views=4, depth_m=0.3, per_view=np.array([0.9, 0.95, 0.9, 0.85]),
+                peak_width_m=0.001, small_shift_m=0.0005, small_ncc=0.95)
+    return RayFit(**{**base, **kw})
+
+
+def test_a_fit_is_in_doubt_when_wide_when_its_smaller_patch_fits_elsewhere_or_when_two_views_show_it_inverted():
+    ob = _onboarder(lambda v, i: None, [])
+    assert ob._uncertain_why(_fit()) is None
+    assert "not sharp" in ob._uncertain_why(_fit(peak_width_m=0.006))
+    assert "smaller patch" in ob._uncertain_why(_fit(small_shift_m=0.0025))
+    assert ob._uncertain_why(_fit(small_shift_m=0.0025, small_ncc=0.3)) is None  # a plain small patch says nothing
+    assert ob._uncertain_why(_fit(small_shift_m=0.0015)) is None
+    assert "2 views show the inverse" in ob._uncertain_why(_fit(per_view=np.array([0.9, -0.5, 0.9, -0.4])))
+    assert ob._uncertain_why(_fit(per_view=np.array([0.9, -0.5, 0.9, 0.2]))) is None  # one such view may be occluded
+    assert ob._uncertain_why(_fit(per_view=np.array([0.9, -1.0, 0.9, -1.0]))) is None  # -1: the patch left the image

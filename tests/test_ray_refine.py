@@ -107,3 +107,45 @@ def test_a_texture_along_the_epipolar_lines_gives_a_wide_peak_a_random_one_a_sha
         fit = refine_on_ray(K, Ts[0], imgs[0], uv0, list(zip(imgs[1:], Ts[1:])), X + [0.0, 0.0, 0.01], radius=6)
         widths[name] = fit.peak_width_m
     assert widths["random"] < 0.003 and widths["along_y"] >= 0.006, widths
+
+
+def _quad(T, tex, x0, x1, y0, y1, z):
+    """A textured axis-aligned rectangle at height z seen by a camera at T: (float grey image, coverage mask)."""
+    h, w = tex.shape
+    c = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
+    uv = project(projection_matrix(K, T), c).astype(np.float32)
+    H = cv2.getPerspectiveTransform(np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]]), uv)
+    return (cv2.warpPerspective(tex, H, (640, 480), flags=cv2.INTER_LINEAR),
+            cv2.warpPerspective(np.ones_like(tex), H, (640, 480), flags=cv2.INTER_LINEAR))
+
+
+def test_a_patch_across_a_step_fits_the_strong_side_and_its_smaller_patch_the_centre():
+    """A click on a faintly textured table 12 mm past the edge of a strongly textured block 10 mm high: the 13 px
+    patch's block part dominates its NCC and pulls the fit onto the block's top plane; the 7 px patch around the
+    click lies on the table and fits there, one plane step (10 mm / sin(elevation)) along the ray. On plain random
+    texture both patch sizes agree."""
+    centre = np.array([0.5, 0.0, 0.0])
+    elev = 0.9
+    Ts = [look_at(centre + 0.45 * np.array([np.cos(a) * np.cos(elev), np.sin(a) * np.cos(elev), np.sin(elev)]), centre)
+          for a in (np.pi, np.pi - 0.45, np.pi + 0.45, np.pi - 0.25)]
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.uniform(0, 255, (600, 600)).astype(np.float32), (0, 0), 2.0) - 127
+    block = 127 + 3 * (cv2.GaussianBlur(rng.uniform(0, 255, (300, 300)).astype(np.float32), (0, 0), 2.0) - 127)
+    X = np.array([0.5, 0.0, 0.0])
+    uv0 = project(projection_matrix(K, Ts[0]), X[None])[0]
+    fits = {}
+    for name, gain, top in (("step", 0.08, True), ("plain", 1.0, False)):
+        imgs = []
+        for T in Ts:
+            img, _ = _quad(T, (127 + gain * noise).astype(np.float32), 0.35, 0.65, -0.15, 0.15, 0.0)
+            if top:
+                up, m = _quad(T, block.astype(np.float32), 0.40, 0.488, -0.05, 0.05, 0.01)
+                img = np.where(m > 0.5, up, img).astype(np.float32)
+            imgs.append(img)
+        fits[name] = refine_on_ray(K, Ts[0], imgs[0], uv0, list(zip(imgs[1:], Ts[1:])), X + [0.0, 0.0, 0.005],
+                                   radius=6)
+    f = fits["step"]
+    assert f.point[2] > 0.008  # on the block's plane, 12 mm along the ray from the clicked table point
+    assert f.small_ncc > 0.9 and abs(f.small_shift_m - f.point[2] / np.sin(elev)) < 0.0015  # the table, from there
+    p = fits["plain"]
+    assert np.linalg.norm(p.point - X) < 5e-4 and p.small_shift_m < 0.001
