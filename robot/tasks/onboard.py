@@ -522,7 +522,8 @@ class Onboarder:
     def settle_uncertain(self, uncertain: dict[str, str], points: dict, seen: dict, report: dict, dropped: list,
                          need: int) -> dict[str, str]:
         """Keypoints whose depth fit is in doubt (_uncertain_why) and that no second click placed: refused (left out,
-        reported) while `need` keypoints remain, else kept with a warning and `depth_uncertain` in the report; returns the refused."""
+        reported) while `need` keypoints remain, else kept with a warning and `depth_uncertain` in the report;
+        returns the refused."""
         refused = {}
         keep = len(points) - len(uncertain) < need
         for name, why in uncertain.items():
