@@ -92,8 +92,8 @@ class OnboardConfig:
     aimed_views: int = 3
     aimed_tilts_deg: tuple[float, ...] = (40.0, 25.0, 55.0)
     #: a ray fit whose smaller patch (ray_refine's small_radius, 3 px) fits this far (m) from it along the ray, with
-    #: an NCC of small_patch_ncc at least, is asked a second click, else refused (set on seeds 101-1111 and 0, views
-    #: saved by the bench: 22 of the 29 keypoints placed > 4 mm off reach 2 mm, 21 of the 180 within 2.5 mm)
+    #: an NCC of small_patch_ncc at least, is asked a second click, else refused (set on the bench's saved views of
+    #: seeds 101-505 and 606-1111: 22 of the 29 keypoints placed > 4 mm off reach 2 mm, 21 of the 180 within 2.5 mm)
     small_patch_shift_m: float = 0.002
     small_patch_ncc: float = 0.5
     #: as is a ray fit against_views of whose views correlate below against_ncc at it (the extinguisher's gauge: 2
