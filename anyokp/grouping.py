@@ -1,11 +1,16 @@
 """Edge-based keypoint grouping (paper III-D): edge descriptors, eq. 8, pruning, sub-graphs -> instances."""
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+
+LAYOUT_TOL = 0.3  # layout check: a point's miss / the view's keypoint radius, mapped into the query
+LAYOUT_MIN_PAIR = 0.3  # a hypothesis pair's distance in the view, at least this x its keypoint radius
 
 
 def edge_descriptors(z: torch.Tensor, p0: torch.Tensor, p1: torch.Tensor, n_seg: int = 8,
@@ -82,14 +87,18 @@ class Group:
 
 
 def group_candidates(ident: np.ndarray, score: np.ndarray, pairs: np.ndarray, phi: np.ndarray,
-                     tau_e: float, min_keypoints: int, presence: np.ndarray | None = None) -> list[Group]:
+                     tau_e: float, min_keypoints: int, presence: np.ndarray | None = None,
+                     xy: np.ndarray | None = None, layouts: np.ndarray | None = None,
+                     layout_tol: float | None = None) -> list[Group]:
     """Threshold (tau_E), prune, split into connected sub-graphs, keep one vertex per identity, drop small ones.
 
     ident/score: (M,) identity and BPP score per candidate; pairs (P, 2) candidate index pairs of different
     identities with edge similarity phi (P,). When a sub-graph holds two candidates of one identity the lower
     scored one is removed and the sub-graph split again, so one wrong bridge cannot merge two instances.
     presence (V, K) bool, the keypoints each support view shows: a sub-graph whose identities appear together in no
-    view is split (`view_consistent_split`).
+    view is split (`view_consistent_split`). xy (M, 2) candidate positions and layouts (V, K, 2) each view's keypoint
+    positions (NaN where absent): a sub-graph no view's layout explains within layout_tol is split
+    (`layout_consistent_split`).
     """
     M = len(ident)
     ok = phi >= tau_e
@@ -118,6 +127,8 @@ def group_candidates(ident: np.ndarray, score: np.ndarray, pairs: np.ndarray, ph
     parts = [np.flatnonzero((labels == lab) & alive) for lab in np.unique(labels[alive])]
     if presence is not None:
         parts = [p for m in parts for p in view_consistent_split(m, ident, score, pairs, presence)]
+    if layouts is not None and xy is not None and layout_tol is not None:
+        parts = [p for m in parts for p in layout_consistent_split(m, ident, score, xy, layouts, layout_tol)]
     for members in parts:
         if len(members) < min_keypoints:
             continue
@@ -156,4 +167,63 @@ def view_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.ndar
                 out += comps  # every part of the kept set lies in that one view
             else:
                 todo += comps
+    return out
+
+
+def view_layouts(prototype_index: np.ndarray, grid: int) -> np.ndarray:
+    """(V, K, 2) each support view's keypoint cell centres (x, y) in grid units, NaN where the view has none."""
+    c = np.asarray(prototype_index)[:, :, 0].astype(np.float64)
+    out = np.stack([c % grid + 0.5, c // grid + 0.5], axis=-1)
+    out[c < 0] = np.nan
+    return out
+
+
+def layout_radius(layouts: np.ndarray) -> np.ndarray:
+    """(V,) RMS distance of each view's keypoints (V, K, 2) from their centroid: the object's size in that view."""
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a view without keypoints: NaN, never a hypothesis
+        d = layouts - np.nanmean(layouts, axis=1, keepdims=True)
+        return np.sqrt(np.nanmean((d ** 2).sum(-1), axis=1))
+
+
+def layout_fit(z: np.ndarray, w: np.ndarray, radius: np.ndarray, score: np.ndarray, tol: float) -> np.ndarray | None:
+    """The largest-score subset of an instance's points z (n,) complex that one view's layout w (V, n) complex (NaN
+    absent; radius (V,) its size) maps onto by a similarity, each within tol x radius mapped into the query.
+
+    Hypotheses: every view x every pair of points (the similarity through them). None when no pair is usable."""
+    n = len(z)
+    i, j = np.triu_indices(n, 1)
+    dw = w[:, j] - w[:, i]  # (V, P)
+    with np.errstate(invalid="ignore"):
+        ok = np.abs(dw) > LAYOUT_MIN_PAIR * radius[:, None]  # NaN (absent) compares False
+    if not ok.any():
+        return None
+    a = (z[j] - z[i]) / np.where(ok, dw, 1.0)
+    b = z[i] - a * np.where(ok, w[:, i], 0.0)
+    res = np.abs(a[..., None] * w[:, None, :] + b[..., None] - z)  # (V, P, n)
+    with np.errstate(invalid="ignore"):
+        inl = (res <= tol * (np.abs(a) * radius[:, None])[..., None]) & ok[..., None]
+    gain = inl @ score
+    return inl.reshape(-1, n)[int(np.argmax(gain))]
+
+
+def layout_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.ndarray, xy: np.ndarray,
+                            layouts: np.ndarray, tol: float) -> list[np.ndarray]:
+    """Split a sub-graph until some support view's keypoint layout explains each part (`layout_fit`): keypoints of
+    two instances side by side (one merged sub-graph) fit no single view. Parts of fewer than 3 are left as they are."""
+    out, todo = [], [np.asarray(members, int)]
+    radius = layout_radius(layouts)
+    while todo:
+        m = todo.pop()
+        if len(m) < 3:
+            out += [m] if len(m) else []
+            continue
+        z = xy[m, 0] + 1j * xy[m, 1]
+        lay = layouts[:, ident[m]]
+        inl = layout_fit(z, lay[..., 0] + 1j * lay[..., 1], radius, score[m], tol)
+        if inl is None or inl.all() or not inl.any():
+            out.append(m)
+            continue
+        out.append(m[inl])
+        todo.append(m[~inl])
     return out

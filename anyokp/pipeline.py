@@ -11,7 +11,7 @@ import torch
 from . import backbones as _bb
 from .enhance import binned_sq_norms, objectness_attention, objectness_map
 from .errors import AnyOKPError
-from .grouping import edge_descriptors, edge_similarity, group_candidates
+from .grouping import LAYOUT_TOL, edge_descriptors, edge_similarity, group_candidates, view_layouts
 from .imageio import to_rgb_uint8
 from .matching import CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_prototypes_reference, candidate_keypoints
 from .metrics import min_keypoints as default_min_keypoints
@@ -70,7 +70,7 @@ class AnyOKP:
                  tau_e: float | None = None, nms_radius: int = 3, n_seg: int = 8, min_keypoints: int | None = None,
                  fast: bool = True, rotations: Sequence[float] | None = None, tau_ins: float = 0.0,
                  runtime: str | None = None, scales: Sequence[float] | None = None,
-                 views: int | str | None = DEFAULT_VIEWS):
+                 views: int | str | None = DEFAULT_VIEWS, layout_tol: float | None = LAYOUT_TOL):
         # runtime: who runs the backbone (torch | onnxruntime | openvino; None: fastest installed on CPU, torch on CUDA)
         self.backbone = _bb.get_backbone(backbone, device=device, weights=weights, runtime=runtime)
         self.device = self.backbone.device
@@ -91,6 +91,9 @@ class AnyOKP:
         #: Support views searched densely per frame, ranked by anyokp.view_select (None or "all": every view, the
         #: full search); prototypes with at most this many views are always searched whole.
         self.views = parse_views(views)
+        #: The grouping's layout check (anyokp.grouping.layout_consistent_split): a point's miss allowed, relative to
+        #: the view's keypoint radius; None turns it off.
+        self.layout_tol = None if layout_tol is None else float(layout_tol)
 
     @classmethod
     def for_prototypes(cls, protos: Prototypes, backbone: str | None = None, device: str | torch.device | None = None,
@@ -357,8 +360,10 @@ class AnyOKP:
         ident = cands_np[:, 0].astype(int)
         # the paper's max(2, N-1) up to 4, of the keypoints one view can show (views of several sides show fewer)
         mk = self.min_keypoints if self.min_keypoints is not None else default_min_keypoints(protos.max_covisible())
+        layouts = None if self.layout_tol is None else view_layouts(protos.prototype_index.cpu().numpy(), z.shape[-1])
         groups = group_candidates(ident, cands_np[:, 3], pairs, phi, self.edge_threshold(protos.n_views), mk,
-                                  protos.covisibility())
+                                  protos.covisibility(), xy=cands_np[:, 1:3], layouts=layouts,
+                                  layout_tol=self.layout_tol)
         uv = lb.to_image(cands_np[:, 1:3]) if len(cands_np) else np.zeros((0, 2))
         instances = []
         for grp in groups:

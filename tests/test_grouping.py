@@ -2,7 +2,8 @@
 import numpy as np
 import torch
 
-from anyokp.grouping import connected_components, edge_descriptors, edge_similarity, group_candidates, prune_edges
+from anyokp.grouping import (connected_components, edge_descriptors, edge_similarity, group_candidates,
+                             layout_consistent_split, layout_fit, layout_radius, prune_edges, view_layouts)
 from anyokp.metrics import min_keypoints
 
 
@@ -134,3 +135,61 @@ def test_covisibility_without_camera_poses_is_the_labels():
     presence = np.array([[1, 1, 0], [0, 1, 1]], bool)
     assert _posed_prototypes(presence, [None, None]).covisibility().tolist() == presence.tolist()
     assert _posed_prototypes(presence, [0.0, None]).covisibility().tolist() == presence.tolist()
+
+
+# the watering can's six keypoints in one support view (grid cells), the second view its 90 deg turn
+_LAYOUT = np.array([[10.0, 10.0], [14.0, 9.0], [18.0, 12.0], [11.0, 16.0], [15.0, 17.0], [19.0, 15.0]])
+
+
+def _views() -> np.ndarray:
+    turned = np.stack([-_LAYOUT[:, 1], _LAYOUT[:, 0]], axis=1) + 40.0
+    return np.stack([_LAYOUT, turned])
+
+
+def _chain(n: int) -> tuple[np.ndarray, np.ndarray]:
+    pairs = np.array([(a, a + 1) for a in range(n - 1)])
+    return pairs, np.full(len(pairs), 0.8)
+
+
+def test_layout_check_splits_two_instances_joined_across_the_gap():
+    # ids 0-2 from a can at the view's layout, ids 3-5 from the next can 12 cells to the right, one chain of edges
+    xy = _LAYOUT.copy()
+    xy[3:] += [12.0, 0.0]
+    ident, score = np.arange(6), np.array([0.9, 0.8, 0.85, 0.7, 0.75, 0.8])
+    pairs, phi = _chain(6)
+    whole = group_candidates(ident, score, pairs, phi, tau_e=0.3, min_keypoints=3)
+    assert [sorted(g.vertices) for g in whole] == [[0, 1, 2, 3, 4, 5]]
+    split = group_candidates(ident, score, pairs, phi, tau_e=0.3, min_keypoints=3, xy=xy, layouts=_views(),
+                             layout_tol=0.3)
+    assert sorted(sorted(g.vertices) for g in split) == [[0, 1, 2], [3, 4, 5]]
+    assert sorted(map(tuple, split[0].pairs + split[1].pairs)) == [(0, 1), (1, 2), (3, 4), (4, 5)]
+
+
+def test_layout_check_keeps_one_instance_turned_and_scaled():
+    a = np.radians(35.0)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    rng = np.random.default_rng(0)
+    xy = 0.6 * _LAYOUT @ rot.T + [30.0, 5.0] + rng.normal(0, 0.2, (6, 2))
+    ident, score = np.arange(6), np.full(6, 0.8)
+    pairs, phi = _chain(6)
+    groups = group_candidates(ident, score, pairs, phi, tau_e=0.3, min_keypoints=3, xy=xy, layouts=_views(),
+                              layout_tol=0.3)
+    assert [sorted(g.vertices) for g in groups] == [[0, 1, 2, 3, 4, 5]]
+
+
+def test_layout_fit_drops_one_joining_keypoint_and_ignores_views_without_it():
+    views = _views()
+    views[1, 5] = np.nan  # the turned view lacks keypoint 5
+    xy = _LAYOUT.copy()
+    xy[5] += [9.0, 0.0]  # keypoint 5 taken from the next instance
+    z = xy[:, 0] + 1j * xy[:, 1]
+    inl = layout_fit(z, views[..., 0] + 1j * views[..., 1], layout_radius(views), np.full(6, 0.8), 0.3)
+    assert inl.tolist() == [True] * 5 + [False]
+    parts = layout_consistent_split(np.arange(6), np.arange(6), np.full(6, 0.8), xy, views, 0.3)
+    assert sorted(p.tolist() for p in parts) == [[0, 1, 2, 3, 4], [5]]
+
+
+def test_view_layouts_are_the_prototype_cells():
+    idx = np.array([[[3 * 64 + 5, -1], [-1, -1]]])[..., :1].repeat(5, axis=2)  # (1, 2, 5): keypoint 0 at (x 5, y 3)
+    lay = view_layouts(idx, 64)
+    assert lay[0, 0].tolist() == [5.5, 3.5] and np.isnan(lay[0, 1]).all()
