@@ -9,8 +9,10 @@ import torch
 import torch.nn.functional as F
 
 
-LAYOUT_TOL = 0.3  # layout check: a point's miss / the view's keypoint radius, mapped into the query
+LAYOUT_TOL = 0.4  # layout check: the worst point's miss / the view's keypoint radius, mapped into the query
 LAYOUT_MIN_PAIR = 0.3  # a hypothesis pair's distance in the view, at least this x its keypoint radius
+LAYOUT_MAX_ABSENT = 2  # a view lacking at most this many of an instance's keypoints can explain it (on the rest)
+LAYOUT_MIN_PART = 3  # a part the layout check splits off is kept with this many keypoints (or min_keypoints if fewer)
 
 
 def edge_descriptors(z: torch.Tensor, p0: torch.Tensor, p1: torch.Tensor, n_seg: int = 8,
@@ -98,7 +100,7 @@ def group_candidates(ident: np.ndarray, score: np.ndarray, pairs: np.ndarray, ph
     presence (V, K) bool, the keypoints each support view shows: a sub-graph whose identities appear together in no
     view is split (`view_consistent_split`). xy (M, 2) candidate positions and layouts (V, K, 2) each view's keypoint
     positions (NaN where absent): a sub-graph no view's layout explains within layout_tol is split
-    (`layout_consistent_split`).
+    (`layout_consistent_split`) and its parts kept down to LAYOUT_MIN_PART keypoints.
     """
     M = len(ident)
     ok = phi >= tau_e
@@ -127,10 +129,15 @@ def group_candidates(ident: np.ndarray, score: np.ndarray, pairs: np.ndarray, ph
     parts = [np.flatnonzero((labels == lab) & alive) for lab in np.unique(labels[alive])]
     if presence is not None:
         parts = [p for m in parts for p in view_consistent_split(m, ident, score, pairs, presence)]
+    need = [min_keypoints] * len(parts)
     if layouts is not None and xy is not None and layout_tol is not None:
-        parts = [p for m in parts for p in layout_consistent_split(m, ident, score, xy, layouts, layout_tol)]
-    for members in parts:
-        if len(members) < min_keypoints:
+        split = [(m, layout_consistent_split(m, ident, score, xy, layouts, layout_tol, presence)) for m in parts]
+        # a sub-graph large enough that splits keeps its parts down to LAYOUT_MIN_PART keypoints
+        need = [min(min_keypoints, LAYOUT_MIN_PART) if len(sub) > 1 and len(m) >= min_keypoints else min_keypoints
+                for m, sub in split for _ in sub]
+        parts = [p for _, sub in split for p in sub]
+    for members, n_min in zip(parts, need):
+        if len(members) < n_min:
             continue
         inside = (np.isin(pairs[:, 0], members) & np.isin(pairs[:, 1], members)) if len(pairs) else np.zeros(0, bool)
         groups.append(Group(members.tolist(), [tuple(map(int, p)) for p in pairs[inside]], phi[inside].tolist()))
@@ -186,6 +193,28 @@ def layout_radius(layouts: np.ndarray) -> np.ndarray:
         return np.sqrt(np.nanmean((d ** 2).sum(-1), axis=1))
 
 
+def layout_error(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, masks: np.ndarray,
+                 covisible: np.ndarray | None = None) -> np.ndarray:
+    """(S,) for each subset masks (S, n) of an instance's points xy (n, 2): the least worst miss, over the views that
+    show every point of it, of the least-squares similarity from the view's layout w (V, n, 2) (NaN absent), relative
+    to the view's keypoint radius (V,) mapped into the query. inf where no view shows the subset or it has < 3.
+    covisible (V, n) bool: what each view shows, pooled with its near views (a view may lack a position of those);
+    None: only the view's own positions."""
+    z = xy[:, 0] + 1j * xy[:, 1]
+    c = w[..., 0] + 1j * w[..., 1]  # (V, n)
+    there = masks[None] & ~np.isnan(c)[:, None]  # (V, S, n) the subset's points each view has a position of
+    seen = np.ones(c.shape, bool) if covisible is None else covisible
+    shown = ~(masks[None] & ~seen[:, None]).any(-1) & (there.sum(-1) >= 3)  # (V, S)
+    m = there.astype(np.float64)
+    c = np.nan_to_num(c)[:, None]  # (V, 1, n)
+    cnt = m.sum(-1, keepdims=True)
+    cw, cz = c - (m * c).sum(-1, keepdims=True) / cnt, z - (m * z).sum(-1, keepdims=True) / cnt
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = (m * np.conj(cw) * cz).sum(-1, keepdims=True) / (m * np.abs(cw) ** 2).sum(-1, keepdims=True)
+        miss = (m * np.abs(a * cw - cz)).max(-1) / (np.abs(a[..., 0]) * radius[:, None])  # (V, S)
+    return np.where(shown & np.isfinite(miss), miss, np.inf).min(0)
+
+
 def layout_fit(z: np.ndarray, w: np.ndarray, radius: np.ndarray, score: np.ndarray, tol: float) -> np.ndarray | None:
     """The largest-score subset of an instance's points z (n,) complex that one view's layout w (V, n) complex (NaN
     absent; radius (V,) its size) maps onto by a similarity, each within tol x radius mapped into the query.
@@ -208,22 +237,35 @@ def layout_fit(z: np.ndarray, w: np.ndarray, radius: np.ndarray, score: np.ndarr
 
 
 def layout_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.ndarray, xy: np.ndarray,
-                            layouts: np.ndarray, tol: float) -> list[np.ndarray]:
-    """Split a sub-graph until some support view's keypoint layout explains each part (`layout_fit`): keypoints of
-    two instances side by side (one merged sub-graph) fit no single view. Parts of fewer than 3 are left as they are."""
+                            layouts: np.ndarray, tol: float, covisible: np.ndarray | None = None) -> list[np.ndarray]:
+    """Split a sub-graph until some support view's keypoint layout explains each part within tol (`layout_error`):
+    while it does not, the best-fitting subset leaving one point out stays if it fits; when none fits, the best
+    consensus of one view's two-point similarities (`layout_fit`), else the best-fitting subset, and again. Keypoints of two
+    instances side by side, one merged sub-graph, fit no single view. The points that left form parts of their own."""
     out, todo = [], [np.asarray(members, int)]
     radius = layout_radius(layouts)
     while todo:
         m = todo.pop()
-        if len(m) < 3:
-            out += [m] if len(m) else []
-            continue
-        z = xy[m, 0] + 1j * xy[m, 1]
+        alive = np.ones(len(m), bool)
         lay = layouts[:, ident[m]]
-        inl = layout_fit(z, lay[..., 0] + 1j * lay[..., 1], radius, score[m], tol)
-        if inl is None or inl.all() or not inl.any():
-            out.append(m)
-            continue
-        out.append(m[inl])
-        todo.append(m[~inl])
+        cov = None if covisible is None else np.asarray(covisible, bool)[:, ident[m]]
+        while alive.sum() >= 4 and layout_error(xy[m], lay, radius, alive[None], cov)[0] > tol:
+            live = np.flatnonzero(alive)
+            cand = np.repeat(alive[None], len(live), 0)
+            cand[np.arange(len(live)), live] = False  # each point left out in turn
+            err = layout_error(xy[m], lay, radius, cand, cov)
+            if err.min() <= tol:  # one point was foreign: the subset that fits best stays
+                alive = cand[int(np.argmin(err))]
+                continue
+            w = lay[:, live]
+            inl = layout_fit(xy[m][live, 0] + 1j * xy[m][live, 1], w[..., 0] + 1j * w[..., 1], radius, score[m][live],
+                             tol)
+            if inl is not None and 3 <= inl.sum() < len(live):  # several: the best consensus of two-point maps stays
+                alive = np.zeros(len(m), bool)
+                alive[live[inl]] = True
+            else:
+                alive = cand[int(np.argmin(err))]
+        out.append(m[alive])
+        if not alive.all():
+            todo.append(m[~alive])
     return out

@@ -3,7 +3,7 @@ import numpy as np
 import torch
 
 from anyokp.grouping import (connected_components, edge_descriptors, edge_similarity, group_candidates,
-                             layout_consistent_split, layout_fit, layout_radius, prune_edges, view_layouts)
+                             layout_consistent_split, layout_error, layout_radius, prune_edges, view_layouts)
 from anyokp.metrics import min_keypoints
 
 
@@ -177,16 +177,17 @@ def test_layout_check_keeps_one_instance_turned_and_scaled():
     assert [sorted(g.vertices) for g in groups] == [[0, 1, 2, 3, 4, 5]]
 
 
-def test_layout_fit_drops_one_joining_keypoint_and_ignores_views_without_it():
+def test_layout_error_is_zero_for_a_similar_layout_and_drops_one_joining_keypoint():
     views = _views()
     views[1, 5] = np.nan  # the turned view lacks keypoint 5
-    xy = _LAYOUT.copy()
-    xy[5] += [9.0, 0.0]  # keypoint 5 taken from the next instance
-    z = xy[:, 0] + 1j * xy[:, 1]
-    inl = layout_fit(z, views[..., 0] + 1j * views[..., 1], layout_radius(views), np.full(6, 0.8), 0.3)
-    assert inl.tolist() == [True] * 5 + [False]
+    xy = 2.0 * _views()[1] + [5.0, -3.0]  # the turned view, twice as large
+    all6 = np.ones((1, 6), bool)
+    assert layout_error(xy, views, layout_radius(views), all6)[0] < 1e-9  # view 0 explains it, turned
+    xy[5] += [18.0, 0.0]  # keypoint 5 taken from the next instance
+    assert layout_error(xy, views, layout_radius(views), all6)[0] > 0.3
     parts = layout_consistent_split(np.arange(6), np.arange(6), np.full(6, 0.8), xy, views, 0.3)
     assert sorted(p.tolist() for p in parts) == [[0, 1, 2, 3, 4], [5]]
+    assert np.isinf(layout_error(xy, views, layout_radius(views), np.eye(6, dtype=bool)[:1]))[0]  # 1 point: no test
 
 
 def test_view_layouts_are_the_prototype_cells():
