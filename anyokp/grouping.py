@@ -11,7 +11,6 @@ import torch.nn.functional as F
 
 LAYOUT_TOL = 0.4  # layout check: the worst point's miss / the view's keypoint radius, mapped into the query
 LAYOUT_MIN_PAIR = 0.3  # a hypothesis pair's distance in the view, at least this x its keypoint radius
-LAYOUT_MAX_ABSENT = 2  # a view lacking at most this many of an instance's keypoints can explain it (on the rest)
 LAYOUT_MIN_PART = 3  # a part the layout check splits off is kept with this many keypoints (or min_keypoints if fewer)
 
 
@@ -203,7 +202,7 @@ def layout_error(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, masks: np.nd
     z = xy[:, 0] + 1j * xy[:, 1]
     c = w[..., 0] + 1j * w[..., 1]  # (V, n)
     there = masks[None] & ~np.isnan(c)[:, None]  # (V, S, n) the subset's points each view has a position of
-    seen = np.ones(c.shape, bool) if covisible is None else covisible
+    seen = ~np.isnan(c) if covisible is None else np.asarray(covisible, bool)
     shown = ~(masks[None] & ~seen[:, None]).any(-1) & (there.sum(-1) >= 3)  # (V, S)
     m = there.astype(np.float64)
     c = np.nan_to_num(c)[:, None]  # (V, 1, n)
