@@ -1,7 +1,8 @@
 """View selection on onboarded prototypes: detect() time and the four metrics, full search against selected views.
 
 python bench/view_selection.py --onboarded DIR [--data DIR | --seed S] [--frames N] [--objects a,b] [--sets 1,8,64,all]
-                               [--k 8] [--recall-k 1,2,4,8,16,32] [--tau-ins 0.55] [--json-out FILE] [--no-full]
+                               [--k 8] [--recall-k 1,2,4,8,16,32] [--tau-ins 0.55] [--layout-tol 0.4|off]
+                               [--json-out FILE] [--no-full]
 python bench/view_selection.py --stream OBJECT [--data DIR | --seed S] [--frames N] [--stream-views all,8/rank,8,4]
 
 DIR holds robot.onboard folders per object (bench/onboarding.py --out DIR). For each set size n (1, 8, 64 or all
@@ -11,7 +12,8 @@ backbone runs once per frame; each row's ms is its detect() time plus that frame
 (the medians over all frames). The ranking recall is how often the full search's best view of a grouped keypoint
 (the candidates kept in instances) is among the top k ranked views ("selected": among the views searched with k,
 the top k and each identity's own). Merged instances (an output instance whose
-keypoints are true positives of two GT instances) are counted per row.
+keypoints are true positives of two GT instances) are counted per row. --layout-tol off runs without the
+grouping's layout check (anyokp.grouping.layout_consistent_split), for the before/after.
 
 --stream OBJECT: `anyokp stream --track` (anyokp.stream.run_stream) on a 640x480 MP4 of the dataset's OBJECT
 sequence with the sim pick's own prototypes (robot.tasks.sim_setup.learn_cached: the support and side views, each
@@ -42,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from anyokp import AnyOKP  # noqa: E402
 from anyokp.errors import AnyOKPError  # noqa: E402
 from anyokp.fileio import atomic_write_json  # noqa: E402
+from anyokp.grouping import LAYOUT_TOL  # noqa: E402
 from anyokp.imageio import load_rgb  # noqa: E402
 from anyokp.metrics import SCORES, image_metrics, mean_metrics  # noqa: E402
 from anyokp.view_select import DEFAULT_VIEWS, select_views, view_votes  # noqa: E402
@@ -103,7 +106,7 @@ def run(args) -> dict:
     objects = [o for o in ds.categories if not args.objects or o in args.objects.split(",")]
     sets = [None if s.strip() == "all" else int(s) for s in args.sets.split(",")]
     recall_k = [int(s) for s in args.recall_k.split(",")]
-    okp = AnyOKP("effnet_lite0", tau_ins=args.tau_ins, views="all")
+    okp = AnyOKP("effnet_lite0", tau_ins=args.tau_ins, views="all", layout_tol=args.layout_tol)
     memo = FeatureMemo(okp)
     modes = (["full"] if not args.no_full else []) + ["selected"]
     rows: dict = {}
@@ -217,7 +220,7 @@ def stream_bench(args) -> dict:
 
     data = Path(args.data) if args.data else cached_dataset(args.seed, args.frames, None)
     cat = load_dataset(data).categories[args.stream]
-    okp = AnyOKP("effnet_lite0", views="all")
+    okp = AnyOKP("effnet_lite0", views="all", layout_tol=args.layout_tol)
     protos, _ = learn_cached(okp, args.stream, log=lambda *a: None)
     frames = [load_rgb(f.image) for f in cat.frames[:args.frames]]
     kept = np.array([cat.keypoint_names.index(n) for n in protos.names])
@@ -285,6 +288,15 @@ def stream_table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def _layout_tol(text: str) -> float | None:
+    if text == "off":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a tolerance: give a number (e.g. 0.4) or off") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python bench/view_selection.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--onboarded", default=None, metavar="DIR")
@@ -297,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=DEFAULT_VIEWS)
     ap.add_argument("--recall-k", default="1,2,4,8,16,32")
     ap.add_argument("--tau-ins", type=float, default=0.55)
+    ap.add_argument("--layout-tol", type=_layout_tol, default=LAYOUT_TOL, metavar="TOL|off",
+                    help="the grouping's layout check (anyokp.grouping.LAYOUT_TOL); off: without it")
     ap.add_argument("--stream-views", default="all,8/rank,8,4", help="with --stream: the --views settings compared")
     ap.add_argument("--no-full", action="store_true", help="selected views only (no full-search rows)")
     ap.add_argument("--json-out", default=None)
