@@ -194,3 +194,16 @@ def test_view_layouts_are_the_prototype_cells():
     idx = np.array([[[3 * 64 + 5, -1], [-1, -1]]])[..., :1].repeat(5, axis=2)  # (1, 2, 5): keypoint 0 at (x 5, y 3)
     lay = view_layouts(idx, 64)
     assert lay[0, 0].tolist() == [5.5, 3.5] and np.isnan(lay[0, 1]).all()
+
+
+def test_layout_error_lets_a_view_lack_a_position_its_near_views_show():
+    views = _views()
+    views[1, 5] = np.nan  # the turned view did not label keypoint 5, a view near it did (covisible)
+    xy = 2.0 * _views()[1] + [5.0, -3.0]
+    xy[5] += [18.0, 0.0]
+    covis = np.ones((2, 6), bool)
+    covis[0, 5] = False  # view 0 does not show keypoint 5 at all
+    all6 = np.ones((1, 6), bool)
+    assert layout_error(xy, views, layout_radius(views), all6, covis)[0] < 1e-9  # view 1 on the five it has
+    covis[1, 5] = False
+    assert np.isinf(layout_error(xy, views, layout_radius(views), all6, covis))[0]  # no view shows all six
