@@ -1,7 +1,7 @@
 """View selection on onboarded prototypes: detect() time and the four metrics, full search against selected views.
 
 python bench/view_selection.py --onboarded DIR [--data DIR | --seed S] [--frames N] [--objects a,b] [--sets 1,8,64,all]
-                               [--k 8] [--recall-k 1,2,4,8,16,32] [--tau-ins 0.55] [--layout-tol 0.4|off]
+                               [--k 8] [--recall-k 1,2,4,8,16,32] [--tau-ins 0.55] [--layout-tol off|0.4]
                                [--json-out FILE] [--no-full]
 python bench/view_selection.py --stream OBJECT [--data DIR | --seed S] [--frames N] [--stream-views all,8/rank,8,4]
 
@@ -12,8 +12,8 @@ backbone runs once per frame; each row's ms is its detect() time plus that frame
 (the medians over all frames). The ranking recall is how often the full search's best view of a grouped keypoint
 (the candidates kept in instances) is among the top k ranked views ("selected": among the views searched with k,
 the top k and each identity's own). Merged instances (an output instance whose
-keypoints are true positives of two GT instances) are counted per row. --layout-tol off runs without the
-grouping's layout check (anyokp.grouping.layout_consistent_split), for the before/after.
+keypoints are true positives of two GT instances) are counted per row. --layout-tol 0.4 runs with the
+grouping's layout check (anyokp.grouping.layout_consistent_split; off by default, as in AnyOKP()).
 
 --stream OBJECT: `anyokp stream --track` (anyokp.stream.run_stream) on a 640x480 MP4 of the dataset's OBJECT
 sequence with the sim pick's own prototypes (robot.tasks.sim_setup.learn_cached: the support and side views, each
@@ -309,8 +309,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=DEFAULT_VIEWS)
     ap.add_argument("--recall-k", default="1,2,4,8,16,32")
     ap.add_argument("--tau-ins", type=float, default=0.55)
-    ap.add_argument("--layout-tol", type=_layout_tol, default=LAYOUT_TOL, metavar="TOL|off",
-                    help="the grouping's layout check (anyokp.grouping.LAYOUT_TOL); off: without it")
+    ap.add_argument("--layout-tol", type=_layout_tol, default=None, metavar="TOL|off",
+                    help=f"the grouping's layout check (tuned: anyokp.grouping.LAYOUT_TOL = {LAYOUT_TOL}); off (the "
+                         "default, as AnyOKP()): without it")
     ap.add_argument("--stream-views", default="all,8/rank,8,4", help="with --stream: the --views settings compared")
     ap.add_argument("--no-full", action="store_true", help="selected views only (no full-search rows)")
     ap.add_argument("--json-out", default=None)
