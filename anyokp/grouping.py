@@ -239,8 +239,9 @@ def layout_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.nd
                             layouts: np.ndarray, tol: float, covisible: np.ndarray | None = None) -> list[np.ndarray]:
     """Split a sub-graph until some support view's keypoint layout explains each part within tol (`layout_error`):
     while it does not, the best-fitting subset leaving one point out stays if it fits; when none fits, the best
-    consensus of one view's two-point similarities (`layout_fit`), else the best-fitting subset, and again. Keypoints of two
-    instances side by side, one merged sub-graph, fit no single view. The points that left form parts of their own."""
+    consensus of one view's two-point similarities (`layout_fit`), else the best-fitting subset, and again.
+    Keypoints of two instances side by side (one merged sub-graph) fit no single view. The points that left form
+    parts of their own."""
     out, todo = [], [np.asarray(members, int)]
     radius = layout_radius(layouts)
     while todo:
