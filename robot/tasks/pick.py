@@ -659,7 +659,9 @@ class PickRun:
             return {"placed": False, "place": names, "reason": reason,
                     "put_back": placer.place(T_est, T_tcp_object).placed}
         if k != free[0]:
-            self.log(f"spot {free[0] + 1} of the place is out of reach with the object as it is held: spot {k + 1}")
+            self.log(f"the place's free spot(s) {', '.join(str(i) for i in free[:free.index(k)])} out of the arm's "
+                     f"reach with the object as it is held: placing it on spot {k} (spots counted from 0, as in the "
+                     "summary's 'spot')")
         pl, slot = spots[k]
         T_obj = pl.pose(yaw_of(T_est), slot)
         res = placer.place(T_obj, T_tcp_object)
