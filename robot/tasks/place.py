@@ -250,7 +250,11 @@ def check_place(picker, place: Place, card, slots: int = 1) -> None:
     n_ok = 0
     for pl in (place,) + tuple(place.more):
         mine = [slot for p, slot in spots if p is pl]
-        n = sum(reachable(pl, slot) for slot in mine)
+        n = 0
+        for slot in mine:  # enough once this place has one spot in reach and all places together `slots`
+            n += reachable(pl, slot)
+            if n and n_ok + n >= slots:
+                break
         if not n:
             p = pl.position
             raise RobotError(f"the place {pl.describe()} is out of the arm's reach for this object"
