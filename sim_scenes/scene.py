@@ -380,12 +380,19 @@ class Scene:
         """Advance physics by n timesteps."""
         mujoco.mj_step(self.model, self.data, nstep=int(n))
 
+    def instance_velocities(self) -> np.ndarray:
+        """(N, 6) each instance's free-joint velocity: linear (m/s), then angular (rad/s)."""
+        return self.data.qvel[self._free_dadr[:, None] + np.arange(6)[None, :]].reshape(len(self.instances), 6)
+
+    def instance_speeds(self) -> np.ndarray:
+        """(N,) each instance's linear speed (m/s)."""
+        return np.linalg.norm(self.instance_velocities()[:, :3], axis=1)
+
     def object_speeds(self) -> tuple[float, float]:
         """Largest linear (m/s) and angular (rad/s) speed of any instance."""
         if len(self.instances) == 0:
             return 0.0, 0.0
-        idx = self._free_dadr[:, None] + np.arange(6)[None, :]
-        v = self.data.qvel[idx]
+        v = self.instance_velocities()
         return float(np.linalg.norm(v[:, :3], axis=1).max()), float(np.linalg.norm(v[:, 3:], axis=1).max())
 
     def settle(self, max_time: float = 2.0, lin_tol: float = 2e-3, ang_tol: float = 2e-2) -> None:

@@ -189,8 +189,7 @@ class SimBackend(RobotBackend):
         still = 0.0
         for _ in range(int(0.3 / self.dt)):
             self._step(q)
-            v = max((float(np.linalg.norm(sc.data.qvel[sc._free_dadr[i]:sc._free_dadr[i] + 3])) for i in held),
-                    default=0.0)
+            v = float(sc.instance_speeds()[held].max()) if held else 0.0
             still = still + self.dt if v < rest_speed and not sc.pad_contacts() else 0.0
             if still >= rest_s:
                 break

@@ -253,8 +253,7 @@ class SimWorld:
 
     def speeds(self) -> list[float]:
         """Ground truth: each instance's linear speed (m/s)."""
-        sc = self.scene
-        return [float(np.linalg.norm(sc.data.qvel[sc._free_dadr[i]:sc._free_dadr[i] + 3])) for i in range(len(sc.instances))]
+        return [float(v) for v in self.scene.instance_speeds()]
 
     def truth(self) -> list[tuple[np.ndarray, bool]]:
         """Ground truth: (pose in base, is_target) of every instance."""
