@@ -101,19 +101,39 @@ def fit_upright(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarra
     uv = cv2.undistortPoints(img.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
     f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
 
-    def residual(p):
+    R_cs, t_cs = T_cs[:3, :3], T_cs[:3, 3]
+    ox, oy = obj[:, 0], obj[:, 1]
+    free = [0, 1, 3] if z is not None else [0, 1, 2, 3]  # which of (x, y, z, yaw) the fit moves
+
+    def camera_points(p):
         if z is not None:
             p = np.r_[p[:2], z, p[2]]
         cy, sy = np.cos(p[3]), np.sin(p[3])
-        Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-        X = (obj @ Rz.T + p[:3]) @ T_cs[:3, :3].T + T_cs[:3, 3]
+        W = np.stack([cy * ox - sy * oy + p[0], sy * ox + cy * oy + p[1], obj[:, 2] + p[2]], 1)
+        X = W @ R_cs.T + t_cs
         depth = np.where(np.abs(X[:, 2]) < 1e-6, 1e-6, X[:, 2])
+        return X, depth, cy, sy
+
+    def residual(p):
+        X, depth, _, _ = camera_points(p)
         return (X[:, :2] / depth[:, None] * f + c - uv).ravel()
+
+    def jacobian(p):
+        # the analytic Jacobian: d(pixel)/dX (pinhole) times dX/d(x, y, z, yaw); 4-8x fewer residual calls than
+        # finite differences, and the same minimum
+        X, depth, cy, sy = camera_points(p)
+        dW_dyaw = np.stack([-sy * ox - cy * oy, cy * ox - sy * oy, np.zeros_like(ox)], 1)
+        dX = np.concatenate([np.broadcast_to(R_cs.T[None], (len(obj), 3, 3)),
+                             (dW_dyaw @ R_cs.T)[:, None]], 1)[:, free]  # (N, params, 3)
+        inv = 1.0 / depth
+        du = f[0] * (dX[..., 0] * inv[:, None] - dX[..., 2] * (X[:, 0] * inv * inv)[:, None])
+        dv = f[1] * (dX[..., 1] * inv[:, None] - dX[..., 2] * (X[:, 1] * inv * inv)[:, None])
+        return np.stack([du, dv], 1).reshape(2 * len(obj), len(free))
 
     best = None
     t0 = T0[:3, 3] if z is None else T0[:2, 3]
     for yaw in yaw0 + np.linspace(0, 2 * np.pi, yaw_starts, endpoint=False):
-        sol = least_squares(residual, np.r_[t0, yaw], method="lm", x_scale=[0.05] * len(t0) + [0.5])
+        sol = least_squares(residual, np.r_[t0, yaw], jac=jacobian, method="lm", x_scale=[0.05] * len(t0) + [0.5])
         if best is None or sol.cost < best.cost:
             best = sol
     x = best.x if z is None else np.r_[best.x[:2], z, best.x[2]]

@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from anyokp.recording.cli import add_record_args
+from anyokp.view_select import DEFAULT_VIEWS
 from robot.arms.ur_models import add_robot_model_arg, get_model, resolve_robot_model
 from robot.backends.base import CameraInfo, RobotBackend
 from robot.errors import RobotError
@@ -58,10 +59,10 @@ class Setup:
     truth_speed: Callable[[], list[float]] | None = None  # sim: each instance's linear speed (m/s), for the summary
 
 
-#: The pick's detector searches every support view (the sim pick's 32 = 4 views x 8 turns), as its success benches
-#: were run. With 8 selected per frame the drill demo (seed 0) took 12.6 s of robot time against 18.3 s, but its pose
-#: came out 5.0 mm off against 1.7 mm: not the default until the pick benches say so.
-PICK_VIEWS = "all"
+#: The pick's detector searches the support views ranked for each frame (anyokp.view_select: the top 8 and each
+#: keypoint identity's best), as `bench/pick_success.py` has measured every pick (its `AnyOKP` takes the same
+#: default). On the drill demo (seed 0) the same robot time as the full search (11.5 s), pose 0.96 mm against 1.66.
+PICK_VIEWS = str(DEFAULT_VIEWS)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -7,6 +7,7 @@ import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -73,26 +74,36 @@ class Support:
 SIDE_VIEWS: tuple[tuple[float, float | None], ...] = ((90.0, None), (-90.0, None), (0.0, 72.0))
 
 
-def render_support(name: str, width: int = 640, height: int = 480, azimuth_offset: float = 0.0,
-                   elevation: float | None = None) -> Support:
-    """Render the canonical support view of an object (clean background) and its ground-truth keypoints; with
-    `azimuth_offset` / `elevation`, the view turned by that many degrees about the object's vertical axis / from
-    that elevation (degrees) at the same distance."""
+def render_supports(name: str, views: Sequence[tuple[float, float | None]], width: int = 640,
+                    height: int = 480) -> list[Support]:
+    """The support views of an object (clean background) and their ground-truth keypoints, one per (azimuth offset
+    from the canonical support view about the object's vertical axis, elevation; None: the canonical one's), degrees,
+    at the canonical view's distance: one scene and one renderer for all (building either costs more than a frame)."""
     from sim_scenes.render import Renderer, project_keypoints
     from sim_scenes.scene import SceneConfig, build_scene, support_pose, support_view
 
     scene = build_scene(SceneConfig(object=name, n_instances=1, support=True, with_robot=False))
     scene.settle()
     az, el = support_view(scene.object_model)
-    scene.set_survey_camera(support_pose(scene, az + azimuth_offset, el if elevation is None else elevation))
+    out = []
     with Renderer(scene, width, height) as r:
-        rgb = r.rgb("survey")
-        # the built-in cards' labels (render.lenient_visibility): also projections hidden a little behind the
-        # object's own surface, which hold still for the pick's nearby viewpoints
-        kp = project_keypoints(scene, "survey", width, height, renderer=r, strict=False)[0]
-    T_object_camera = np.linalg.inv(scene.instance_pose(0)) @ scene.camera_pose("survey")
-    return Support(rgb, np.asarray(kp["uv"], float), np.asarray(kp["visible"], bool),
-                   list(scene.object_model.keypoint_names), T_object_camera)
+        for azimuth_offset, elevation in views:
+            scene.set_survey_camera(support_pose(scene, az + azimuth_offset, el if elevation is None else elevation))
+            rgb = r.rgb("survey")
+            # the built-in cards' labels (render.lenient_visibility): also projections hidden a little behind the
+            # object's own surface, which hold still for the pick's nearby viewpoints
+            kp = project_keypoints(scene, "survey", width, height, renderer=r, strict=False)[0]
+            T_object_camera = np.linalg.inv(scene.instance_pose(0)) @ scene.camera_pose("survey")
+            out.append(Support(rgb, np.asarray(kp["uv"], float), np.asarray(kp["visible"], bool),
+                               list(scene.object_model.keypoint_names), T_object_camera))
+    return out
+
+
+def render_support(name: str, width: int = 640, height: int = 480, azimuth_offset: float = 0.0,
+                   elevation: float | None = None) -> Support:
+    """The canonical support view of an object and its ground-truth keypoints; with `azimuth_offset` /
+    `elevation` the view turned by that many degrees about the object's vertical axis / from that elevation."""
+    return render_supports(name, [(azimuth_offset, elevation)], width, height)[0]
 
 
 def learn_cached(okp, name: str, log=None, side_views: tuple[tuple[float, float | None], ...] = SIDE_VIEWS):
@@ -115,8 +126,7 @@ def learn_cached(okp, name: str, log=None, side_views: tuple[tuple[float, float 
     if len(okp.rotations) <= 1:
         okp = copy.copy(okp)  # the caller's model keeps its settings; detection reads the views from the prototypes
         okp.rotations = normalise_rotations(SURVEY_ROTATIONS)
-    sup = render_support(name)
-    sides = [render_support(name, azimuth_offset=a, elevation=el) for a, el in side_views]
+    sup, *sides = render_supports(name, [(0.0, None), *side_views])
     views = [SupportView(sup.rgb, sup.keypoints, sup.names)]
     views += [SupportView(s.rgb, {n: s.keypoints[i] for i, n in enumerate(s.names) if s.visible[i]})
               for s in sides if s.visible.sum() >= 2]
