@@ -15,10 +15,14 @@ import timm  # noqa: E402,F401  (see the docstring)
 
 @pytest.fixture(scope="session", autouse=True)
 def okp_cache(tmp_path_factory):
-    """One fresh prototype cache for the whole session ($ANYOKP_SERVO_CACHE, inherited by the CLI subprocesses):
+    """One fresh prototype cache for the whole run ($ANYOKP_SERVO_CACHE, inherited by the CLI subprocesses):
     nothing is read from the user's cache, and each object's prototypes are learned once, not once per test."""
     old = os.environ.get("ANYOKP_SERVO_CACHE")
-    folder = tmp_path_factory.mktemp("okp_cache")
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # pytest -n: the workers of one run share it (writes are atomic)
+        folder = tmp_path_factory.getbasetemp().parent / "okp_cache"
+        folder.mkdir(exist_ok=True)
+    else:
+        folder = tmp_path_factory.mktemp("okp_cache")
     os.environ["ANYOKP_SERVO_CACHE"] = str(folder)
     yield folder
     if old is None:
