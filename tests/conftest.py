@@ -18,7 +18,7 @@ def okp_cache(tmp_path_factory):
     """One fresh prototype cache for the whole run ($ANYOKP_SERVO_CACHE, inherited by the CLI subprocesses):
     nothing is read from the user's cache, and each object's prototypes are learned once, not once per test."""
     old = os.environ.get("ANYOKP_SERVO_CACHE")
-    if os.environ.get("PYTEST_XDIST_WORKER"):  # pytest -n: the workers of one run share it (writes are atomic)
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # pytest-xdist, if used: the workers of one run share it (atomic writes)
         folder = tmp_path_factory.getbasetemp().parent / "okp_cache"
         folder.mkdir(exist_ok=True)
     else:
