@@ -4,7 +4,8 @@ Two steps over the features the frame has already computed. First, each support 
 vector at the keypoint pixel, its 17 parts projected to RANK_DIM channels by a PCA of the prototypes) is compared
 with every foreground query cell in one matmul; per keypoint identity the strongest local maxima of the best
 response (one per object region) are kept. Second, at those few cells the exact binned vector is compared with
-every prototype of every view (the keypoint pixel and its 4 neighbours, as the search does): each peak votes for
+every prototype of its own identity in every view (the keypoint pixel and its 4 neighbours, as the search does; one
+batched matmul over the identities, read from each cell's 9 x 9 window rather than a pooled map): each peak votes for
 the view of its best prototype, with its similarity. The k views with the most votes are searched densely
 (`AnyOKP.detect`, `views=`), and with them each keypoint identity's own best-voted view (identities best matched in
 different views are all searched). A retrieval step in the spirit of FoundPose / CNOS template retrieval. A tracked
@@ -35,24 +36,27 @@ RERANK_EVERY = 5
 
 
 class ViewIndex:
-    """What ranking needs of a Prototypes, built once: the projected keypoint vectors (17 d, V*K) with a bias of -2
-    for the absent ones, the projection (D, d), and the inverse norms of all prototype vectors (V*K*5,)."""
+    """What ranking needs of a Prototypes, built once: per identity, the views' projected keypoint vectors (K, V,
+    17 d) with a bias of -2 for the absent ones, the projection (D, d), and the normalised prototypes (K, V*5, D_B),
+    zero where absent (`absent` (K, V*5) True there)."""
 
     def __init__(self, keypoint_prototypes: torch.Tensor, prototype_index: torch.Tensor, feature_dim: int):
         V, K, P, DB = keypoint_prototypes.shape
         D = feature_dim
         parts = DB // D
-        present = (prototype_index[:, :, 0] >= 0).reshape(-1)
+        present = prototype_index[:, :, 0] >= 0  # (V, K)
         x = keypoint_prototypes.float().reshape(-1, parts, D)
         sample = x[(prototype_index >= 0).reshape(-1)].reshape(-1, D)  # every part of every existing prototype
         d = min(RANK_DIM, D)
         _, _, vt = torch.linalg.svd(sample - sample.mean(0), full_matrices=False)
         self.projection = vt[:d].T.contiguous()  # (D, d)
         vec = x.view(V, K, P, parts, D)[:, :, 0] @ self.projection  # the keypoint pixel's own binned vector
-        self.vectors_t = F.normalize(vec.reshape(V * K, parts * d), dim=1).T.contiguous()
-        self.bias = torch.where(present, 0.0, -2.0).to(self.vectors_t.dtype)[None]
-        norms = keypoint_prototypes.reshape(V * K * P, DB).norm(dim=1)
-        self.inv_norms = torch.where(prototype_index.reshape(-1) >= 0, 1.0 / norms.clamp_min(1e-12), 0.0)
+        self.vectors = F.normalize(vec.reshape(V, K, parts * d), dim=2).transpose(0, 1).contiguous()  # (K, V, 17 d)
+        self.bias = torch.where(present.T, 0.0, -2.0).to(self.vectors.dtype)  # (K, V)
+        exists = (prototype_index >= 0).permute(1, 0, 2).reshape(K, V * P)
+        protos = keypoint_prototypes.float().permute(1, 0, 2, 3).reshape(K, V * P, DB)
+        self.prototypes = torch.where(exists[..., None], F.normalize(protos, dim=2), 0.0).contiguous()
+        self.absent = ~exists
         self.n_views, self.n_kp, self.n_proto, self.binned = V, K, P, parts > 1
 
 
@@ -66,6 +70,39 @@ def view_index(protos) -> ViewIndex:
     return idx
 
 
+def binned_at(z: torch.Tensor, ys: torch.Tensor, xs: torch.Tensor) -> torch.Tensor:
+    """`binned_vectors(z, ys, xs)` (N, 17 D) from one gather of each pixel's 9 x 9 window, without pooling the map."""
+    from .enhance import ADJACENT, SPACING
+
+    D, H, W = z.shape
+    r = SPACING + 1
+    off = torch.arange(-r, r + 1, device=z.device)
+    zpad = F.pad(z, (r, r, r, r))
+    win = zpad[:, (ys + r)[:, None, None] + off[None, :, None], (xs + r)[:, None, None] + off[None, None, :]]
+    pooled = F.avg_pool2d(win.reshape(1, -1, 2 * r + 1, 2 * r + 1), 3, stride=1)[0].view(D, len(ys), 2 * r - 1, 2 * r - 1)
+    parts = [win[:, :, r, r]] + [win[:, :, r + dy, r + dx] for dy, dx in ADJACENT]
+    for dy, dx in ADJACENT:  # a pooled part centred outside the map is zero, as binned_vectors pads the pooled map
+        inside = ((ys + SPACING * dy >= 0) & (ys + SPACING * dy < H) & (xs + SPACING * dx >= 0)
+                  & (xs + SPACING * dx < W)).to(z.dtype)
+        parts.append(pooled[:, :, r - 1 + SPACING * dy, r - 1 + SPACING * dx] * inside)
+    return torch.stack(parts).permute(2, 0, 1).reshape(len(ys), -1)
+
+
+def _per_identity(q: torch.Tensor, kk: torch.Tensor, slot: torch.Tensor, weights: torch.Tensor, n_slots: int
+                  ) -> torch.Tensor:
+    """(N, C): each row of q (N, F) against its own identity kk's columns weights (K, C, F), one batched matmul."""
+    K = weights.shape[0]
+    qk = q.new_zeros(K, n_slots, q.shape[1])
+    qk[kk, slot] = q
+    return torch.bmm(qk, weights.transpose(1, 2))[kk, slot]
+
+
+def _slots(kk: torch.Tensor) -> torch.Tensor:
+    """Each row's rank among the rows of its identity (kk sorted)."""
+    kn = kk.cpu().numpy()
+    return torch.from_numpy(np.arange(len(kn)) - np.searchsorted(kn, kn)).to(kk.device)
+
+
 def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The keypoint peaks of this frame's features z (D, G, G) and their votes: (identity (P,), best view (P,),
@@ -74,18 +111,16 @@ def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     V, K = idx.n_views, idx.n_kp
     D, G, _ = z.shape
     empty = (np.zeros(0, int), np.zeros(0, int), np.zeros(0))
-    fg = None if objectness is None else (objectness.reshape(-1) > 0)
-    if fg is not None and int(fg.sum()) >= 16:
-        cells = torch.nonzero(fg).flatten()
-    else:
-        cells = torch.arange(G * G, device=z.device)
+    fg = torch.ones(G * G, dtype=torch.bool, device=z.device) if objectness is None else objectness.reshape(-1) > 0
+    if int(fg.sum()) < 16:
+        fg = torch.ones_like(fg)
+    cells = torch.nonzero(fg).flatten()
     zp = (idx.projection.T @ z.reshape(D, -1)).view(-1, G, G)  # (d, G, G)
     ys, xs = cells // G, cells % G
     q = binned_vectors(zp, ys, xs) if idx.binned else zp[:, ys, xs].T
-    s = torch.addmm(idx.bias, F.normalize(q, dim=1), idx.vectors_t).view(len(cells), V, K)
-    best = s.amax(dim=1)  # (n, K): each cell's best response per identity
+    s = (F.normalize(q, dim=1) @ idx.vectors.reshape(K * V, -1).T).view(len(cells), K, V) + idx.bias
     full = torch.full((K, G * G), -2.0, device=z.device)
-    full[:, cells] = best.T
+    full[:, cells] = s.amax(dim=2).T  # each cell's best response per identity
     pooled = F.max_pool2d(full.view(K, 1, G, G), 2 * nms_radius + 1, stride=1, padding=nms_radius).view(K, -1)
     peak = (full == pooled) & (full > -1.5) & (full >= full.amax(dim=1, keepdim=True) - PEAK_MARGIN)
     kk, pp = torch.nonzero(peak, as_tuple=True)
@@ -94,16 +129,13 @@ def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     val = full[kk, pp]
     order = torch.argsort(kk.double() * 4.0 - val.double())  # by identity, strongest first
     kk, pp = kk[order], pp[order]
-    kn = kk.cpu().numpy()
-    keep = torch.from_numpy(np.arange(len(kn)) - np.searchsorted(kn, kn) < PEAKS_PER_KEYPOINT).to(kk.device)
+    keep = _slots(kk) < PEAKS_PER_KEYPOINT
     kk, pp = kk[keep], pp[keep]
+    slot = _slots(kk)
     # the exact binned cosine of each peak cell with every prototype of its identity, in every view
-    qb = binned_vectors(z, pp // G, pp % G) if idx.binned else z[:, pp // G, pp % G].T
-    qb = F.normalize(qb, dim=1)
-    allp = protos.keypoint_prototypes.reshape(V * K * idx.n_proto, -1)
-    sim = ((qb @ allp.T) * idx.inv_norms).view(len(kk), V, K, idx.n_proto)
-    sim = sim.masked_fill((idx.inv_norms == 0).view(1, V, K, idx.n_proto), -2.0).amax(dim=3)
-    sim = sim[torch.arange(len(kk), device=kk.device), :, kk]  # (P, V): each peak against its own identity's prototypes
+    qb = binned_at(z, pp // G, pp % G) if idx.binned else z[:, pp // G, pp % G].T
+    sim = _per_identity(F.normalize(qb, dim=1), kk, slot, idx.prototypes, PEAKS_PER_KEYPOINT)
+    sim = sim.masked_fill(idx.absent[kk], -2.0).view(len(kk), V, idx.n_proto).amax(dim=2)  # (P, V)
     tv, ti = sim.max(dim=1)
     return kk.cpu().numpy(), ti.cpu().numpy(), tv.double().clamp_min(0).cpu().numpy()
 

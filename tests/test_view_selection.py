@@ -195,3 +195,29 @@ def test_tracked_stream_searches_the_views_held_in_the_last_frame(tmp_path):
             src.close()
         want = [None if track is None or i % view_select.RERANK_EVERY == 0 else [3] for i in range(8)]
         assert d.priors == want
+
+
+def test_binned_at_is_binned_vectors_at_the_map_edges_too():
+    from anyokp.prototypes import binned_vectors
+
+    z = torch.randn(5, 12, 10, generator=torch.Generator().manual_seed(0))
+    ys, xs = torch.tensor([0, 11, 6, 2, 11]), torch.tensor([0, 9, 4, 9, 0])
+    assert torch.allclose(view_select.binned_at(z, ys, xs), binned_vectors(z, ys, xs), atol=1e-6)
+
+
+def test_each_peak_is_compared_with_its_own_identitys_columns_only():
+    g = torch.Generator().manual_seed(1)
+    w = torch.randn(3, 7, 4, generator=g)  # 3 identities, 7 columns each
+    q = torch.randn(5, 4, generator=g)
+    kk = torch.tensor([0, 0, 1, 2, 2])
+    out = view_select._per_identity(q, kk, view_select._slots(kk), w, 2)
+    assert view_select._slots(kk).tolist() == [0, 1, 0, 0, 1]
+    assert torch.allclose(out, torch.stack([w[k] @ q[i] for i, k in enumerate(kk.tolist())]), atol=1e-6)
+
+
+def test_the_ranking_index_holds_unit_prototypes_and_marks_the_absent(turned):
+    _, protos, _ = turned
+    idx = view_select.view_index(protos)
+    norms = idx.prototypes.norm(dim=2)
+    assert torch.allclose(norms[~idx.absent], torch.ones(1), atol=1e-5) and bool((norms[idx.absent] == 0).all())
+    assert idx.absent.shape == (protos.n_kp, protos.n_views * 5)
