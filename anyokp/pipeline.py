@@ -17,7 +17,7 @@ from .matching import CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_prototy
 from .metrics import min_keypoints as default_min_keypoints
 from .prototypes import Prototypes, binned_vectors, foreground_edges, prototype_indices
 from .types import Detection, Instance
-from .view_select import DEFAULT_VIEWS, parse_views, select_views
+from .view_select import DEFAULT_VIEWS, own_identity, parse_views, select_views
 from .views import SupportView, normalise_rotations, normalise_scales, rotate_support, rotation_centre, union_names
 
 #: Edge-similarity threshold tau_E per backbone family (the paper tuned 0.3 for DINO; DESIGN.md: ~0.4 for effnet).
@@ -351,9 +351,13 @@ class AnyOKP:
             timings["bpp"] = t2 - t1s
             cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp,
                                         self.nms_radius)
-            cand_views = _candidate_views(idx, cands, z.shape[-1])
             t3 = _sync_time(self.device)
             timings["nms"] = t3 - t2
+            if keep is not None:  # what the unsearched views would have matched better: another identity's prototype
+                cands = cands[own_identity(z, cands, protos)]
+                t = _sync_time(self.device)
+                timings["recheck"], t3 = t - t3, t
+            cand_views = _candidate_views(idx, cands, z.shape[-1])
             pairs, phi = self._candidate_edges(z, cands, protos, keep)
         t4 = time.perf_counter()
         timings["edges"] = t4 - t3

@@ -31,6 +31,10 @@ RANK_DIM = 16
 #: Views searched beyond the top k: each keypoint identity's best-voted view not among them (on the tuning seed 8 + at
 #: most 4 searched 8.4 views a frame on average and lifted R_KP 0.920 -> 0.923, R_INS same; 12 by votes alone: 0.921).
 IDENTITY_EXTRA = 4
+#: A selected search's candidate is dropped when some other identity's prototype, in any view, beats its own identity's
+#: best by more than this (the full search would have matched it there; tuning seed 101: 0.0 lost paper-box recall,
+#: 0.1 dropped nothing, 0.05 removed the one false paper-box instance and changed no other object's scores).
+FOREIGN_MARGIN = 0.05
 #: A tracked stream searches the views that held the previous frame's keypoints and ranks afresh every this many frames.
 RERANK_EVERY = 5
 
@@ -138,6 +142,24 @@ def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     sim = sim.masked_fill(idx.absent[kk], -2.0).view(len(kk), V, idx.n_proto).amax(dim=2)  # (P, V)
     tv, ti = sim.max(dim=1)
     return kk.cpu().numpy(), ti.cpu().numpy(), tv.double().clamp_min(0).cpu().numpy()
+
+
+def own_identity(z: torch.Tensor, cands: torch.Tensor, protos, margin: float | None = None) -> torch.Tensor:
+    """(M,) bool: the candidates ((M, 4) rows k, x, y, score; grid cells) whose exact binned vector matches no other identity's
+    prototype, in any view, better than its own identity's best by more than `margin` (default FOREIGN_MARGIN)."""
+    if not len(cands):
+        return torch.ones(0, dtype=torch.bool, device=cands.device)
+    idx = view_index(protos)
+    K, G = idx.n_kp, z.shape[-1]
+    x = (cands[:, 1] - 0.5).round().long().clamp(0, G - 1)
+    y = (cands[:, 2] - 0.5).round().long().clamp(0, G - 1)
+    q = F.normalize(binned_at(z, y, x) if idx.binned else z[:, y, x].T, dim=1)
+    sim = (q @ idx.prototypes.reshape(-1, q.shape[1]).T).view(len(cands), K, -1)
+    sim = sim.masked_fill(idx.absent[None], -2.0).amax(dim=2)  # (M, K): each identity's best over every view
+    rows, own = torch.arange(len(cands), device=cands.device), cands[:, 0].long()
+    mine = sim[rows, own].clone()
+    sim[rows, own] = -2.0
+    return sim.amax(dim=1) <= mine + (FOREIGN_MARGIN if margin is None else margin)
 
 
 def view_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3) -> np.ndarray:

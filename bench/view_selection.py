@@ -12,7 +12,8 @@ backbone runs once per frame; each row's ms is its detect() time plus that frame
 (the medians over all frames). The ranking recall is how often the full search's best view of a grouped keypoint
 (the candidates kept in instances) is among the top k ranked views ("selected": among the views searched with k,
 the top k and each identity's own). Merged instances (an output instance whose
-keypoints are true positives of two GT instances) are counted per row. --layout-tol 0.4 runs with the
+keypoints are true positives of two GT instances) are counted per row. "recheck" is the selected search's check of
+its candidates against every view's prototypes of the other identities (anyokp.view_select.own_identity). --layout-tol 0.4 runs with the
 grouping's layout check (anyokp.grouping.layout_consistent_split; off by default, as in AnyOKP()).
 
 --stream OBJECT: `anyokp stream --track` (anyokp.stream.run_stream) on a 640x480 MP4 of the dataset's OBJECT
@@ -192,13 +193,13 @@ def _ranking_recall(okp: AnyOKP, memo: FeatureMemo, q: np.ndarray, protos, det, 
 def table(res: dict) -> str:
     lines = [f"views x search, onboarded cards, dataset seed {res['seed']}, {res['frames']} frames per object, "
              f"selected k = {res['k']}; {res['machine']}", "",
-             "| support views | search | views searched (mean) | detect ms (median) | features / select / bpp ms | R_KP "
+             "| support views | search | views searched (mean) | detect ms (median) | features / select / bpp / recheck ms | R_KP "
              "| P_KP | R_INS | P_INS | merged / instances |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["rows"]:
         st = r["stage_ms_median"]
         lines.append(f"| {r['views']} | {r['mode']} | {r['views_searched_mean']:.1f} | {r['ms_median']:.0f} | "
-                     f"{st['features']:.0f} / {st.get('select', 0.0):.0f} / {st['bpp']:.0f} | {r['R_KP']:.3f} | {r['P_KP']:.3f} | "
+                     f"{st['features']:.0f} / {st.get('select', 0.0):.0f} / {st['bpp']:.0f} / {st.get('recheck', 0.0):.0f} | {r['R_KP']:.3f} | {r['P_KP']:.3f} | "
                      f"{r['R_INS']:.3f} | {r['P_INS']:.3f} | {r['merged']} / {r['instances']} |")
     if res["recall"]:
         lines += ["", "ranking recall (full search's best view of a grouped keypoint in the top k): " + ", ".join(

@@ -221,3 +221,18 @@ def test_the_ranking_index_holds_unit_prototypes_and_marks_the_absent(turned):
     norms = idx.prototypes.norm(dim=2)
     assert torch.allclose(norms[~idx.absent], torch.ones(1), atol=1e-5) and bool((norms[idx.absent] == 0).all())
     assert idx.absent.shape == (protos.n_kp, protos.n_views * 5)
+
+
+def test_a_candidate_another_identitys_prototype_matches_better_is_dropped(turned):
+    _, protos, _ = turned
+    G = protos.support_features.shape[-1]
+    z = protos.support_features[0]
+    cells = protos.prototype_index[0, :, 0]
+    k = int(torch.nonzero(cells >= 0)[0])
+    y, x = divmod(int(cells[k]), G)
+    j = (k + 1) % protos.n_kp
+    cands = torch.tensor([[k, x + 0.5, y + 0.5, 0.9], [j, x + 0.5, y + 0.5, 0.9]])
+    # on k's own prototype pixel, labelled k it stands; labelled j, k's prototype (similarity 1) beats j's best
+    assert view_select.own_identity(z, cands, protos).tolist() == [True, False]
+    assert view_select.own_identity(z, cands, protos, margin=2.0).tolist() == [True, True]
+    assert view_select.own_identity(z, cands[:0], protos).shape == (0,)
