@@ -31,9 +31,9 @@ RANK_DIM = 16
 #: Views searched beyond the top k: each keypoint identity's best-voted view not among them (on the tuning seed 8 + at
 #: most 4 searched 8.4 views a frame on average and lifted R_KP 0.920 -> 0.923, R_INS same; 12 by votes alone: 0.921).
 IDENTITY_EXTRA = 4
-#: A selected search's candidate is dropped when some other identity's prototype, in any view, beats its own identity's
-#: best by more than this (the full search would have matched it there; tuning seed 101: 0.0 lost paper-box recall,
-#: 0.1 dropped nothing, 0.05 removed the one false paper-box instance and changed no other object's scores).
+#: A selected search's candidate is dropped when some other identity's prototype, in any view, beats its own
+#: identity's best by more than this (the full search would not have given it that identity; tuning seed 101: 0.0
+#: lost paper-box recall, 0.1 dropped nothing, 0.05 removed the one false paper-box instance, no other change).
 FOREIGN_MARGIN = 0.05
 #: A tracked stream searches the views that held the previous frame's keypoints and ranks afresh every this many frames.
 RERANK_EVERY = 5
@@ -83,7 +83,8 @@ def binned_at(z: torch.Tensor, ys: torch.Tensor, xs: torch.Tensor) -> torch.Tens
     off = torch.arange(-r, r + 1, device=z.device)
     zpad = F.pad(z, (r, r, r, r))
     win = zpad[:, (ys + r)[:, None, None] + off[None, :, None], (xs + r)[:, None, None] + off[None, None, :]]
-    pooled = F.avg_pool2d(win.reshape(1, -1, 2 * r + 1, 2 * r + 1), 3, stride=1)[0].view(D, len(ys), 2 * r - 1, 2 * r - 1)
+    side = 2 * r - 1
+    pooled = F.avg_pool2d(win.reshape(1, -1, 2 * r + 1, 2 * r + 1), 3, stride=1)[0].view(D, len(ys), side, side)
     parts = [win[:, :, r, r]] + [win[:, :, r + dy, r + dx] for dy, dx in ADJACENT]
     for dy, dx in ADJACENT:  # a pooled part centred outside the map is zero, as binned_vectors pads the pooled map
         inside = ((ys + SPACING * dy >= 0) & (ys + SPACING * dy < H) & (xs + SPACING * dx >= 0)
@@ -145,8 +146,8 @@ def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
 
 
 def own_identity(z: torch.Tensor, cands: torch.Tensor, protos, margin: float | None = None) -> torch.Tensor:
-    """(M,) bool: the candidates ((M, 4) rows k, x, y, score; grid cells) whose exact binned vector matches no other identity's
-    prototype, in any view, better than its own identity's best by more than `margin` (default FOREIGN_MARGIN)."""
+    """(M,) bool: the candidates ((M, 4) rows k, x, y, score; grid cells) whose exact binned vector matches no other
+    identity's prototype, in any view, better than its own identity's best by more than `margin` (FOREIGN_MARGIN)."""
     if not len(cands):
         return torch.ones(0, dtype=torch.bool, device=cands.device)
     idx = view_index(protos)
