@@ -167,12 +167,24 @@ def _fit(**kw):
 
 
 def test_a_fit_is_in_doubt_when_wide_when_its_smaller_patch_fits_elsewhere_or_when_two_views_show_it_inverted():
+    # detected in 6 views: the few-detections reason stays out of these
     ob = _onboarder(lambda v, i: None, [])
-    assert ob._uncertain_why(_fit()) is None
-    assert "not sharp" in ob._uncertain_why(_fit(peak_width_m=0.006))
-    assert "smaller patch" in ob._uncertain_why(_fit(small_shift_m=0.0025))
-    assert ob._uncertain_why(_fit(small_shift_m=0.0025, small_ncc=0.3)) is None  # a plain small patch says nothing
-    assert ob._uncertain_why(_fit(small_shift_m=0.0015)) is None
-    assert "2 views show the inverse" in ob._uncertain_why(_fit(per_view=np.array([0.9, -0.5, 0.9, -0.4])))
-    assert ob._uncertain_why(_fit(per_view=np.array([0.9, -0.5, 0.9, 0.2]))) is None  # one such view may be occluded
-    assert ob._uncertain_why(_fit(per_view=np.array([0.9, -1.0, 0.9, -1.0]))) is None  # -1: the patch left the image
+    assert ob._uncertain_why(_fit(), 6) is None
+    assert "not sharp" in ob._uncertain_why(_fit(peak_width_m=0.006), 6)
+    assert "smaller patch" in ob._uncertain_why(_fit(small_shift_m=0.0025), 6)
+    assert ob._uncertain_why(_fit(small_shift_m=0.0025, small_ncc=0.3), 6) is None  # a plain small patch says nothing
+    assert ob._uncertain_why(_fit(small_shift_m=0.0015), 6) is None
+    assert "2 views show the inverse" in ob._uncertain_why(_fit(per_view=np.array([0.9, -0.5, 0.9, -0.4])), 6)
+    assert ob._uncertain_why(_fit(per_view=np.array([0.9, -0.5, 0.9, 0.2])), 6) is None  # one such view may be occluded
+    assert ob._uncertain_why(_fit(per_view=np.array([0.9, -1.0, 0.9, -1.0])), 6) is None  # -1: the patch left the image
+
+
+def test_a_fit_detected_in_two_views_at_most_is_in_doubt_where_another_view_does_not_see_its_patch():
+    ob = _onboarder(lambda v, i: None, [])
+    lone = np.array([0.9, -0.13, 0.57, 0.91])  # the screwdriver's butt_end on seed 1515: found in the first view only
+    assert "detected in 1 view(s) only" in ob._uncertain_why(_fit(per_view=lone), 1)
+    assert "NCC -0.13" in ob._uncertain_why(_fit(per_view=lone), 2)
+    assert ob._uncertain_why(_fit(per_view=lone), 3) is None  # three detections: enough evidence
+    assert ob._uncertain_why(_fit(per_view=np.array([0.9, 0.16, 0.6, 0.9])), 1) is None  # every view sees it a bit
+    assert ob._uncertain_why(_fit(per_view=np.array([0.9, -1.0, 0.6, 0.9])), 1) is None  # -1: the patch left the image
+    assert ob._uncertain_why(_fit(), 1) is None

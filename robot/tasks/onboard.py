@@ -100,6 +100,11 @@ class OnboardConfig:
     #: of the 29 > 4 mm off, 1 of the 180 within 2.5 mm)
     against_ncc: float = -0.3
     against_views: int = 2
+    #: as is a ray fit of a keypoint detected in few_detections views at most (the clicked one included) that some
+    #: other view scores below disagree_ncc at: little evidence, and a view that sees another surface there (set on
+    #: seeds 101-1616: all 6 screwdriver butt_ends placed > 5 mm off so, and 3 of the 251 keypoints within 2.5 mm)
+    few_detections: int = 2
+    disagree_ncc: float = 0.15
 
 
 @dataclass
@@ -479,7 +484,7 @@ class Onboarder:
             if why is None and len(obs) < 2 and fit.point[2] < self.s.table_z + self.cfg.low_unconfirmed_m:
                 why = (f"its depth fit lies {1000 * (fit.point[2] - self.s.table_z):.0f} mm above the table and no "
                        "other view detects it: the click's patch may show the table past the object's outline")
-            doubt = None if why is not None else self._uncertain_why(fit)
+            doubt = None if why is not None else self._uncertain_why(fit, len(obs))
             why = why or doubt
             two = None if why is None else self.second_click(name, why, visited, uv0, fit.point if doubt else X0)
             if two is not None:
@@ -768,9 +773,10 @@ class Onboarder:
                 break
         return out
 
-    def _uncertain_why(self, fit) -> str | None:
+    def _uncertain_why(self, fit, n_found: int) -> str | None:
         """Why a ray fit that passed _unconfirmed_why may still be several mm off (None when none): its peak is wide,
-        a smaller patch fits elsewhere on the ray, or several views show the patch inverted at it."""
+        a smaller patch fits elsewhere on the ray, several views show the patch inverted at it, or the keypoint was
+        detected in `n_found` views only and another view disagrees."""
         if fit.peak_width_m >= self.cfg.wide_peak_m - 1e-9:
             return (f"its depth fit is not sharp (NCC within 0.02 of its best over {1000 * fit.peak_width_m:.0f} mm "
                     "of the ray): it lies on an outline or on an edge the views slide along")
@@ -781,6 +787,11 @@ class Onboarder:
         if against >= self.cfg.against_views:
             return (f"{against} views show the inverse of the patch at the fit (NCC < {self.cfg.against_ncc:.1f}): "
                     "they see another surface there, and the depth may be wrong")
+        seen = fit.per_view > -0.999
+        if n_found <= self.cfg.few_detections and (seen & (fit.per_view < self.cfg.disagree_ncc)).any():
+            low = float(fit.per_view[seen].min())
+            return (f"it was detected in {n_found} view(s) only, and another view does not see the patch at the fit "
+                    f"(NCC {low:.2f}): the click may lie on an outline or a rounded end, at another depth")
         return None
 
     def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
