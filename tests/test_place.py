@@ -410,3 +410,46 @@ def test_the_sim_releases_as_soon_as_the_pad_is_clear_and_nothing_moves():
         assert b.time() == t0
     finally:
         b.close()
+
+
+def _scripted_placer(monkeypatch, held: list[bool]):
+    """A Placer on a recording picker: each vacuum read pops the next of `held`; motions are only recorded."""
+    calls: list[str] = []
+    T_tool = np.eye(4)
+    backend = SimpleNamespace(gripper_grasped=lambda: held.pop(0), joint_positions=lambda: np.zeros(6),
+                              gripper_open=lambda: calls.append("open"))
+    kin = SimpleNamespace(fk=lambda q, frame: T_tool.copy(), frame_offset=lambda frame: np.eye(4))
+    cfg = SimpleNamespace(clear_z=0.28, linear_speed=0.25, carry_joint_speed=1.05, carry_joint_accel=1.4,
+                          place_slow_zone_m=0.015, place_descent_speed=0.4, place_stop_lag_m=0.02,
+                          approach_speed=0.05, blocked_m=0.02, pregrasp_m=0.12)
+    def move(what: str, T: np.ndarray) -> bool:
+        T_tool[2, 3] = T[2, 3]
+        calls.append(f"{what} to z={T[2, 3]:.3f}")
+        return True
+
+    picker = SimpleNamespace(backend=backend, cfg=cfg, kin=kin, move_tcp_linear=lambda T, v: move("linear", T),
+                             _cross=lambda q, T, z, v, a: calls.append("carry"),
+                             move_tcp_guarded=lambda T, v, lag=None: move("guarded", T))
+    placer = Placer(picker)
+    T_goal, T_over = np.eye(4), np.eye(4)
+    T_goal[2, 3], T_over[2, 3] = 0.2, 0.5
+    monkeypatch.setattr(Placer, "_reach", lambda self, T, T_to: (T_goal, T_over, np.zeros(6)))
+    monkeypatch.setattr(Placer, "reachable", lambda self, T, q_seed=None: None)
+    T_tool[2, 3] = 0.5
+    return placer, calls
+
+
+def test_a_place_reads_the_vacuum_after_the_carry_and_lowers_nothing_it_lost(monkeypatch):
+    """The lift before a place has no hold: the vacuum is read before the carry and again over the place. Lost on
+    the way: no way down, no release, `dropped`; held: down fast to place_slow_zone_m above the release, then the
+    slow guarded rest, release, rise."""
+    placer, calls = _scripted_placer(monkeypatch, [True, False])
+    res = placer.place(np.eye(4), np.eye(4))
+    assert not res.placed and res.dropped and "not held after the carry" in res.reason
+    assert calls == ["carry"]
+    placer, calls = _scripted_placer(monkeypatch, [False])
+    res = placer.place(np.eye(4), np.eye(4))
+    assert res.dropped and calls == []  # nothing held from the start (a put-back after a drop): nothing moves
+    placer, calls = _scripted_placer(monkeypatch, [True, True])
+    assert placer.place(np.eye(4), np.eye(4)).placed
+    assert calls == ["carry", "guarded to z=0.215", "guarded to z=0.200", "open", "linear to z=0.320"]

@@ -58,7 +58,8 @@ class PBVSConfig:
     nudge_lag_m: float = 0.03
     push_m: float = 0.004
     lift_m: float = 0.15
-    hold_s: float = 0.3  # after the lift, before the vacuum is read: the object has stopped swinging
+    hold_s: float = 0.3  # after the lift, before the vacuum is read: the object has stopped swinging (a lift with a
+    # place after it reads the vacuum at once and again over the place, after the carry: no hold)
     free_yaw: bool = True  # suction: any rotation about the approach axis grasps equally
     T_object_view: np.ndarray | None = None  # camera pose in the object frame to servo to (the support view)
     # Views tried in order until one is reachable: (elevation in deg or None for the support view's, distance as a
@@ -105,9 +106,12 @@ class PBVSConfig:
     #: at 2 rad/s, 4 rad/s^2; 9-11 mm at these; 8 mm at 0.8 rad/s, 0.8 rad/s^2, taking 1 s longer: it creeps in time)
     carry_joint_speed: float = 1.05
     carry_joint_accel: float = 1.4
-    #: the guarded way down to a place, to slow_zone_m above it (then approach_speed), and the lag that stops it there
-    place_descent_speed: float = 0.25
-    place_stop_lag_m: float = 0.015
+    #: the guarded way down to a place, to place_slow_zone_m above it (then approach_speed), and the lag that stops
+    #: it there (15 mm at 0.25 m/s grown as guard_lag_m grows, 0.04 per m/s)
+    place_descent_speed: float = 0.4
+    place_stop_lag_m: float = 0.02
+    #: the slow, guarded last part of a place's way down: the place's height is known (not estimated like a grasp's)
+    place_slow_zone_m: float = 0.015
 
 
 def link_axis(kin, q: np.ndarray, link: str, child: str, start: float, n: int = 8) -> np.ndarray:
@@ -534,7 +538,8 @@ class PBVSPicker:
             T_up[2, 3] = max(T_up[2, 3], lift_to_z)
         self.on_phase("lift", f"{100 * (T_up[2, 3] - T_press[2, 3]):.0f} cm")
         self.move_tcp_linear(T_up, self.cfg.linear_speed)
-        self.hold(self.cfg.hold_s)
+        if lift_to_z is None:  # with a place after it the vacuum is read again over the place (Placer.place)
+            self.hold(self.cfg.hold_s)
         lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)
         held = self.backend.gripper_grasped()
         if not held:

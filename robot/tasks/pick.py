@@ -671,8 +671,11 @@ class PickRun:
         out = {"placed": res.placed, "place": pl.name, "spot": k, "pose_base": _pose_json(T_obj)}
         if not res.placed:
             out["reason"] = res.reason
-            self.log(f"place failed: {res.reason}; putting the object back where it stood")
-            out["put_back"] = placer.place(T_est, T_tcp_object).placed
+            if res.dropped:
+                self.log(f"place failed: {res.reason}")
+            else:
+                self.log(f"place failed: {res.reason}; putting the object back where it stood")
+                out["put_back"] = placer.place(T_est, T_tcp_object).placed
         return out
 
     #: A placed object counts (sim ground truth) when it rests this close to the place pose (m, deg) and upright.

@@ -138,6 +138,7 @@ class PlaceResult:
     T_place_object: np.ndarray
     reason: str = ""
     released: bool = False  # the suction was switched off (at the place or where the way down stopped)
+    dropped: bool = False  # the vacuum read nothing held (before the carry or over the place): nothing went down
 
 
 def yaw_of(T: np.ndarray) -> float:
@@ -197,6 +198,9 @@ class Placer:
             return PlaceResult(False, T_place_object, "the place is out of the arm's reach with the object as it is "
                                                       "held")
         T_goal, T_over, q_over = reach
+        if not b.gripper_grasped():
+            return PlaceResult(False, T_place_object, "nothing is held (the vacuum reads no object): nothing to place",
+                               dropped=True)
         z_carry = float(T_over[2, 3])
         T_now = self.kin.fk(b.joint_positions(), "tcp")
         if T_now[2, 3] < z_carry - 0.005:  # straight up first: the held object hangs below the tool (the lift ends
@@ -208,8 +212,11 @@ class Placer:
         q_over = q_over if q_near is None else q_near
         T_over_tool0 = T_over @ np.linalg.inv(self.kin.frame_offset("tcp"))
         self.p._cross(q_over, T_over_tool0, z_carry, cfg.carry_joint_speed, cfg.carry_joint_accel)
+        if not b.gripper_grasped():  # the vacuum read after the carry (the lift had no hold): nothing goes down
+            return PlaceResult(False, T_place_object, "the object was not held after the carry: dropped on the "
+                                                      "way to the place", dropped=True)
         T_slow = T_goal.copy()
-        T_slow[2, 3] += cfg.slow_zone_m
+        T_slow[2, 3] += cfg.place_slow_zone_m
         arrived = (self.p.move_tcp_guarded(T_slow, cfg.place_descent_speed, cfg.place_stop_lag_m)
                    if T_over[2, 3] > T_slow[2, 3] else True)
         if arrived:
