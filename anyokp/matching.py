@@ -384,6 +384,13 @@ def _over_views(search, zs: torch.Tensor, zq: torch.Tensor, binning: bool, sq: t
     return best_i, best_s
 
 
+def candidate_cells(cands: torch.Tensor, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x, y) long: the grid cell nearest each candidate's refined position ((M, 4) rows k, x, y, score; cell centres
+    at integer + 0.5, as candidate_keypoints gives them)."""
+    c = (cands[:, 1:3] - 0.5).round().long().clamp(0, grid - 1)
+    return c[:, 0], c[:, 1]
+
+
 def candidate_keypoints(best_idx: torch.Tensor, best_sim: torch.Tensor, proto_identity: torch.Tensor,
                         n_kp: int, grid: int = 64, tau_kp: float = 0.0, nms_radius: int = 3) -> torch.Tensor:
     """BPP -> candidates: query pixels whose best prototype is a keypoint (or one of its 4 neighbours), NMS'd.

@@ -13,7 +13,8 @@ from .enhance import binned_sq_norms, objectness_attention, objectness_map
 from .errors import AnyOKPError
 from .grouping import edge_descriptors, edge_similarity, group_candidates, view_layouts
 from .imageio import to_rgb_uint8
-from .matching import CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_prototypes_reference, candidate_keypoints
+from .matching import (CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_prototypes_reference, candidate_cells,
+                       candidate_keypoints)
 from .metrics import min_keypoints as default_min_keypoints
 from .prototypes import Prototypes, binned_vectors, foreground_edges, prototype_indices
 from .types import Detection, Instance
@@ -442,8 +443,8 @@ def _candidate_views(idx: torch.Tensor, cands: torch.Tensor, grid: int) -> np.nd
     """(M,) the support view (index among all views) of each candidate's best prototype, read at the cell nearest it."""
     if not len(cands):
         return np.zeros(0, int)
-    c = (cands[:, 1:3] - 0.5).round().long().clamp(0, grid - 1)  # the cell nearest the refined position
-    return (idx[c[:, 1] * grid + c[:, 0]] // (grid * grid)).cpu().numpy()
+    x, y = candidate_cells(cands, grid)
+    return (idx[y * grid + x] // (grid * grid)).cpu().numpy()
 
 
 def _sync_time(device: torch.device) -> float:

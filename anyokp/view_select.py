@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .matching import candidate_cells
 from .prototypes import binned_vectors
 
 #: Default number of support views searched densely per frame (`AnyOKP(views=...)`; None or "all": every view).
@@ -152,8 +153,7 @@ def own_identity(z: torch.Tensor, cands: torch.Tensor, protos, margin: float | N
         return torch.ones(0, dtype=torch.bool, device=cands.device)
     idx = view_index(protos)
     K, G = idx.n_kp, z.shape[-1]
-    x = (cands[:, 1] - 0.5).round().long().clamp(0, G - 1)
-    y = (cands[:, 2] - 0.5).round().long().clamp(0, G - 1)
+    x, y = candidate_cells(cands, G)
     q = F.normalize(binned_at(z, y, x) if idx.binned else z[:, y, x].T, dim=1)
     sim = (q @ idx.prototypes.reshape(-1, q.shape[1]).T).view(len(cands), K, -1)
     sim = sim.masked_fill(idx.absent[None], -2.0).amax(dim=2)  # (M, K): each identity's best over every view

@@ -783,11 +783,11 @@ class Onboarder:
         if fit.small_ncc >= self.cfg.small_patch_ncc and fit.small_shift_m >= self.cfg.small_patch_shift_m - 1e-9:
             return (f"a smaller patch around the click fits {1000 * fit.small_shift_m:.1f} mm away along the ray: the "
                     "patch straddles an outline or a step, and its centre may lie at another depth")
-        against = int(((fit.per_view < self.cfg.against_ncc) & (fit.per_view > -0.999)).sum())  # -1: left the image
+        seen = fit.per_view > -0.999  # -1: the patch left the image
+        against = int((seen & (fit.per_view < self.cfg.against_ncc)).sum())
         if against >= self.cfg.against_views:
             return (f"{against} views show the inverse of the patch at the fit (NCC < {self.cfg.against_ncc:.1f}): "
                     "they see another surface there, and the depth may be wrong")
-        seen = fit.per_view > -0.999
         if n_found <= self.cfg.few_detections and (seen & (fit.per_view < self.cfg.disagree_ncc)).any():
             low = float(fit.per_view[seen].min())
             return (f"it was detected in {n_found} view(s) only, and another view does not see the patch at the fit "
