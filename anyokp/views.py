@@ -111,6 +111,27 @@ def rotate_support(rgb: np.ndarray, keypoints: np.ndarray, mask: np.ndarray | No
     return out, np.clip(uv, 0, [W - 1, H - 1]), m, inside
 
 
+def tilt_support(rgb: np.ndarray, keypoints: np.ndarray, mask: np.ndarray | None, sx: float, sy: float,
+                 centre: tuple[float, float] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """The support stretched by `sx` across and `sy` down the image about `centre` (default: the object's centre),
+    same size: a face seen from farther round to the side (sx < 1) or from higher or lower (sy) foreshortens so.
+
+    Returns (rgb, keypoints, mask, inside) as `rotate_support`."""
+    kps = np.asarray(keypoints, np.float64)
+    if sx == 1.0 and sy == 1.0:
+        return rgb, kps, mask, np.ones(len(kps), bool)
+    H, W = rgb.shape[:2]
+    cx, cy = centre or rotation_centre(kps, mask)
+    A = np.array([[sx, 0.0, (1.0 - sx) * cx], [0.0, sy, (1.0 - sy) * cy]])
+    interp = cv2.INTER_AREA if min(sx, sy) < 1.0 else cv2.INTER_LINEAR
+    out = cv2.warpAffine(rgb, A, (W, H), flags=interp, borderMode=cv2.BORDER_REPLICATE)
+    m = None if mask is None else cv2.warpAffine(mask.astype(np.uint8), A, (W, H), flags=cv2.INTER_NEAREST) > 0
+    uv = kps @ A[:, :2].T + A[:, 2]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+    return out, np.clip(uv, 0, [W - 1, H - 1]), m, inside
+
+
 class SupportView:
     """One real support image of the object: its own keypoints by name (a keypoint hidden in it is simply absent),
     an optional foreground mask and, when known, the camera pose in the object frame it was taken from.
@@ -157,3 +178,37 @@ def union_names(views: Sequence[SupportView], first: Sequence[str] = ()) -> list
 def consistent_subsets(ids: np.ndarray, presence: np.ndarray) -> bool:
     """True when the identities `ids` all appear together in at least one support view ((V, K) bool presence)."""
     return bool(presence[:, np.asarray(ids, int)].all(axis=1).any()) if len(ids) else True
+
+
+def normalise_tilts(tilts: Sequence[Sequence[float]] | None) -> tuple[tuple[float, float], ...]:
+    """Unique (sx, sy) stretch pairs, each factor in [0.4, 2.5], (1, 1) left out; None or () means none."""
+    out: list[tuple[float, float]] = []
+    for t in tilts or ():
+        try:
+            sx, sy = (float(v) for v in t)
+        except (TypeError, ValueError):
+            raise AnyOKPError(f"support tilt {t!r}: give (sx, sy) stretch factors, e.g. (0.7, 1)") from None
+        if not (np.isfinite([sx, sy]).all() and 0.4 <= sx <= 2.5 and 0.4 <= sy <= 2.5):
+            raise AnyOKPError(f"support tilt {t!r}: stretch factors must lie between 0.4 and 2.5 (1: unchanged)")
+        if (sx, sy) != (1.0, 1.0) and all(abs(sx - a) > 1e-6 or abs(sy - b) > 1e-6 for a, b in out):
+            out.append((sx, sy))
+    if len(out) > 8:
+        raise AnyOKPError(f"{len(out)} support tilts: use at most 8 (each one is another view searched per frame)")
+    return tuple(out)
+
+
+def tilted_views(view: SupportView, tilts: Sequence[Sequence[float]]) -> list[SupportView]:
+    """Copies of a real support view foreshortened by each (sx, sy) of `tilts` (`tilt_support`), to learn beside it
+    (`AnyOKP.learn_views`): the keypoints, unlabelled spots and mask go with the image, a keypoint pushed out of it is
+    left out, and each copy keeps the view's camera pose (it shows the same side)."""
+    out = []
+    n = len(view.keypoints)
+    for sx, sy in normalise_tilts(tilts):
+        centre = rotation_centre(view.keypoints, None if view.mask is None else np.asarray(view.mask) > 0)
+        mask = None if view.mask is None else np.asarray(view.mask)
+        mask = None if mask is None else (mask[..., 0] if mask.ndim == 3 else mask) > 0
+        rgb, uv, m, inside = tilt_support(view.rgb, np.vstack([view.keypoints, view.unlabelled]), mask, sx, sy, centre)
+        keep = np.flatnonzero(inside[:n])
+        spots = uv[n:][inside[n:]]
+        out.append(SupportView(rgb, uv[keep], [view.names[k] for k in keep], m, view.T_object_camera, spots))
+    return out

@@ -233,3 +233,29 @@ def test_select_views_keeps_the_views_asked_and_the_perception_splits_survey_fro
     p = Perception(None, all4, card, cam, np.eye(4))
     assert p.survey_protos.n_views == 4 and p.protos.n_views == 3
     assert Perception(None, three, card, cam, np.eye(4)).protos is three
+
+
+def test_tilt_support_foreshortens_about_the_centre_and_tilted_views_keep_names():
+    from anyokp.views import SupportView, normalise_tilts, tilt_support, tilted_views
+
+    rgb = np.zeros((120, 200, 3), np.uint8)
+    kps = np.array([[100.0, 30.0], [140.0, 60.0], [190.0, 60.0]])
+    for u, v in kps:
+        cv2.circle(rgb, (int(u), int(v)), 3, (255, 255, 255), -1)
+    mask = np.zeros((120, 200), bool)
+    mask[30:91, 60:141] = True  # centroid (100, 60)
+    out, uv, m, inside = tilt_support(rgb, kps, mask, 0.5, 1.0)
+    # x halved about u = 100: 140 -> 120, 190 -> 145; v unchanged
+    assert np.allclose(uv, [[100.0, 30.0], [120.0, 60.0], [145.0, 60.0]]) and inside.all()
+    assert out[60, 120].min() > 150 and m.sum() == pytest.approx(mask.sum() / 2, rel=0.05)
+    _, uv, _, inside = tilt_support(rgb, kps, mask, 1.0, 2.5)  # v stretched about 60: 30 -> -15 leaves the image
+    assert inside.tolist() == [False, True, True] and np.allclose(uv[1:], [[140.0, 60.0], [190.0, 60.0]])
+    view = SupportView(rgb, kps, ["a", "b", "c"], mask, np.eye(4), unlabelled=[[60.0, 60.0]])
+    a, b = tilted_views(view, [(0.5, 1.0), (1.0, 1.0), (1.0, 2.5), (0.5, 1.0)])  # (1, 1) and the repeat left out
+    assert a.names == ["a", "b", "c"] and b.names == ["b", "c"] and np.allclose(a.unlabelled, [[80.0, 60.0]])
+    assert np.array_equal(b.T_object_camera, np.eye(4))
+    assert normalise_tilts(None) == ()
+    with pytest.raises(AnyOKPError, match="between 0.4 and 2.5"):
+        normalise_tilts([(0.1, 1.0)])
+    with pytest.raises(AnyOKPError, match=r"\(sx, sy\)"):
+        normalise_tilts([(1.0,)])
