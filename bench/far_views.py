@@ -100,7 +100,7 @@ def score_frame(det, frame, ids: np.ndarray, W: int, n_kp: int, radius: float):
     gt = [{j: tuple(t.uv[k]) for j, k in enumerate(ids) if t.visible[k]} for t in frame.instances]
     m = image_metrics(pred, gt, n_kp, W)
     hits = [np.zeros(len(ids), bool) for _ in frame.instances]
-    fp_hidden = 0
+    fp_hidden, fp_other = 0, 0
     for j in range(n_kp):
         p = np.array([i[j] for i in pred if j in i]).reshape(-1, 2)
         own = [(n, t.uv[ids[j]]) for n, t in enumerate(frame.instances) if t.visible[ids[j]]]
@@ -110,10 +110,14 @@ def score_frame(det, frame, ids: np.ndarray, W: int, n_kp: int, radius: float):
             hits[own[b][0]][j] = True
             used.add(a)
         hidden = np.array([t.uv[ids[j]] for t in frame.instances if not t.visible[ids[j]]]).reshape(-1, 2)
+        others = np.array([t.uv[k] for t in frame.instances for i, k in enumerate(ids) if i != j and t.visible[k]]
+                          ).reshape(-1, 2)
         for a in set(range(len(p))) - used:
             if len(hidden) and np.linalg.norm(hidden - p[a], axis=1).min() < radius:
                 fp_hidden += 1
-    return m, hits, fp_hidden
+            elif len(others) and np.linalg.norm(others - p[a], axis=1).min() < radius:
+                fp_other += 1
+    return m, hits, (fp_hidden, fp_other)
 
 
 def run(seed: int, objects: list[str], configs: list[str], per_bin: int, progress: bool = True) -> dict:
@@ -124,6 +128,7 @@ def run(seed: int, objects: list[str], configs: list[str], per_bin: int, progres
     res: dict = {"seed": seed, "objects": objects, "per_bin": per_bin, "configs": {}}
     acc = {c: {"rows": {b: [] for b in BINS}, "flags": {b: {f: [0, 0] for f in FLAGS} for b in BINS},
                "unlabelled_visible": {b: 0 for b in BINS}, "fp_hidden": {b: 0 for b in BINS},
+               "fp_other": {b: 0 for b in BINS},
                "angles": {b: [] for b in BINS}, "own": {b: [0, 0] for b in BINS}, "ms": []} for c in configs}
     for name in objects:
         t0 = time.perf_counter()
@@ -155,10 +160,11 @@ def run(seed: int, objects: list[str], configs: list[str], per_bin: int, progres
                 for inst in det.instances:
                     inst.keypoints = {remap[k]: uv for k, uv in inst.keypoints.items() if k in remap}
                 det.instances = [i for i in det.instances if i.keypoints]
-                m, hits, fp_hidden = score_frame(det, fr, ids, W, len(ids), radius)
+                m, hits, (fp_hidden, fp_other) = score_frame(det, fr, ids, W, len(ids), radius)
                 b = int(fr.bin_deg)
                 a["rows"][b].append({**m, "object": name})
                 a["fp_hidden"][b] += fp_hidden
+                a["fp_other"][b] += fp_other
                 a["angles"][b] += [t.view_angle_deg for t in fr.instances]
                 for t, h in zip(fr.instances, hits):
                     own = min(BINS, key=lambda x: abs(x - t.view_angle_deg))  # the instance's own angle, binned
@@ -184,6 +190,8 @@ def run(seed: int, objects: list[str], configs: list[str], per_bin: int, progres
             per_bin_scores[b] = {**{s: mean_metrics(by_obj)[s] for s in SCORES},
                                  "frames": len(a["rows"][b]), "mean_angle": float(np.mean(a["angles"][b])),
                                  "unlabelled_visible": a["unlabelled_visible"][b], "fp_hidden": a["fp_hidden"][b],
+                                 "fp_other": a["fp_other"][b], "n_pred_kp": sum(r["n_pred_kp"] for r in a["rows"][b]),
+                                 "tp_kp": sum(r["tp_kp"] for r in a["rows"][b]),
                                  "own_recall": a["own"][b][1] / a["own"][b][0] if a["own"][b][0] else math.nan,
                                  "own_n": a["own"][b][0]}
         res["configs"][cfg] = {"bins": per_bin_scores, "flags": a["flags"],
@@ -208,8 +216,10 @@ def print_tables(res: dict) -> None:
         bins = res["configs"][c]["bins"]
         mean = {s: float(np.nanmean([bins[b][s] for b in far])) for s in SCORES}
         print(f"\n{c}: 30-60 deg mean {' / '.join(f'{mean[s]:.3f}' for s in SCORES)} (R_KP / P_KP / R_INS / P_INS); "
-              f"median detect {res['configs'][c]['median_ms']:.0f} ms; false keypoints on a hidden keypoint "
-              f"{sum(bins[b]['fp_hidden'] for b in BINS)}; visible keypoints no support view labels "
+              f"median detect {res['configs'][c]['median_ms']:.0f} ms; at 30-60 deg {sum(bins[b]['n_pred_kp'] for b in far)} "
+              f"keypoints predicted, {sum(bins[b]['n_pred_kp'] - bins[b]['tp_kp'] for b in far)} false: "
+              f"{sum(bins[b]['fp_hidden'] for b in far)} where a hidden keypoint of theirs projects, "
+              f"{sum(bins[b]['fp_other'] for b in far)} on another keypoint; visible keypoints no support view labels "
               f"{sum(bins[b]['unlabelled_visible'] for b in BINS)}")
     print("\nmiss causes, 30-60 deg (visible keypoints with the flag: n, missed, miss rate)\n")
     print("| cause | " + " | ".join(f"{c} n | {c} missed | {c} rate" for c in cfgs) + " |")

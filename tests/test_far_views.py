@@ -54,11 +54,12 @@ def test_score_frame_counts_hits_per_instance_and_false_keypoints_on_hidden_ones
     b = _truth([[100, 300], [200, 300], [300, 300]], [True, True, True])
     frame = SimpleNamespace(instances=[a, b])
     det = SimpleNamespace(instances=[SimpleNamespace(keypoints={0: (101, 100), 1: (199, 102), 2: (302, 99)}),
-                                     SimpleNamespace(keypoints={0: (100, 301), 2: (300, 300)})])
-    m, hits, fp_hidden = score_frame(det, frame, np.arange(3), 640, 3, 32.0)
+                                     SimpleNamespace(keypoints={0: (100, 301), 1: (296, 300), 2: (300, 300)})])
+    m, hits, (fp_hidden, fp_other) = score_frame(det, frame, np.arange(3), 640, 3, 32.0)
     assert hits[0].tolist() == [True, True, False] and hits[1].tolist() == [True, False, True]
     assert fp_hidden == 1  # instance a's keypoint 2 is hidden, yet predicted where it projects
-    assert m["tp_kp"] == 4 and m["n_gt_kp"] == 5 and m["n_pred_kp"] == 5
+    assert fp_other == 1  # instance b's keypoint 1 predicted on its keypoint 2
+    assert m["tp_kp"] == 4 and m["n_gt_kp"] == 5 and m["n_pred_kp"] == 6
 
 
 def test_miss_flags_name_the_face_slant_scale_and_ray():
