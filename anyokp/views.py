@@ -200,7 +200,9 @@ def normalise_tilts(tilts: Sequence[Sequence[float]] | None) -> tuple[tuple[floa
 def tilted_views(view: SupportView, tilts: Sequence[Sequence[float]]) -> list[SupportView]:
     """Copies of a real support view foreshortened by each (sx, sy) of `tilts` (`tilt_support`), to learn beside it
     (`AnyOKP.learn_views`): the keypoints, unlabelled spots and mask go with the image, a keypoint pushed out of it is
-    left out, and each copy keeps the view's camera pose (it shows the same side)."""
+    left out, and each copy keeps the view's camera pose (it shows the same side). Opt-in, not a default: on
+    bench/far_views.py's held-out seed (docs/benchmarks.md, Far views) they lowered one view's far recall and
+    raised the multi-view card's at 2x the detect time."""
     out = []
     n = len(view.keypoints)
     for sx, sy in normalise_tilts(tilts):
