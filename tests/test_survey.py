@@ -12,7 +12,7 @@ from robot.geometry.frames import look_at
 from robot.perception.perceive import drop_masked
 from robot.geometry.pose import PoseEstimate
 from robot.perception.select import Candidate
-from robot.perception.survey import (Found, ToolGeometry, ToolPart, Workspace, coverage, merge, merge_radius, nearest_view,
+from robot.perception.survey import (Found, ToolGeometry, ToolPart, Workspace, centred_view, coverage, merge, merge_radius, nearest_view,
                           object_samples, order_left_to_right, partial_reason, plan_survey, pseudo_pose,
                           spot_on_table, survey_distance, tool_mask, valid_region)
 
@@ -122,6 +122,41 @@ def test_plan_covers_the_workspace_and_skips_unreachable_views():
     n = len(reached)
     plan_survey(reach_all, CAM, None, ws, size, q0, step_m=0.05)  # cached: no new reachability checks
     assert len(reached) == n
+
+
+def test_a_small_objects_plan_is_taken_from_farther_back_where_that_needs_fewer_views():
+    """A small object seen at fill 0.6 from 0.3 m needs more views than from min_distance; the farther plan is kept
+    (its distance recorded), never closer than min_fill allows, and not where it would cover less."""
+    ws = Workspace((0.3, 0.6), (-0.25, 0.25), 0.0)
+    size = np.array([0.12, 0.06, 0.06])
+    q0 = np.zeros(6)
+    near = plan_survey(lambda T: np.zeros(6), CAM, None, ws, size, q0, step_m=0.05, fill=0.6)
+    assert near.distance == pytest.approx(survey_distance(CAM, size, 0.6))
+    far = plan_survey(lambda T: np.zeros(6), CAM, None, ws, size, q0, step_m=0.05, fill=0.6, min_distance=0.5,
+                      min_fill=0.2)
+    assert far.distance == pytest.approx(0.5) and len(far.joints) < len(near.joints) and far.covered == 1.0
+    capped = plan_survey(lambda T: np.zeros(6), CAM, None, ws, size, q0, step_m=0.05, fill=0.6, min_distance=0.5,
+                         min_fill=0.5)
+    assert capped.distance == pytest.approx(survey_distance(CAM, size, 0.5))
+
+    def reach_near(T):  # only views within 0.4 m of the table's centre line are reachable
+        return np.zeros(6) if T[2, 3] < 0.4 * math.sin(math.radians(55)) + 0.05 else None
+
+    kept = plan_survey(reach_near, CAM, None, ws, size, q0, step_m=0.05, fill=0.6, min_distance=0.5, min_fill=0.2,
+                       context=("another arm",))
+    assert kept.distance == pytest.approx(near.distance)
+
+
+def test_a_centred_view_looks_at_the_spot_from_the_robots_side():
+    """The object's centre projects to the image centre at the given distance, the camera between the robot base
+    and the spot, at the elevation asked for."""
+    size = np.array([0.1, 0.1, 0.2])
+    T = centred_view(np.array([0.5, 0.2]), size, 0.0, 0.45, 55.0)
+    centre = np.array([0.5, 0.2, 0.1])
+    Xc = np.linalg.inv(T) @ np.append(centre, 1.0)
+    assert np.allclose(Xc[:2], 0.0, atol=1e-9) and Xc[2] == pytest.approx(0.45)
+    assert np.linalg.norm(T[:2, 3]) < np.linalg.norm(centre[:2])
+    assert -T[2, 2] == pytest.approx(math.sin(math.radians(55)))
 
 
 def _posed(x, y, score=0.5, n_kp=5, partial=""):

@@ -8,6 +8,7 @@ hardware use the same mask. Everything here is backend-agnostic: motion and reac
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -143,6 +144,7 @@ class SurveyPlan:
     joints: list[np.ndarray]
     covered: float  # fraction of workspace positions from which a whole object is in some view
     candidates: int
+    distance: float = 0.0  # the views' camera distance to the object's centre (m)
 
 
 def object_samples(size: np.ndarray, n: int = 12) -> np.ndarray:
@@ -187,19 +189,24 @@ def candidate_views(ws: Workspace, size: np.ndarray, distance: float, elevations
     (azimuth 0: camera between the robot base and the point, image up pointing away from the robot) or swung by
     each of `azimuths` (deg) about the point; and (C, 2) their (elevation, |azimuth|) in degrees."""
     out, tags = [], []
-    zc = ws.table_z + 0.5 * float(size[2])
     for el in elevations:
-        e = math.radians(el)
         for daz in azimuths:
             for x in np.linspace(ws.x[0], ws.x[1], n_x):
                 for y in np.linspace(ws.y[0], ws.y[1], n_y):
-                    target = np.array([x, y, zc])
-                    a = math.atan2(target[1], target[0]) + math.pi + math.radians(daz)  # toward the robot, swung
-                    eye = target + distance * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a),
-                                                        math.sin(e)])
-                    out.append(look_at(eye, target))
+                    out.append(centred_view(np.array([x, y]), size, ws.table_z, distance, el, daz))
                     tags.append((el, abs(daz)))
     return np.stack(out), np.array(tags, float)
+
+
+def centred_view(spot: np.ndarray, size: np.ndarray, table_z: float, distance: float, elevation: float,
+                 swing_deg: float = 0.0) -> np.ndarray:
+    """A camera pose `distance` from an object standing at table spot `spot`, looking down at its centre from
+    `elevation` (deg), from the robot's side (image up pointing away from the robot) or swung by `swing_deg` about
+    the spot."""
+    target = np.array([float(spot[0]), float(spot[1]), float(table_z) + 0.5 * float(size[2])])
+    e, a = math.radians(elevation), math.atan2(target[1], target[0]) + math.pi + math.radians(swing_deg)
+    return look_at(target + distance * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)]),
+                   target)
 
 
 def view_preference(tags: np.ndarray, elevations: tuple[float, ...]) -> np.ndarray:
@@ -210,6 +217,8 @@ def view_preference(tags: np.ndarray, elevations: tuple[float, ...]) -> np.ndarr
 
 
 _PLANS: dict[tuple, SurveyPlan] = {}
+#: plan_survey's view elevations above the table (deg), the preferred first
+SURVEY_ELEVATIONS = (55.0, 65.0, 75.0)
 
 
 def unwrap_joints(q: np.ndarray, q_near: np.ndarray, lower: np.ndarray | None = None,
@@ -230,22 +239,54 @@ def unwrap_joints(q: np.ndarray, q_near: np.ndarray, lower: np.ndarray | None = 
 
 
 def plan_survey(reach: Reach, camera: CameraInfo, mask: np.ndarray | None, ws: Workspace, size: np.ndarray,
-                q_start: np.ndarray, elevations: tuple[float, ...] = (55.0, 65.0, 75.0), fill: float = 0.6,
+                q_start: np.ndarray, elevations: tuple[float, ...] = SURVEY_ELEVATIONS, fill: float = 0.6,
                 azimuths: tuple[float, ...] = (0.0, 45.0, -45.0),
                 border_px: int = 12, step_m: float = 0.025, max_views: int = 12, min_gain: float = 0.01,
-                log: Callable[[str], None] | None = None, context: tuple = ()) -> SurveyPlan:
+                log: Callable[[str], None] | None = None, context: tuple = (), min_distance: float = 0.0,
+                min_fill: float | None = None) -> SurveyPlan:
     """Views that together see every object position of the workspace whole (greedy set cover over candidate views,
-    each kept only when `reach` finds joints for it), ordered as a short path from q_start. Cached per setting and
-    `context` (what else decides reachability: the arm model, the camera mount)."""
+    each kept only when `reach` finds joints for it), ordered as a short path from q_start. A small object's views
+    (closer than `min_distance` at `fill`) are also planned from farther back, down to `min_fill`, and that plan
+    is kept where it needs fewer views and covers as much. Cached per setting and `context` (what else decides
+    reachability: the arm model, the camera mount)."""
     size = np.asarray(size, float)
     key = context + (ws.x, ws.y, round(ws.table_z, 4), tuple(np.round(size, 4)), np.asarray(camera.K, float).round(3).tobytes(),
            camera.width, camera.height, None if mask is None else hash(np.packbits(mask).tobytes()), elevations,
            azimuths, fill,
-           border_px, step_m, max_views)
+           border_px, step_m, max_views, min_distance, min_fill)
     if key in _PLANS:
         return _PLANS[key]
     valid = valid_region(camera, mask, border_px)
     d = survey_distance(camera, size, fill)
+    plans = [_cover(reach, camera, valid, ws, size, d, elevations, azimuths, step_m, max_views, min_gain)]
+    d_far = min(max(d, float(min_distance)), survey_distance(camera, size, min_fill if min_fill else fill))
+    if d_far > d + 1e-3:
+        far = _cover(reach, camera, valid, ws, size, d_far, elevations, azimuths, step_m, max_views, min_gain)
+        if far[0] and len(far[0]) < len(plans[0][0]) and far[1].mean() >= plans[0][1].mean() - 0.005:
+            plans, d = [far], d_far
+    chosen, done, n_cands = plans[0]
+    if not chosen:
+        raise RobotError("no survey view of the workspace is reachable: move the workspace closer to the robot or "
+                         "mount the camera differently")
+    order, q_now, rest = [], np.asarray(q_start, float), list(chosen)
+    while rest:  # nearest neighbour in joint space: a short path through the views
+        rest = [(T, unwrap_joints(q, q_now)) for T, q in rest]
+        i = int(np.argmin([np.abs(q - q_now).max() for _, q in rest]))
+        order.append(rest.pop(i))
+        q_now = order[-1][1]
+    plan = SurveyPlan([T for T, _ in order], [q for _, q in order], float(done.mean()), n_cands, d)
+    if log is not None:
+        log(f"survey plan: {len(order)} view(s) at {d:.2f} m, elevations {'/'.join(f'{e:.0f}' for e in elevations)} "
+            f"deg, covering {100 * plan.covered:.0f} % of the workspace")
+    _PLANS[key] = plan
+    return plan
+
+
+def _cover(reach: Reach, camera: CameraInfo, valid: np.ndarray, ws: Workspace, size: np.ndarray, d: float,
+           elevations: tuple[float, ...], azimuths: tuple[float, ...], step_m: float, max_views: int,
+           min_gain: float) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, int]:
+    """plan_survey's greedy set cover at camera distance d: ([(camera pose, joints)] chosen, (P,) positions covered,
+    number of candidate views)."""
     cands, tags = candidate_views(ws, size, d, elevations, azimuths)
     weight = view_preference(tags, elevations)
     xs = np.arange(ws.x[0], ws.x[1] + 1e-9, step_m)
@@ -266,21 +307,7 @@ def plan_survey(reach: Reach, camera: CameraInfo, mask: np.ndarray | None, ws: W
             continue
         chosen.append((cands[c], q))
         done |= cov[c]
-    if not chosen:
-        raise RobotError("no survey view of the workspace is reachable: move the workspace closer to the robot or "
-                         "mount the camera differently")
-    order, q_now, rest = [], np.asarray(q_start, float), list(chosen)
-    while rest:  # nearest neighbour in joint space: a short path through the views
-        rest = [(T, unwrap_joints(q, q_now)) for T, q in rest]
-        i = int(np.argmin([np.abs(q - q_now).max() for _, q in rest]))
-        order.append(rest.pop(i))
-        q_now = order[-1][1]
-    plan = SurveyPlan([T for T, _ in order], [q for _, q in order], float(done.mean()), len(cands))
-    if log is not None:
-        log(f"survey plan: {len(order)} view(s) at {d:.2f} m, elevations {'/'.join(f'{e:.0f}' for e in elevations)} "
-            f"deg, covering {100 * plan.covered:.0f} % of the workspace")
-    _PLANS[key] = plan
-    return plan
+    return chosen, done, len(cands)
 
 
 # --- re-looks ----------------------------------------------------------------------------------------------------
@@ -501,8 +528,12 @@ class Surveyor:
                  keeps_out: Callable[[np.ndarray], bool] | None = None,
                  crossing_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]] | None = None,
                  crossing_tries: int = 2, observe_leaning: Callable[[], "object"] | None = None,
-                 relook_posed: bool = True, relook_min_keypoints: int = 0, moves_keep_clear: bool = False) -> None:
+                 relook_posed: bool = True, relook_min_keypoints: int = 0, moves_keep_clear: bool = False,
+                 wide_relook: Callable[[np.ndarray], "np.ndarray | None"] | None = None) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
+        #: table spot -> joints of a survey-distance view centred on it (None: not reachable): a re-look's first
+        #: try, a joint move above the objects that sees whole what a survey view saw at its edge
+        self.wide_relook = wide_relook
         #: the crossing looks: the views to take them from, how many per instance at most, and their observation
         #: (leaning poses preferred wherever one fits, Perception.lean: a leaning hammer's keypoints are
         #: found 5-10 px off from close, where the leaning fit is not twice as good as the upright one)
@@ -730,6 +761,7 @@ class Surveyor:
                 views += list(extra_joints)
         n_views, relooks, looked_at, unresolved = len(views), 0, [], []
         self._first_relook = n_views + 1  # view ids above the survey's are re-looks
+        found += self._posed_by_views(found)  # what the views pose together needs no re-look
         q_high = views[-1] if views else None  # re-looks are low: go back up between them and after them, so no
         # joint move sweeps the tool from one low pose to another through the objects
         for spot, c, T_bc, why, q_seen in pending:
@@ -754,6 +786,8 @@ class Surveyor:
             T_ov = nearest_view(self.view_poses, self.T_object_view, c.T_base_object, T_bc)
             T_bo = c.T_base_object if c.T_base_object is not None else pseudo_pose(spot, T_ov, T_bc, self.table_z)
             reachable = self._reachable(distinct_poses(self.relook_poses(T_bo, T_ov)))
+            if self.wide_relook is not None and (q_wide := self.wide_relook(spot)) is not None:
+                reachable = itertools.chain([q_wide], reachable)
             q = next(reachable, None)
             if q is None:
                 self.log(f"re-look at ({spot[0]:.2f}, {spot[1]:.2f}): no view of it is reachable")
@@ -765,8 +799,10 @@ class Surveyor:
                 if attempt and relooks >= self.max_relooks:
                     break
                 relooks += 1
-                self.log(f"re-look {relooks} at ({spot[0]:.2f}, {spot[1]:.2f}) m "
-                         + (f"from its support view: {why}" if not attempt else "from another view: still no pose there"))
+                frm = "a survey view centred on it" if self.wide_relook is not None and not attempt and q is q_wide \
+                    else "its support view" if not attempt or self.wide_relook is not None else "another view"
+                self.log(f"re-look {relooks} at ({spot[0]:.2f}, {spot[1]:.2f}) m from {frm}: "
+                         + (why if not attempt else "still no pose there"))
                 if relooks > 1 and not self.moves_keep_clear:
                     self.move_to(q_seen)
                 if self.move_to(q) is False:

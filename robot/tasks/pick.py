@@ -29,7 +29,8 @@ from robot.motion.controller import Controller, pose_error
 from robot.motion.kinematics import URKinematics, build_kinematics
 from robot.perception.perceive import Observation, Perception
 from robot.perception.select import ORDERS, Candidate, left_to_right, parse_policy, select_instance
-from robot.perception.survey import Surveyor, ToolGeometry, Workspace, lies_across, plan_survey, tool_mask
+from robot.perception.survey import (SURVEY_ELEVATIONS, Surveyor, ToolGeometry, Workspace, centred_view, lies_across,
+                                     plan_survey, tool_mask)
 from robot.perception.target_track import TrackedTarget
 from robot.tasks.pbvs import PBVSConfig, PBVSPicker, TargetLost
 
@@ -300,6 +301,10 @@ def _pose_json(T: np.ndarray | None):
 #: The survey's views see the object at this fraction of the image's short side (plan_survey's fill): wide views,
 #: the UR5 workspace in three for the drill (measured: at 0.4 one view sees it all, but finds one drill of three).
 SURVEY_FILL = 0.55
+#: A small object's survey views are planned from up to this far (m), seeing it at no less than SURVEY_MIN_FILL,
+#: where that needs fewer views (the paper box: 8 views at 0.40 m, 5 at 0.50 m).
+SURVEY_MIN_DISTANCE_M = 0.5
+SURVEY_MIN_FILL = 0.44
 #: Re-looks the survey may spend, each only where a detection with at least RELOOK_MIN_KEYPOINTS keypoints was
 #: seen and no posed estimate explains it (Surveyor's re-look rules).
 RELOOK_BUDGET = 3
@@ -434,6 +439,12 @@ class PickRun:
         q2 = self._reach(T)
         return q2 if q2 is not None and picker.lowest(q2) >= z else q
 
+    def _wide_relook(self, spot: np.ndarray) -> np.ndarray | None:
+        """Joints of a survey view (the plan's distance, its first elevation) centred on a table spot, or None."""
+        el = (self.s.survey_elevations or SURVEY_ELEVATIONS)[0]
+        return self._reach_survey(centred_view(spot, self.s.card.size, self.s.workspace.table_z, self.plan.distance,
+                                               float(el)))
+
     def _keeps_out(self, q: np.ndarray) -> bool:
         """Whether joints q keep the arm out of where objects stand (PBVSConfig.keepout)."""
         return PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log).arm_clear(q, keepout=True)
@@ -453,6 +464,7 @@ class PickRun:
         more = {"elevations": tuple(self.s.survey_elevations)} if self.s.survey_elevations is not None else {}
         self.plan = plan_survey(self._reach_survey, self.s.perception.camera, self.s.perception.tool_mask, self.s.workspace,
                                 self.s.card.size, self.s.observe_joints[0], log=self.log, fill=self.survey_fill, **more,
+                                min_distance=SURVEY_MIN_DISTANCE_M, min_fill=SURVEY_MIN_FILL,
                                 context=(self.s.robot_model, self.s.perception.T_tool0_camera.round(6).tobytes(),
                                          np.asarray(self.s.T_tool0_tcp).round(6).tobytes(), self.cfg.clear_z))
         return list(self.plan.joints)
@@ -482,7 +494,8 @@ class PickRun:
                       getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out,
                       crossing_poses=lambda T_bo, T_ov: self._relook_poses(T_bo, T_ov, None),
                       observe_leaning=observe_leaning, max_relooks=self.relook_budget, relook_posed=False,
-                      relook_min_keypoints=RELOOK_MIN_KEYPOINTS, moves_keep_clear=True)
+                      relook_min_keypoints=RELOOK_MIN_KEYPOINTS, moves_keep_clear=True,
+                      wide_relook=self._wide_relook if self.plan is not None else None)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res
         T_ref = self.kin.fk(self.s.observe_joints[0], "camera")
