@@ -440,10 +440,15 @@ class PickRun:
         return q2 if q2 is not None and picker.lowest(q2) >= z else q
 
     def _wide_relook(self, spot: np.ndarray) -> np.ndarray | None:
-        """Joints of a survey view (the plan's distance, its first elevation) centred on a table spot, or None."""
-        el = (self.s.survey_elevations or SURVEY_ELEVATIONS)[0]
-        return self._reach_survey(centred_view(spot, self.s.card.size, self.s.workspace.table_z, self.plan.distance,
-                                               float(el)))
+        """Joints of a survey view (the plan's distance and elevations, from the robot's side or swung 45 deg)
+        centred on a table spot, the first reachable, or None."""
+        for el in self.s.survey_elevations or SURVEY_ELEVATIONS:
+            for swing in (0.0, 45.0, -45.0):
+                q = self._reach_survey(centred_view(spot, self.s.card.size, self.s.workspace.table_z,
+                                                    self.plan.distance, float(el), swing))
+                if q is not None:
+                    return q
+        return None
 
     def _keeps_out(self, q: np.ndarray) -> bool:
         """Whether joints q keep the arm out of where objects stand (PBVSConfig.keepout)."""
