@@ -338,6 +338,11 @@ class Scene:
         self._need_robot()
         return self.data.qpos[self._arm_qadr].copy()
 
+    def arm_qvel(self) -> np.ndarray:
+        """Current arm joint velocities (6,), rad/s, UR order."""
+        self._need_robot()
+        return self.data.qvel[self._arm_dadr].copy()
+
     def set_arm_ctrl(self, q) -> None:
         """Position-servo targets for the 6 arm joints (clipped to the actuators' ranges by MuJoCo)."""
         self._need_robot()

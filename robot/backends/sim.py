@@ -19,6 +19,12 @@ from robot.motion.trajectory import JointTrajectory, joint_move, joint_path
 FrameHook = Callable[[np.ndarray], None]
 
 
+#: A move that ends pressed on something stops settling once the arm has moved slower than this (rad/s, every joint)
+#: for PRESS_REST_S: a guarded press short of its target (a grasp's push into the object) is at its end.
+PRESS_REST_RAD_S = 0.01
+PRESS_REST_S = 0.05
+
+
 class SimBackend(RobotBackend):
     """A UR arm (the scene's `robot_model`) in a `sim_scenes.scene.Scene`: physics at the scene's dt, wrist camera
     rendered offscreen."""
@@ -101,9 +107,14 @@ class SimBackend(RobotBackend):
                     self._step(q_hold)
                 return False
         q_end = traj.q[-1]
-        t_end = self.data.time + settle_s
+        t_end, still = self.data.time + settle_s, 0.0
         while self.data.time < t_end and np.abs(self.joint_positions() - q_end).max() > self.settle_tol:
             self._step(q_end)
+            # pressed on something and at rest (a guarded press's end): the arm would wait there for nothing
+            touching = self.scene.arm_touches() and np.abs(self.scene.arm_qvel()).max() < PRESS_REST_RAD_S
+            still = still + self.dt if touching else 0.0
+            if still >= PRESS_REST_S:
+                break
         self.arrive(q_end)
         return True
 
