@@ -91,3 +91,21 @@ def test_trajectories_respect_speed_and_acceleration():
     slow = JointTrajectory(wp, 0.1, vmax=0.5, amax=5.0, joint_vmax=np.ones(6))
     v = np.diff(slow.sample(np.arange(0, slow.duration, 0.001)), axis=0) / 0.001
     assert np.abs(v).max() <= 1.0 + 1e-6
+
+
+def test_the_joint_speed_cap_lowers_the_cruise_speed_not_the_acceleration():
+    from robot.motion.trajectory import JointTrajectory
+
+    # 0.4 rad over a 0.1 m line (4 rad/m), joints limited to 1 rad/s: the line cruises at 0.25 m/s and still
+    # accelerates at 5 m/s^2 (20 rad/s^2): 0.1 / 0.25 + 0.25 / 5 = 0.45 s, however much faster it is asked to go.
+    wp = np.linspace(0, 0.4, 11)[:, None] * np.ones((1, 6))
+    for vmax in (0.5, 1.0, 3.0):
+        tr = JointTrajectory(wp, 0.1, vmax=vmax, amax=5.0, joint_vmax=np.ones(6))
+        assert tr.duration == pytest.approx(0.45)
+        assert tr.vmax == pytest.approx(0.25) and tr.amax == pytest.approx(5.0)
+    q = tr.sample(np.arange(0, tr.duration + 1e-4, 1e-4))[:, 0]
+    v = np.diff(q) / 1e-4
+    assert v.max() == pytest.approx(1.0, abs=1e-3)
+    assert (np.diff(v) / 1e-4).max() == pytest.approx(20.0, rel=0.02)
+    # Where the cap does not bind, nothing changes: 0.1 m at 0.1 m/s, 5 m/s^2 (0.4 rad/s at 4 rad/m).
+    assert JointTrajectory(wp, 0.1, vmax=0.1, amax=5.0, joint_vmax=np.ones(6)).duration == pytest.approx(1.02)

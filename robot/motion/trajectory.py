@@ -37,7 +37,8 @@ def trapezoid_progress(t: np.ndarray, distance: float, vmax: float, amax: float)
 class JointTrajectory:
     """Joint waypoints equally spaced along a path of `path_length`, timed by a trapezoidal profile on that path.
 
-    With joint_vmax the profile is slowed until no joint exceeds its speed limit on the steepest segment.
+    With joint_vmax the profile's cruise speed is capped where a joint would exceed its speed limit on the steepest
+    segment; the acceleration stays amax.
     """
 
     def __init__(self, waypoints: np.ndarray, path_length: float, vmax: float, amax: float,
@@ -50,11 +51,9 @@ class JointTrajectory:
         if joint_vmax is not None:
             n_seg = len(self.q) - 1
             dq_ds = (np.abs(np.diff(self.q, axis=0)) * n_seg / self.length).max(axis=0)  # rad per path metre
-            peak = min(self.vmax, np.sqrt(self.amax * self.length))
-            worst = float((dq_ds * peak / np.asarray(joint_vmax, float)).max())
-            if worst > 1.0:
-                self.vmax /= worst
-                self.amax /= worst
+            per_speed = float((dq_ds / np.asarray(joint_vmax, float)).max())  # the worst joint's share per m/s
+            if per_speed > 0:
+                self.vmax = min(self.vmax, 1.0 / per_speed)
         self.duration = trapezoid_duration(self.length, self.vmax, self.amax)
 
     def sample(self, t: np.ndarray | float) -> np.ndarray:
