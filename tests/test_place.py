@@ -394,14 +394,17 @@ def test_a_place_is_refused_only_when_none_of_its_spots_is_in_reach(monkeypatch)
 
 def test_the_sim_releases_as_soon_as_the_pad_is_clear_and_nothing_moves():
     """SimBackend.gripper_open ends its wait (at most 0.3 s) once the pad touches nothing and what it held is at
-    rest: with nothing held, after 0.04 s; with the suction already off, at once."""
+    rest: with nothing held, after 0.04 s; with the suction already off, at once. gripper_close with nothing at
+    the pad waits its whole timeout (0.5 s) for a seal that never comes."""
     from robot.backends.sim import SimBackend
     from sim_scenes.scene import SceneConfig, build_scene
 
     b = SimBackend(build_scene(SceneConfig(object="paper_box", n_instances=1, seed=3)))
     try:
         b.reset_arm(np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
+        t0 = b.time()
         b.gripper_close()
+        assert b.time() - t0 == pytest.approx(0.5, abs=0.01) and not b.gripper_grasped()
         t0 = b.time()
         b.gripper_open()
         assert 0.03 < b.time() - t0 < 0.06
@@ -421,13 +424,14 @@ def _scripted_placer(monkeypatch, held: list[bool]):
     kin = SimpleNamespace(fk=lambda q, frame: T_tool.copy(), frame_offset=lambda frame: np.eye(4))
     cfg = SimpleNamespace(clear_z=0.28, linear_speed=0.25, carry_joint_speed=1.05, carry_joint_accel=1.4,
                           place_slow_zone_m=0.015, place_descent_speed=0.4, place_stop_lag_m=0.02,
-                          approach_speed=0.05, blocked_m=0.02, pregrasp_m=0.12)
+                          approach_speed=0.05, blocked_m=0.02, pregrasp_m=0.12,
+                          rise_speed=0.5, rise_accel=2.5)
     def move(what: str, T: np.ndarray) -> bool:
         T_tool[2, 3] = T[2, 3]
         calls.append(f"{what} to z={T[2, 3]:.3f}")
         return True
 
-    picker = SimpleNamespace(backend=backend, cfg=cfg, kin=kin, move_tcp_linear=lambda T, v: move("linear", T),
+    picker = SimpleNamespace(backend=backend, cfg=cfg, kin=kin, move_tcp_linear=lambda T, v, a=None: move("linear", T),
                              _cross=lambda q, T, z, v, a: calls.append("carry"),
                              move_tcp_guarded=lambda T, v, lag=None: move("guarded", T))
     placer = Placer(picker)

@@ -91,8 +91,10 @@ def test_suction_grasp_lifts_one_object(sim):
     T_press[:3, 3] += 0.004 * T_grasp[:3, 2]
     sim.move_linear(T_press @ np.linalg.inv(T_tcp), 0.05, 0.5)
     assert not sim.gripper_grasped()
+    t0 = sim.time()
     sim.gripper_close()
     assert sim.gripper_grasped() and sim.held_instances() == {0}
+    assert sim.time() - t0 == pytest.approx(0.1, abs=0.01)  # held: the dwell ends once the seal has held 0.1 s
     T_up = sim.tcp_pose()
     T_up[2, 3] += 0.15
     sim.move_linear(T_up, 0.15, 0.5)

@@ -170,11 +170,6 @@ class SimBackend(RobotBackend):
         self.scene.set_arm_ctrl(self.joint_positions())
 
     # --- gripper -------------------------------------------------------------------------------------------------
-    def _settle_gripper(self, seconds: float) -> None:
-        q = self.joint_positions()
-        for _ in range(int(seconds / self.dt)):
-            self._step(q)
-
     def gripper_open(self, rest_speed: float = 0.005, rest_s: float = 0.04) -> None:
         """Suction off; wait for the release: at most 0.3 s, less once the pad touches nothing and what it held has
         moved slower than rest_speed (m/s) for rest_s (a drill let go 2 mm above a place: at rest after 0.1 s).
@@ -194,11 +189,17 @@ class SimBackend(RobotBackend):
             if still >= rest_s:
                 break
 
-    def gripper_close(self) -> None:
-        """Suction on; wait 0.5 s for the adhesion to hold."""
+    def gripper_close(self, seal_s: float = 0.1, timeout_s: float = 0.5) -> None:
+        """Suction on; wait until the vacuum reads held (`gripper_grasped`) for seal_s, at most timeout_s, as the
+        rtde backend waits for its vacuum sensor."""
         self._suction = True
         self.scene.set_suction(True)
-        self._settle_gripper(0.5)
+        q, held_s = self.joint_positions(), 0.0
+        for _ in range(int(round(timeout_s / self.dt))):
+            self._step(q)
+            held_s = held_s + self.dt if self.gripper_grasped() else 0.0
+            if held_s >= seal_s - 1e-9:
+                break
 
     def held_instances(self) -> set[int]:
         """Indices of the scene instances touching the suction pad (within the adhesion gap) now."""

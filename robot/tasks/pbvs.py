@@ -90,6 +90,12 @@ class PBVSConfig:
     #: path; they lie a few cm apart at the clearance height, where nothing is near)
     blend_m: float = 0.02
     linear_speed: float = 0.25  # straight moves away from the objects (rises, lifts): URScript's moveL default
+    #: the lift of a held object straight up from its grasp: faster than linear_speed at the same linear_accel (a
+    #: held object slips with the acceleration, not the speed)
+    lift_speed: float = 0.5
+    #: the rise after a release at a place: nothing held, the pad already off the object, nothing above it
+    rise_speed: float = 0.5
+    rise_accel: float = 2.5
     approach_speed: float = 0.05
     #: the guarded approach to a grasp runs at view_descent_speed down to this far above the grasp, then at
     #: approach_speed (both stop on contact)
@@ -405,10 +411,10 @@ class PBVSPicker:
                          "from the closest reachable pose, or only with the elbow down): move the object closer to "
                          "the robot")
 
-    def move_tcp_linear(self, T_base_tcp: np.ndarray, speed: float) -> None:
-        """Straight-line move of the TCP (the backend moves tool0)."""
+    def move_tcp_linear(self, T_base_tcp: np.ndarray, speed: float, accel: float | None = None) -> None:
+        """Straight-line move of the TCP (the backend moves tool0), at `accel` (default `linear_accel`)."""
         T_tool0 = T_base_tcp @ np.linalg.inv(self.kin.frame_offset("tcp"))
-        self.backend.move_linear(T_tool0, speed, self.cfg.linear_accel)
+        self.backend.move_linear(T_tool0, speed, self.cfg.linear_accel if accel is None else accel)
 
     def move_tcp_guarded(self, T_base_tcp: np.ndarray, speed: float, stop_lag_m: float | None = None) -> bool:
         """Straight-line move of the TCP that stops where the arm meets something (`PBVSConfig.stop_lag_m`, grown
@@ -537,7 +543,7 @@ class PBVSPicker:
         if lift_to_z is not None:  # straight on up to the carry height of a place that follows
             T_up[2, 3] = max(T_up[2, 3], lift_to_z)
         self.on_phase("lift", f"{100 * (T_up[2, 3] - T_press[2, 3]):.0f} cm")
-        self.move_tcp_linear(T_up, self.cfg.linear_speed)
+        self.move_tcp_linear(T_up, self.cfg.lift_speed)
         if lift_to_z is None:  # with a place after it the vacuum is read again over the place (Placer.place)
             self.hold(self.cfg.hold_s)
         lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)

@@ -230,7 +230,7 @@ class Placer:
         b.gripper_open()
         T_up = self.kin.fk(b.joint_positions(), "tcp")
         T_up[2, 3] += cfg.pregrasp_m
-        self.p.move_tcp_linear(T_up, cfg.linear_speed)
+        self.p.move_tcp_linear(T_up, cfg.rise_speed, cfg.rise_accel)
         return PlaceResult(True, T_place_object, released=True)
 
 
