@@ -221,3 +221,46 @@ def test_a_way_down_that_meets_something_goes_back_up_and_says_so(setup):
     arm.stop_z, arm.q = -1.0, qa  # nothing in the way: it arrives
     assert picker.move_joints_clear(qb) is True
     np.testing.assert_allclose(kin.fk(arm.q, "tcp")[:3, 3], kin.fk(qb, "tcp")[:3, 3], atol=2e-3)
+
+
+class PathArm(KinArm):
+    """KinArm that records a chained joint path's waypoints and jumps to its last."""
+
+    def camera_info(self):
+        from robot.backends.base import CameraInfo
+        return CameraInfo(640, 480, np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]), np.zeros(5))
+
+    def move_joints_path(self, qs, speed=0.5, accel=1.0, blend_m=0.02):
+        self.moves.append(("path", [np.array(q, float) for q in qs]))
+        self.q = np.array(qs[-1], float)
+
+
+@pytest.mark.parametrize("clear_z", [0.15, 0.80])
+def test_the_rise_after_a_release_goes_on_into_the_next_view_in_one_path(setup, clear_z):
+    """Placer.rise_into: the rise straight up from the release and the move on to the next target's first view as
+    one chained joint path, the rise's waypoints on the vertical line; where the move on would dip under the
+    clearance height (0.8 m: above the view itself) nothing moves and the place rises on its own."""
+    from robot.tasks.place import Placer
+
+    kin, ctrl, card = setup
+    arm = PathArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
+    picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=clear_z), log=lambda s: None)
+    arm.q, arm.moves = low_q(picker, 0.45, 0.25), []
+    T_rel = kin.fk(arm.q, "tcp")
+    T_up = T_rel.copy()
+    T_up[2, 3] += 0.12
+    T_next = np.eye(4)
+    T_next[:3, 3] = [0.5, -0.2, TABLE_Z]
+    q_view = picker.first_view_joints(T_next)
+    chained = Placer(picker).rise_into(T_up, T_next)
+    if clear_z > 0.5:
+        assert chained is None and arm.moves == []
+        return
+    assert chained is not None and [k for k, _ in arm.moves] == ["path"]
+    qs = arm.moves[0][1]
+    rise = [kin.fk(q, "tcp")[:3, 3] for q in qs[:-1]]
+    assert len(rise) == 4  # 12 cm in 3 cm steps
+    np.testing.assert_allclose([p[:2] for p in rise], [T_rel[:2, 3]] * 4, atol=1e-3)
+    np.testing.assert_allclose([p[2] for p in rise], T_rel[2, 3] + np.array([0.03, 0.06, 0.09, 0.12]), atol=1e-3)
+    np.testing.assert_allclose(kin.fk(qs[-1], "camera"), kin.fk(q_view, "camera"), atol=1e-6)
+    assert picker.path_min_z(qs[-2], qs[-1]) >= clear_z

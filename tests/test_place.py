@@ -335,8 +335,8 @@ def test_a_spot_out_of_reach_is_passed_over_and_left_free(monkeypatch):
     run.place = Place("far", np.array([1.4, 0.0, 0.0]), 0.0,
                       more=(Place("bin", np.array([0.0, -0.5, 0.0]), 0.0, (0.26, 0.22)),))
     put = []
-    monkeypatch.setattr(Placer, "place", lambda self, T, T_tcp_object: put.append(T[:3, 3].copy())
-                        or SimpleNamespace(placed=True, reason=""))
+    monkeypatch.setattr(Placer, "place", lambda self, T, T_tcp_object, then_view=None: put.append(T[:3, 3].copy())
+                        or SimpleNamespace(placed=True, reason="", chained_s=0.0))
     first, second, third = (run._place_held(picker, T_est) for _ in range(3))
     assert (first["place"], first["spot"], second["spot"]) == ("bin", 1, 2)
     assert np.allclose(put[0], [0.0, -0.553, 0.0]) and np.allclose(put[1], [0.0, -0.447, 0.0])

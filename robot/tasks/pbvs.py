@@ -449,6 +449,19 @@ class PBVSPicker:
             return None
         return seen[i]
 
+    def first_view_joints(self, T_est: np.ndarray) -> np.ndarray | None:
+        """The joints of the view of the estimate that `_look` moves to first (IK from the current joints): the
+        first reachable one keeping the arm out of the objects' box, else the first reachable; None when none is."""
+        later = None
+        for T_view in self.view_poses(T_est):
+            res = self.ik(T_view, "camera", keepout=True)
+            if not (res.converged and self.arm_clear(res.q)):
+                continue
+            if self.arm_clear(res.q, keepout=True):
+                return res.q
+            later = res.q if later is None else later
+        return later
+
     def _look(self, T_est: np.ndarray, perceive: Perceive) -> np.ndarray:
         """Move to the best reachable view of the estimate and re-detect it there; when it is not seen, try the next
         views (up to `max_view_tries`). Views that keep the upper arm out of the objects' box come first, the others

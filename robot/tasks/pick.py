@@ -320,6 +320,7 @@ class PickRun:
         self.order = order  # a clear-the-table run's order (robot.perception.select.ORDERS)
         self._place_T: np.ndarray | None = None
         self._spots_used: set[int] = set()  # the place's spots objects were put at
+        self._chained_s = 0.0  # robot seconds of the last place's rise chained into the next target's view
         from anyokp.cli_io import log as stderr_log
 
         self.log = log or stderr_log
@@ -638,10 +639,11 @@ class PickRun:
             check_place(PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log), self.place,
                         self.s.card)
 
-    def _place_held(self, picker: PBVSPicker, T_est: np.ndarray) -> dict:
+    def _place_held(self, picker: PBVSPicker, T_est: np.ndarray, then_view: np.ndarray | None = None) -> dict:
         """Put the object just picked (estimated at T_est) at the run's place's next free spot the arm reaches with it
         as it is held (spots it does not reach are passed over, left free); when the way there fails, put it back
-        where it stood. The place's JSON."""
+        where it stood. `then_view`: the next target's estimate, whose first view the rise goes on into (Placer.place).
+        The place's JSON."""
         from robot.tasks.place import Placer, yaw_of
 
         self.phase("place", self.place.name)
@@ -665,7 +667,8 @@ class PickRun:
                      "summary's 'spot')")
         pl, slot = spots[k]
         T_obj = pl.pose(yaw_of(T_est), slot)
-        res = placer.place(T_obj, T_tcp_object)
+        res = placer.place(T_obj, T_tcp_object, then_view)
+        self._chained_s = res.chained_s
         self._place_T = T_obj
         if res.placed:
             self._spots_used.add(k)
@@ -725,7 +728,7 @@ class PickRun:
         perc = self.s.perception
         queue = [(cands[j], ltr.index(j)) for j in seq]
         swept = False
-        n = -1
+        n, carried = -1, 0.0
         while queue or not swept:
             if not queue:  # the known ones are done: look again from the survey views, the table now emptier
                 swept = True
@@ -734,6 +737,7 @@ class PickRun:
                     break
             c, li = queue.pop(0)
             n += 1
+            self._chained_s = 0.0
             self._flush_phase()
             t0, times0 = b.time(), dict(self.times)
             truth_b = self.s.truth() if self.s.truth else None
@@ -753,7 +757,7 @@ class PickRun:
                 if not outcome.success:
                     rec["reason"] = outcome.reason
                 elif self.place is not None:
-                    rec["place"] = self._place_held(picker, T_est)
+                    rec["place"] = self._place_held(picker, T_est, queue[0][0].T_base_object if queue else None)
                     if rec["place"]["placed"]:
                         placed += 1
                     else:
@@ -777,6 +781,16 @@ class PickRun:
                 rec["with_survey_s"] = round(b.time() - self._t_run0, 3)
             rec["times_s"] = {k: round(v - times0.get(k, 0.0), 3) for k, v in self.times.items()
                               if v - times0.get(k, 0.0) > 1e-6}
+            # a place's rise chained into the next target's first view (Placer.rise_into) is that pick's time (its
+            # servo), not this one's (its place)
+            rec["robot_time_s"] = round(rec["robot_time_s"] + carried - self._chained_s, 3)
+            if carried:
+                rec["times_s"]["servo"] = round(rec["times_s"].get("servo", 0.0) + carried, 3)
+            if self._chained_s:
+                rec["times_s"]["place"] = round(rec["times_s"]["place"] - self._chained_s, 3)
+                if "with_survey_s" in rec:
+                    rec["with_survey_s"] = round(rec["with_survey_s"] - self._chained_s, 3)
+            carried = self._chained_s
             picks.append(rec)
         for p in picks:
             p.pop("pose_matrix", None)

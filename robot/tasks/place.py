@@ -18,6 +18,7 @@ import numpy as np
 from robot.errors import RobotError
 from robot.geometry.frames import rot_z
 from robot.io.cards import read_mapping
+from robot.perception.survey import unwrap_joints
 
 #: Gap between two objects set down side by side at one place (m).
 PLACE_GAP_M = 0.03
@@ -139,6 +140,7 @@ class PlaceResult:
     reason: str = ""
     released: bool = False  # the suction was switched off (at the place or where the way down stopped)
     dropped: bool = False  # the vacuum read nothing held (before the carry or over the place): nothing went down
+    chained_s: float = 0.0  # robot seconds of the rise chained into the next target's first view (`rise_into`)
 
 
 def yaw_of(T: np.ndarray) -> float:
@@ -190,8 +192,11 @@ class Placer:
         height over it (`place`'s own check, nothing moves)."""
         return self._reach(T_place_object, T_tcp_object) is not None
 
-    def place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray) -> PlaceResult:
-        """Carry the held object over T_place_object, lower it under the guard, release it, rise."""
+    def place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray, then_view: np.ndarray | None = None
+              ) -> PlaceResult:
+        """Carry the held object over T_place_object, lower it under the guard, release it, rise; with `then_view`
+        (the next target's estimate) the rise goes on into that target's first servo view without a stop
+        (`rise_into`)."""
         b, cfg = self.p.backend, self.cfg
         reach = self._reach(T_place_object, T_tcp_object)
         if reach is None:
@@ -230,8 +235,39 @@ class Placer:
         b.gripper_open()
         T_up = self.kin.fk(b.joint_positions(), "tcp")
         T_up[2, 3] += cfg.pregrasp_m
-        self.p.move_tcp_linear(T_up, cfg.rise_speed, cfg.rise_accel)
-        return PlaceResult(True, T_place_object, released=True)
+        chained = None if then_view is None else self.rise_into(T_up, then_view)
+        if chained is None:
+            self.p.move_tcp_linear(T_up, cfg.rise_speed, cfg.rise_accel)
+        return PlaceResult(True, T_place_object, released=True, chained_s=chained or 0.0)
+
+    def rise_into(self, T_up: np.ndarray, T_next: np.ndarray, step_m: float = 0.03) -> float | None:
+        """The rise to T_up (TCP) and the joint move on to the first servo view of the next target (estimated at
+        T_next) as one chained joint motion (RobotBackend.move_joints_path): the rise through IK waypoints step_m
+        apart on the vertical line, the move on only where its joint path stays above the clearance height. Its
+        robot seconds; None (nothing moved) where the rise's waypoints or the view are not reached, or the move on
+        would dip lower."""
+        p, b, z = self.p, self.p.backend, self.cfg.clear_z
+        q_view = p.first_view_joints(T_next)
+        if q_view is None or z is None:
+            return None
+        T_now = self.kin.fk(b.joint_positions(), "tcp")
+        n = max(1, int(np.ceil((T_up[2, 3] - T_now[2, 3]) / step_m)))
+        qs, q = [], b.joint_positions()
+        for k in range(1, n + 1):
+            T = T_now.copy()
+            T[2, 3] += (T_up[2, 3] - T_now[2, 3]) * k / n
+            res = p.ctrl.solve_ik(q, T, "tcp", q_posture=q, max_steps=400)
+            if not (res.converged and p.arm_clear(res.q)):
+                return None
+            qs.append(res.q)
+            q = res.q
+        q_view = unwrap_joints(q_view, q, self.kin.lower, self.kin.upper)
+        if p.path_min_z(q, q_view) < z:
+            return None
+        self.log("the rise after the release goes on into the next target's first view")
+        t0 = b.time()
+        b.move_joints_path(qs + [q_view], self.cfg.joint_speed, self.cfg.joint_accel, self.cfg.blend_m)
+        return b.time() - t0
 
 
 def check_place(picker, place: Place, card, slots: int = 1) -> None:
