@@ -86,12 +86,15 @@ if numba is not None:
             out[j] = a[j] + b[j] + c[j]
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
-    def _pooled(g, hq, wq, views, mask, p):  # pragma: no cover - compiled
+    def _pooled(g, hq, wq, views, mask, p, pix):  # pragma: no cover - compiled
         """p = the pooled Gram: g box-filtered 3x3 over the query pixels (zero padded), then 3x3 over the support
-        cells of each block, times mask (1/81 inside the map)."""
+        cells of each block, times mask (1/81 inside the map); only at the query pixels q with pix[q] (the other
+        rows of p are left as they were)."""
         n_col = g.shape[1]
         zeros = np.zeros(n_col, np.float32)
         for qy in numba.prange(hq):
+            if not pix[qy * wq:(qy + 1) * wq].any():
+                continue
             acc = np.empty(n_col, np.float32)
             t = np.empty(n_col, np.float32)
             # the 3x3 query box as a 3-row sum per query column, kept for the next two pixels (slot x % 3):
@@ -104,6 +107,8 @@ if numba is not None:
                     _column_sum(g, qy, qx + 1, hq, wq, n_col, zeros, ahead)
                 else:
                     ahead[:] = 0.0
+                if not pix[qy * wq + qx]:
+                    continue
                 behind, here = sums[(qx + 2) % 3], sums[qx % 3]
                 for j in range(n_col):
                     acc[j] = behind[j] + here[j] + ahead[j]
@@ -129,9 +134,10 @@ if numba is not None:
                         dst[n - rw + j] = 0.0
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
-    def _search(g, p, hq, wq, views, inv, pen, grid_w, best, arg):  # pragma: no cover - compiled
-        """Per query pixel, the 17 shifted terms summed over each block's extended index, times the support's
-        inverse norm; best / arg keep the first maximum over the blocks in order (strictly greater replaces)."""
+    def _search(g, p, hq, wq, views, inv, pen, grid_w, best, arg, cells):  # pragma: no cover - compiled
+        """Per query pixel q with cells[q], the 17 shifted terms summed over each block's extended index, times the
+        support's inverse norm; best / arg keep the first maximum over the blocks in order (strictly greater
+        replaces)."""
         n_v = views.shape[0]
         longest = 1
         for v in range(n_v):
@@ -142,6 +148,8 @@ if numba is not None:
             acc = np.empty(longest, np.float32)
             for qx in range(wq):
                 q = qy * wq + qx
+                if not cells[q]:
+                    continue
                 b = best[q]
                 bi = arg[q]
                 for v in range(n_v):
@@ -262,16 +270,44 @@ if numba is not None:
 
 
 def search(g: np.ndarray, p: np.ndarray, hq: int, wq: int, layout: SearchLayout, best: np.ndarray,
-           arg: np.ndarray) -> None:
+           arg: np.ndarray, cells: np.ndarray | None = None) -> None:
     """Update best / arg ((hq*wq,) float32 / int64, in place) with the blocks of `layout`.
 
     g: (hq*wq, R) plain Gram of the query pixels with the blocks' cells; p: a (hq*wq, R) float32 buffer, filled
     with the pooled Gram. best holds the binned dot product over the support norm (not yet over the query norm);
     arg the grid index of the support pixel; a query pixel keeps its entry unless a block beats it strictly.
+    cells (hq*wq,) bool: search only these query pixels (None: all); g must then hold the rows of the pixels
+    within QUERY_REACH of them (`query_reach`), the others are never read.
     """
+    if cells is None:
+        cells = np.ones(hq * wq, np.bool_)
+    pix = _dilate(cells.reshape(hq, wq), 3).reshape(-1)  # the pooled Gram's rows the 8 spaced terms read
     with _LOCK:
-        _pooled(g, hq, wq, layout.views, layout.pool_mask, p)
-        _search(g, p, hq, wq, layout.views, layout.inv, layout.pen, layout.grid_width, best, arg)
+        _pooled(g, hq, wq, layout.views, layout.pool_mask, p, pix)
+        _search(g, p, hq, wq, layout.views, layout.inv, layout.pen, layout.grid_width, best, arg, cells)
+
+
+#: How far from a searched query pixel the search reads the plain Gram: the pooled terms 3 cells away, each a
+#: 3x3 box of it.
+QUERY_REACH = 4
+
+
+def _dilate(m: np.ndarray, r: int) -> np.ndarray:
+    """m (H, W) bool grown by r cells (Chebyshev), by shifted ORs."""
+    out = m.copy()
+    for _ in range(r):
+        grown = out.copy()
+        grown[1:] |= out[:-1]
+        grown[:-1] |= out[1:]
+        grown[:, 1:] |= grown[:, :-1].copy()
+        grown[:, :-1] |= grown[:, 1:].copy()
+        out = grown
+    return out
+
+
+def query_reach(cells: np.ndarray, hq: int, wq: int) -> np.ndarray:
+    """(hq*wq,) bool: the query pixels whose plain-Gram rows the search of `cells` reads."""
+    return _dilate(cells.reshape(hq, wq), QUERY_REACH).reshape(-1)
 
 
 def add_upsampled(g: np.ndarray, c: np.ndarray, rows: np.ndarray, weights: np.ndarray) -> None:

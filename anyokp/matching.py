@@ -150,7 +150,8 @@ def _to_grid_index(i: torch.Tensor, box: tuple[int, int, int, int], width: int) 
 def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
                     support_sq_norms: torch.Tensor | None = None, boxes: torch.Tensor | None = None,
                     query_coarse: tuple[torch.Tensor, tuple[int, int]] | None = None,
-                    views: Sequence[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                    views: Sequence[int] | None = None, cells: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 6-7, fast path: for every query pixel, the index of its most similar support pixel and that cosine.
 
     zs is one support map (D, H, W) or a stack of views (V, D, H, W), searched together (index v*H*W + pixel);
@@ -160,14 +161,25 @@ def best_prototypes(zs: torch.Tensor, zq: torch.Tensor, binning: bool = True,
     `query_coarse` (coarse map (C, h, w), channels (lo, hi)): the query's channels lo:hi are a per-pixel positive
     multiple of that map resized bilinearly (Backbone.coarse_channels); the CPU search then takes their Gram at
     the coarse resolution (same result; ignored where the query does not fit that form). `views`: search only these
-    views of the stack (ascending indices; the returned indices still address the whole stack).
+    views of the stack (ascending indices; the returned indices still address the whole stack). `cells` (Hq*Wq,)
+    bool: search only these query pixels (the others get similarity -inf, index 0; the CPU path skips them).
     """
     if zs.dim() == 3:
         zs = zs[None]
         support_sq_norms = None if support_sq_norms is None else support_sq_norms.reshape(1, *zs.shape[-2:])
     if binning and zq.device.type == "cpu" and bpp_cpu.available():
         factor = None if query_coarse is None else _coarse_factor(zq, *query_coarse)
-        return _best_prototypes_fused(zs, zq, support_sq_norms, boxes, factor, views)
+        return _best_prototypes_fused(zs, zq, support_sq_norms, boxes, factor, views, cells)
+    idx, sim = _best_prototypes_torch(zs, zq, binning, support_sq_norms, boxes, views)
+    if cells is None:
+        return idx, sim
+    cells = cells.to(sim.device).reshape(-1)
+    return torch.where(cells, idx, 0), torch.where(cells, sim, -torch.inf)
+
+
+def _best_prototypes_torch(zs: torch.Tensor, zq: torch.Tensor, binning: bool, support_sq_norms: torch.Tensor | None,
+                           boxes: torch.Tensor | None, views: Sequence[int] | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """`best_prototypes` by torch ops (any device, with or without binning), every query pixel."""
     # The query side is shared by all views; its norm is a positive factor per query pixel, so the best view
     # does not depend on it and it is applied once at the end.
     zq_pooled = pool3(zq) if binning else None
@@ -212,6 +224,8 @@ def searched_rect(box: tuple[int, int, int, int], height: int, width: int) -> tu
             x0 + (r if x0 > 0 else 0), x1 - (r if x1 < width else 0))
 
 
+#: Above this fraction of the query pixels read, the restricted CPU search (`cells`) takes every Gram row.
+SUBSET_ROWS = 0.9
 #: Gram columns searched per matmul in the fused CPU search: views are taken together up to this many cells
 #: (one view larger than this alone), bounding the two (query pixels x columns) float32 buffers (~50 MB each);
 #: one matmul for all 5 views of the bench was no faster than one per view (2.7 % slower, single thread).
@@ -289,16 +303,28 @@ def _coarse_factor(zq: torch.Tensor, coarse: torch.Tensor, span: tuple[int, int]
 
 
 def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None,
-                           factor: tuple | None = None, views: Sequence[int] | None = None
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
+                           factor: tuple | None = None, views: Sequence[int] | None = None,
+                           cells: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """`best_prototypes` with binning on the CPU: one Gram matmul of the query with the searched pixels of all
     views and their ring (`_support_blocks`, side by side up to FUSED_COLUMNS), then compiled passes for the pooled
     Gram and the 17 shifted terms, the support norm and the argmax over views (anyokp.bpp_cpu). With `factor`
-    (`_coarse_factor`) the coarse channels' Gram is taken at the coarse resolution and resized into the plain one."""
+    (`_coarse_factor`) the coarse channels' Gram is taken at the coarse resolution and resized into the plain one.
+    With `cells`, the Gram's rows are taken only for the query pixels the search of those reads (`bpp_cpu.query_reach`)."""
     zq, zs = zq.detach(), zs.detach()
     D, hq, wq = zq.shape
     nq = hq * wq
     q = zq.reshape(D, -1).T
+    search_at = reach = None
+    if cells is not None:
+        search_at = np.ascontiguousarray(cells.reshape(-1).cpu().numpy(), np.bool_)
+        reach = bpp_cpu.query_reach(search_at, hq, wq)
+        if reach.mean() > SUBSET_ROWS:  # a few rows fewer cost more in the gather and scatter than they save
+            reach = None
+        else:
+            rows_at = torch.from_numpy(np.flatnonzero(reach))
+            q = q[rows_at]
+            if factor is not None:
+                factor = (*factor[:4], np.where(reach[:, None], factor[4], np.float32(0.0)))
     best = np.full(nq, -np.inf, np.float32)
     arg = np.zeros(nq, np.int64)
     bpp_cpu.set_threads(torch.get_num_threads())
@@ -320,17 +346,21 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
         s = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
         cols += pad
         g, p = ws.get((nq, cols), zq.device, n=2)
+        gq = g if reach is None else _workspace("rows").get((len(q), cols), zq.device, n=1)[0]
         if factor is None:
-            torch.mm(q, s, out=g)
+            torch.mm(q, s, out=gq)
         else:
             lo, hi, coarse, taps, weights = factor
-            torch.mm(q[:, :lo], s[:lo], out=g)
+            torch.mm(q[:, :lo], s[:lo], out=gq)
             if hi < D:
-                g.addmm_(q[:, hi:], s[hi:])
+                gq.addmm_(q[:, hi:], s[hi:])
+        if reach is not None:
+            g.index_copy_(0, rows_at, gq)
+        if factor is not None:
             cg, = _workspace("coarse").get((coarse.shape[0], cols), zq.device, n=1)
             torch.mm(coarse, s[lo:hi], out=cg)
             bpp_cpu.add_upsampled(g.numpy(), cg.numpy(), taps, weights)
-        bpp_cpu.search(g.numpy(), p.numpy(), hq, wq, layout, best, arg)
+        bpp_cpu.search(g.numpy(), p.numpy(), hq, wq, layout, best, arg, search_at)
     norms = torch.from_numpy(bpp_cpu.query_sq_norms(zq.numpy()))
     return torch.from_numpy(arg), torch.from_numpy(best) * norms.reshape(-1).clamp_min(1e-24).rsqrt()
 

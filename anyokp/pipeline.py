@@ -18,7 +18,7 @@ from .matching import (CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_protot
 from .metrics import min_keypoints as default_min_keypoints
 from .prototypes import Prototypes, binned_vectors, foreground_edges, prototype_indices
 from .types import Detection, Instance
-from .view_select import DEFAULT_VIEWS, own_identity, parse_views, select_views
+from .view_select import DEFAULT_VIEWS, own_identity, parse_views, select
 from .views import SupportView, normalise_rotations, normalise_scales, rotate_support, rotation_centre, union_names
 
 #: Edge-similarity threshold tau_E per backbone family (the paper tuned 0.3 for DINO; DESIGN.md: ~0.4 for effnet).
@@ -335,19 +335,23 @@ class AnyOKP:
         z, o, lb, coarse = self._features(rgb, timings, with_coarse=use_coarse)
         t1 = _sync_time(self.device)
         with torch.inference_mode():
-            keep = None
+            keep = cells = None  # the views searched (None: all) and the query cells (None: all)
             if self.views is not None and protos.n_views > self.views:
-                keep = (sorted(int(v) for v in prior_views[:self.views]) if prior_views is not None and len(prior_views)
-                        else select_views(z, o, protos, self.views, self.nms_radius))
+                if prior_views is not None and len(prior_views):
+                    keep = sorted(int(v) for v in prior_views[:self.views])
+                else:
+                    keep, cells = select(z, o, protos, self.views, self.nms_radius)
             t1s = _sync_time(self.device)
             timings["select"] = t1s - t1
             if self.fast:
                 qc = None if coarse is None else (coarse, self.backbone.coarse_channels)
                 idx, sim = best_prototypes(protos.support_features, z, self.binning, protos.support_sq_norms,
-                                           protos.support_boxes, query_coarse=qc, views=keep)
+                                           protos.support_boxes, query_coarse=qc, views=keep, cells=cells)
             else:
                 idx, sim = best_prototypes_reference(protos.support_features, z, self.binning, protos.support_boxes,
                                                      protos.support_sq_norms, views=keep)
+                if cells is not None:
+                    idx, sim = torch.where(cells, idx, 0), torch.where(cells, sim, -torch.inf)
             t2 = _sync_time(self.device)
             timings["bpp"] = t2 - t1s
             cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp,

@@ -36,6 +36,9 @@ IDENTITY_EXTRA = 4
 #: identity's best by more than this (the full search would not have given it that identity; tuning seed 101: 0.0
 #: lost paper-box recall, 0.1 dropped nothing, 0.05 removed the one false paper-box instance, no other change).
 FOREIGN_MARGIN = 0.05
+#: The dense search runs only at the query cells within this many cells of the ranking's peaks (every identity's
+#: local maxima within PEAK_MARGIN of its strongest): a keypoint elsewhere has no strong response of its identity near.
+QUERY_RADIUS = 4
 #: A tracked stream searches the views that held the previous frame's keypoints and ranks afresh every this many frames.
 RERANK_EVERY = 5
 
@@ -113,10 +116,16 @@ def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The keypoint peaks of this frame's features z (D, G, G) and their votes: (identity (P,), best view (P,),
     exact similarity to that view's best prototype of the identity (P,)), strongest peak of each identity first."""
+    return _peaks(z, objectness, protos, nms_radius)[:3]
+
+
+def _peaks(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`peak_votes` and the flat grid cells of every peak within PEAK_MARGIN (before the PEAKS_PER_KEYPOINT cap)."""
     idx = view_index(protos)
     V, K = idx.n_views, idx.n_kp
     D, G, _ = z.shape
-    empty = (np.zeros(0, int), np.zeros(0, int), np.zeros(0))
+    empty = (np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros(0, int))
     fg = torch.ones(G * G, dtype=torch.bool, device=z.device) if objectness is None else objectness.reshape(-1) > 0
     if int(fg.sum()) < 16:
         fg = torch.ones_like(fg)
@@ -132,6 +141,7 @@ def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     kk, pp = torch.nonzero(peak, as_tuple=True)
     if not len(kk):
         return empty
+    every = torch.unique(pp).cpu().numpy()
     val = full[kk, pp]
     order = torch.argsort(kk.double() * 4.0 - val.double())  # by identity, strongest first
     kk, pp = kk[order], pp[order]
@@ -143,7 +153,7 @@ def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     sim = _per_identity(F.normalize(qb, dim=1), kk, slot, idx.prototypes, PEAKS_PER_KEYPOINT)
     sim = sim.masked_fill(idx.absent[kk], -2.0).view(len(kk), V, idx.n_proto).amax(dim=2)  # (P, V)
     tv, ti = sim.max(dim=1)
-    return kk.cpu().numpy(), ti.cpu().numpy(), tv.double().clamp_min(0).cpu().numpy()
+    return kk.cpu().numpy(), ti.cpu().numpy(), tv.double().clamp_min(0).cpu().numpy(), every
 
 
 def own_identity(z: torch.Tensor, cands: torch.Tensor, protos, margin: float | None = None) -> torch.Tensor:
@@ -175,10 +185,19 @@ def select_views(z: torch.Tensor, objectness: torch.Tensor | None, protos, k: in
     """The support views to search densely for this frame, in ascending index (all of them when k >= V): the k most
     voted views, then each keypoint identity's best-voted view not among them (strongest identity first, at most
     `extra`, default IDENTITY_EXTRA, more), so identities best matched in different views are all searched."""
+    return select(z, objectness, protos, k, nms_radius, extra)[0]
+
+
+def select(z: torch.Tensor, objectness: torch.Tensor | None, protos, k: int, nms_radius: int = 3,
+           extra: int | None = None, radius: int | None = None) -> tuple[list[int], torch.Tensor | None]:
+    """(`select_views`, the query cells to search: (G*G,) bool, the ranking's peaks grown by `radius`, default
+    QUERY_RADIUS; None when every view is searched, or with radius < 0: every cell)."""
     V = protos.n_views
     if k >= V:
-        return list(range(V))
-    ident, view, sim = peak_votes(z, objectness, protos, nms_radius)
+        return list(range(V)), None
+    ident, view, sim, cells = _peaks(z, objectness, protos, nms_radius)
+    r = QUERY_RADIUS if radius is None else int(radius)
+    near = None if r < 0 else peak_cells(cells, z.shape[-1], r, z.device)
     votes = np.bincount(view, weights=sim, minlength=V)
     chosen = [int(v) for v in np.lexsort((np.arange(V), -votes))[:k]]
     per_id = np.zeros((protos.n_kp, V))
@@ -186,7 +205,14 @@ def select_views(z: torch.Tensor, objectness: torch.Tensor | None, protos, k: in
     strength = per_id.max(axis=1)
     firsts = [int(np.argmax(per_id[i])) for i in np.argsort(-strength, kind="stable") if strength[i] > 0]
     extra = [v for v in dict.fromkeys(firsts) if v not in chosen][:IDENTITY_EXTRA if extra is None else extra]
-    return sorted(chosen + extra)
+    return sorted(chosen + extra), near
+
+
+def peak_cells(cells: np.ndarray, grid: int, radius: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """(grid*grid,) bool: the cells within `radius` (Chebyshev) of the given flat cells."""
+    m = torch.zeros(1, 1, grid, grid, device=device)
+    m.view(-1)[torch.as_tensor(cells, dtype=torch.long, device=device)] = 1.0
+    return F.max_pool2d(m, 2 * radius + 1, stride=1, padding=radius).view(-1) > 0
 
 
 def held_views(det) -> list[int]:
