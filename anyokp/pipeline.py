@@ -1,6 +1,8 @@
 """AnyOKP (paper III-E): learn prototypes from one support image, detect keypoints per instance in a query image."""
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 from typing import Sequence
 
@@ -18,7 +20,7 @@ from .matching import (CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_protot
 from .metrics import min_keypoints as default_min_keypoints
 from .prototypes import Prototypes, binned_vectors, foreground_edges, prototype_indices
 from .types import Detection, Instance
-from .view_select import DEFAULT_VIEWS, own_identity, parse_views, select
+from .view_select import DEFAULT_VIEWS, own_identity, parse_views, search_cells, select
 from .views import SupportView, normalise_rotations, normalise_scales, rotate_support, rotation_centre, union_names
 
 #: Edge-similarity threshold tau_E per backbone family (the paper tuned 0.3 for DINO; DESIGN.md: ~0.4 for effnet).
@@ -337,10 +339,12 @@ class AnyOKP:
         with torch.inference_mode():
             keep = cells = None  # the views searched (None: all) and the query cells (None: all)
             if self.views is not None and protos.n_views > self.views:
-                if prior_views is not None and len(prior_views):
-                    keep = sorted(int(v) for v in prior_views[:self.views])
-                else:
-                    keep, cells = select(z, o, protos, self.views, self.nms_radius)
+                with few_threads(self.device):
+                    if prior_views is not None and len(prior_views):
+                        keep = sorted(int(v) for v in prior_views[:self.views])
+                        cells = search_cells(z, o, protos, self.nms_radius)
+                    else:
+                        keep, cells = select(z, o, protos, self.views, self.nms_radius)
             t1s = _sync_time(self.device)
             timings["select"] = t1s - t1
             if self.fast:
@@ -354,16 +358,17 @@ class AnyOKP:
                     idx, sim = torch.where(cells, idx, 0), torch.where(cells, sim, -torch.inf)
             t2 = _sync_time(self.device)
             timings["bpp"] = t2 - t1s
-            cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp,
-                                        self.nms_radius)
-            t3 = _sync_time(self.device)
-            timings["nms"] = t3 - t2
-            if keep is not None:  # what the unsearched views would have matched better: another identity's prototype
-                cands = cands[own_identity(z, cands, protos)]
-                t = _sync_time(self.device)
-                timings["recheck"], t3 = t - t3, t
-            cand_views = _candidate_views(idx, cands, z.shape[-1])
-            pairs, phi = self._candidate_edges(z, cands, protos, keep)
+            with few_threads(self.device):
+                cands = candidate_keypoints(idx, sim, protos.proto_identity(), protos.n_kp, z.shape[-1], self.tau_kp,
+                                            self.nms_radius)
+                t3 = _sync_time(self.device)
+                timings["nms"] = t3 - t2
+                if keep is not None:  # what the unsearched views would have matched better: another identity's
+                    cands = cands[own_identity(z, cands, protos)]
+                    t = _sync_time(self.device)
+                    timings["recheck"], t3 = t - t3, t
+                cand_views = _candidate_views(idx, cands, z.shape[-1])
+                pairs, phi = self._candidate_edges(z, cands, protos, keep)
         t4 = time.perf_counter()
         timings["edges"] = t4 - t3
         cands_np = cands.cpu().numpy().astype(np.float64)
@@ -449,6 +454,35 @@ def _candidate_views(idx: torch.Tensor, cands: torch.Tensor, grid: int) -> np.nd
         return np.zeros(0, int)
     x, y = candidate_cells(cands, grid)
     return (idx[y * grid + x] // (grid * grid)).cpu().numpy()
+
+
+#: torch threads for detect()'s stages of small ops on the CPU (ranking, NMS, recheck, edges); None: leave as set.
+#: Tuning seed 101, 2 shared cores: ranking 452 -> 239 ms and recheck 250 -> 130 ms with 1 thread instead of 2
+#: (the threads waited on each other more than they shared work); the dense search keeps every thread.
+SMALL_OP_THREADS: int | None = 1
+_THREADS_LOCK = threading.Lock()
+_THREADS_HELD = [0, 0]  # (stages inside few_threads now, the thread count to restore when the last one leaves)
+
+
+@contextlib.contextmanager
+def few_threads(device: torch.device | None = None):
+    """torch on SMALL_OP_THREADS threads inside (CPU only; nested and concurrent uses restore the count once)."""
+    n = SMALL_OP_THREADS
+    if n is None or (device is not None and device.type != "cpu"):
+        yield
+        return
+    with _THREADS_LOCK:
+        if _THREADS_HELD[0] == 0:
+            _THREADS_HELD[1] = torch.get_num_threads()
+            torch.set_num_threads(max(1, min(int(n), _THREADS_HELD[1])))
+        _THREADS_HELD[0] += 1
+    try:
+        yield
+    finally:
+        with _THREADS_LOCK:
+            _THREADS_HELD[0] -= 1
+            if _THREADS_HELD[0] == 0:
+                torch.set_num_threads(_THREADS_HELD[1])
 
 
 def _sync_time(device: torch.device) -> float:

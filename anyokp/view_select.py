@@ -38,7 +38,7 @@ IDENTITY_EXTRA = 4
 FOREIGN_MARGIN = 0.05
 #: The dense search runs only at the query cells within this many cells of the ranking's peaks (every identity's
 #: local maxima within PEAK_MARGIN of its strongest): a keypoint elsewhere has no strong response of its identity near.
-QUERY_RADIUS = 4
+QUERY_RADIUS = 5
 #: A tracked stream searches the views that held the previous frame's keypoints and ranks afresh every this many frames.
 RERANK_EVERY = 5
 
@@ -119,13 +119,12 @@ def peak_votes(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_rad
     return _peaks(z, objectness, protos, nms_radius)[:3]
 
 
-def _peaks(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """`peak_votes` and the flat grid cells of every peak within PEAK_MARGIN (before the PEAKS_PER_KEYPOINT cap)."""
-    idx = view_index(protos)
+def _response(z: torch.Tensor, objectness: torch.Tensor | None, idx: ViewIndex, nms_radius: int
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first step: each cell's best projected response per identity (K, G*G) (-2 off the foreground) and its
+    peaks (K, G*G) bool (local maxima within PEAK_MARGIN of the identity's strongest)."""
     V, K = idx.n_views, idx.n_kp
     D, G, _ = z.shape
-    empty = (np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros(0, int))
     fg = torch.ones(G * G, dtype=torch.bool, device=z.device) if objectness is None else objectness.reshape(-1) > 0
     if int(fg.sum()) < 16:
         fg = torch.ones_like(fg)
@@ -137,7 +136,28 @@ def _peaks(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius:
     full = torch.full((K, G * G), -2.0, device=z.device)
     full[:, cells] = s.amax(dim=2).T  # each cell's best response per identity
     pooled = F.max_pool2d(full.view(K, 1, G, G), 2 * nms_radius + 1, stride=1, padding=nms_radius).view(K, -1)
-    peak = (full == pooled) & (full > -1.5) & (full >= full.amax(dim=1, keepdim=True) - PEAK_MARGIN)
+    return full, (full == pooled) & (full > -1.5) & (full >= full.amax(dim=1, keepdim=True) - PEAK_MARGIN)
+
+
+def search_cells(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3,
+                 radius: int | None = None) -> torch.Tensor | None:
+    """The query cells `select` gives the dense search, from the first step alone (for views chosen otherwise, e.g.
+    a track's prior views): (G*G,) bool, or None (every cell) with radius < 0 or no peak."""
+    r = QUERY_RADIUS if radius is None else int(radius)
+    if r < 0:
+        return None
+    _, peak = _response(z, objectness, view_index(protos), nms_radius)
+    every = torch.nonzero(peak.any(dim=0)).flatten()
+    return peak_cells(every, z.shape[-1], r, z.device) if len(every) else None
+
+
+def _peaks(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`peak_votes` and the flat grid cells of every peak within PEAK_MARGIN (before the PEAKS_PER_KEYPOINT cap)."""
+    idx = view_index(protos)
+    V, G = idx.n_views, z.shape[-1]
+    empty = (np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros(0, int))
+    full, peak = _response(z, objectness, idx, nms_radius)
     kk, pp = torch.nonzero(peak, as_tuple=True)
     if not len(kk):
         return empty
@@ -197,7 +217,7 @@ def select(z: torch.Tensor, objectness: torch.Tensor | None, protos, k: int, nms
         return list(range(V)), None
     ident, view, sim, cells = _peaks(z, objectness, protos, nms_radius)
     r = QUERY_RADIUS if radius is None else int(radius)
-    near = None if r < 0 else peak_cells(cells, z.shape[-1], r, z.device)
+    near = None if r < 0 or not len(cells) else peak_cells(cells, z.shape[-1], r, z.device)
     votes = np.bincount(view, weights=sim, minlength=V)
     chosen = [int(v) for v in np.lexsort((np.arange(V), -votes))[:k]]
     per_id = np.zeros((protos.n_kp, V))
