@@ -9,7 +9,8 @@ DIR holds robot.onboard folders per object (bench/onboarding.py --out DIR). For 
 of a card's support views; n views evenly spaced over the card's, view 0 first) every frame is detected with the
 full search over those views (`views="all"`) and with the k views anyokp.view_select ranks first (`views=k`). The
 backbone runs once per frame; each row's ms is its detect() time plus that frame's backbone + objectness time
-(the medians over all frames). The ranking recall is how often the full search's best view of a grouped keypoint
+(the medians over all frames); CPU ms is the process CPU time of the same (`time.process_time`, every thread: on
+a shared machine it moves less with the load than the wall time). The ranking recall is how often the full search's best view of a grouped keypoint
 (the candidates kept in instances) is among the top k ranked views ("selected": among the views searched with k,
 the top k and each identity's own). Merged instances (an output instance whose
 keypoints are true positives of two GT instances) are counted per row. "recheck" is the selected search's check of
@@ -83,15 +84,16 @@ class FeatureMemo:
     """One frame's backbone features shared by every detect() on it; the time it took, kept."""
 
     def __init__(self, okp: AnyOKP) -> None:
-        self.key, self.value, self.seconds = None, None, 0.0
+        self.key, self.value, self.seconds, self.cpu_seconds = None, None, 0.0, 0.0
         compute = okp._features
 
         def features(rgb, timings=None, with_coarse=False):
             key = (rgb.ctypes.data, rgb.shape, with_coarse)
             if key != self.key:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 self.value = compute(rgb, timings, with_coarse=with_coarse)
                 self.seconds, self.key = time.perf_counter() - t0, key
+                self.cpu_seconds = time.process_time() - c0
             elif timings is not None:
                 timings.update(letterbox=0.0, backbone=0.0, objectness=0.0)
             return self.value
@@ -129,9 +131,12 @@ def run(args) -> dict:
                 gt = remap_gt(frame.instances, kept)
                 for mode in modes:
                     okp.views = None if mode == "full" else args.k
+                    c0 = time.process_time()
                     det = okp.detect(q, sub)
+                    cpu = time.process_time() - c0
                     r = rows[(label, mode)]
                     r["ms"].append(1000 * (det.timings["total"] + memo.seconds))
+                    r.setdefault("cpu_ms", []).append(1000 * (cpu + memo.cpu_seconds))
                     r["stages"].append({k: 1000 * v for k, v in det.timings.items() if k not in ("letterbox", "backbone",
                                                                                                  "objectness", "total")})
                     r["stages"][-1]["features"] = 1000 * memo.seconds
@@ -157,6 +162,7 @@ def _summary(args, ds, data, objects, rows, recall) -> dict:
         per_cat = [mean_metrics(v) for v in r["per_cat"].values()]
         m = {k: v for k, v in mean_metrics(per_cat).items() if k in SCORES}
         out["rows"].append({"views": label, "mode": mode, "ms_median": float(np.median(r["ms"])),
+                            "cpu_ms_median": float(np.median(r["cpu_ms"])),
                             "ms_mean": float(np.mean(r["ms"])), "merged": r["merged"], "instances": r["instances"],
                             "views_searched_mean": float(np.mean(r["searched"])),
                             "stage_ms_median": {k: float(np.median([st.get(k, 0.0) for st in r["stages"]]))
@@ -193,12 +199,13 @@ def _ranking_recall(okp: AnyOKP, memo: FeatureMemo, q: np.ndarray, protos, det, 
 def table(res: dict) -> str:
     lines = [f"views x search, onboarded cards, dataset seed {res['seed']}, {res['frames']} frames per object, "
              f"selected k = {res['k']}; {res['machine']}", "",
-             "| support views | search | views searched (mean) | detect ms (median) | features / select / bpp / recheck ms | R_KP "
-             "| P_KP | R_INS | P_INS | merged / instances |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| support views | search | views searched (mean) | detect ms (median) | CPU ms (median) | features / select / "
+             "bpp / recheck ms | R_KP | P_KP | R_INS | P_INS | merged / instances |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["rows"]:
         st = r["stage_ms_median"]
         lines.append(f"| {r['views']} | {r['mode']} | {r['views_searched_mean']:.1f} | {r['ms_median']:.0f} | "
+                     f"{r['cpu_ms_median']:.0f} | "
                      f"{st['features']:.0f} / {st.get('select', 0.0):.0f} / {st['bpp']:.0f} / {st.get('recheck', 0.0):.0f} | {r['R_KP']:.3f} | {r['P_KP']:.3f} | "
                      f"{r['R_INS']:.3f} | {r['P_INS']:.3f} | {r['merged']} / {r['instances']} |")
     if res["recall"]:

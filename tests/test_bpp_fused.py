@@ -142,3 +142,56 @@ def test_gram_padding_does_not_change_the_search(align, monkeypatch):
     assert all(w % align == 0 for w in widths)
     assert (i == i_ref).all()
     torch.testing.assert_close(s, s_ref, atol=1e-5, rtol=0)
+
+
+def test_query_reach_known_answers():
+    cells = torch.zeros(12, 12, dtype=torch.bool)
+    cells[5, 6] = True
+    reach = bpp_cpu.query_reach(cells.reshape(-1).numpy(), 12, 12).reshape(12, 12)
+    want = torch.zeros(12, 12, dtype=torch.bool)
+    want[1:10, 2:11] = True  # QUERY_REACH = 4 cells every way (Chebyshev)
+    assert bpp_cpu.QUERY_REACH == 4 and (torch.from_numpy(reach) == want).all()
+    cells[0, 0] = True  # clipped at the map's corner
+    reach = bpp_cpu.query_reach(cells.reshape(-1).numpy(), 12, 12).reshape(12, 12)
+    assert reach[:5, :5].all() and not reach[5:, :2].any()
+
+
+@pytest.mark.parametrize("views", [None, [0, 2, 4]])
+def test_a_subset_of_query_cells_is_searched_exactly(views, monkeypatch):
+    """The search at a few query cells (a cluster, a lone cell, the map's corner) gives the whole map's answer
+    there, with the Gram taken only on the rows it reads, and scores every other cell -inf; the torch path too."""
+    zq, zs, sq = maps(3)
+    boxes = torch.tensor(BOXES)
+    cells = torch.zeros(64, 64, dtype=torch.bool)
+    cells[20:26, 30:41] = True
+    cells[50, 5] = True
+    cells[63, 63] = True
+    cells = cells.reshape(-1)
+    assert bpp_cpu.query_reach(cells.numpy(), 64, 64).mean() < matching.SUBSET_ROWS  # the row-subset path
+    with torch.inference_mode():
+        i_all, s_all = best_prototypes(zs, zq, True, sq, boxes, views=views)
+        i_sub, s_sub = best_prototypes(zs, zq, True, sq, boxes, views=views, cells=cells)
+        monkeypatch.setattr(bpp_cpu, "numba", None)
+        i_t, s_t = best_prototypes(zs, zq, True, sq, boxes, views=views, cells=cells)
+    assert torch.equal(i_sub[cells], i_all[cells])
+    torch.testing.assert_close(s_sub[cells], s_all[cells], atol=1e-6, rtol=0)
+    assert torch.isneginf(s_sub[~cells]).all() and torch.isneginf(s_t[~cells]).all()
+    pos = s_all[cells] > 0
+    assert torch.equal(i_t[cells][pos], i_all[cells][pos])
+
+
+def test_a_subset_of_query_cells_with_the_coarse_channels():
+    g = torch.Generator().manual_seed(8)
+    coarse = torch.randn(12, 16, 16, generator=g)
+    up = torch.nn.functional.interpolate(coarse[None], size=(32, 32), mode="bilinear", align_corners=False)[0]
+    zq = torch.cat([torch.randn(8, 32, 32, generator=g), up * (torch.rand(32, 32, generator=g) + 0.5)])
+    zs = torch.randn(2, 20, 32, 32, generator=g)
+    boxes = torch.tensor([[0, 32, 0, 32], [4, 28, 10, 32]])
+    cells = torch.zeros(32, 32, dtype=torch.bool)
+    cells[3:6, 20:24] = True
+    cells = cells.reshape(-1)
+    with torch.inference_mode():
+        i_all, s_all = best_prototypes(zs, zq, True, None, boxes, query_coarse=(coarse, (8, 20)))
+        i_sub, s_sub = best_prototypes(zs, zq, True, None, boxes, query_coarse=(coarse, (8, 20)), cells=cells)
+    assert torch.equal(i_sub[cells], i_all[cells])
+    torch.testing.assert_close(s_sub[cells], s_all[cells], atol=1e-5, rtol=0)

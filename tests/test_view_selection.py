@@ -236,3 +236,45 @@ def test_a_candidate_another_identitys_prototype_matches_better_is_dropped(turne
     assert view_select.own_identity(z, cands, protos).tolist() == [True, False]
     assert view_select.own_identity(z, cands, protos, margin=2.0).tolist() == [True, True]
     assert view_select.own_identity(z, cands[:0], protos).shape == (0,)
+
+
+def test_peak_cells_are_the_cells_within_the_radius():
+    m = view_select.peak_cells(np.array([0, 5 * 10 + 5]), 10, 2).view(10, 10)
+    want = torch.zeros(10, 10, dtype=torch.bool)
+    want[:3, :3] = True
+    want[3:8, 3:8] = True
+    assert torch.equal(m, want)
+
+
+def test_the_selected_search_runs_at_the_cells_near_the_peaks_and_finds_the_same_instance(turned, monkeypatch):
+    okp, protos, s = turned
+    q = np.ascontiguousarray(np.rot90(s, k=1))
+    z, o, _ = okp.features(q)
+    with torch.inference_mode():
+        views, cells = view_select.select(z, o, protos, 2)
+        assert views == select_views(z, o, protos, 2)
+        assert cells is not None and 0 < int(cells.sum()) < cells.numel()
+        assert view_select.select(z, o, protos, 4) == ([0, 1, 2, 3], None)  # every view: every cell
+        assert view_select.select(z, o, protos, 2, radius=-1)[1] is None
+        again = view_select.search_cells(z, o, protos)  # the first step alone gives the same cells
+        assert torch.equal(again, cells)
+    sel = AnyOKP("effnet_lite0", device="cpu", views=2)
+    near = sel.detect(q, protos)
+    monkeypatch.setattr(view_select, "QUERY_RADIUS", -1)  # the whole map
+    whole = sel.detect(q, protos)
+    assert near.views == whole.views
+    assert [i.keypoints for i in near.instances] == [i.keypoints for i in whole.instances]
+
+
+def test_few_threads_restores_the_thread_count_once_nested():
+    from anyokp import pipeline
+
+    n = torch.get_num_threads()
+    with pipeline.few_threads():
+        assert torch.get_num_threads() == min(n, pipeline.SMALL_OP_THREADS)
+        with pipeline.few_threads():
+            assert torch.get_num_threads() == min(n, pipeline.SMALL_OP_THREADS)
+        assert torch.get_num_threads() == min(n, pipeline.SMALL_OP_THREADS)
+    assert torch.get_num_threads() == n
+    with pipeline.few_threads(torch.device("cuda")):  # another device: left as set
+        assert torch.get_num_threads() == n
