@@ -111,8 +111,8 @@ class _Protos:
 def test_each_identitys_best_view_is_added_to_the_top_k(monkeypatch):
     """Identities 0 and 1 vote for view 2 (1.7 in all), identity 2 for view 5 (0.3) and view 4 (0.2): k = 1 keeps
     view 2 and adds identity 2's best, view 5; at most `extra` views are added, none when extra = 0."""
-    peaks = (np.array([0, 1, 2, 2]), np.array([2, 2, 5, 4]), np.array([0.9, 0.8, 0.3, 0.2]))
-    monkeypatch.setattr(view_select, "peak_votes", lambda *a, **k: peaks)
+    peaks = (np.array([0, 1, 2, 2]), np.array([2, 2, 5, 4]), np.array([0.9, 0.8, 0.3, 0.2]), np.zeros(0, int))
+    monkeypatch.setattr(view_select, "_peaks", lambda *a, **k: peaks)
     p = _Protos(6, 3)
     assert select_views(None, None, p, 1) == [2, 5]
     assert select_views(None, None, p, 1, extra=0) == [2]
