@@ -16,7 +16,7 @@ import numpy as np
 from anyokp.errors import AnyOKPError
 
 from . import scene as S
-from .render import Renderer, incidence_deg, project_keypoints
+from .render import Renderer, incidence_deg, project_keypoints, surface_normals
 
 #: Query camera elevations kept (deg above the table): below it the table hides the object, above it look_at
 #: has no "up" to hold.
@@ -48,24 +48,6 @@ def offset_direction(d0: np.ndarray, theta_deg: float, phi_deg: float) -> np.nda
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angle (deg) between unit vectors a (..., 3) and b (..., 3)."""
     return np.degrees(np.arccos(np.clip((np.asarray(a) * np.asarray(b)).sum(-1), -1.0, 1.0)))
-
-
-def surface_normals(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, r: int = 2) -> np.ndarray:
-    """(N, 3) unit normals (camera frame, turned towards the camera) of the rendered surface at each pixel, from the
-    depth map's back-projection with +-r px central differences."""
-    h, w = depth.shape
-    u = np.clip(np.rint(uv[:, 0]).astype(int), r, w - 1 - r)
-    v = np.clip(np.rint(uv[:, 1]).astype(int), r, h - 1 - r)
-    K = np.asarray(K, float)
-
-    def back(uu, vv):
-        z = depth[vv, uu]
-        return np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], axis=-1)
-
-    n = np.cross(back(u + r, v) - back(u - r, v), back(u, v + r) - back(u, v - r))
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    towards = (n * back(u, v)).sum(-1) > 0  # a normal pointing away from the camera is flipped
-    return np.where(towards[:, None], -n, n)
 
 
 @dataclass

@@ -158,21 +158,33 @@ def on_visible_surface(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: fl
     return inside & (np.abs(depth[vi, ui] - z) <= tol)
 
 
-def incidence_deg(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, r: int = 2) -> np.ndarray:
-    """(N,) angle between the viewing ray and the rendered surface's normal at each pixel (from the depth map's
-    back-projection, +-r px central differences): near 90 deg the surface is seen edge-on."""
+def _back_project(u: np.ndarray, v: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    z = depth[v, u]
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+
+
+def surface_normals(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, r: int = 2) -> np.ndarray:
+    """(N, 3) unit normals (camera frame, turned towards the camera) of the rendered surface at each pixel, from the
+    depth map's back-projection with +-r px central differences."""
     h, w = depth.shape
     u = np.clip(np.rint(uv[:, 0]).astype(int), r, w - 1 - r)
     v = np.clip(np.rint(uv[:, 1]).astype(int), r, h - 1 - r)
     K = np.asarray(K, float)
+    n = np.cross(_back_project(u + r, v, depth, K) - _back_project(u - r, v, depth, K),
+                 _back_project(u, v + r, depth, K) - _back_project(u, v - r, depth, K))
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    towards = (n * _back_project(u, v, depth, K)).sum(-1) > 0  # a normal pointing away from the camera is flipped
+    return np.where(towards[:, None], -n, n)
 
-    def back(uu, vv):
-        z = depth[vv, uu]
-        return np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], axis=-1)
 
-    n = np.cross(back(u + r, v) - back(u - r, v), back(u, v + r) - back(u, v - r))
-    ray = back(u, v)
-    cos = np.abs((n * ray).sum(-1)) / np.maximum(np.linalg.norm(n, axis=-1) * np.linalg.norm(ray, axis=-1), 1e-12)
+def incidence_deg(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, r: int = 2) -> np.ndarray:
+    """(N,) angle between the viewing ray and the rendered surface's normal at each pixel (`surface_normals`): near
+    90 deg the surface is seen edge-on."""
+    h, w = depth.shape
+    u = np.clip(np.rint(uv[:, 0]).astype(int), r, w - 1 - r)
+    v = np.clip(np.rint(uv[:, 1]).astype(int), r, h - 1 - r)
+    ray = _back_project(u, v, depth, np.asarray(K, float))
+    cos = np.abs((surface_normals(uv, depth, K, r) * ray).sum(-1)) / np.maximum(np.linalg.norm(ray, axis=-1), 1e-12)
     return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
 
 

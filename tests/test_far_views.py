@@ -12,8 +12,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.far_views import miss_flags, parse_config, score_frame  # noqa: E402
-from sim_scenes.far_views import (angle_deg, direction, offset_direction, query_directions,  # noqa: E402
-                                  surface_normals)
+from sim_scenes.far_views import angle_deg, direction, offset_direction, query_directions  # noqa: E402
+from sim_scenes.render import surface_normals  # noqa: E402
 
 
 def test_offset_directions_lie_theta_away_in_the_asked_direction():
