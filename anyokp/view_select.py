@@ -39,6 +39,10 @@ FOREIGN_MARGIN = 0.05
 #: The dense search runs only at the query cells within this many cells of the ranking's peaks (every identity's
 #: local maxima within PEAK_MARGIN of its strongest): a keypoint elsewhere has no strong response of its identity near.
 QUERY_RADIUS = 5
+#: The query cells are searched alone only for cards of at least this many views (an onboarding's 120-180: held-out
+#: set scores unchanged). The sim pick's 32-view card lost recall with them in the tracked stream (watering can,
+#: seed 101: R_KP 0.601 -> 0.533, R_INS 0.490 -> 0.417, the views the track kept changed) and searches few views.
+PEAK_CELLS_MIN_VIEWS = 64
 #: A tracked stream searches the views that held the previous frame's keypoints and ranks afresh every this many frames.
 RERANK_EVERY = 5
 
@@ -142,9 +146,10 @@ def _response(z: torch.Tensor, objectness: torch.Tensor | None, idx: ViewIndex, 
 def search_cells(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3,
                  radius: int | None = None) -> torch.Tensor | None:
     """The query cells `select` gives the dense search, from the first step alone (for views chosen otherwise, e.g.
-    a track's prior views): (G*G,) bool, or None (every cell) with radius < 0 or no peak."""
+    a track's prior views): (G*G,) bool, or None (every cell) with radius < 0, no peak or, by default, a card of
+    fewer than PEAK_CELLS_MIN_VIEWS views."""
     r = QUERY_RADIUS if radius is None else int(radius)
-    if r < 0:
+    if r < 0 or (radius is None and protos.n_views < PEAK_CELLS_MIN_VIEWS):
         return None
     _, peak = _response(z, objectness, view_index(protos), nms_radius)
     every = torch.nonzero(peak.any(dim=0)).flatten()
@@ -211,13 +216,15 @@ def select_views(z: torch.Tensor, objectness: torch.Tensor | None, protos, k: in
 def select(z: torch.Tensor, objectness: torch.Tensor | None, protos, k: int, nms_radius: int = 3,
            extra: int | None = None, radius: int | None = None) -> tuple[list[int], torch.Tensor | None]:
     """(`select_views`, the query cells to search: (G*G,) bool, the ranking's peaks grown by `radius`, default
-    QUERY_RADIUS; None when every view is searched, or with radius < 0: every cell)."""
+    QUERY_RADIUS; None when every view is searched, or with radius < 0 or, by default, a card of fewer than
+    PEAK_CELLS_MIN_VIEWS views: every cell)."""
     V = protos.n_views
     if k >= V:
         return list(range(V)), None
     ident, view, sim, cells = _peaks(z, objectness, protos, nms_radius)
     r = QUERY_RADIUS if radius is None else int(radius)
-    near = None if r < 0 or not len(cells) else peak_cells(cells, z.shape[-1], r, z.device)
+    few = radius is None and V < PEAK_CELLS_MIN_VIEWS
+    near = None if r < 0 or few or not len(cells) else peak_cells(cells, z.shape[-1], r, z.device)
     votes = np.bincount(view, weights=sim, minlength=V)
     chosen = [int(v) for v in np.lexsort((np.arange(V), -votes))[:k]]
     per_id = np.zeros((protos.n_kp, V))

@@ -250,6 +250,9 @@ def test_the_selected_search_runs_at_the_cells_near_the_peaks_and_finds_the_same
     okp, protos, s = turned
     q = np.ascontiguousarray(np.rot90(s, k=1))
     z, o, _ = okp.features(q)
+    with torch.inference_mode():  # a card of few views searches every cell by default
+        assert view_select.select(z, o, protos, 2)[1] is None and view_select.search_cells(z, o, protos) is None
+    monkeypatch.setattr(view_select, "PEAK_CELLS_MIN_VIEWS", 2)
     with torch.inference_mode():
         views, cells = view_select.select(z, o, protos, 2)
         assert views == select_views(z, o, protos, 2)
