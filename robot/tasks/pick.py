@@ -301,10 +301,6 @@ def _pose_json(T: np.ndarray | None):
 #: The survey's views see the object at this fraction of the image's short side (plan_survey's fill): wide views,
 #: the UR5 workspace in three for the drill (measured: at 0.4 one view sees it all, but finds one drill of three).
 SURVEY_FILL = 0.55
-#: A small object's survey views are planned from up to this far (m), seeing it at no less than SURVEY_MIN_FILL,
-#: where that needs fewer views (the paper box: 8 views at 0.40 m, 5 at 0.50 m).
-SURVEY_MIN_DISTANCE_M = 0.5
-SURVEY_MIN_FILL = 0.44
 #: Re-looks the survey may spend, each only where a detection with at least RELOOK_MIN_KEYPOINTS keypoints was
 #: seen and no posed estimate explains it (Surveyor's re-look rules).
 RELOOK_BUDGET = 3
@@ -470,7 +466,6 @@ class PickRun:
         more = {"elevations": tuple(self.s.survey_elevations)} if self.s.survey_elevations is not None else {}
         self.plan = plan_survey(self._reach_survey, self.s.perception.camera, self.s.perception.tool_mask, self.s.workspace,
                                 self.s.card.size, self.s.observe_joints[0], log=self.log, fill=self.survey_fill, **more,
-                                min_distance=SURVEY_MIN_DISTANCE_M, min_fill=SURVEY_MIN_FILL,
                                 context=(self.s.robot_model, self.s.perception.T_tool0_camera.round(6).tobytes(),
                                          np.asarray(self.s.T_tool0_tcp).round(6).tobytes(), self.cfg.clear_z))
         return list(self.plan.joints)
