@@ -124,29 +124,6 @@ def test_plan_covers_the_workspace_and_skips_unreachable_views():
     assert len(reached) == n
 
 
-def test_a_small_objects_plan_is_taken_from_farther_back_where_that_needs_fewer_views():
-    """A small object seen at fill 0.6 from 0.3 m needs more views than from min_distance; the farther plan is kept
-    (its distance recorded), never closer than min_fill allows, and not where it would cover less."""
-    ws = Workspace((0.3, 0.6), (-0.25, 0.25), 0.0)
-    size = np.array([0.12, 0.06, 0.06])
-    q0 = np.zeros(6)
-    near = plan_survey(lambda T: np.zeros(6), CAM, None, ws, size, q0, step_m=0.05, fill=0.6)
-    assert near.distance == pytest.approx(survey_distance(CAM, size, 0.6))
-    far = plan_survey(lambda T: np.zeros(6), CAM, None, ws, size, q0, step_m=0.05, fill=0.6, min_distance=0.5,
-                      min_fill=0.2)
-    assert far.distance == pytest.approx(0.5) and len(far.joints) < len(near.joints) and far.covered == 1.0
-    capped = plan_survey(lambda T: np.zeros(6), CAM, None, ws, size, q0, step_m=0.05, fill=0.6, min_distance=0.5,
-                         min_fill=0.5)
-    assert capped.distance == pytest.approx(survey_distance(CAM, size, 0.5))
-
-    def reach_near(T):  # only views within 0.4 m of the table's centre line are reachable
-        return np.zeros(6) if T[2, 3] < 0.4 * math.sin(math.radians(55)) + 0.05 else None
-
-    kept = plan_survey(reach_near, CAM, None, ws, size, q0, step_m=0.05, fill=0.6, min_distance=0.5, min_fill=0.2,
-                       context=("another arm",))
-    assert kept.distance == pytest.approx(near.distance)
-
-
 def test_a_centred_view_looks_at_the_spot_from_the_robots_side():
     """The object's centre projects to the image centre at the given distance, the camera between the robot base
     and the spot, at the elevation asked for."""

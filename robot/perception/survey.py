@@ -242,29 +242,20 @@ def plan_survey(reach: Reach, camera: CameraInfo, mask: np.ndarray | None, ws: W
                 q_start: np.ndarray, elevations: tuple[float, ...] = SURVEY_ELEVATIONS, fill: float = 0.6,
                 azimuths: tuple[float, ...] = (0.0, 45.0, -45.0),
                 border_px: int = 12, step_m: float = 0.025, max_views: int = 12, min_gain: float = 0.01,
-                log: Callable[[str], None] | None = None, context: tuple = (), min_distance: float = 0.0,
-                min_fill: float | None = None) -> SurveyPlan:
+                log: Callable[[str], None] | None = None, context: tuple = ()) -> SurveyPlan:
     """Views that together see every object position of the workspace whole (greedy set cover over candidate views,
-    each kept only when `reach` finds joints for it), ordered as a short path from q_start. A small object's views
-    (closer than `min_distance` at `fill`) are also planned from farther back, down to `min_fill`, and that plan
-    is kept where it needs fewer views and covers as much. Cached per setting and `context` (what else decides
-    reachability: the arm model, the camera mount)."""
+    each kept only when `reach` finds joints for it), ordered as a short path from q_start. Cached per setting and
+    `context` (what else decides reachability: the arm model, the camera mount)."""
     size = np.asarray(size, float)
     key = context + (ws.x, ws.y, round(ws.table_z, 4), tuple(np.round(size, 4)), np.asarray(camera.K, float).round(3).tobytes(),
            camera.width, camera.height, None if mask is None else hash(np.packbits(mask).tobytes()), elevations,
            azimuths, fill,
-           border_px, step_m, max_views, min_distance, min_fill)
+           border_px, step_m, max_views)
     if key in _PLANS:
         return _PLANS[key]
-    valid = valid_region(camera, mask, border_px)
     d = survey_distance(camera, size, fill)
-    plans = [_cover(reach, camera, valid, ws, size, d, elevations, azimuths, step_m, max_views, min_gain)]
-    d_far = min(max(d, float(min_distance)), survey_distance(camera, size, min_fill if min_fill else fill))
-    if d_far > d + 1e-3:
-        far = _cover(reach, camera, valid, ws, size, d_far, elevations, azimuths, step_m, max_views, min_gain)
-        if far[0] and len(far[0]) < len(plans[0][0]) and far[1].mean() >= plans[0][1].mean() - 0.005:
-            plans, d = [far], d_far
-    chosen, done, n_cands = plans[0]
+    chosen, done, n_cands = _cover(reach, camera, valid_region(camera, mask, border_px), ws, size, d, elevations,
+                                   azimuths, step_m, max_views, min_gain)
     if not chosen:
         raise RobotError("no survey view of the workspace is reachable: move the workspace closer to the robot or "
                          "mount the camera differently")
