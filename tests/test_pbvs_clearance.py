@@ -164,10 +164,14 @@ def test_servo_views_that_keep_the_upper_arm_out_come_first(setup):
     np.testing.assert_allclose(seen[1], T_in[:3, 3], atol=2e-3)
 
 
-def test_a_crossing_whose_joint_path_swings_low_goes_round_the_base():
+@pytest.mark.parametrize("via", [True, False])
+def test_a_crossing_whose_joint_path_swings_low_goes_over_the_dip_or_round_the_base(via, monkeypatch):
     """Two survey views either side of the base (the sim's paper-box plan, views 8 and 9): the straight joint path
-    between the poses above them swings the tool 13 cm under the clearance height; the crossing goes round the
-    base through waypoints instead, every move staying up there, and ends at the goal."""
+    between the poses above them swings the tool 13 cm under the clearance height. The crossing goes through one
+    waypoint raised over the dip (two straight joint halves, about the direct move's length); where no such
+    waypoint keeps it up, round the base through waypoints (with both, the quicker). Every move stays up there, and
+    it ends at the goal."""
+    from robot.motion.trajectory import joint_move, joint_path
     T_tcp = np.eye(4)
     T_tcp[2, 3] = 0.1
     kin = URKinematics(T_tool0_tcp=T_tcp)
@@ -179,9 +183,25 @@ def test_a_crossing_whose_joint_path_swings_low_goes_round_the_base():
     picker = PBVSPicker(arm, ctrl, SimpleNamespace(size=np.array([0.16, 0.11, 0.08])), PBVSConfig(clear_z=z),
                         log=lambda s: None)
     assert picker.path_min_z(q8, q9) < z - 0.1  # the direct joint move dips far under the clearance height
+    if not via:
+        monkeypatch.setattr(picker, "raised_via", lambda *a, **k: None)
+    else:
+        monkeypatch.setattr(picker, "_arc_joints", lambda *a, **k: None)
+        T_up = kin.fk(q8, "tool0")
+        T_up[2, 3] += z - picker.lowest(q8)
+        q_up = ctrl.solve_ik(q8, T_up, "tool0", max_steps=600).q
+        T_over = kin.fk(q9, "tool0")
+        T_over[2, 3] += z - picker.lowest(q9)
+        q_over = ctrl.solve_ik(q9, T_over, "tool0", max_steps=600).q
+        w = picker.raised_via(q_up, q_over, z)
+        assert w is not None
+        assert min(picker.path_min_z(q_up, w), picker.path_min_z(w, q_over)) >= z - 0.005
+        direct, through = joint_move(q_up, q_over, 2.0, 4.0).duration, joint_path(q_up, [w, q_over], 2.0, 4.0).duration
+        assert through < 1.15 * direct
     picker.move_joints_clear(q9)
     kinds = [k for k, _ in arm.moves]
-    assert kinds[0] == "linear" and kinds[-1] == "linear" and kinds.count("joint") >= 3  # up, round, down
+    assert kinds[0] == "linear" and kinds[-1] == "linear"  # up, across, down
+    assert kinds.count("joint") == 2 if via else kinds.count("joint") >= 3  # over the dip, or round the base
     assert min(low for k, low in arm.moves[1:-1]) >= z - 0.006
     np.testing.assert_allclose(kin.fk(arm.q, "tcp")[:3, 3], kin.fk(q9, "tcp")[:3, 3], atol=2e-3)
 
@@ -264,3 +284,32 @@ def test_the_rise_after_a_release_goes_on_into_the_next_view_in_one_path(setup, 
     np.testing.assert_allclose([p[2] for p in rise], T_rel[2, 3] + np.array([0.03, 0.06, 0.09, 0.12]), atol=1e-3)
     np.testing.assert_allclose(kin.fk(qs[-1], "camera"), kin.fk(q_view, "camera"), atol=1e-6)
     assert picker.path_min_z(qs[-2], qs[-1]) >= clear_z
+
+
+def test_a_crossing_takes_the_quicker_of_the_raised_waypoint_and_the_arc():
+    """Where both ways over a dipping crossing stay up, the chained joint path taken is the one whose timing (the
+    joints' speed and acceleration) is shorter."""
+    from robot.motion.trajectory import joint_path
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = 0.1
+    kin = URKinematics(T_tool0_tcp=T_tcp)
+    ctrl = Controller(kin)
+    q8 = np.array([1.3694, -2.1556, 2.2738, -0.8708, -1.1213, -2.7552])
+    q9 = np.array([4.1299, -1.9103, 2.4237, -2.4173, -2.4322, 1.143])
+    cfg = PBVSConfig(clear_z=0.28)
+    arm = PathArm(kin, ctrl, q8)
+    picker = PBVSPicker(arm, ctrl, SimpleNamespace(size=np.array([0.16, 0.11, 0.08])), cfg, log=lambda s: None)
+    seen = {}
+    via_of, arc_of = picker.raised_via, picker._arc_joints
+
+    picker.raised_via = lambda q0, q1, z: (seen.update(q0=np.array(q0), q1=np.array(q1), via=via_of(q0, q1, z))
+                                            or seen["via"])
+    picker._arc_joints = lambda q0, T, z: seen.update(arc=arc_of(q0, T, z)) or seen["arc"]
+    picker.move_joints_clear(q9)
+    assert seen["via"] is not None and seen["arc"] is not None  # both stay up here
+    paths = [m[1] for m in arm.moves if m[0] == "path"]
+    assert len(paths) == 1
+    d = [joint_path(seen["q0"], w, cfg.joint_speed, cfg.joint_accel).duration
+         for w in ([seen["via"], seen["q1"]], seen["arc"])]
+    assert joint_path(seen["q0"], paths[0], cfg.joint_speed, cfg.joint_accel).duration == pytest.approx(min(d))
+    assert abs(d[0] - d[1]) > 0.05  # the two differ: the choice is tested

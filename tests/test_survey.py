@@ -601,3 +601,53 @@ def test_with_moves_that_keep_the_clearance_relooks_do_not_return_to_the_survey_
     res, moves, _ = _evidence_run(True, moves_keep_clear=True)
     assert res.relooks == 2 and len(res.found) == 1
     assert moves == [0.0, 9.0, 8.0]
+
+
+def test_a_low_survey_view_near_the_base_is_raised_and_still_aimed_at_its_spot():
+    """Where backing a low survey view off along its axis is out of reach (near the base the camera would come
+    closer to it), PickRun._reach_survey raises the camera instead, looking at the point the view looked at from
+    the plan's distance, until the arm keeps clear_z."""
+    from types import SimpleNamespace
+
+    from fakes.kinematic_arm import KinematicArm
+    from robot.motion.controller import Controller
+    from robot.motion.kinematics import URKinematics
+    from robot.perception.survey import survey_distance
+    from robot.tasks.pbvs import PBVSConfig, PBVSPicker
+    from robot.tasks.pick import SURVEY_BACK_M, PickRun
+
+    T_tcp, T_cam = np.eye(4), np.eye(4)
+    T_tcp[2, 3] = 0.12
+    T_cam[:3, 3] = [0.0, -0.08, 0.03]
+    kin = URKinematics(T_tool0_tcp=T_tcp, T_tool0_camera=T_cam)
+    ctrl = Controller(kin)
+
+    class Arm(KinematicArm):
+        def __init__(self):
+            self.kin, self.ctrl, self.q = kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0])
+
+        def move_joints(self, q, speed=0.5, accel=1.0): self.q = np.array(q, float)
+        def move_linear(self, T, speed=0.1, accel=0.5): ...
+        def camera_frame(self): ...
+        def camera_info(self): ...
+
+    camera = CameraInfo(640, 480, np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]), np.zeros(5))
+    size = np.array([0.16, 0.11, 0.08])
+    run = object.__new__(PickRun)
+    run.s = SimpleNamespace(backend=Arm(), card=SimpleNamespace(size=size), perception=SimpleNamespace(camera=camera))
+    run.ctrl, run.log, run.survey_fill = ctrl, (lambda s: None), 0.55
+    run.cfg = PBVSConfig(clear_z=0.30)
+    d = survey_distance(camera, size, run.survey_fill)
+    aim = np.array([0.55, 0.0, 0.04])
+    T = look_at(aim + d * np.array([-np.cos(np.radians(55)), 0.0, np.sin(np.radians(55))]), aim)
+    reach = PickRun._reach.__get__(run)
+    run._reach = lambda Tc: None if Tc[0, 3] < T[0, 3] - 1e-6 else reach(Tc)  # nothing farther back is reachable
+    picker = PBVSPicker(run.s.backend, ctrl, run.s.card, run.cfg, log=run.log)
+    q = reach(T)
+    assert q is not None and picker.lowest(q) < 0.30
+    q2 = run._reach_survey(T)
+    assert picker.lowest(q2) >= 0.30
+    T2 = kin.fk(q2, "camera")
+    assert 0.0 < T2[2, 3] - T[2, 3] <= SURVEY_BACK_M + 1e-9 and np.allclose(T2[:2, 3], T[:2, 3], atol=2e-3)
+    ray = aim - T2[:3, 3]
+    assert np.linalg.norm(np.cross(ray / np.linalg.norm(ray), T2[:3, 2])) < 3e-3  # still aimed at the same point

@@ -17,7 +17,7 @@ from robot.geometry.frames import look_at, look_down_pose, rot4, rot_z
 from robot.geometry.pose import lean_deg
 from robot.io.cards import ObjectCard
 from robot.motion.controller import Controller, interpolate_pose, pose_error
-from robot.motion.trajectory import guard_lag_m
+from robot.motion.trajectory import guard_lag_m, joint_path
 from robot.perception.survey import unwrap_joints
 
 
@@ -371,24 +371,54 @@ class PBVSPicker:
     def _cross(self, q_over: np.ndarray, T_over: np.ndarray, z: float, speed: float, accel: float) -> None:
         """The crossing between two poses at the clearance height z: a joint move where its path stays up there;
         else (the joints' straight path can swing the tool far down between two high poses: 13 cm, onto a 22 cm
-        extinguisher, between two survey views either side of the base) one chained joint move through
-        `arc_waypoints` (RobotBackend.move_joints_path), each checked to stay up, when they all reach; else the
-        direct joint move."""
+        extinguisher, between two survey views either side of the base) the quicker of two chained joint moves
+        (RobotBackend.move_joints_path) that stay up: through one waypoint raised over the dip (`raised_via`), or
+        round the base through `arc_waypoints`, each checked; else the direct joint move."""
         q0 = self.backend.joint_positions()
         if self.path_min_z(q0, q_over) >= z - 0.005:
             self.backend.move_joints(q_over, speed, accel)
             return
+        via = self.raised_via(q0, q_over, z)
+        ways = [w for w in ([via, q_over] if via is not None else None, self._arc_joints(q0, T_over, z)) if w]
+        if not ways:
+            self.log("the crossing at the clearance height swings the tool low and no way over the dip or round the "
+                     "base keeps it up: direct joint move")
+            self.backend.move_joints(q_over, speed, accel)
+            return
+        qs = min(ways, key=lambda w: joint_path(q0, w, speed, accel).duration)
+        self.backend.move_joints_path(qs, speed, accel, self.cfg.blend_m)  # one motion, not a stop at each
+
+    def _arc_joints(self, q0: np.ndarray, T_over: np.ndarray, z: float) -> list[np.ndarray] | None:
+        """Joints through `arc_waypoints` from q0 to T_over, each reached and each straight step staying above z;
+        None where one does not."""
         qs, q = [], q0
         for T in self.arc_waypoints(self.kin.fk(q0, "tool0"), T_over):
             res = self.ctrl.solve_ik(q, T, "tool0", q_posture=q, max_steps=400)
             if not (res.converged and self.arm_clear(res.q) and self.path_min_z(q, res.q, 8) >= z - 0.005):
-                self.log("the crossing at the clearance height swings the tool low and no way round the base keeps "
-                         "it up: direct joint move")
-                self.backend.move_joints(q_over, speed, accel)
-                return
+                return None
             qs.append(res.q)
             q = res.q
-        self.backend.move_joints_path(qs, speed, accel, self.cfg.blend_m)  # one motion, not a stop at each
+        return qs
+
+    def raised_via(self, q0: np.ndarray, q1: np.ndarray, z: float, margin: float = 0.02, tries: int = 3
+                   ) -> np.ndarray | None:
+        """A waypoint for a joint move from q0 to q1 whose straight path dips below z (two high poses either side of
+        the base swing the wrist down between them): the path's joint-space midpoint with tool0 raised until the
+        lowest frame there stands `margin` over z, kept when both straight halves stay above z; None otherwise."""
+        q_mid = 0.5 * (np.asarray(q0, float) + np.asarray(q1, float))
+        T = self.kin.fk(q_mid, "tool0")
+        q_seed, raise_m = q_mid, max(0.0, z + margin - self.lowest(q_mid))
+        for _ in range(tries):
+            T_up = T.copy()
+            T_up[2, 3] += raise_m
+            res = self.ctrl.solve_ik(q_seed, T_up, "tool0", q_posture=q_mid, max_steps=400)
+            if not (res.converged and self.arm_clear(res.q)):
+                return None
+            dip = z - min(self.path_min_z(q0, res.q, 12), self.path_min_z(res.q, q1, 12))
+            if dip <= 0.005:
+                return res.q
+            q_seed, raise_m = res.q, raise_m + dip + margin
+        return None
 
     def move_frame(self, T_base_frame: np.ndarray | list[np.ndarray], frame: str, what: str) -> np.ndarray:
         """Joint-space move putting `frame` at the first reachable pose (see `ik`); returns it.

@@ -22,6 +22,7 @@ from robot.arms.ur_models import add_robot_model_arg, get_model, resolve_robot_m
 from robot.backends.base import CameraInfo, RobotBackend
 from robot.errors import RobotError
 from robot.geometry.footprint import may_cross, merge_radius
+from robot.geometry.frames import look_at
 from robot.geometry.pose import PoseEstimate, lean_deg
 from robot.io.cards import ObjectCard, load_camera_file, load_card, load_handeye_file, read_mapping
 from robot.io.preflight import add_check_arg, check_check_arg, require_preflight
@@ -30,7 +31,7 @@ from robot.motion.kinematics import URKinematics, build_kinematics
 from robot.perception.perceive import Observation, Perception
 from robot.perception.select import ORDERS, Candidate, left_to_right, parse_policy, select_instance
 from robot.perception.survey import (SURVEY_ELEVATIONS, Surveyor, ToolGeometry, Workspace, centred_view, lies_across,
-                                     plan_survey, tool_mask)
+                                     plan_survey, survey_distance, tool_mask)
 from robot.perception.target_track import TrackedTarget
 from robot.tasks.pbvs import PBVSConfig, PBVSPicker, TargetLost
 
@@ -306,6 +307,9 @@ SURVEY_FILL = 0.55
 RELOOK_BUDGET = 3
 #: A survey view that stands the arm below the clearance height moves back along its axis by up to this (m).
 SURVEY_BACK_M = 0.08
+#: how far above the clearance height a survey view moved back stands the arm's lowest frame: the joint moves
+#: between neighbouring views then stay above it without a rise, an arc and a guarded descent
+SURVEY_CLEAR_MARGIN_M = 0.005
 RELOOK_MIN_KEYPOINTS = 3
 
 
@@ -427,14 +431,24 @@ class PickRun:
         if q is None or z is None or T_base_camera[2, 2] > -0.2:
             return q
         picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
-        low = z + 0.005 - picker.lowest(q)
-        back = low / -float(T_base_camera[2, 2])  # the camera looks along its z, down at the table
-        if low <= 0 or back > SURVEY_BACK_M:
+        low = z + SURVEY_CLEAR_MARGIN_M - picker.lowest(q)
+        if low <= 0:
             return q
-        T = T_base_camera.copy()
-        T[:3, 3] -= back * T[:3, 2]
-        q2 = self._reach(T)
-        return q2 if q2 is not None and picker.lowest(q2) >= z else q
+        back = low / -float(T_base_camera[2, 2])  # the camera looks along its z, down at the table
+        if back <= SURVEY_BACK_M:
+            T = T_base_camera.copy()
+            T[:3, 3] -= back * T[:3, 2]
+            q2 = self._reach(T)
+            if q2 is not None and picker.lowest(q2) >= z:
+                return q2
+        # near the base the way back is out of reach: raise the camera instead, still aimed at what it looked at
+        d = survey_distance(self.s.perception.camera, self.s.card.size, self.survey_fill)  # the views' distance
+        aim = T_base_camera[:3, 3] + d * T_base_camera[:3, 2]
+        for up in np.arange(low, SURVEY_BACK_M + 1e-9, 0.01):
+            q2 = self._reach(look_at(T_base_camera[:3, 3] + np.array([0.0, 0.0, up]), aim, up=-T_base_camera[:3, 1]))
+            if q2 is not None and picker.lowest(q2) >= z:
+                return q2
+        return q
 
     def _wide_relook(self, spot: np.ndarray) -> np.ndarray | None:
         """Joints of a survey view (the plan's distance and elevations, from the robot's side or swung 45 deg)
