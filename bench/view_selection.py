@@ -22,7 +22,8 @@ sequence with the sim pick's own prototypes (robot.tasks.sim_setup.learn_cached:
 turned by SURVEY_ROTATIONS), every frame processed in order, each of --stream-views (`--views all`, k = 8 ranked on
 every frame without the track's prior views "8/rank", 8 and 4 with it), alternated 3 times in one run: fps (frames
 processed / wall time), latency (grab to detection) median and p95, the views searched per frame, the four
-metrics of the frames' detections against the dataset's truth and the merged instances.
+metrics of the frames' detections against the dataset's truth and the merged instances, and a second table of
+detect()'s stages per frame (medians).
 """
 from __future__ import annotations
 
@@ -264,7 +265,7 @@ def stream_bench(args) -> dict:
                 finally:
                     cap.release()
                 r = out["runs"].setdefault(label, {"fps": [], "latency_ms": [], "scores": [], "merged": 0,
-                                                   "instances": 0, "views_searched": []})
+                                                   "instances": 0, "views_searched": [], "stages": []})
                 r["fps"].append(summ.fps)
                 r["latency_ms"] += summ.latencies_ms
                 W = frames[0].shape[1]
@@ -274,14 +275,22 @@ def stream_bench(args) -> dict:
                     r["merged"] += merged_instances(pred, gt, W)
                     r["instances"] += len(pred)
                     r["views_searched"].append(protos.n_views if d.views is None else len(d.views))
+                    r["stages"].append({k: 1000.0 * d.timings.get(k, 0.0) for k in STREAM_STAGES})
     for r in out["runs"].values():
         lat = np.asarray(r.pop("latency_ms"))
         m = mean_metrics(r.pop("scores"))
+        st = r.pop("stages")
+        r["stage_median_ms"] = {k: float(np.median([t[k] for t in st])) for k in STREAM_STAGES}
         r.update(fps_median=float(np.median(r["fps"])), latency_median_ms=float(np.median(lat)),
                  latency_p95_ms=float(np.percentile(lat, 95)), views_mean=float(np.mean(r.pop("views_searched"))),
                  **{k: m[k] for k in SCORES})
     out["load"] = os.getloadavg()[0]
     return out
+
+
+#: detect()'s stages whose per-frame medians the stream table lists (AnyOKP.detect's timings; "backbone" includes no
+#: letterbox or objectness, "total" is the whole detect()).
+STREAM_STAGES = ("backbone", "select", "bpp", "nms", "recheck", "edges", "grouping", "total")
 
 
 def stream_table(res: dict) -> str:
@@ -293,6 +302,10 @@ def stream_table(res: dict) -> str:
         lines.append(f"| {label} | {r['views_mean']:.1f} | {r['fps_median']:.1f} | {r['latency_median_ms']:.0f} | "
                      f"{r['latency_p95_ms']:.0f} | {r['R_KP']:.3f} | {r['P_KP']:.3f} | {r['R_INS']:.3f} | {r['P_INS']:.3f} | "
                      f"{r['merged']} / {r['instances']} |")
+    lines += ["", "detect() stages per frame, medians (ms):", "",
+              "| --views | " + " | ".join(STREAM_STAGES) + " |", "|---|" + "---:|" * len(STREAM_STAGES)]
+    for label, r in res["runs"].items():
+        lines.append(f"| {label} | " + " | ".join(f"{r['stage_median_ms'][k]:.0f}" for k in STREAM_STAGES) + " |")
     return "\n".join(lines)
 
 
