@@ -10,7 +10,8 @@ import torch.nn.functional as F
 
 
 LAYOUT_TOL = 0.4  # layout check: the worst point's miss / the view's keypoint radius, mapped into the query
-LAYOUT_MIN_PAIR = 0.3  # a hypothesis pair's distance in the view, at least this x its keypoint radius
+LAYOUT_MAX_POINTS = 14  # larger sub-graphs are not split (2^(n-1) partitions tried)
+LAYOUT_MAX_CUT = 1  # the layout check splits a sub-graph only across this many of its edges (a bridge)
 LAYOUT_MIN_PART = 3  # a part the layout check splits off is kept with this many keypoints (or min_keypoints if fewer)
 
 
@@ -130,7 +131,7 @@ def group_candidates(ident: np.ndarray, score: np.ndarray, pairs: np.ndarray, ph
         parts = [p for m in parts for p in view_consistent_split(m, ident, score, pairs, presence)]
     need = [min_keypoints] * len(parts)
     if layouts is not None and xy is not None and layout_tol is not None:
-        split = [(m, layout_consistent_split(m, ident, score, xy, layouts, layout_tol, presence)) for m in parts]
+        split = [(m, layout_consistent_split(m, ident, score, xy, layouts, layout_tol, presence, pairs)) for m in parts]
         # a sub-graph large enough that splits keeps its parts down to LAYOUT_MIN_PART keypoints
         need = [min(min_keypoints, LAYOUT_MIN_PART) if len(sub) > 1 and len(m) >= min_keypoints else min_keypoints
                 for m, sub in split for _ in sub]
@@ -214,58 +215,50 @@ def layout_error(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, masks: np.nd
     return np.where(shown & np.isfinite(miss), miss, np.inf).min(0)
 
 
-def layout_fit(z: np.ndarray, w: np.ndarray, radius: np.ndarray, score: np.ndarray, tol: float) -> np.ndarray | None:
-    """The largest-score subset of an instance's points z (n,) complex that one view's layout w (V, n) complex (NaN
-    absent; radius (V,) its size) maps onto by a similarity, each within tol x radius mapped into the query.
-
-    Hypotheses: every view x every pair of points (the similarity through them). None when no pair is usable."""
-    n = len(z)
-    i, j = np.triu_indices(n, 1)
-    dw = w[:, j] - w[:, i]  # (V, P)
-    with np.errstate(invalid="ignore"):
-        ok = np.abs(dw) > LAYOUT_MIN_PAIR * radius[:, None]  # NaN (absent) compares False
-    if not ok.any():
+def layout_partition(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, score: np.ndarray, edges: np.ndarray,
+                     tol: float, covisible: np.ndarray | None = None, max_cut: int = LAYOUT_MAX_CUT) -> np.ndarray | None:
+    """The two-part split of an instance's points xy (n, 2) that cuts at most max_cut of its edges (E, 2) (local
+    indices) and that some view's layout w (V, n, 2) explains part by part (`layout_error` within tol; a part under 3
+    points is not tested; one part at least has LAYOUT_MIN_PART): the lowest worst miss, then the most score in parts of 3 or more.
+    (n,) bool, True for the part with point 0; None if no cut fits."""
+    n = len(xy)
+    bits = (np.arange(1, 2 ** (n - 1))[:, None] >> np.arange(n - 1)) & 1  # every nonempty subset of points 1..n-1
+    b = np.concatenate([np.zeros((len(bits), 1), bool), bits.astype(bool)], axis=1)  # B: never holds point 0
+    a = ~b
+    cut = (a[:, edges[:, 0]] != a[:, edges[:, 1]]).sum(1) if len(edges) else np.zeros(len(a), int)
+    big = (a.sum(1) >= LAYOUT_MIN_PART) | (b.sum(1) >= LAYOUT_MIN_PART)  # a split leaves an instance
+    a, b = a[(cut <= max_cut) & big], b[(cut <= max_cut) & big]
+    if not len(a):
         return None
-    a = (z[j] - z[i]) / np.where(ok, dw, 1.0)
-    b = z[i] - a * np.where(ok, w[:, i], 0.0)
-    res = np.abs(a[..., None] * w[:, None, :] + b[..., None] - z)  # (V, P, n)
-    with np.errstate(invalid="ignore"):
-        inl = (res <= tol * (np.abs(a) * radius[:, None])[..., None]) & ok[..., None]
-    gain = inl @ score
-    return inl.reshape(-1, n)[int(np.argmax(gain))]
+    err = np.maximum(*(np.where(p.sum(1) >= 3, layout_error(xy, w, radius, p, covisible), 0.0) for p in (a, b)))
+    if not (err <= tol).any():
+        return None
+    kept = sum(np.where(p.sum(1) >= LAYOUT_MIN_PART, p @ score, 0.0) for p in (a, b))
+    best = np.lexsort((-kept, err))[0]
+    return a[best]
 
 
 def layout_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.ndarray, xy: np.ndarray,
-                            layouts: np.ndarray, tol: float, covisible: np.ndarray | None = None) -> list[np.ndarray]:
-    """Split a sub-graph until some support view's keypoint layout explains each part within tol (`layout_error`):
-    while it does not, the best-fitting subset leaving one point out stays if it fits; when none fits, the best
-    consensus of one view's two-point similarities (`layout_fit`), else the best-fitting subset, and again.
-    Keypoints of two instances side by side (one merged sub-graph) fit no single view. The points that left form
-    parts of their own."""
-    out, todo = [], [np.asarray(members, int)]
+                            layouts: np.ndarray, tol: float, covisible: np.ndarray | None = None,
+                            pairs: np.ndarray | None = None) -> list[np.ndarray]:
+    """Split a sub-graph of 4 or more keypoints that no support view's layout explains within tol (`layout_error`) where
+    few of its edges pairs (P, 2) join two parts views explain one by one (`layout_partition`); kept whole when no such
+    cut fits or no view can test it. Two instances side by side, merged by an edge across the
+    gap, fit no single view; their parts do."""
+    m = np.asarray(members, int)
+    if len(m) < 4 or len(m) > LAYOUT_MAX_POINTS:
+        return [m]
     radius = layout_radius(layouts)
-    while todo:
-        m = todo.pop()
-        alive = np.ones(len(m), bool)
-        lay = layouts[:, ident[m]]
-        cov = None if covisible is None else np.asarray(covisible, bool)[:, ident[m]]
-        while alive.sum() >= 4 and layout_error(xy[m], lay, radius, alive[None], cov)[0] > tol:
-            live = np.flatnonzero(alive)
-            cand = np.repeat(alive[None], len(live), 0)
-            cand[np.arange(len(live)), live] = False  # each point left out in turn
-            err = layout_error(xy[m], lay, radius, cand, cov)
-            if err.min() <= tol:  # one point was foreign: the subset that fits best stays
-                alive = cand[int(np.argmin(err))]
-                continue
-            w = lay[:, live]
-            inl = layout_fit(xy[m][live, 0] + 1j * xy[m][live, 1], w[..., 0] + 1j * w[..., 1], radius, score[m][live],
-                             tol)
-            if inl is not None and 3 <= inl.sum() < len(live):  # several: the best consensus of two-point maps stays
-                alive = np.zeros(len(m), bool)
-                alive[live[inl]] = True
-            else:
-                alive = cand[int(np.argmin(err))]
-        out.append(m[alive])
-        if not alive.all():
-            todo.append(m[~alive])
-    return out
+    lay = layouts[:, ident[m]]
+    cov = None if covisible is None else np.asarray(covisible, bool)[:, ident[m]]
+    whole = layout_error(xy[m], lay, radius, np.ones((1, len(m)), bool), cov)[0]
+    if whole <= tol or not np.isfinite(whole):
+        return [m]
+    pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
+    local = np.full(int(max(m.max(), pairs.max(initial=0))) + 1, -1)
+    local[m] = np.arange(len(m))
+    inside = pairs[(np.isin(pairs, m)).all(1)] if len(pairs) else pairs
+    part = layout_partition(xy[m], lay, radius, score[m], local[inside], tol, cov)
+    if part is None:
+        return [m]
+    return [m[part], m[~part]]
