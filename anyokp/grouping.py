@@ -208,8 +208,8 @@ def layout_error(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, masks: np.nd
     m = there.astype(np.float64)
     c = np.nan_to_num(c)[:, None]  # (V, 1, n)
     cnt = m.sum(-1, keepdims=True)
-    cw, cz = c - (m * c).sum(-1, keepdims=True) / cnt, z - (m * z).sum(-1, keepdims=True) / cnt
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):  # a view without the subset's points: NaN, never shown
+        cw, cz = c - (m * c).sum(-1, keepdims=True) / cnt, z - (m * z).sum(-1, keepdims=True) / cnt
         a = (m * np.conj(cw) * cz).sum(-1, keepdims=True) / (m * np.abs(cw) ** 2).sum(-1, keepdims=True)
         miss = (m * np.abs(a * cw - cz)).max(-1) / (np.abs(a[..., 0]) * radius[:, None])  # (V, S)
     return np.where(shown & np.isfinite(miss), miss, np.inf).min(0)
