@@ -234,7 +234,7 @@ def layout_partition(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, score: n
     if not (err <= tol).any():
         return None
     kept = sum(np.where(p.sum(1) >= LAYOUT_MIN_PART, p @ score, 0.0) for p in (a, b))
-    best = np.lexsort((-kept, err))[0]
+    best = np.lexsort((-kept, np.round(err, 9)))[0]  # equal misses (exact layouts): the most score kept
     return a[best]
 
 

@@ -3,7 +3,8 @@ import numpy as np
 import torch
 
 from anyokp.grouping import (connected_components, edge_descriptors, edge_similarity, group_candidates,
-                             layout_consistent_split, layout_error, layout_radius, prune_edges, view_layouts)
+                             layout_consistent_split, layout_error, layout_partition, layout_radius, prune_edges,
+                             view_layouts)
 from anyokp.metrics import min_keypoints
 
 
@@ -188,6 +189,54 @@ def test_layout_error_is_zero_for_a_similar_layout_and_drops_one_joining_keypoin
     parts = layout_consistent_split(np.arange(6), np.arange(6), np.full(6, 0.8), xy, views, 0.3)
     assert sorted(p.tolist() for p in parts) == [[0, 1, 2, 3, 4], [5]]
     assert np.isinf(layout_error(xy, views, layout_radius(views), np.eye(6, dtype=bool)[:1]))[0]  # 1 point: no test
+
+
+def _complete(members) -> np.ndarray:
+    return np.array([(a, b) for i, a in enumerate(members) for b in members[i + 1:]])
+
+
+# the watering can's keypoints in _LAYOUT's order
+NOZZLE, FILLER_CAP, HANDLE_TOP, FRONT_BADGE, SCALE_TOP, FLOWER_LABEL = range(6)
+
+
+def test_layout_check_splits_the_merged_cans_at_the_edge_across_the_gap():
+    # the stream's merge: handle_top, front_badge and nozzle from one can, scale_top, filler_cap and flower_label
+    # from the can 12 cells to the right, each three joined among themselves, and one front_badge - flower_label edge
+    a, b = [NOZZLE, HANDLE_TOP, FRONT_BADGE], [FILLER_CAP, SCALE_TOP, FLOWER_LABEL]
+    xy = _LAYOUT.copy()
+    xy[b] += [12.0, 0.0]
+    ident, score = np.arange(6), np.array([0.9, 0.8, 0.85, 0.7, 0.75, 0.8])
+    pairs = np.concatenate([_complete(a), _complete(b), [[FRONT_BADGE, FLOWER_LABEL]]])
+    phi = np.full(len(pairs), 0.8)
+    assert layout_error(xy, _views(), layout_radius(_views()), np.ones((1, 6), bool))[0] > 0.4
+    assert [sorted(g.vertices) for g in group_candidates(ident, score, pairs, phi, 0.3, 3)] == [list(range(6))]
+    split = group_candidates(ident, score, pairs, phi, 0.3, 3, xy=xy, layouts=_views(), layout_tol=0.4)
+    assert sorted(sorted(g.vertices) for g in split) == [sorted(a), sorted(b)]
+    assert (FRONT_BADGE, FLOWER_LABEL) not in [p for g in split for p in g.pairs]
+    part = layout_partition(xy, _views(), layout_radius(_views()), score, pairs, 0.4)
+    assert sorted(np.flatnonzero(part).tolist()) == sorted(a)  # the part holding point 0 (the nozzle)
+
+
+def test_layout_check_keeps_a_good_instance_no_single_edge_splits():
+    # one can seen off the views (one keypoint 5 cells out: no view's similarity explains it), every pair joined:
+    # no split cuts one edge only, so it stays whole
+    xy = _LAYOUT.copy()
+    xy[SCALE_TOP] += [0.0, 5.0]
+    ident, score = np.arange(6), np.full(6, 0.8)
+    pairs = _complete(list(range(6)))
+    assert layout_error(xy, _views(), layout_radius(_views()), np.ones((1, 6), bool))[0] > 0.4
+    groups = group_candidates(ident, score, pairs, np.full(len(pairs), 0.8), 0.3, 3, xy=xy, layouts=_views(),
+                              layout_tol=0.4)
+    assert [sorted(g.vertices) for g in groups] == [list(range(6))]
+
+
+def test_layout_check_keeps_a_merge_whose_parts_would_both_be_too_small():
+    # two keypoints of each can joined by one edge: splitting would leave no instance, so it is kept as it is
+    xy = _LAYOUT[:4].copy()
+    xy[2:] += [40.0, 0.0]
+    pairs = np.array([[0, 1], [1, 2], [2, 3]])
+    parts = layout_consistent_split(np.arange(4), np.arange(4), np.full(4, 0.8), xy, _views()[:, :4], 0.4, None, pairs)
+    assert [p.tolist() for p in parts] == [[0, 1, 2, 3]]
 
 
 def test_view_layouts_are_the_prototype_cells():
