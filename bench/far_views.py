@@ -1,7 +1,8 @@
 """Far views: keypoint recall and precision by the angle between the query camera and the canonical support view,
 and why each missed keypoint was missed (issue 36).
 
-    python bench/far_views.py [--seed S] [--objects a,b] [--per-bin N] [--configs one,card,...] [--json-out F]
+    python bench/far_views.py [--seed S] [--objects a,b] [--per-bin N] [--configs one,card,...] [--onboarded DIR]
+                              [--json-out F]
 
 Per object: the canonical support view (sim_scenes.far_views.render_supports, at the dataset's support scale) and
 table-scene frames of two instances standing at one yaw, the camera 0, 15, 30, 45, 60 deg from the support view
@@ -16,6 +17,9 @@ view ray at the keypoint more than 30 deg from the nearest labelling support's. 
   one+N / card+N  the same, learned at scales 1 and N (e.g. one+0.75)
   one@F / card@F  each real view with two foreshortened copies beside it (anyokp.views.tilted_views): across by
                   F and down by F (e.g. one@0.7); one#F also stretched by 1/F both ways (four copies)
+  onboarded  with --onboarded DIR: the object's robot.onboard card in DIR (both placements, 120-180 views, as
+             bench/sim_accuracy.onboarded_prototypes loads it), detected with the default view selection (8 views);
+             its keypoints matched to the canonical view's by name; no miss causes (its views have no render truth)
 """
 from __future__ import annotations
 
@@ -56,6 +60,9 @@ def side_views() -> tuple:
 def parse_config(name: str) -> tuple[str, tuple[float, ...], tuple[tuple[float, float], ...]]:
     """'card+0.75' -> ('card', (1.0, 0.75), ()); 'one@0.7' -> ('one', (1.0,), ((0.7, 1), (1, 0.7)))."""
     from anyokp.views import normalise_tilts
+
+    if name == "onboarded":
+        return "onboarded", (1.0,), ()
 
     text, tilts = name, ()
     for mark in ("@", "#"):
@@ -120,7 +127,20 @@ def score_frame(det, frame, ids: np.ndarray, W: int, n_kp: int, radius: float):
     return m, hits, (fp_hidden, fp_other)
 
 
-def run(seed: int, objects: list[str], configs: list[str], per_bin: int, progress: bool = True) -> dict:
+def onboarded(okp: AnyOKP, folder: Path, name: str, ids: np.ndarray) -> tuple:
+    """(prototypes, identity -> canonical index) of the object's onboarded card in folder."""
+    from types import SimpleNamespace
+
+    from bench.sim_accuracy import onboarded_prototypes
+    from sim_scenes.objects import OBJECTS
+
+    kp_names = list(OBJECTS[name].keypoint_names)
+    protos, _ = onboarded_prototypes(okp, folder, SimpleNamespace(name=name, keypoint_names=kp_names))
+    return protos, {protos.names.index(kp_names[k]): j for j, k in enumerate(ids) if kp_names[k] in protos.names}
+
+
+def run(seed: int, objects: list[str], configs: list[str], per_bin: int, progress: bool = True,
+        onboarded_dir: Path | None = None) -> dict:
     """Every configuration on every object's frames of `seed`: scores per bin, miss causes, timings."""
     from sim_scenes.far_views import render_queries, render_supports
 
@@ -143,13 +163,16 @@ def run(seed: int, objects: list[str], configs: list[str], per_bin: int, progres
         for cfg in configs:
             base, scales, tilts = parse_config(cfg)
             okp = okps.setdefault(scales, AnyOKP("effnet_lite0", scales=scales))
-            used = sups[:1] if base == "one" else [s for s in sups if s.truth.visible.sum() >= 2]
-            views = [SupportView(s.rgb, {names[k]: s.truth.uv[k] for k in np.flatnonzero(s.truth.visible)},
-                                 mask=s.mask, T_object_camera=s.truth.T_object_camera) for s in used]
-            views += [t for v in views for t in tilted_views(v, tilts)]
-            protos = okp.learn_views(views)
-            # identity of each canonical keypoint in these prototypes; other identities are not scored
-            remap = {protos.names.index(names[k]): j for j, k in enumerate(ids)}
+            used = sups[:1] if base in ("one", "onboarded") else [s for s in sups if s.truth.visible.sum() >= 2]
+            if base == "onboarded":
+                protos, remap = onboarded(okp, onboarded_dir, name, ids)
+            else:
+                views = [SupportView(s.rgb, {names[k]: s.truth.uv[k] for k in np.flatnonzero(s.truth.visible)},
+                                     mask=s.mask, T_object_camera=s.truth.T_object_camera) for s in used]
+                views += [t for v in views for t in tilted_views(v, tilts)]
+                protos = okp.learn_views(views)
+                # identity of each canonical keypoint in these prototypes; other identities are not scored
+                remap = {protos.names.index(names[k]): j for j, k in enumerate(ids)}
             labelled = [s.truth.visible for s in used]
             a = acc[cfg]
             W = frames[0].rgb.shape[1]
@@ -173,7 +196,7 @@ def run(seed: int, objects: list[str], configs: list[str], per_bin: int, progres
                     a["unlabelled_visible"][b] += int(sum(t.visible[k] and not any(L[k] for L in labelled)
                                                           for k in range(len(t.visible))))
                     for j, k in enumerate(ids):
-                        if not t.visible[k]:
+                        if not t.visible[k] or base == "onboarded":
                             continue
                         for f, on in miss_flags(k, t, used, labelled).items():
                             if on:
@@ -241,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--objects", default=",".join(OBJECTS))
     p.add_argument("--per-bin", type=int, default=4)
     p.add_argument("--configs", default="one,card")
+    p.add_argument("--onboarded", default=None, metavar="DIR", help="robot.onboard folders per object (bench/onboarding.py "
+                   "--out DIR): the 'onboarded' configuration")
     p.add_argument("--json-out")
     a = p.parse_args(argv)
     try:
@@ -253,7 +278,16 @@ def main(argv: list[str] | None = None) -> int:
         configs = [c for c in a.configs.split(",") if c]
         for c in configs:
             parse_config(c)
-        res = run(a.seed, objects, configs, a.per_bin)
+        if "onboarded" in configs and not a.onboarded:
+            raise AnyOKPError("the 'onboarded' configuration needs --onboarded DIR (robot.onboard folders per object)")
+        if a.onboarded and "onboarded" not in configs:
+            configs.append("onboarded")
+        if a.onboarded:
+            missing = [o for o in objects if not (Path(a.onboarded) / o / "prototypes.okp").is_file()]
+            if missing:
+                raise AnyOKPError(f"no onboarded card for '{missing[0]}' in '{a.onboarded}': run bench/onboarding.py "
+                                  f"--out {a.onboarded}, or leave it out with --objects")
+        res = run(a.seed, objects, configs, a.per_bin, onboarded_dir=Path(a.onboarded) if a.onboarded else None)
     except AnyOKPError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -11,7 +11,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.far_views import miss_flags, parse_config, score_frame  # noqa: E402
+from bench.far_views import main, miss_flags, parse_config, score_frame  # noqa: E402
 from sim_scenes.far_views import angle_deg, direction, offset_direction, query_directions  # noqa: E402
 from sim_scenes.render import surface_normals  # noqa: E402
 
@@ -78,6 +78,14 @@ def test_configurations_parse():
 
     with pytest.raises(AnyOKPError, match="use one or card"):
         parse_config("three")
+    assert parse_config("onboarded") == ("onboarded", (1.0,), ())
+
+
+def test_onboarded_configuration_needs_its_folder_and_cards(tmp_path, capsys):
+    assert main(["--configs", "one,onboarded"]) == 2
+    assert "needs --onboarded DIR" in capsys.readouterr().err
+    assert main(["--objects", "hammer", "--onboarded", str(tmp_path)]) == 2
+    assert "no onboarded card for 'hammer'" in capsys.readouterr().err
 
 
 @pytest.mark.slow
