@@ -218,9 +218,9 @@ def layout_error(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, masks: np.nd
 def layout_partition(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, score: np.ndarray, edges: np.ndarray,
                      tol: float, covisible: np.ndarray | None = None, max_cut: int = LAYOUT_MAX_CUT) -> np.ndarray | None:
     """The two-part split of an instance's points xy (n, 2) that cuts at most max_cut of its edges (E, 2) (local
-    indices) and that some view's layout w (V, n, 2) explains part by part (`layout_error` within tol; a part under 3
-    points is not tested; one part at least has LAYOUT_MIN_PART): the lowest worst miss, then the most score in parts of 3 or more.
-    (n,) bool, True for the part with point 0; None if no cut fits."""
+    indices), leaves a part of LAYOUT_MIN_PART or more, and that some view's layout w (V, n, 2) explains part by part
+    (`layout_error` within tol; a part under 3 points is not tested): the lowest worst miss, then the most score in
+    parts of LAYOUT_MIN_PART or more. (n,) bool, True for the part with point 0; None if no cut fits."""
     n = len(xy)
     bits = (np.arange(1, 2 ** (n - 1))[:, None] >> np.arange(n - 1)) & 1  # every nonempty subset of points 1..n-1
     b = np.concatenate([np.zeros((len(bits), 1), bool), bits.astype(bool)], axis=1)  # B: never holds point 0
@@ -241,10 +241,10 @@ def layout_partition(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, score: n
 def layout_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.ndarray, xy: np.ndarray,
                             layouts: np.ndarray, tol: float, covisible: np.ndarray | None = None,
                             pairs: np.ndarray | None = None) -> list[np.ndarray]:
-    """Split a sub-graph of 4 or more keypoints that no support view's layout explains within tol (`layout_error`) where
-    few of its edges pairs (P, 2) join two parts views explain one by one (`layout_partition`); kept whole when no such
-    cut fits or no view can test it. Two instances side by side, merged by an edge across the
-    gap, fit no single view; their parts do."""
+    """Split a sub-graph of 4 or more keypoints that no support view's layout explains within tol (`layout_error`)
+    where one of its edges pairs (P, 2; None: any split) joins two parts the views explain (`layout_partition`); kept
+    whole when no such cut fits or no view can test it. Two instances side by side, merged by an edge across the gap,
+    fit no single view; their parts do."""
     m = np.asarray(members, int)
     if len(m) < 4 or len(m) > LAYOUT_MAX_POINTS:
         return [m]
