@@ -109,3 +109,31 @@ def test_the_joint_speed_cap_lowers_the_cruise_speed_not_the_acceleration():
     assert (np.diff(v) / 1e-4).max() == pytest.approx(20.0, rel=0.02)
     # Where the cap does not bind, nothing changes: 0.1 m at 0.1 m/s, 5 m/s^2 (0.4 rad/s at 4 rad/m).
     assert JointTrajectory(wp, 0.1, vmax=0.1, amax=5.0, joint_vmax=np.ones(6)).duration == pytest.approx(1.02)
+
+
+def test_an_overlapped_trajectory_blends_a_line_into_a_joint_move_without_a_speed_step():
+    from robot.motion.trajectory import JointTrajectory, OverlappedTrajectory, blend_start, joint_move
+
+    # A 0.3 m line moving joint 0 by 0.3 rad (0.5 m/s, 1.2 m/s^2: 1.0167 s, braking from 0.6 s), then joint 1 by
+    # 1 rad (1.05 rad/s, 1.4 rad/s^2: 1.7024 s). With 4 cm left the line is braking: the move starts at
+    # 1.0167 - sqrt(2 * 0.04 / 1.2) = 0.7585 s and the whole ends at 2.4609 s, not 2.7191.
+    line = JointTrajectory(np.vstack([np.zeros(6), [0.3, 0, 0, 0, 0, 0]]), 0.3, 0.5, 1.2)
+    move = joint_move(line.q[-1], np.array([0.3, 1.0, 0, 0, 0, 0]), 1.05, 1.4)
+    start = blend_start(line, move, 0.04)
+    assert start == pytest.approx(0.7585, abs=1e-4)
+    tr = OverlappedTrajectory(line, move, start)
+    assert tr.duration == pytest.approx(2.4609, abs=1e-4)
+    dt = 1e-3
+    q = tr.sample(np.arange(0, tr.duration + dt, dt))
+    np.testing.assert_allclose(q[0], 0.0)
+    np.testing.assert_allclose(q[-1], [0.3, 1.0, 0, 0, 0, 0], atol=1e-9)
+    v = np.diff(q, axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    assert np.abs(v[:, 0]).max() <= 0.5 + 1e-6 and np.abs(v[:, 1]).max() <= 1.05 + 1e-6
+    assert np.abs(a[:, 0]).max() <= 1.2 * 1.01 and np.abs(a[:, 1]).max() <= 1.4 * 1.01  # no step in speed
+    q_start = tr.sample(start)
+    assert q_start[0] == pytest.approx(0.26) and q_start[1] == pytest.approx(0.0)  # it starts 4 cm before the end
+    # A blend longer than the line's braking starts the move only where the line brakes (0.6 s).
+    assert blend_start(line, move, 0.2) == pytest.approx(0.6)
+    with pytest.raises(RobotError):
+        OverlappedTrajectory(line, joint_move(np.zeros(6), np.ones(6), 1.0, 1.0), 0.5)

@@ -264,3 +264,45 @@ def test_the_rise_after_a_release_goes_on_into_the_next_view_in_one_path(setup, 
     np.testing.assert_allclose([p[2] for p in rise], T_rel[2, 3] + np.array([0.03, 0.06, 0.09, 0.12]), atol=1e-3)
     np.testing.assert_allclose(kin.fk(qs[-1], "camera"), kin.fk(q_view, "camera"), atol=1e-6)
     assert picker.path_min_z(qs[-2], qs[-1]) >= clear_z
+
+
+def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place_does_not_cross_again(setup):
+    """Placer.carry_waypoints: from the joints at the top of a lift (at the carry height) the waypoints end with the
+    TCP over the place at the carry height, each leg staying up there; from below the carry height there are none.
+    A place that starts over its goal (the lift went on into the carry) goes straight down: no crossing."""
+    from robot.tasks.place import Placer
+
+    kin, ctrl, card = setup
+
+    class HeldArm(PathArm):
+        def gripper_grasped(self): return True
+
+        def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
+            self.move_linear(T, speed, accel)
+            self.moves[-1] = ("guarded", self.moves[-1][1])
+            return True
+
+    arm = HeldArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
+    picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=0.25), log=lambda s: None)
+    placer = Placer(picker)
+    T_tcp_object = np.diag([1.0, -1.0, -1.0, 1.0])  # upright under the tool, whose z points down
+    T_tcp_object[2, 3] = 0.19  # a drill held by its top: its bottom 19 cm under the TCP
+    z_carry = placer.carry_z(T_tcp_object)
+    assert z_carry == pytest.approx(0.44)
+    T_top = look_down_pose(np.array([0.45, 0.25, z_carry]), 0.0, np.array([0.0, -1.0, 0.0]))
+    q_top = ctrl.solve_ik(picker.canonical_q(T_top[:3, 3]), T_top, "tcp", max_steps=600).q
+    T_place = np.eye(4)
+    T_place[:3, 3] = [0.45, -0.3, TABLE_Z]
+    qs = placer.carry_waypoints(T_place, T_tcp_object, q_top)
+    assert qs
+    T_end = kin.fk(qs[-1], "tcp")
+    np.testing.assert_allclose(T_end[:3, 3], [0.45, -0.3, z_carry], atol=2e-3)
+    assert min(picker.path_min_z(a, b) for a, b in zip([q_top] + qs[:-1], qs)) >= z_carry - 0.005
+    T_low = T_top.copy()
+    T_low[2, 3] -= 0.05
+    q_low = ctrl.solve_ik(q_top, T_low, "tcp", max_steps=600).q
+    assert placer.carry_waypoints(T_place, T_tcp_object, q_low) is None
+    arm.q, arm.moves = qs[-1], []
+    res = placer.place(T_place, T_tcp_object)
+    assert res.placed
+    assert [k for k, _ in arm.moves][:2] == ["guarded", "guarded"]  # straight down: no carry move first

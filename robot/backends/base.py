@@ -52,6 +52,15 @@ class RobotBackend(ABC):
     def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
         """Blocking straight-line Cartesian move of tool0 to a pose (4x4), speed in m/s, accel in m/s^2."""
 
+    def move_linear_into_path(self, T_base_tool: np.ndarray, speed: float, accel: float, qs: list[np.ndarray],
+                              joint_speed: float, joint_accel: float, blend_m: float = 0.02) -> None:
+        """A straight line of tool0 to T_base_tool (m/s, m/s^2) going on into joint moves through qs (rad/s,
+        rad/s^2) without a stop, started as the line has blend_m left where the backend blends. This default, for a
+        backend that cannot blend a line into joint moves, stops at the line's end."""
+        self.move_linear(T_base_tool, speed, accel)
+        if len(qs):
+            self.move_joints_path(qs, joint_speed, joint_accel, blend_m)
+
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:
         """A straight-line move of tool0 that stops, and holds there, where the arm meets something (tool0 more

@@ -273,6 +273,15 @@ class SafeBackend(RobotBackend):
         """Straight-line move after the box check of the target and the speed limits (`_line`)."""
         self.inner.move_linear(np.asarray(T_base_tool, float), *self._line(T_base_tool, speed, accel))
 
+    def move_linear_into_path(self, T_base_tool: np.ndarray, speed: float, accel: float, qs: list[np.ndarray],
+                              joint_speed: float, joint_accel: float, blend_m: float = 0.02) -> None:
+        """The line into the joint path after move_linear's and move_joints_path's checks (the legs checked from
+        here: the line's end has no joints here; each leg's box check holds for the blended corner's hull)."""
+        speed, accel = self._line(T_base_tool, speed, accel)
+        qs, joint_speed, joint_accel = self._joints(list(qs), joint_speed, joint_accel) if len(qs) else ([], 0.0, 0.0)
+        self.inner.move_linear_into_path(np.asarray(T_base_tool, float), speed, accel, qs, joint_speed, joint_accel,
+                                         blend_m)
+
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:
         """The guarded straight-line move after the same checks as move_linear."""

@@ -14,7 +14,7 @@ from robot.backends.base import CameraInfo, RobotBackend
 from robot.errors import RobotError
 from robot.motion.controller import Controller, pose_error
 from robot.motion.kinematics import URKinematics
-from robot.motion.trajectory import JointTrajectory, joint_move, joint_path
+from robot.motion.trajectory import JointTrajectory, OverlappedTrajectory, blend_start, joint_move, joint_path
 
 FrameHook = Callable[[np.ndarray], None]
 
@@ -126,15 +126,17 @@ class SimBackend(RobotBackend):
         if np.abs(self.joint_positions() - q_end).max() <= self.settle_tol and not self.scene.arm_touches():
             self.scene.set_arm_qpos(q_end)
 
-    def _joint_path(self, qs: list[np.ndarray], speed: float, accel: float, chained: bool = True) -> JointTrajectory:
+    def _joint_path(self, qs: list[np.ndarray], speed: float, accel: float, chained: bool = True,
+                    q0: np.ndarray | None = None) -> JointTrajectory:
         """The joint move from here through the waypoints (robot.motion.trajectory.joint_path: one trapezoidal
         profile, no stop between them; chained=False: joint_move to the one target), speed capped at the slowest
-        joint's limit; RobotError for a waypoint outside the joint limits. Shared with the virtual UR's arm."""
+        joint's limit; RobotError for a waypoint outside the joint limits. From q0 (default: here). Shared with the
+        virtual UR's arm."""
         qs = [np.asarray(q, float).ravel() for q in qs]
         for q in qs:
             self._check_limits(q)
         speed = min(float(speed), float(self.kin.velocity_limit.min()))
-        q0 = self.joint_positions()
+        q0 = self.joint_positions() if q0 is None else np.asarray(q0, float)
         return joint_path(q0, qs, speed, float(accel)) if chained else joint_move(q0, qs[0], speed, float(accel))
 
     def move_joints(self, q: np.ndarray, speed: float = 0.5, accel: float = 1.0) -> None:
@@ -160,6 +162,17 @@ class SimBackend(RobotBackend):
     def move_linear(self, T_base_tool: np.ndarray, speed: float = 0.1, accel: float = 0.5) -> None:
         """Straight tool0 line (`_linear`), streamed to the actuators."""
         self._run(self._linear(T_base_tool, speed, accel))
+
+    def move_linear_into_path(self, T_base_tool: np.ndarray, speed: float, accel: float, qs: list[np.ndarray],
+                              joint_speed: float, joint_accel: float, blend_m: float = 0.02) -> None:
+        """move_linear's line, going on into the joint path through qs (`_joint_path`) as the line has blend_m left
+        (robot.motion.trajectory.blend_start): one motion, the speed blended across the corner, settled at the end."""
+        line = self._linear(T_base_tool, speed, accel)
+        if not len(qs):
+            self._run(line)
+            return
+        path = self._joint_path(list(qs), joint_speed, joint_accel, q0=line.q[-1])
+        self._run(OverlappedTrajectory(line, path, blend_start(line, path, blend_m)))
 
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:

@@ -64,6 +64,50 @@ class JointTrajectory:
         return out[0] if np.ndim(t) == 0 else out
 
 
+def trapezoid_time_at(s: float, distance: float, vmax: float, amax: float) -> float:
+    """The time at which the trapezoidal profile has covered s of `distance` (the inverse of trapezoid_progress)."""
+    d = abs(float(distance))
+    s = min(max(float(s), 0.0), d)
+    T = trapezoid_duration(d, vmax, amax)
+    ta = min(vmax / amax, T / 2)
+    da = 0.5 * amax * ta ** 2
+    if s <= da:
+        return float(np.sqrt(2.0 * s / amax))
+    if s <= d - da:
+        return float(ta + (s - da) / (amax * ta))
+    return float(T - np.sqrt(2.0 * max(d - s, 0.0) / amax))
+
+
+class OverlappedTrajectory:
+    """Two trajectories run one after the other, the second started `start` s in (before the first ends): their
+    joint changes add, so the speed passes from the one to the other without a step (a blended corner) and the
+    acceleration stays within the sum of the two profiles' (the first's braking against the second's speeding up).
+    """
+
+    def __init__(self, first: JointTrajectory, second: JointTrajectory, start: float) -> None:
+        if np.abs(first.q[-1] - second.q[0]).max() > 1e-9:
+            raise RobotError("an overlapped trajectory's second part must start where its first ends")
+        self.first, self.second = first, second
+        self.start = min(max(float(start), 0.0), first.duration)
+        self.duration = max(first.duration, self.start + second.duration)
+        self.q = np.vstack([first.q[0], second.q[-1]])
+
+    def sample(self, t: np.ndarray | float) -> np.ndarray:
+        """Joint targets at time(s) t (clamped to [0, duration])."""
+        t = np.asarray(t, float)
+        return self.first.sample(t) + self.second.sample(t - self.start) - self.second.q[0]
+
+
+def blend_start(first: JointTrajectory, second: JointTrajectory, blend: float) -> float:
+    """When `second` starts in an OverlappedTrajectory after `first`: as `first` has `blend` (its path units) left,
+    but not before `first` brakes nor longer before its end than `second` takes to reach its cruise speed (each
+    joint then sees at most one profile's braking and the other's speeding up)."""
+    t_left = trapezoid_time_at(first.length - blend, first.length, first.vmax, first.amax)
+    t_brake = first.duration - min(first.vmax / first.amax, first.duration / 2)
+    t_speed_up = min(second.vmax / second.amax, second.duration / 2)
+    return max(t_left, t_brake, first.duration - t_speed_up)
+
+
 def joint_path(q0: np.ndarray, qs: list[np.ndarray], speed: float, accel: float, per_segment: int = 16
                ) -> JointTrajectory:
     """Through joint waypoints without stopping at them: the polyline q0 -> qs[0] -> ... resampled equally spaced

@@ -93,6 +93,9 @@ class PBVSConfig:
     #: the lift of a held object straight up from its grasp: faster than linear_speed at the same linear_accel (a
     #: held object slips with the acceleration, not the speed)
     lift_speed: float = 0.5
+    #: a lift with a place after it goes on into the carry as it has this much left to rise (the held object's
+    #: bottom then at most this under the carry height, which keeps 5 cm over the tallest thing on the table)
+    lift_blend_m: float = 0.04
     #: the rise after a release at a place: nothing held, the pad already off the object, nothing above it
     rise_speed: float = 0.5
     rise_accel: float = 2.5
@@ -185,6 +188,10 @@ class PBVSPicker:
         self.log = log or stderr_log
         self.on_phase: Callable[[str, str], None] = lambda phase, detail="": None  # the live view's phase line
         self.T_base_tcp_grasp: np.ndarray | None = None  # the TCP when the suction went on (the last grasp)
+        #: with a place after the pick: (the target's estimate, the joints at the top of the lift) -> the carry's
+        #: joint waypoints on to over the place (robot.tasks.place.Placer.carry_waypoints), which the lift goes on
+        #: into without a stop (RobotBackend.move_linear_into_path); None: the lift stops at its top
+        self.carry_plan: Callable[[np.ndarray, np.ndarray], list[np.ndarray] | None] | None = None
 
     # --- poses -------------------------------------------------------------------------------------------------
     def view_distance(self) -> float:
@@ -368,27 +375,36 @@ class PBVSPicker:
         out[-1] = T1.copy()
         return out
 
-    def _cross(self, q_over: np.ndarray, T_over: np.ndarray, z: float, speed: float, accel: float) -> None:
-        """The crossing between two poses at the clearance height z: a joint move where its path stays up there;
-        else (the joints' straight path can swing the tool far down between two high poses: 13 cm, onto a 22 cm
-        extinguisher, between two survey views either side of the base) one chained joint move through
-        `arc_waypoints` (RobotBackend.move_joints_path), each checked to stay up, when they all reach; else the
-        direct joint move."""
-        q0 = self.backend.joint_positions()
+    def cross_waypoints(self, q0: np.ndarray, q_over: np.ndarray, T_over: np.ndarray, z: float
+                        ) -> list[np.ndarray] | None:
+        """The joint waypoints of the crossing from q0 to q_over (tool0 at T_over) at the clearance height z: q_over
+        alone where the joints' straight path stays up there; else (the joints' straight path can swing the tool far
+        down between two high poses: 13 cm, onto a 22 cm extinguisher, between two survey views either side of the
+        base) IK of `arc_waypoints`, each checked to stay up; None when one of those does not reach."""
         if self.path_min_z(q0, q_over) >= z - 0.005:
-            self.backend.move_joints(q_over, speed, accel)
-            return
+            return [q_over]
         qs, q = [], q0
         for T in self.arc_waypoints(self.kin.fk(q0, "tool0"), T_over):
             res = self.ctrl.solve_ik(q, T, "tool0", q_posture=q, max_steps=400)
             if not (res.converged and self.arm_clear(res.q) and self.path_min_z(q, res.q, 8) >= z - 0.005):
-                self.log("the crossing at the clearance height swings the tool low and no way round the base keeps "
-                         "it up: direct joint move")
-                self.backend.move_joints(q_over, speed, accel)
-                return
+                return None
             qs.append(res.q)
             q = res.q
-        self.backend.move_joints_path(qs, speed, accel, self.cfg.blend_m)  # one motion, not a stop at each
+        return qs
+
+    def _cross(self, q_over: np.ndarray, T_over: np.ndarray, z: float, speed: float, accel: float) -> None:
+        """The crossing between two poses at the clearance height z (`cross_waypoints`): a joint move, or one
+        chained joint move through the arc's waypoints (RobotBackend.move_joints_path); where no way round the base
+        keeps the tool up, the direct joint move."""
+        qs = self.cross_waypoints(self.backend.joint_positions(), q_over, T_over, z)
+        if qs is None:
+            self.log("the crossing at the clearance height swings the tool low and no way round the base keeps "
+                     "it up: direct joint move")
+            self.backend.move_joints(q_over, speed, accel)
+        elif len(qs) == 1:
+            self.backend.move_joints(q_over, speed, accel)
+        else:
+            self.backend.move_joints_path(qs, speed, accel, self.cfg.blend_m)  # one motion, not a stop at each
 
     def move_frame(self, T_base_frame: np.ndarray | list[np.ndarray], frame: str, what: str) -> np.ndarray:
         """Joint-space move putting `frame` at the first reachable pose (see `ik`); returns it.
@@ -556,7 +572,19 @@ class PBVSPicker:
         if lift_to_z is not None:  # straight on up to the carry height of a place that follows
             T_up[2, 3] = max(T_up[2, 3], lift_to_z)
         self.on_phase("lift", f"{100 * (T_up[2, 3] - T_press[2, 3]):.0f} cm")
-        self.move_tcp_linear(T_up, self.cfg.lift_speed)
+        carry = None
+        if lift_to_z is not None and self.carry_plan is not None:
+            q = self.backend.joint_positions()  # the line's end as the backend's line reaches it: IK from here
+            res = self.ctrl.solve_ik(q, T_up, "tcp", q_posture=q, max_steps=400)
+            carry = self.carry_plan(T_base_object, res.q) if res.converged else None
+        if carry:
+            self.log("the lift goes on into the carry to the place without a stop")
+            T_tool0 = T_up @ np.linalg.inv(self.kin.frame_offset("tcp"))
+            self.backend.move_linear_into_path(T_tool0, self.cfg.lift_speed, self.cfg.linear_accel, carry,
+                                               self.cfg.carry_joint_speed, self.cfg.carry_joint_accel,
+                                               self.cfg.lift_blend_m)
+        else:
+            self.move_tcp_linear(T_up, self.cfg.lift_speed)
         if lift_to_z is None:  # with a place after it the vacuum is read again over the place (Placer.place)
             self.hold(self.cfg.hold_s)
         lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)

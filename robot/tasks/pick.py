@@ -569,6 +569,7 @@ class PickRun:
                 raise RobotError(f"no instance of '{self.s.card.name}' found: nothing to pick")
             picker = PBVSPicker(self.s.backend, self.ctrl, self.s.card, self.cfg, self.log)
             picker.on_phase = self.phase
+            picker.carry_plan = self._carry_plan(picker)
             if self.policy == "all":
                 return self._finish(self._clear(summary, cands, picker, truth0), t_wall, t_sim0)
             remaining = list(cands)
@@ -664,8 +665,7 @@ class PickRun:
         T_tcp_object = np.linalg.inv(picker.T_base_tcp_grasp) @ T_est
         placer = Placer(picker, self.log)
         free = [j for j in range(len(spots)) if j not in self._spots_used]
-        k = next((j for j in free if placer.can_place(spots[j][0].pose(yaw_of(T_est), spots[j][1]), T_tcp_object)),
-                 None)
+        k = self._spot(placer, T_est, T_tcp_object)
         if k is None:
             names = "+".join(p.name for p in (self.place,) + tuple(self.place.more))
             reason = (f"the place '{names}' is full ({len(spots)} object(s) of this size): nothing more fits there"
@@ -694,6 +694,33 @@ class PickRun:
                 self.log(f"place failed: {res.reason}; putting the object back where it stood")
                 out["put_back"] = placer.place(T_est, T_tcp_object).placed
         return out
+
+    def _spot(self, placer, T_est: np.ndarray, T_tcp_object: np.ndarray) -> int | None:
+        """The first free spot of the run's place the arm reaches with the object (estimated at T_est) as it is
+        held, or None."""
+        from robot.tasks.place import yaw_of
+
+        spots = self.place.spots(self.s.card.size)
+        return next((j for j in range(len(spots)) if j not in self._spots_used
+                     and placer.can_place(spots[j][0].pose(yaw_of(T_est), spots[j][1]), T_tcp_object)), None)
+
+    def _carry_plan(self, picker: PBVSPicker):
+        """PBVSPicker.carry_plan for the run's place: the carry's waypoints from the lift's top to over the spot
+        `_place_held` will choose (Placer.carry_waypoints), None where there is none."""
+        from robot.tasks.place import Placer, yaw_of
+
+        def plan(T_est: np.ndarray, q_top: np.ndarray) -> list[np.ndarray] | None:
+            if picker.T_base_tcp_grasp is None:
+                return None
+            T_tcp_object = np.linalg.inv(picker.T_base_tcp_grasp) @ T_est
+            placer = Placer(picker)
+            k = self._spot(placer, T_est, T_tcp_object)
+            if k is None:
+                return None
+            pl, slot = self.place.spots(self.s.card.size)[k]
+            return placer.carry_waypoints(pl.pose(yaw_of(T_est), slot), T_tcp_object, q_top)
+
+        return plan if self.place is not None else None
 
     #: A placed object counts (sim ground truth) when it rests this close to the place pose (m, deg) and upright.
     PLACE_TOL_M, PLACE_TOL_DEG = 0.02, 10.0

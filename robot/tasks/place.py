@@ -18,6 +18,7 @@ import numpy as np
 from robot.errors import RobotError
 from robot.geometry.frames import rot_z
 from robot.io.cards import read_mapping
+from robot.motion.controller import pose_error
 from robot.perception.survey import unwrap_joints
 
 #: Gap between two objects set down side by side at one place (m).
@@ -192,6 +193,23 @@ class Placer:
         height over it (`place`'s own check, nothing moves)."""
         return self._reach(T_place_object, T_tcp_object) is not None
 
+    def carry_waypoints(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray, q_top: np.ndarray
+                        ) -> list[np.ndarray] | None:
+        """The carry's joint waypoints from q_top (the top of the lift, at the carry height) to over T_place_object,
+        as `place` would cross (PBVSPicker.cross_waypoints); None where the place is not reached, q_top is below the
+        carry height, or no crossing keeps the tool up (`place` then carries as it does after a plain lift)."""
+        reach = self._reach(T_place_object, T_tcp_object)
+        if reach is None:
+            return None
+        _, T_over, q_over = reach
+        z_carry = float(T_over[2, 3])
+        if self.kin.fk(q_top, "tcp")[2, 3] < z_carry - 0.005:
+            return None
+        q_near = self.reachable(T_over, q_top)
+        q_over = unwrap_joints(q_over if q_near is None else q_near, q_top, self.kin.lower, self.kin.upper)
+        T_over_tool0 = T_over @ np.linalg.inv(self.kin.frame_offset("tcp"))
+        return self.p.cross_waypoints(q_top, q_over, T_over_tool0, z_carry)
+
     def place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray, then_view: np.ndarray | None = None
               ) -> PlaceResult:
         """Carry the held object over T_place_object, lower it under the guard, release it, rise; with `then_view`
@@ -213,10 +231,12 @@ class Placer:
             T_up = T_now.copy()
             T_up[2, 3] = z_carry
             self.p.move_tcp_linear(T_up, cfg.linear_speed)
-        q_near = self.reachable(T_over, b.joint_positions())  # from up here: the nearer solution, when it converges
-        q_over = q_over if q_near is None else q_near
-        T_over_tool0 = T_over @ np.linalg.inv(self.kin.frame_offset("tcp"))
-        self.p._cross(q_over, T_over_tool0, z_carry, cfg.carry_joint_speed, cfg.carry_joint_accel)
+        dp, dr = pose_error(T_now, T_over)
+        if dp > 0.005 or dr > np.radians(1.0):  # (over the place already: the lift went on into the carry)
+            q_near = self.reachable(T_over, b.joint_positions())  # from up here: the nearer solution, if it converges
+            q_over = q_over if q_near is None else q_near
+            T_over_tool0 = T_over @ np.linalg.inv(self.kin.frame_offset("tcp"))
+            self.p._cross(q_over, T_over_tool0, z_carry, cfg.carry_joint_speed, cfg.carry_joint_accel)
         if not b.gripper_grasped():  # the vacuum read after the carry (the lift had no hold): nothing goes down
             return PlaceResult(False, T_place_object, "the object was not held after the carry: dropped on the "
                                                       "way to the place", dropped=True)
