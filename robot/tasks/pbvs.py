@@ -102,7 +102,7 @@ class PBVSConfig:
     approach_speed: float = 0.05
     #: the guarded approach to a grasp runs at view_descent_speed down to this far above the grasp, then at
     #: approach_speed (both stop on contact)
-    slow_zone_m: float = 0.035
+    slow_zone_m: float = 0.015
     #: the servo stops once the grasp point moves less than pose_tol_m between two looks and the yaw less than this
     #: (a suction grasp's own yaw is free; the yaw matters for where the grasp point lies and for a place)
     grasp_tol_deg: float = 5.0
