@@ -439,7 +439,7 @@ def _scripted_placer(monkeypatch, held: list[bool]):
     T_goal[2, 3], T_over[2, 3] = 0.2, 0.5
     monkeypatch.setattr(Placer, "_reach", lambda self, T, T_to: (T_goal, T_over, np.zeros(6)))
     monkeypatch.setattr(Placer, "reachable", lambda self, T, q_seed=None: None)
-    T_tool[2, 3] = 0.5
+    T_tool[:3, 3] = [0.3, 0.0, 0.5]  # at the carry height, not yet over the place: the carry crosses
     return placer, calls
 
 
