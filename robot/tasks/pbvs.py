@@ -93,13 +93,16 @@ class PBVSConfig:
     #: the lift of a held object straight up from its grasp: faster than linear_speed at the same linear_accel (a
     #: held object slips with the acceleration, not the speed)
     lift_speed: float = 0.5
+    #: a lift with a place after it goes on into the carry as it has this much left to rise (the held object's
+    #: bottom then at most this under the carry height, which keeps 5 cm over the tallest thing on the table)
+    lift_blend_m: float = 0.04
     #: the rise after a release at a place: nothing held, the pad already off the object, nothing above it
     rise_speed: float = 0.5
     rise_accel: float = 2.5
     approach_speed: float = 0.05
     #: the guarded approach to a grasp runs at view_descent_speed down to this far above the grasp, then at
     #: approach_speed (both stop on contact)
-    slow_zone_m: float = 0.035
+    slow_zone_m: float = 0.015
     #: the servo stops once the grasp point moves less than pose_tol_m between two looks and the yaw less than this
     #: (a suction grasp's own yaw is free; the yaw matters for where the grasp point lies and for a place)
     grasp_tol_deg: float = 5.0
@@ -185,6 +188,10 @@ class PBVSPicker:
         self.log = log or stderr_log
         self.on_phase: Callable[[str, str], None] = lambda phase, detail="": None  # the live view's phase line
         self.T_base_tcp_grasp: np.ndarray | None = None  # the TCP when the suction went on (the last grasp)
+        #: with a place after the pick: (the target's estimate, the joints at the top of the lift) -> the carry's
+        #: joint waypoints on to over the place (robot.tasks.place.Placer.carry_waypoints), which the lift goes on
+        #: into without a stop (RobotBackend.move_linear_into_path); None: the lift stops at its top
+        self.carry_plan: Callable[[np.ndarray, np.ndarray], list[np.ndarray] | None] | None = None
 
     # --- poses -------------------------------------------------------------------------------------------------
     def view_distance(self) -> float:
@@ -368,25 +375,20 @@ class PBVSPicker:
         out[-1] = T1.copy()
         return out
 
-    def _cross(self, q_over: np.ndarray, T_over: np.ndarray, z: float, speed: float, accel: float) -> None:
-        """The crossing between two poses at the clearance height z: a joint move where its path stays up there;
-        else (the joints' straight path can swing the tool far down between two high poses: 13 cm, onto a 22 cm
-        extinguisher, between two survey views either side of the base) the quicker of two chained joint moves
-        (RobotBackend.move_joints_path) that stay up: through one waypoint raised over the dip (`raised_via`), or
-        round the base through `arc_waypoints`, each checked; else the direct joint move."""
-        q0 = self.backend.joint_positions()
+    def cross_waypoints(self, q0: np.ndarray, q_over: np.ndarray, T_over: np.ndarray, z: float,
+                        speed: float | None = None, accel: float | None = None) -> list[np.ndarray] | None:
+        """The joint waypoints of the crossing from q0 to q_over (tool0 at T_over) at the clearance height z: q_over
+        alone where the joints' straight path stays up there; else (the joints' straight path can swing the tool far
+        down between two high poses: 13 cm, onto a 22 cm extinguisher, between two survey views either side of the
+        base) the quicker, at speed and accel, of two ways that stay up: one waypoint raised over the dip
+        (`raised_via`), or IK of `arc_waypoints`, each checked; None when neither does."""
         if self.path_min_z(q0, q_over) >= z - 0.005:
-            self.backend.move_joints(q_over, speed, accel)
-            return
+            return [q_over]
+        speed = self.cfg.joint_speed if speed is None else speed
+        accel = self.cfg.joint_accel if accel is None else accel
         via = self.raised_via(q0, q_over, z)
         ways = [w for w in ([via, q_over] if via is not None else None, self._arc_joints(q0, T_over, z)) if w]
-        if not ways:
-            self.log("the crossing at the clearance height swings the tool low and no way over the dip or round the "
-                     "base keeps it up: direct joint move")
-            self.backend.move_joints(q_over, speed, accel)
-            return
-        qs = min(ways, key=lambda w: joint_path(q0, w, speed, accel).duration)
-        self.backend.move_joints_path(qs, speed, accel, self.cfg.blend_m)  # one motion, not a stop at each
+        return min(ways, key=lambda w: joint_path(q0, w, speed, accel).duration) if ways else None
 
     def _arc_joints(self, q0: np.ndarray, T_over: np.ndarray, z: float) -> list[np.ndarray] | None:
         """Joints through `arc_waypoints` from q0 to T_over, each reached and each straight step staying above z;
@@ -399,6 +401,20 @@ class PBVSPicker:
             qs.append(res.q)
             q = res.q
         return qs
+
+    def _cross(self, q_over: np.ndarray, T_over: np.ndarray, z: float, speed: float, accel: float) -> None:
+        """The crossing between two poses at the clearance height z (`cross_waypoints`): a joint move, or one
+        chained joint move through the raised waypoint or the arc's waypoints (RobotBackend.move_joints_path); where
+        no way over the dip or round the base keeps the tool up, the direct joint move."""
+        qs = self.cross_waypoints(self.backend.joint_positions(), q_over, T_over, z, speed, accel)
+        if qs is None:
+            self.log("the crossing at the clearance height swings the tool low and no way over the dip or round the "
+                     "base keeps it up: direct joint move")
+            self.backend.move_joints(q_over, speed, accel)
+        elif len(qs) == 1:
+            self.backend.move_joints(q_over, speed, accel)
+        else:
+            self.backend.move_joints_path(qs, speed, accel, self.cfg.blend_m)  # one motion, not a stop at each
 
     def raised_via(self, q0: np.ndarray, q1: np.ndarray, z: float, margin: float = 0.02, tries: int = 3
                    ) -> np.ndarray | None:
@@ -586,7 +602,19 @@ class PBVSPicker:
         if lift_to_z is not None:  # straight on up to the carry height of a place that follows
             T_up[2, 3] = max(T_up[2, 3], lift_to_z)
         self.on_phase("lift", f"{100 * (T_up[2, 3] - T_press[2, 3]):.0f} cm")
-        self.move_tcp_linear(T_up, self.cfg.lift_speed)
+        carry = None
+        if lift_to_z is not None and self.carry_plan is not None:
+            q = self.backend.joint_positions()  # the line's end as the backend's line reaches it: IK from here
+            res = self.ctrl.solve_ik(q, T_up, "tcp", q_posture=q, max_steps=400)
+            carry = self.carry_plan(T_base_object, res.q) if res.converged else None
+        if carry:
+            self.log("the lift goes on into the carry to the place without a stop")
+            T_tool0 = T_up @ np.linalg.inv(self.kin.frame_offset("tcp"))
+            self.backend.move_linear_into_path(T_tool0, self.cfg.lift_speed, self.cfg.linear_accel, carry,
+                                               self.cfg.carry_joint_speed, self.cfg.carry_joint_accel,
+                                               self.cfg.lift_blend_m)
+        else:
+            self.move_tcp_linear(T_up, self.cfg.lift_speed)
         if lift_to_z is None:  # with a place after it the vacuum is read again over the place (Placer.place)
             self.hold(self.cfg.hold_s)
         lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)
