@@ -651,3 +651,23 @@ def test_a_low_survey_view_near_the_base_is_raised_and_still_aimed_at_its_spot()
     assert 0.0 < T2[2, 3] - T[2, 3] <= SURVEY_BACK_M + 1e-9 and np.allclose(T2[:2, 3], T[:2, 3], atol=2e-3)
     ray = aim - T2[:3, 3]
     assert np.linalg.norm(np.cross(ray / np.linalg.norm(ray), T2[:3, 2])) < 3e-3  # still aimed at the same point
+
+
+def test_a_detection_mixing_two_posed_neighbours_keypoints_is_explained():
+    """Two touching boxes, both posed; a third detection groups keypoints of the one with keypoints of the other
+    (its pose refused, far off the table: the sim's paper boxes and extinguishers). Every keypoint lies on a posed
+    box, so it is those two, not an object of its own; with one keypoint off both boxes it is not explained."""
+    from robot.perception.survey import Surveyor
+
+    card, project = _box_card()
+    T_bc, T_a, T_b = _down(0.5, 0.03, 0.5), np.eye(4), np.eye(4)
+    T_a[:3, 3] = [0.5, 0.0, 0.0]
+    T_b[:3, 3] = [0.5, 0.062, 0.0]
+    ua, ub = project(T_bc, T_a), project(T_bc, T_b)
+    sv = Surveyor(lambda: None, lambda q: None, lambda T: None, lambda T_bo, T_ov: [], CAM, None, card, 0.0)
+    found = [Found(_cand(ua, T_a), [1], ""), Found(_cand(ub, T_b), [1], "")]
+    mixed = {0: ua[1], 1: ua[2], 2: ub[0], 3: ub[3]}  # ids on the other's corners: no pose explains them by id
+    assert sv._explained(_refused(mixed), T_bc, found)
+    off = {**mixed, 3: (ub[3][0], ub[3][1] + 200.0)}
+    assert not sv._explained(_refused(off), T_bc, found)
+    assert not sv._explained(_refused(mixed), T_bc, [found[0]])  # half of it on no posed box

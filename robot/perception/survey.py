@@ -595,7 +595,9 @@ class Surveyor:
         keypoints lying within `max_px` (median, at least 2 shared) of that estimate's keypoints projected into the
         view that saw it (two detections of one object, or a look-alike on it), or at least 2 of them within half
         that and all of them on the estimate's projected box (one object's detection with some keypoints misplaced:
-        drill seed 0's view 4, 4 and 6 px off for two keypoints, 50 and 90 px for the other two)."""
+        drill seed 0's view 4, 4 and 6 px off for two keypoints, 50 and 90 px for the other two), or every one of
+        them inside the projected box of some whole posed estimate (keypoints of touching neighbours grouped as one:
+        the sim's paper boxes, extinguishers)."""
         if c.T_base_object is not None:
             return True
         ids = [k for k in c.instance.keypoints if k < len(self.card.keypoints_3d)]
@@ -606,6 +608,7 @@ class Surveyor:
         hx, hy, hz = 0.5 * float(self.size[0]), 0.5 * float(self.size[1]), float(self.size[2])
         box = np.array([[sx * hx, sy * hy, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, hz)])
         T_cb = np.linalg.inv(T_base_camera)
+        on_some = np.zeros(len(uv), bool)
         for f in found:
             T = T_cb @ f.cand.T_base_object
             proj = self._project(X_obj, T)
@@ -614,11 +617,19 @@ class Surveyor:
             d = np.linalg.norm(proj - uv, axis=1)
             if float(np.median(d)) < max_px:
                 return True
-            if (d < 0.5 * max_px).sum() >= 2 and (corners := self._project(box, T)) is not None:
+            corners = self._project(box, T)
+            if corners is None:
+                continue
+            if (d < 0.5 * max_px).sum() >= 2:
                 lo, hi = corners.min(axis=0) - max_px, corners.max(axis=0) + max_px
                 if ((uv >= lo) & (uv <= hi)).all():
                     return True
-        return False
+            if not f.partial:
+                hull = cv2.convexHull(corners.astype(np.float32))
+                on_some |= np.array([cv2.pointPolygonTest(hull, (float(u), float(v)), False) >= 0 for u, v in uv])
+        # every keypoint on some whole posed instance's outline (its box's hull in this view): a detection that
+        # mixes neighbours' keypoints (its refused pose tens of cm off the table), not an object of its own
+        return bool(on_some.all())
 
     def _project(self, X_obj: np.ndarray, T_camera_object: np.ndarray) -> np.ndarray | None:
         """Pixels of object-frame points in a view (None when one lies behind or at the camera)."""
