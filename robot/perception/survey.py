@@ -520,12 +520,8 @@ class Surveyor:
                  crossing_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]] | None = None,
                  crossing_tries: int = 2, observe_leaning: Callable[[], "object"] | None = None,
                  relook_posed: bool = True, relook_min_keypoints: int = 0, moves_keep_clear: bool = False,
-                 wide_relook: Callable[[np.ndarray], "np.ndarray | None"] | None = None, empty_views: int = 0) -> None:
+                 wide_relook: Callable[[np.ndarray], "np.ndarray | None"] | None = None) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
-        #: a partial detection gets no re-look where this many other survey views saw its spot whole and detected
-        #: nothing near it (0: always re-look): a false few-keypoint detection, not an instance at a view's edge
-        self.empty_views = empty_views
-        self.looks: list[tuple[int, np.ndarray, np.ndarray]] = []  # (view id, T_base_camera, (N, 2) spots seen)
         #: table spot -> joints of a survey-distance view centred on it (None: not reachable): a re-look's first
         #: try, a joint move above the objects that sees whole what a survey view saw at its edge
         self.wide_relook = wide_relook
@@ -559,36 +555,17 @@ class Surveyor:
         """One observation merged into `found`; returns (partial detections as (spot, candidate, T_base_camera),
         number of detections)."""
         obs = self.observe()
-        partial, spots = [], []
+        partial = []
         self.sightings += unexplained(obs.candidates, obs.T_base_camera, view_id)
         for c in obs.candidates:
             why = partial_reason(c, self.valid, self.card.keypoints_3d, obs.T_base_camera, self.camera.K, self.size)
             if c.T_base_object is not None:
                 merge(found, Found(c, [view_id], why, relooked), self.radius, self.size, may_cross=self.may_cross)
-                spots.append(c.T_base_object[:2, 3])
-            spot = spot_on_table(c, obs.T_base_camera, self.camera, self.table_z + 0.5 * float(self.size[2]))
-            if spot is not None:
-                spots.append(spot[:2])
-            if why and spot is not None:
-                partial.append((spot, c, obs.T_base_camera, why))
-        self.looks.append((view_id, np.asarray(obs.T_base_camera, float), np.array(spots, float).reshape(-1, 2)))
+            if why:
+                spot = spot_on_table(c, obs.T_base_camera, self.camera, self.table_z + 0.5 * float(self.size[2]))
+                if spot is not None:
+                    partial.append((spot, c, obs.T_base_camera, why))
         return partial, len(obs.candidates)
-
-    def empty_at(self, spot: np.ndarray, T_base_camera: np.ndarray) -> list[int]:
-        """The survey views, other than the one at T_base_camera, in which an object standing at `spot` would lie
-        wholly in the valid image and which detected nothing within the object's length of it."""
-        reach = float(max(self.size[:2]))
-        p = np.array([[float(spot[0]), float(spot[1]), self.table_z]])
-        out = []
-        for vid, T, seen in self.looks:
-            if vid >= self._first_relook or np.allclose(T, T_base_camera, atol=1e-6):
-                continue
-            if not coverage(T[None], p, object_samples(self.size), self.camera, self.valid)[0, 0]:
-                continue
-            if len(seen) and (np.linalg.norm(seen - p[0, :2], axis=1) < reach).any():
-                continue
-            out.append(vid)
-        return out
 
     def _explained(self, c: Candidate, T_base_camera: np.ndarray, found: list[Found], max_px: float = 25.0) -> bool:
         """Whether some posed estimate (whole or partial) accounts for a detection: its own pose, or the detection's
@@ -765,7 +742,7 @@ class Surveyor:
 
     def run(self, survey_joints: list[np.ndarray], extra_joints: list[np.ndarray] | None = None) -> SurveyResult:
         found: list[Found] = []
-        self.sightings, self.looks = [], []
+        self.sightings = []
         pending: list = []
         n_det = 0
         views = list(survey_joints)
@@ -797,12 +774,6 @@ class Surveyor:
             if not self.relook_posed and self._explained(c, T_bc, found):
                 self.log(f"no re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: a posed estimate explains the detection there")
                 continue
-            empty = self.empty_at(spot, T_bc)
-            if self.empty_views and len(empty) >= self.empty_views:
-                self.log(f"no re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: survey view(s) "
-                         f"{', '.join(map(str, empty))} saw it whole and detected nothing there")
-                unresolved.append(spot)
-                continue
             if len(c.instance.keypoints) < self.relook_min_keypoints:
                 self.log(f"a detection at ({spot[0]:.2f}, {spot[1]:.2f}) m with {len(c.instance.keypoints)} keypoint(s) "
                          "is too little evidence of an instance for a re-look")
@@ -833,9 +804,7 @@ class Surveyor:
                 frm = "a survey view centred on it" if self.wide_relook is not None and not attempt and q is q_wide \
                     else "its support view" if not attempt or self.wide_relook is not None else "another view"
                 self.log(f"re-look {relooks} at ({spot[0]:.2f}, {spot[1]:.2f}) m from {frm}: "
-                         + (why if not attempt else "still no pose there")
-                         + (f" (survey view(s) {', '.join(map(str, empty))} saw it whole, nothing there)"
-                            if empty and not attempt else ""))
+                         + (why if not attempt else "still no pose there"))
                 if relooks > 1 and not self.moves_keep_clear:
                     self.move_to(q_seen)
                 if self.move_to(q) is False:
