@@ -164,6 +164,16 @@ def test_servo_views_that_keep_the_upper_arm_out_come_first(setup):
     np.testing.assert_allclose(seen[1], T_in[:3, 3], atol=2e-3)
 
 
+def _views_either_side_of_the_base():
+    """A 10 cm tool's arm and the joints of two survey views either side of its base (the sim's paper-box plan,
+    views 8 and 9), whose straight joint path swings the tool 13 cm under a 28 cm clearance height."""
+    T_tcp = np.eye(4)
+    T_tcp[2, 3] = 0.1
+    kin = URKinematics(T_tool0_tcp=T_tcp)
+    return (kin, Controller(kin), np.array([1.3694, -2.1556, 2.2738, -0.8708, -1.1213, -2.7552]),
+            np.array([4.1299, -1.9103, 2.4237, -2.4173, -2.4322, 1.143]))
+
+
 @pytest.mark.parametrize("via", [True, False])
 def test_a_crossing_whose_joint_path_swings_low_goes_over_the_dip_or_round_the_base(via, monkeypatch):
     """Two survey views either side of the base (the sim's paper-box plan, views 8 and 9): the straight joint path
@@ -172,12 +182,7 @@ def test_a_crossing_whose_joint_path_swings_low_goes_over_the_dip_or_round_the_b
     waypoint keeps it up, round the base through waypoints (with both, the quicker). Every move stays up there, and
     it ends at the goal."""
     from robot.motion.trajectory import joint_move, joint_path
-    T_tcp = np.eye(4)
-    T_tcp[2, 3] = 0.1
-    kin = URKinematics(T_tool0_tcp=T_tcp)
-    ctrl = Controller(kin)
-    q8 = np.array([1.3694, -2.1556, 2.2738, -0.8708, -1.1213, -2.7552])
-    q9 = np.array([4.1299, -1.9103, 2.4237, -2.4173, -2.4322, 1.143])
+    kin, ctrl, q8, q9 = _views_either_side_of_the_base()
     z = 0.28
     arm = KinArm(kin, ctrl, q8)
     picker = PBVSPicker(arm, ctrl, SimpleNamespace(size=np.array([0.16, 0.11, 0.08])), PBVSConfig(clear_z=z),
@@ -290,12 +295,7 @@ def test_a_crossing_takes_the_quicker_of_the_raised_waypoint_and_the_arc():
     """Where both ways over a dipping crossing stay up, the chained joint path taken is the one whose timing (the
     joints' speed and acceleration) is shorter."""
     from robot.motion.trajectory import joint_path
-    T_tcp = np.eye(4)
-    T_tcp[2, 3] = 0.1
-    kin = URKinematics(T_tool0_tcp=T_tcp)
-    ctrl = Controller(kin)
-    q8 = np.array([1.3694, -2.1556, 2.2738, -0.8708, -1.1213, -2.7552])
-    q9 = np.array([4.1299, -1.9103, 2.4237, -2.4173, -2.4322, 1.143])
+    kin, ctrl, q8, q9 = _views_either_side_of_the_base()
     cfg = PBVSConfig(clear_z=0.28)
     arm = PathArm(kin, ctrl, q8)
     picker = PBVSPicker(arm, ctrl, SimpleNamespace(size=np.array([0.16, 0.11, 0.08])), cfg, log=lambda s: None)
