@@ -118,18 +118,18 @@ def main() -> int:
             log(f"bench row: {json.dumps({k: v for k, v in rows[-1].items() if not k.endswith('_errors')})}")
     print(f"\nOnboarding ({args.backbone}, {args.views} views asked x {args.placements} placement(s), picks on seeds {args.seed0}.."
           f"{args.seed0 + args.trials - 1}, nearest policy)\n")
-    print("| object | scene seed | keypoints | second click | left out | views used | kp3d mean mm | kp3d max mm "
-          "| written > 5 mm off | pick exact card | pick onboarded | onboard s |")
-    print("|---|---:|---:|---|---|---:|---:|---:|---|---:|---:|---:|")
+    print("| object | scene seed | keypoints | second click | added off the line | left out | views used | kp3d mean mm "
+          "| kp3d max mm | written > 5 mm off | pick exact card | pick onboarded | onboard s |")
+    print("|---|---:|---:|---|---|---|---:|---:|---:|---|---:|---:|---:|")
     met = 0
     for r in rows:
         if "error" in r:
-            print(f"| {r['object']} | {r['seed']} | exit {r['rc']}: {r['error']} | | | | | | | | | |")
+            print(f"| {r['object']} | {r['seed']} | exit {r['rc']}: {r['error']} | | | | | | | | | | |")
             continue
         met += r["mean_mm"] <= 2.0 and r["max_mm"] <= 5.0
         pct = lambda v: "" if np.isnan(v) else f"{100 * v:.0f} %"  # noqa: E731
         print(f"| {r['object']} | {r['seed']} | {r['keypoints']} | {', '.join(r['second']) or '-'} "
-              f"| {', '.join(r['dropped']) or '-'} | {r['views']} | {r['mean_mm']:.2f} | {r['max_mm']:.2f} "
+              f"| {', '.join(r['added']) or '-'} | {', '.join(r['dropped']) or '-'} | {r['views']} | {r['mean_mm']:.2f} | {r['max_mm']:.2f} "
               f"| {', '.join(r['off']) or '-'} "
               f"| {pct(r['exact'])} | {pct(r['onboarded'])} | {r['seconds']:.0f} |")
     print(f"\nwithin mean <= 2 mm and max <= 5 mm: {met} of {len(rows)} onboardings")
@@ -177,7 +177,8 @@ def bench_one(args, okp, root: Path, obj: str, scene_seed: int, picks: bool, onb
     summ = json.loads(js.read_text())
     row = {"object": obj, "seed": scene_seed, "keypoints": len(summ["keypoints"]), "views": summ["views"],
            "mean_mm": gt_row(summ)[0], "max_mm": gt_row(summ)[1], "exact": float("nan"), "onboarded": float("nan"),
-           "seconds": t_on, "second": summ.get("second_click", []), "dropped": summ.get("dropped", []),
+           "seconds": t_on, "second": summ.get("second_click", []), "added": summ.get("added_off_line", []),
+           "dropped": summ.get("dropped", []),
            "off": [n for n, e in summ["ground_truth"]["per_keypoint_mm"].items() if e > 5.0]}
     if picks:
         # the exact card's grasp mapped into the onboarded frame (the pick compares perception, not grasps), unless

@@ -9,8 +9,8 @@ from scipy.spatial.transform import Rotation
 from robot.backends.base import CameraInfo
 from robot.tasks import onboard_cli
 from robot.tasks.onboard import frame_consistent_error, rigid_alignment
-from robot.tasks.onboard_posability import (MAX_FULL_DEG, card_posability, information, posability,
-                                            servo_distance)
+from robot.tasks.onboard_posability import (MAX_ROTATION_DEG, card_posability, information, posability,
+                                            rotation_conditioning, servo_distance)
 from robot.tasks.sim_setup import object_model
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
@@ -48,25 +48,38 @@ def test_servo_distance_follows_the_pick_rule():
 
 
 @pytest.mark.parametrize("name", OBJECTS)
-def test_every_built_in_card_can_be_posed_even_with_lean(name):
+def test_every_built_in_card_can_be_posed(name):
     m = object_model(name)
     d = servo_distance(np.asarray(m.size), K, (480, 640))
-    r = posability(np.asarray(m.keypoints_3d), np.asarray(m.grasp_pose)[:3, 3], K, d, lean=True)
+    r = posability(np.asarray(m.keypoints_3d), np.asarray(m.grasp_pose)[:3, 3], K, d)
     assert r.ok, r.problem
-    assert r.upright_mm < 1.2 and r.full_deg < MAX_FULL_DEG / 1.9  # measured: at most 1.07 mm, 7.0 deg
+    assert r.upright_mm < 1.2 and r.rotation_deg < MAX_ROTATION_DEG / 1.9  # measured: at most 1.07 mm, 3.5 deg
 
 
-def test_the_hammers_four_handle_keypoints_fix_an_upright_pose_but_not_a_leaning_one():
+def test_the_rotation_conditioning_scales_with_the_pixel_noise_and_falls_with_the_spread():
+    m = object_model("drill")
+    P = np.asarray(m.keypoints_3d)
+    r1, axis = rotation_conditioning(P, K, 0.45)
+    assert rotation_conditioning(P, K, 0.45, sigma_px=2.0)[0] == pytest.approx(2 * r1)
+    c = P.mean(0)
+    assert rotation_conditioning(c + 2 * (P - c), K, 0.45)[0] < 0.6 * r1  # twice the lever arms, at the same range
+    assert abs(np.linalg.norm(axis) - 1) < 1e-9
+
+
+def test_the_hammers_four_handle_keypoints_are_refused_asking_for_one_off_their_line():
     m = object_model("hammer")
     P = np.asarray(m.keypoints_3d)[1:]  # face, head_logo, grip_top, handle_end: nearly one line, one plane
     g = np.r_[P[:, :2].mean(0), P[:, 2].max()]  # onboarding's default grasp
     d = servo_distance(np.asarray(m.size), K, (480, 640))
-    up = posability(P, g, K, d)
-    assert up.ok and up.upright_mm < 1.5  # the pick's own (upright) fit: measured 1.08 mm / 0.65 deg
-    lean = posability(P, g, K, d, lean=True)
-    assert not lean.ok and lean.full_deg > 1.9 * MAX_FULL_DEG  # measured 27.9 deg about the handle's axis
-    assert abs(lean.weak_axis[0]) > 0.95  # the handle runs along x
-    assert "nearly on one line" in lean.problem and "click at least one more keypoint" in lean.problem
+    r = posability(P, g, K, d)
+    assert r.upright_mm < 1.5 and r.upright_deg < 1.0  # the upright fit alone would pass: 1.08 mm / 0.65 deg
+    assert not r.ok and r.rotation_deg > 1.9 * MAX_ROTATION_DEG  # measured 14.0 deg per px about the handle
+    assert abs(r.weak_axis[0]) > 0.95  # the handle runs along x
+    assert abs(r.add_direction @ r.weak_axis) < 1e-9 and abs(np.linalg.norm(r.add_direction) - 1) < 1e-9
+    assert "nearly on one line" in r.problem and "click at least one more keypoint well off that line" in r.problem
+    assert "above the others" in r.problem  # a keypoint higher up turns sideways in the views when it rolls
+    five = posability(np.asarray(m.keypoints_3d), g, K, d)  # with the claw_tip, off the line to the side
+    assert five.ok and five.rotation_deg < 3.0
 
 
 def test_too_few_or_too_close_keypoints_are_refused():
@@ -115,9 +128,54 @@ def test_the_onboarding_refuses_a_card_it_cannot_pose_writes_nothing_exit_2(tmp_
 
     monkeypatch.setattr(anyokp, "AnyOKP", lambda backbone: None)
     out = tmp_path / "hammer"
-    assert onboard_cli.main(["--object", "hammer", "--out", str(out), "--max-lean-deg", "20"]) == 2
+    assert onboard_cli.main(["--object", "hammer", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: the card cannot be posed reliably") and "nothing written" in err[-1]
     assert not out.exists() and not list(tmp_path.iterdir())
     card = {"keypoints_3d": P.tolist(), "size": list(m.size), "grasp": {"position": P.mean(0).tolist()}}
-    assert card_posability(card, cam).ok and not card_posability({**card, "max_lean_deg": 20}, cam).ok
+    assert not card_posability(card, cam).ok
+    card5 = {**card, "keypoints_3d": np.asarray(m.keypoints_3d).tolist()}
+    assert card_posability(card5, cam).ok and card_posability({**card5, "max_lean_deg": 20}, cam).ok
+
+
+def test_where_the_placed_keypoints_lie_on_a_line_the_onboarding_adds_the_one_clicked_off_it():
+    from robot.geometry.frames import look_at
+    from robot.tasks.onboard import OnboardConfig, Onboarder, Placement, View
+
+    m = object_model("hammer")
+    names = list(m.keypoint_names)
+    P = np.asarray(m.keypoints_3d) + [0.5, 0.0, 0.0]  # base frame, the table at z = 0
+    c = P.mean(0)
+    views = [View(np.zeros((480, 640, 3), np.uint8),
+                  look_at(c + 0.4 * np.array([np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)]), c),
+                  np.zeros(6), {}, "detected") for a, e in ((0.0, 1.1), (1.0, 1.0), (2.5, 1.1))]
+    ob = Onboarder.__new__(Onboarder)  # only what more_keypoints needs: intrinsics, config, the setup's clicks
+    ob.K, ob.cfg, ob.log = K, OnboardConfig(), lambda s: None
+    extra = {"claw_tip": P[0], "on_line": 0.5 * (P[2] + P[3])}  # off the line, and one that lies on it
+    asked = []
+
+    def more_clicks(placed, vs, direction):
+        asked.append(direction)
+        out = {n: [(i, ob.project_distorted(Y[None], v.T_base_camera)[0]) for i, v in enumerate(vs)]
+               for n, Y in extra.items()}
+        return {**out, "once": out["claw_tip"][:1]}  # clicked in one view only: no ray to meet
+
+    ob.s = SimpleNamespace(camera=CameraInfo(640, 480, K, np.zeros(5)), table_z=0.0, more_clicks=more_clicks)
+
+    def placement():
+        pts = {n: P[i] for i, n in enumerate(names) if i}
+        return Placement(names[1:], views, [], pts, {n: [0] for n in pts}, {n: {} for n in pts}, [], [])
+
+    pl = placement()
+    placed = dict(pl.points)
+    ob.more_keypoints(pl, placed)
+    assert len(asked) == 1 and abs(np.linalg.norm(asked[0]) - 1) < 1e-9  # asked once: five keypoints suffice
+    assert pl.names[-1] == "claw_tip" and np.linalg.norm(pl.points["claw_tip"] - P[0]) < 1e-6
+    assert "on_line" not in pl.points and "claw_tip" in placed
+    rep = pl.report["claw_tip"]
+    assert rep["method"] == "added off the line" and rep["views"] == [0, 1, 2] and rep["detected_in"] == []
+    assert rep["rotation_deg_1px_after"] < MAX_ROTATION_DEG and "deg per px only" in rep["asked_because"]
+    ob.s.more_clicks = None  # a setup that cannot ask (the robot's): nothing added, the posability check refuses
+    pl = placement()
+    ob.more_keypoints(pl, dict(pl.points))
+    assert "claw_tip" not in pl.points

@@ -188,3 +188,26 @@ def test_a_fit_detected_in_two_views_at_most_is_in_doubt_where_another_view_does
     assert ob._uncertain_why(_fit(per_view=np.array([0.9, 0.16, 0.6, 0.9])), 1) is None  # every view sees it a bit
     assert ob._uncertain_why(_fit(per_view=np.array([0.9, -1.0, 0.6, 0.9])), 1) is None  # -1: the patch left the image
     assert ob._uncertain_why(_fit(), 1) is None
+
+
+def test_a_far_weaker_small_patch_or_a_soft_fit_its_detections_miss_is_in_doubt():
+    ob = _onboarder(lambda v, i: None, [])
+    # the screwdriver's butt_end on seed 2121: the small patch 10 mm away, at NCC 0.47 (under the 2 mm rule's 0.5)
+    assert "10.0 mm away along the ray (NCC 0.47)" in ob._uncertain_why(_fit(small_shift_m=0.010, small_ncc=0.47), 6)
+    assert ob._uncertain_why(_fit(small_shift_m=0.010, small_ncc=0.1), 6) is None  # a plain small patch wanders
+    assert ob._uncertain_why(_fit(small_shift_m=0.004, small_ncc=0.47), 6) is None  # near, and weaker: nothing
+    # the watering can's handle_top on seed 1919: a 3 mm wide peak 0.27 above a rival, its detections 3.05 px off
+    soft = dict(peak_width_m=0.003, rival_ncc=0.95 - 0.27)
+    assert "soft (3 mm wide, 0.27 above another depth)" in ob._uncertain_why(_fit(**soft), 5, 3.05)
+    assert ob._uncertain_why(_fit(**soft), 5, 2.0) is None  # its detections agree with the fit
+    assert ob._uncertain_why(_fit(**soft), 5) is None  # no detections to compare
+    assert ob._uncertain_why(_fit(peak_width_m=0.002, rival_ncc=0.68), 5, 3.05) is None  # a sharp peak
+    assert ob._uncertain_why(_fit(peak_width_m=0.003, rival_ncc=0.55), 5, 3.05) is None  # clear of its rival
+
+
+def test_the_detections_rms_against_a_point_is_their_reprojection_error():
+    ob = _onboarder(lambda v, i: None, [])
+    views = _views()[:2]
+    det = [(views[0], _pixel(ob, views[0])), (views[1], _pixel(ob, views[1]) + [3.0, 4.0])]
+    assert abs(ob._detections_rms(X, det) - np.sqrt(25.0 / 2)) < 1e-6
+    assert ob._detections_rms(X, []) is None

@@ -105,6 +105,20 @@ class OnboardConfig:
     #: seeds 101-1616: all 6 screwdriver butt_ends placed > 5 mm off so, and 3 of the 251 keypoints within 2.5 mm)
     few_detections: int = 2
     disagree_ncc: float = 0.15
+    #: as is a ray fit whose smaller patch fits small_far_m away or more at an NCC of small_far_ncc at least (a
+    #: weaker patch, but far: the screwdriver's butt_end on 1616 and 2121, 8.5 and 10 mm at NCC about 0.3-0.5; no
+    #: keypoint within 2.5 mm on seeds 101-2121 fits so)
+    small_far_m: float = 0.005
+    small_far_ncc: float = 0.2
+    #: as is a ray fit whose peak is soft_width_m wide at least (under wide_peak_m), whose rival peak is within
+    #: soft_margin of it and whose 2D detections miss it by soft_residual_px RMS at least: three soft signs together
+    #: (set on seeds 606-2121: every watering-can handle_top, 3-5 mm off on a plain capsule's outline, 8 of the 15
+    #: keypoints > 3 mm off, and 13 of the 229 within 2.5 mm)
+    soft_width_m: float = 0.003
+    soft_margin: float = 0.35
+    soft_residual_px: float = 2.5
+    #: up to this many keypoints more, asked off the line where the placed ones cannot fix the pose's rotation
+    more_keypoints: int = 2
 
 
 @dataclass
@@ -127,6 +141,10 @@ class OnboardSetup:
     #: a second click: (keypoint name, a view already taken, its index) -> the keypoint's pixel there (distorted, as
     #: seen), or None when it cannot be seen there (sim: the stand-in answers from the view's ground truth)
     second_click: Callable[[str, "View", int], np.ndarray | None] | None = None
+    #: one more keypoint where the placed ones cannot fix the pose's rotation: (names placed, the views taken, the
+    #: direction (base frame) from their centroid where one helps most) -> {keypoint name: [(view index, pixel
+    #: (distorted)), ...]} clicked in two views or more (sim: the stand-in clicks those it sees; None: not asked)
+    more_clicks: Callable[[list[str], list["View"], np.ndarray], dict[str, list[tuple[int, np.ndarray]]]] | None = None
 
 
 @dataclass
@@ -283,8 +301,62 @@ class Onboarder:
                 placements.append(got)
                 for n, X in got.points.items():
                     placed.setdefault(n, (got.G @ np.r_[X, 1.0])[:3])
+        if placements:
+            self.more_keypoints(placements[0], placed)
         self.s.backend.move_joints(self.s.first_joints, 0.5, 1.0)
         return self.assemble(placements)
+
+    def more_keypoints(self, pl: Placement, placed: dict[str, np.ndarray]) -> None:
+        """Where the keypoints placed fix the pose's rotation poorly (onboard_posability.rotation_conditioning), one
+        more keypoint off their line, clicked by the user in views already taken (setup.more_clicks) and triangulated
+        from those exact rays, into the first placement; up to cfg.more_keypoints times."""
+        from robot.tasks.onboard_posability import (MAX_ROTATION_DEG, add_direction, direction_words,
+                                                    rotation_conditioning, servo_distance)
+
+        hw = (self.s.camera.height, self.s.camera.width)
+        for _ in range(self.cfg.more_keypoints):
+            names = list(placed)
+            X = np.array([placed[n] for n in names])
+            T_bo = object_frame(X, self.s.table_z)
+            kp3 = (np.c_[X, np.ones(len(X))] @ np.linalg.inv(T_bo).T)[:, :3]
+            dist = servo_distance(card_size(kp3), self.K, hw)
+            rot, axis = rotation_conditioning(kp3, self.K, dist)
+            if rot <= MAX_ROTATION_DEG or self.s.more_clicks is None:
+                return  # a card still weak is refused by the posability check, saying where to add a keypoint
+            want = add_direction(kp3, self.K, dist, axis)
+            why = (f"its {len(names)} keypoints fix the pose's rotation about the object axis "
+                   f"{np.round(axis, 2).tolist()} to {rot:.1f} deg per px only (limit {MAX_ROTATION_DEG:.0f})")
+            self.log(f"posability: {why}: click one more keypoint well off their line (best {direction_words(want)}) "
+                     "in two of the views taken")
+            best = None
+            for name, clicks in self.s.more_clicks(names, pl.visited, T_bo[:3, :3] @ want).items():
+                if name in placed or len(clicks) < 2:
+                    continue
+                try:
+                    t = triangulate([self.K] * len(clicks), [pl.visited[i].T_base_camera for i, _ in clicks],
+                                    self.undistort(np.array([uv for _, uv in clicks], float)),
+                                    self.cfg.triangulate_px, self.cfg.min_angle_deg, name)
+                except TriangulationError as e:
+                    self.log(f"{name}: its clicks do not meet ({e})")
+                    continue
+                if len(t.inliers) < 2 or t.point[2] < self.s.table_z + self.cfg.min_keypoint_height_m:
+                    continue
+                new = (np.linalg.inv(T_bo) @ np.r_[t.point, 1.0])[:3]
+                r = rotation_conditioning(np.vstack([kp3, new]), self.K, dist)[0]
+                if best is None or r < best[0]:
+                    best = (r, name, t, [clicks[k][0] for k in t.inliers])
+            if best is None:
+                self.log("posability: no keypoint off their line was clicked in two views that meet")
+                return
+            r, name, t, views = best
+            pl.names.append(name)
+            pl.points[name] = placed[name] = t.point
+            pl.seen[name] = sorted(views)
+            pl.report[name] = {"method": "added off the line", "asked_because": why, "clicked_in_view": views[0],
+                               "views": sorted(views), "detected_in": [], "residual_px": round(float(t.rms_px), 3),
+                               "rotation_deg_1px_after": round(r, 2)}
+            self.log(f"keypoint '{name}': added off the line, clicked in views {sorted(views)} ({t.rms_px:.2f} px): "
+                     f"the rotation is now fixed to {r:.1f} deg per px")
 
     def survey(self, p: int, before: list[Placement]) -> Placement | dict | None:
         """One placement: the views around the object, each adding its consistent detections as a support view, and
@@ -484,7 +556,9 @@ class Onboarder:
             if why is None and len(obs) < 2 and fit.point[2] < self.s.table_z + self.cfg.low_unconfirmed_m:
                 why = (f"its depth fit lies {1000 * (fit.point[2] - self.s.table_z):.0f} mm above the table and no "
                        "other view detects it: the click's patch may show the table past the object's outline")
-            doubt = None if why is not None else self._uncertain_why(fit, len(obs))
+            det_px = None if fit is None else self._detections_rms(fit.point, [(visited[i], v.keypoints[name])
+                                                                             for i, v in obs])
+            doubt = None if why is not None else self._uncertain_why(fit, len(obs), det_px)
             why = why or doubt
             two = None if why is None else self.second_click(name, why, visited, uv0, fit.point if doubt else X0)
             if two is not None:
@@ -508,14 +582,10 @@ class Onboarder:
             points[name], seen[name] = fit.point, [0] + sees
             rep = {"method": "ray photo-consistency", "ncc": round(fit.ncc, 3),
                    "depth_margin": round(fit.ncc - fit.rival_ncc, 3), "peak_width_mm": round(1000 * fit.peak_width_m, 1),
-                   "small_patch_mm": round(1000 * fit.small_shift_m, 1),
+                   "small_patch_mm": round(1000 * fit.small_shift_m, 1), "small_ncc": round(fit.small_ncc, 3),
                    "view_ncc": np.round(fit.per_view, 3).tolist()}
-            X = points[name]
-            det = [(i, v.keypoints[name]) for i, v in obs]
-            res = [float(np.linalg.norm(project(projection_matrix(self.K, visited[i].T_base_camera), X[None])[0]
-                                        - self.undistort(np.asarray(q)[None])[0])) for i, q in det]
-            rep.update(views=seen[name], detected_in=[i for i, _ in det],
-                       residual_px=round(float(np.sqrt(np.mean(np.square(res)))), 3) if res else None)
+            rep.update(views=seen[name], detected_in=[i for i, _ in obs],
+                       residual_px=None if det_px is None else round(det_px, 3))
             report[name] = rep
         refused = self.settle_uncertain(uncertain, points, seen, report, dropped, need)
         if len(points) < need:
@@ -773,16 +843,26 @@ class Onboarder:
                 break
         return out
 
-    def _uncertain_why(self, fit, n_found: int) -> str | None:
+    def _detections_rms(self, X: np.ndarray, det: list) -> float | None:
+        """RMS (px) of the keypoint's 2D detections (view, distorted pixel) against X's projections; None without."""
+        res = [float(np.linalg.norm(project(projection_matrix(self.K, v.T_base_camera), X[None])[0]
+                                    - self.undistort(np.asarray(q)[None])[0])) for v, q in det]
+        return float(np.sqrt(np.mean(np.square(res)))) if res else None
+
+    def _uncertain_why(self, fit, n_found: int, det_px: float | None = None) -> str | None:
         """Why a ray fit that passed _unconfirmed_why may still be several mm off (None when none): its peak is wide,
-        a smaller patch fits elsewhere on the ray, several views show the patch inverted at it, or the keypoint was
-        detected in `n_found` views only and another view disagrees."""
+        a smaller patch fits elsewhere on the ray, several views show the patch inverted at it, the keypoint was
+        detected in `n_found` views only and another view disagrees, or a soft peak that its detections miss by
+        `det_px` RMS."""
         if fit.peak_width_m >= self.cfg.wide_peak_m - 1e-9:
             return (f"its depth fit is not sharp (NCC within 0.02 of its best over {1000 * fit.peak_width_m:.0f} mm "
                     "of the ray): it lies on an outline or on an edge the views slide along")
         if fit.small_ncc >= self.cfg.small_patch_ncc and fit.small_shift_m >= self.cfg.small_patch_shift_m - 1e-9:
             return (f"a smaller patch around the click fits {1000 * fit.small_shift_m:.1f} mm away along the ray: the "
                     "patch straddles an outline or a step, and its centre may lie at another depth")
+        if fit.small_ncc >= self.cfg.small_far_ncc and fit.small_shift_m >= self.cfg.small_far_m - 1e-9:
+            return (f"a smaller patch around the click fits {1000 * fit.small_shift_m:.1f} mm away along the ray (NCC "
+                    f"{fit.small_ncc:.2f}): the click may lie on a rounded end or an outline, at another depth")
         seen = fit.per_view > -0.999  # -1: the patch left the image
         against = int((seen & (fit.per_view < self.cfg.against_ncc)).sum())
         if against >= self.cfg.against_views:
@@ -792,6 +872,11 @@ class Onboarder:
             low = float(fit.per_view[seen].min())
             return (f"it was detected in {n_found} view(s) only, and another view does not see the patch at the fit "
                     f"(NCC {low:.2f}): the click may lie on an outline or a rounded end, at another depth")
+        if (det_px is not None and det_px >= self.cfg.soft_residual_px and fit.peak_width_m >= self.cfg.soft_width_m - 1e-9
+                and fit.ncc - fit.rival_ncc < self.cfg.soft_margin):
+            return (f"its depth fit is soft ({1000 * fit.peak_width_m:.0f} mm wide, {fit.ncc - fit.rival_ncc:.2f} above "
+                    f"another depth) and its detections miss it by {det_px:.1f} px: it may lie on a plain rounded "
+                    "surface's outline, a few mm off")
         return None
 
     def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
@@ -924,13 +1009,18 @@ def parse_grasp(text: str | None, names: list[str], kp3: np.ndarray) -> tuple[np
     return T, how
 
 
+def card_size(kp3: np.ndarray) -> np.ndarray:
+    """The card's size (m) from its keypoints (object frame): their extent plus 1 cm a side, at least 2 cm."""
+    lo, hi = kp3.min(axis=0), kp3.max(axis=0)
+    return np.maximum(0.02, np.array([hi[0] - lo[0] + 0.02, hi[1] - lo[1] + 0.02, hi[2]], float))
+
+
 def card_dict(name: str, result: dict, grasp: np.ndarray, mass: float | None) -> dict:
     """The object card (DESIGN.md's fields, plus view_pose) for an onboarded object."""
     from scipy.spatial.transform import Rotation
 
     kp3 = result["keypoints_3d"]
-    lo, hi = kp3.min(axis=0), kp3.max(axis=0)
-    size = [float(max(0.02, hi[0] - lo[0] + 0.02)), float(max(0.02, hi[1] - lo[1] + 0.02)), float(max(0.02, hi[2]))]
+    size = card_size(kp3).tolist()
 
     def pose(T):
         return {"position": np.round(T[:3, 3], 6).tolist(),

@@ -14,7 +14,7 @@ from pathlib import Path
 from robot.errors import RobotError
 from robot.io.preflight import add_check_arg, check_check_arg
 from robot.tasks.onboard import OnboardConfig, Onboarder, card_dict, parse_grasp, rigid_alignment_error, write_outputs
-from robot.tasks.onboard_posability import SIGMA_PX, card_posability
+from robot.tasks.onboard_posability import ROTATION_SIGMA_PX, SIGMA_PX, card_posability
 from robot.tasks.onboard_setups import setup_rtde, setup_sim
 
 
@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mass", type=float, default=None, help="the object's mass in kg (for the card)")
     p.add_argument("--max-lean-deg", type=float, default=0.0,
                    help="the card's max_lean_deg: > 0 when the object may lie across another of its kind (the pick "
-                        "then also fits leaning poses, and the card's keypoints must fix a full rotation; default 0)")
+                        "then also fits leaning poses; default 0)")
     p.add_argument("--rotations", default=None,
                    help="also learn every view turned in-plane by these angles, e.g. 0,-45,45 (the final prototypes "
                         "only; each copy costs detect time)")
@@ -164,8 +164,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.max_lean_deg > 0:
             card["max_lean_deg"] = float(args.max_lean_deg)
         pos = card_posability(card, setup.camera)
-        log(f"posability: upright fit {pos.upright_mm:.1f} mm / {pos.upright_deg:.1f} deg at the grasp, full rotation "
-            f"{pos.full_deg:.1f} deg (1 sigma at {SIGMA_PX:.0f} px, the servo's distance, worst view)")
+        log(f"posability: upright fit {pos.upright_mm:.1f} mm / {pos.upright_deg:.1f} deg at the grasp (1 sigma at "
+            f"{SIGMA_PX:.0f} px), rotation {pos.rotation_deg:.1f} deg (at {ROTATION_SIGMA_PX:.0f} px; the servo's "
+            "distance, worst view)")
         if not pos.ok:
             raise RobotError(f"{pos.problem}; nothing written")
         result["posability"] = pos.to_json()
@@ -174,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
                    "placements": result["placements"], "posability": pos.to_json(),
                    "surface_grasps": result["surface_grasps"],
                    "second_click": [n for n in result["names"] if result["report"][n]["method"] == "second click"],
+                   "added_off_line": [n for n in result["names"]
+                                      if result["report"][n]["method"] == "added off the line"],
                    "dropped": result["dropped"], "refused": result.get("refused", {})}
         if setup.truth_keypoints is not None:
             true = setup.truth_keypoints()

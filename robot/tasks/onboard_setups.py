@@ -71,8 +71,20 @@ def setup_sim(args, log, frame_hook=None) -> OnboardSetup:
         log(f"second click: '{name}' in view {index}: " + ("clicked" if uv is not None else "not visible there"))
         return None if uv is None else np.asarray(uv, float)
 
+    def more_clicks(placed: list[str], views: list, direction: np.ndarray) -> dict[str, list[tuple[int, np.ndarray]]]:
+        """The stand-in user, asked for one more keypoint off the placed ones' line, clicks each keypoint not placed in
+        up to 3 of the views taken where a person could see it (its ground truth); the onboarding keeps the best."""
+        out = {}
+        for n in model.keypoint_names:
+            got = [(i, np.asarray(v.truth[n], float)) for i, v in enumerate(views) if n in (v.truth or {})][:3]
+            if n not in placed and len(got) >= 2:
+                out[n] = got
+        log("more keypoints: " + (", ".join(f"'{n}' clicked in views {[i for i, _ in g]}" for n, g in out.items())
+                                  or "none not placed is visible in two views taken"))
+        return out
+
     return OnboardSetup(backend, world.backend.camera_info(), scene.T_tool0_camera, table_z, q_first, clicks,
-                        [world.backend.close], truth, visible, arm, next_placement, second_click)
+                        [world.backend.close], truth, visible, arm, next_placement, second_click, more_clicks)
 
 
 def clickable_keypoints(world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
