@@ -56,6 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "side), each with its own clicks and views; 2 keypoints clicked in every placement register "
                         "them (default 1)")
     p.add_argument("--annotate-port", type=int, default=8080, help="rtde: port of the annotator page (127.0.0.1)")
+    p.add_argument("--click-timeout", type=float, default=900.0,
+                   help="rtde: seconds the annotator page waits for a click it asks for (the first view's keypoints, "
+                        "a second click) before the run ends with exit 2 naming it (default 900)")
+    p.add_argument("--no-interactive", action="store_true",
+                   help="rtde: never open the annotator page (a scripted run): a click that no file gives ends the run "
+                        "with exit 2, naming the keypoint and the file to write")
     p.add_argument("--robot-ip")
     p.add_argument("--robot-config")
     p.add_argument("--camera")
@@ -104,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
         check_check_arg(args)
         if args.placements < 1:
             raise RobotError(f"--placements {args.placements}: give 1 or more")
+        if not 0 < args.click_timeout < 1e6:
+            raise RobotError(f"--click-timeout {args.click_timeout}: give a number of seconds above 0")
         if args.support and len(args.support) > args.placements:
             raise RobotError(f"{len(args.support)} --support files for {args.placements} placement(s): give one per "
                              "placement (--placements)")

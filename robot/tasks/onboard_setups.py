@@ -2,6 +2,8 @@
 through ur-rtde with the user's clicks (support.json or the browser annotator)."""
 from __future__ import annotations
 
+import json
+import tempfile
 from pathlib import Path
 from typing import Callable
 
@@ -219,15 +221,8 @@ def setup_rtde(args, log) -> OnboardSetup:
         default = Path(args.out).with_name(f"{Path(args.out).name}_support{'' if p == 0 else f'_{p + 1}'}.json")
         path = Path(given[p]) if p < len(given) else default
         if not path.is_file():  # click them now in the browser annotator, on the image the robot just took
-            from anyokp.annotate import serve
-
-            log(f"click the keypoints of the first view in the browser (saving to {path}); Save ends this step")
-            try:
-                saved = serve(rgb, path, host="127.0.0.1", port=args.annotate_port)
-            except AnyOKPError as e:
-                raise RobotError(str(e)) from None
-            if saved is None:
-                raise RobotError("the first view's keypoints were not saved: nothing onboarded")
+            ask_page(rgb, path, args, log, f"placement {p + 1}'s first view needs its keypoints clicked",
+                     {"ask": "keypoints", "placement": p}, hint="click at least 4 keypoints on the object")
         try:
             ann = load_support_keypoints(path)
         except AnyOKPError as e:
@@ -240,21 +235,14 @@ def setup_rtde(args, log) -> OnboardSetup:
     def second_click(name: str, view, index: int) -> np.ndarray | None:
         """The user's click of `name` in an earlier view: OUT_second_NAME_vNN.json (support JSON naming it; written
         beforehand by a script, or now by the annotator page on that view's image); None if they leave it out."""
-        from anyokp.annotate import serve
-        from anyokp.fileio import atomic_write_image
-
         out = Path(args.out)
         path = out.with_name(f"{out.name}_second_{name}_v{index:02d}.json")
         if not path.is_file():
-            image = path.with_suffix(".png")
-            atomic_write_image(image, view.rgb)
-            log(f"keypoint '{name}': one view cannot fix its depth: click it in view {index} ({image}) in the browser "
-                f"(saving to {path}), or save it without '{name}' where it cannot be seen")
-            try:
-                if serve(view.rgb, path, host="127.0.0.1", port=args.annotate_port) is None:
-                    return None
-            except AnyOKPError as e:
-                raise RobotError(str(e)) from None
+            others = {n: uv for n, uv in view.keypoints.items() if n != name}
+            ask_page(view.rgb, path, args, log, f"keypoint '{name}' needs a second click in view {index} (one view "
+                     "cannot fix its depth)", {"ask": "second click", "keypoint": name, "view": index,
+                                               "T_base_camera": np.asarray(view.T_base_camera, float).tolist()},
+                     others, hint=f"add '{name}' where it is, or save without it where it cannot be seen")
         try:
             ann = load_support_keypoints(path)
         except AnyOKPError as e:
@@ -270,3 +258,45 @@ def setup_rtde(args, log) -> OnboardSetup:
     return OnboardSetup(backend, camera, T_tool0_camera, float(args.table_z), inner.joint_positions(), clicks,
                         [backend.close, cam.close], robot_model=cfg.robot_model, next_placement=next_placement,
                         second_click=second_click)
+
+
+def ask_page(rgb: np.ndarray, path: Path, args, log, what: str, request: dict,
+             shown: dict[str, np.ndarray] | None = None, hint: str = "") -> Path:
+    """The annotator page on `rgb` (with the `shown` keypoints on it) until it saves `path`; while it waits,
+    PATH.request.json beside says what is asked (`request`, the page's url, the image, `path`) for a script to answer.
+
+    With --no-interactive, or when nothing is saved within --click-timeout seconds, a RobotError says what to write."""
+    from anyokp.annotate import AnnotatorServer
+    from anyokp.annotate_session import AnnotationSession
+    from anyokp.errors import AnyOKPError
+    from anyokp.fileio import atomic_write_image, atomic_write_json
+
+    image = path.with_suffix(".png")
+    atomic_write_image(image, rgb)
+    todo = f"write {path} (support JSON, on the image {image}) and rerun"
+    if getattr(args, "no_interactive", False):
+        raise RobotError(f"{what}, and no one can click it (--no-interactive): {todo}, or rerun without "
+                         "--no-interactive to click it in the browser")
+    timeout = float(args.click_timeout)
+    req = path.with_name(path.name[:-len(path.suffix)] + ".request.json")
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            start = None
+            if shown:
+                start = Path(tmp) / "shown.json"
+                start.write_text(json.dumps({"names": list(shown),
+                                             "keypoints": [np.asarray(uv, float).tolist() for uv in shown.values()]}))
+            session = AnnotationSession(rgb, path, start)
+        with AnnotatorServer(session, "127.0.0.1", args.annotate_port) as srv:
+            atomic_write_json(req, {**request, "url": srv.url, "image": str(image), "answer": str(path)})
+            log(f"{what}: open {srv.url} in a browser and {hint}; Save writes {path} (waiting up to {timeout:.0f} s, "
+                "--click-timeout)")
+            try:
+                if srv.wait_saved(timeout) is None:
+                    raise RobotError(f"{what}, and nothing was saved within {timeout:.0f} s (--click-timeout): "
+                                     f"{todo}, or rerun with a longer --click-timeout")
+            finally:
+                req.unlink(missing_ok=True)
+    except AnyOKPError as e:
+        raise RobotError(str(e)) from None
+    return path
