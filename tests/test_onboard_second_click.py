@@ -211,3 +211,17 @@ def test_the_detections_rms_against_a_point_is_their_reprojection_error():
     det = [(views[0], _pixel(ob, views[0])), (views[1], _pixel(ob, views[1]) + [3.0, 4.0])]
     assert abs(ob._detections_rms(X, det) - np.sqrt(25.0 / 2)) < 1e-6
     assert ob._detections_rms(X, []) is None
+
+
+def test_a_rival_depth_nearly_as_good_with_one_view_inverted_is_in_doubt():
+    ob = _onboarder(lambda v, i: None, [])
+    # the extinguisher's gauge on seed 2626 (8.6 mm off): a rival 0.072 below, one view inverted (-0.38)
+    gauge = np.array([0.829, -0.38, 0.75, 0.256, 0.762, 0.149, 0.838])
+    why = ob._uncertain_why(_fit(ncc=0.795, rival_ncc=0.723, per_view=gauge), 4)
+    assert "nearly as well (0.07 below) and 1 view(s) show the inverse" in why
+    assert ob._uncertain_why(_fit(ncc=0.795, rival_ncc=0.675, per_view=gauge), 4) is None  # 0.12 clear of its rival
+    calm = gauge.copy()
+    calm[1] = 0.2
+    assert ob._uncertain_why(_fit(ncc=0.795, rival_ncc=0.723, per_view=calm), 4) is None  # no view sees it inverted
+    calm[1] = -1.0
+    assert ob._uncertain_why(_fit(ncc=0.795, rival_ncc=0.723, per_view=calm), 4) is None  # -1: the patch left the image

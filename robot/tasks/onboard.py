@@ -117,6 +117,11 @@ class OnboardConfig:
     soft_width_m: float = 0.003
     soft_margin: float = 0.35
     soft_residual_px: float = 2.5
+    #: as is a ray fit whose rival peak is within near_margin of it and that near_against_views of its views see
+    #: inverted (below against_ncc): two weak signs at once (set on seeds 101-2626: the extinguisher's gauge on 606
+    #: and 2626, 9.0 and 8.6 mm off, 2 of the 30 keypoints > 5 mm off, and 1 of the 402 within 2.5 mm)
+    near_margin: float = 0.1
+    near_against_views: int = 1
     #: up to this many keypoints more, asked off the line where the placed ones cannot fix the pose's rotation
     more_keypoints: int = 2
 
@@ -851,7 +856,8 @@ class Onboarder:
 
     def _uncertain_why(self, fit, n_found: int, det_px: float | None = None) -> str | None:
         """Why a ray fit that passed _unconfirmed_why may still be several mm off (None when none): its peak is wide,
-        a smaller patch fits elsewhere on the ray, several views show the patch inverted at it, the keypoint was
+        a smaller patch fits elsewhere on the ray, several views show the patch inverted at it (or one does, and a
+        rival depth fits nearly as well), the keypoint was
         detected in `n_found` views only and another view disagrees, or a soft peak that its detections miss by
         `det_px` RMS."""
         if fit.peak_width_m >= self.cfg.wide_peak_m - 1e-9:
@@ -868,6 +874,9 @@ class Onboarder:
         if against >= self.cfg.against_views:
             return (f"{against} views show the inverse of the patch at the fit (NCC < {self.cfg.against_ncc:.1f}): "
                     "they see another surface there, and the depth may be wrong")
+        if against >= self.cfg.near_against_views and fit.ncc - fit.rival_ncc < self.cfg.near_margin:
+            return (f"another depth along the ray fits it nearly as well ({fit.ncc - fit.rival_ncc:.2f} below) and "
+                    f"{against} view(s) show the inverse of the patch at the fit: the depth may be wrong")
         if n_found <= self.cfg.few_detections and (seen & (fit.per_view < self.cfg.disagree_ncc)).any():
             low = float(fit.per_view[seen].min())
             return (f"it was detected in {n_found} view(s) only, and another view does not see the patch at the fit "
