@@ -45,8 +45,7 @@ class PageClicker:
                     self.errors.append(f"{f.name}: {e!r}")
 
     def _click(self, req: dict) -> None:
-        with urllib.request.urlopen(req["url"] + "api/state" if req["url"].endswith("/") else req["url"] + "/api/state",
-                                    timeout=10) as r:
+        with urllib.request.urlopen(req["url"].rstrip("/") + "/api/state", timeout=10) as r:
             state = json.loads(r.read())
         names, kps = list(state["names"]), [list(map(float, k)) for k in state["keypoints"]]
         uv = self.answer(req)

@@ -27,7 +27,7 @@ def args(**kw) -> Namespace:
 def test_the_page_is_answered_with_the_asked_keypoint_beside_the_ones_shown(tmp_path):
     path = tmp_path / "card_second_battery_front_v03.json"
     with PageClicker(tmp_path, lambda req: [21.5, 33.0]) as clicker:
-        assert ask_page(RGB, path, args(), lambda s: None, WHAT, REQ, SHOWN) == path
+        assert ask_page(RGB, path, path.with_suffix(".png"), args(), lambda s: None, WHAT, REQ, SHOWN) == path
     doc = json.loads(path.read_text())
     assert doc["names"] == ["chuck_tip", "handle_end", "battery_front"]
     assert doc["keypoints"] == [[10.0, 12.0], [40.0, 30.0], [21.5, 33.0]]
@@ -41,7 +41,7 @@ def test_nobody_answering_ends_after_the_click_timeout_naming_the_keypoint_and_t
     lines = []
     t0 = time.monotonic()
     with pytest.raises(RobotError) as e:
-        ask_page(RGB, path, args(click_timeout=1.0), lines.append, WHAT, REQ, SHOWN)
+        ask_page(RGB, path, path.with_suffix(".png"), args(click_timeout=1.0), lines.append, WHAT, REQ, SHOWN)
     assert time.monotonic() - t0 < 10
     msg = str(e.value)
     assert "\n" not in msg and "'battery_front'" in msg and "--click-timeout" in msg and str(path) in msg
@@ -54,7 +54,7 @@ def test_no_interactive_refuses_at_once_without_a_page(tmp_path):
     lines = []
     t0 = time.monotonic()
     with pytest.raises(RobotError) as e:
-        ask_page(RGB, path, args(no_interactive=True), lines.append, WHAT, REQ, SHOWN)
+        ask_page(RGB, path, path.with_suffix(".png"), args(no_interactive=True), lines.append, WHAT, REQ, SHOWN)
     assert time.monotonic() - t0 < 2 and not lines
     msg = str(e.value)
     assert "'battery_front'" in msg and "--no-interactive" in msg and str(path) in msg and "\n" not in msg

@@ -221,7 +221,8 @@ def setup_rtde(args, log) -> OnboardSetup:
         default = Path(args.out).with_name(f"{Path(args.out).name}_support{'' if p == 0 else f'_{p + 1}'}.json")
         path = Path(given[p]) if p < len(given) else default
         if not path.is_file():  # click them now in the browser annotator, on the image the robot just took
-            ask_page(rgb, path, args, log, f"placement {p + 1}'s first view needs its keypoints clicked",
+            image = Path(args.out).with_name(f"{Path(args.out).name}_view_p{p + 1}.png")
+            ask_page(rgb, path, image, args, log, f"placement {p + 1}'s first view needs its keypoints clicked",
                      {"ask": "keypoints", "placement": p}, hint="click at least 4 keypoints on the object")
         try:
             ann = load_support_keypoints(path)
@@ -239,9 +240,10 @@ def setup_rtde(args, log) -> OnboardSetup:
         path = out.with_name(f"{out.name}_second_{name}_v{index:02d}.json")
         if not path.is_file():
             others = {n: uv for n, uv in view.keypoints.items() if n != name}
-            ask_page(view.rgb, path, args, log, f"keypoint '{name}' needs a second click in view {index} (one view "
-                     "cannot fix its depth)", {"ask": "second click", "keypoint": name, "view": index,
-                                               "T_base_camera": np.asarray(view.T_base_camera, float).tolist()},
+            ask_page(view.rgb, path, path.with_suffix(".png"), args, log,
+                     f"keypoint '{name}' needs a second click in view {index} (one view cannot fix its depth)",
+                     {"ask": "second click", "keypoint": name, "view": index,
+                      "T_base_camera": np.asarray(view.T_base_camera, float).tolist()},
                      others, hint=f"add '{name}' where it is, or save without it where it cannot be seen")
         try:
             ann = load_support_keypoints(path)
@@ -260,10 +262,11 @@ def setup_rtde(args, log) -> OnboardSetup:
                         second_click=second_click)
 
 
-def ask_page(rgb: np.ndarray, path: Path, args, log, what: str, request: dict,
+def ask_page(rgb: np.ndarray, path: Path, image: Path, args, log, what: str, request: dict,
              shown: dict[str, np.ndarray] | None = None, hint: str = "") -> Path:
-    """The annotator page on `rgb` (with the `shown` keypoints on it) until it saves `path`; while it waits,
-    PATH.request.json beside says what is asked (`request`, the page's url, the image, `path`) for a script to answer.
+    """The annotator page on `rgb` (also written to `image`, a name of the onboarding's own; with the `shown`
+    keypoints on it) until it saves `path`; while it waits, PATH.request.json beside says what is asked (`request`,
+    the page's url, the image, `path`) for a script to answer.
 
     With --no-interactive, or when nothing is saved within --click-timeout seconds, a RobotError says what to write."""
     from anyokp.annotate import AnnotatorServer
@@ -271,7 +274,6 @@ def ask_page(rgb: np.ndarray, path: Path, args, log, what: str, request: dict,
     from anyokp.errors import AnyOKPError
     from anyokp.fileio import atomic_write_image, atomic_write_json
 
-    image = path.with_suffix(".png")
     atomic_write_image(image, rgb)
     todo = f"write {path} (support JSON, on the image {image}) and rerun"
     if getattr(args, "no_interactive", False):
