@@ -96,7 +96,7 @@ def test_detect_with_the_layout_check_keeps_the_turned_instance_whole(turned):
     okp, protos, s = turned
     q = np.ascontiguousarray(np.rot90(s, k=1))
     off = AnyOKP("effnet_lite0", device="cpu", views="all", layout_tol=None).detect(q, protos)
-    on = AnyOKP("effnet_lite0", device="cpu", views="all").detect(q, protos)  # the check is on by default
+    on = AnyOKP("effnet_lite0", device="cpu", views="all", layout_tol=0.4).detect(q, protos)
     assert np.array_equal(on.candidates, off.candidates)
     assert [i.keypoints for i in on.instances] == [i.keypoints for i in off.instances]
     assert set(on.instances[0].keypoints) == {0, 1, 2, 3}
