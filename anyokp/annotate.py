@@ -218,8 +218,10 @@ def serve(image: str | os.PathLike | np.ndarray, out: str | os.PathLike, keypoin
           host: str = "127.0.0.1", port: int = 8080, overwrite: bool = False, backbone: str = "auto",
           device: str | None = None, weights: str | None = None, rotations: tuple[float, ...] | None = None,
           grab: Callable[[], np.ndarray] | None = None, keep_open: bool = False,
-          on_ready: Callable[[str], None] | None = None, log: IO[str] | None = None) -> Path | None:
-    """Serve the annotator for `image` until the page saves `out` (or Ctrl-C with keep_open); the saved path.
+          on_ready: Callable[[str], None] | None = None, log: IO[str] | None = None,
+          timeout: float | None = None) -> Path | None:
+    """Serve the annotator for `image` until the page saves `out` (or Ctrl-C with keep_open); the saved path, None
+    when nothing was saved within `timeout` seconds.
 
     `grab` returns the newest RGB frame of a live source for "Try"; `on_ready(url)` is called once serving (e.g.
     `webbrowser.open`); raises `AnyOKPError` on bad input (before serving).
@@ -239,6 +241,8 @@ def serve(image: str | os.PathLike | np.ndarray, out: str | os.PathLike, keypoin
                 threading.Event().wait()
             except KeyboardInterrupt:
                 return srv.session.saved_path
+        if timeout is not None:
+            return srv.wait_saved(timeout)
         while not srv.session.saved.is_set():
             srv.wait_saved(0.5)
         return srv.session.saved_path

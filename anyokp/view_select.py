@@ -143,13 +143,21 @@ def _response(z: torch.Tensor, objectness: torch.Tensor | None, idx: ViewIndex, 
     return full, (full == pooled) & (full > -1.5) & (full >= full.amax(dim=1, keepdim=True) - PEAK_MARGIN)
 
 
+def _cell_radius(radius: int | None, n_views: int) -> int:
+    """The query-cell radius in use: `radius` when given, else QUERY_RADIUS, or -1 (every cell) for a card of fewer
+    than PEAK_CELLS_MIN_VIEWS views."""
+    if radius is not None:
+        return int(radius)
+    return QUERY_RADIUS if n_views >= PEAK_CELLS_MIN_VIEWS else -1
+
+
 def search_cells(z: torch.Tensor, objectness: torch.Tensor | None, protos, nms_radius: int = 3,
                  radius: int | None = None) -> torch.Tensor | None:
     """The query cells `select` gives the dense search, from the first step alone (for views chosen otherwise, e.g.
     a track's prior views): (G*G,) bool, or None (every cell) with radius < 0, no peak or, by default, a card of
     fewer than PEAK_CELLS_MIN_VIEWS views."""
-    r = QUERY_RADIUS if radius is None else int(radius)
-    if r < 0 or (radius is None and protos.n_views < PEAK_CELLS_MIN_VIEWS):
+    r = _cell_radius(radius, protos.n_views)
+    if r < 0:
         return None
     _, peak = _response(z, objectness, view_index(protos), nms_radius)
     every = torch.nonzero(peak.any(dim=0)).flatten()
@@ -222,9 +230,8 @@ def select(z: torch.Tensor, objectness: torch.Tensor | None, protos, k: int, nms
     if k >= V:
         return list(range(V)), None
     ident, view, sim, cells = _peaks(z, objectness, protos, nms_radius)
-    r = QUERY_RADIUS if radius is None else int(radius)
-    few = radius is None and V < PEAK_CELLS_MIN_VIEWS
-    near = None if r < 0 or few or not len(cells) else peak_cells(cells, z.shape[-1], r, z.device)
+    r = _cell_radius(radius, V)
+    near = None if r < 0 or not len(cells) else peak_cells(cells, z.shape[-1], r, z.device)
     votes = np.bincount(view, weights=sim, minlength=V)
     chosen = [int(v) for v in np.lexsort((np.arange(V), -votes))[:k]]
     per_id = np.zeros((protos.n_kp, V))

@@ -269,8 +269,9 @@ def ask_page(rgb: np.ndarray, path: Path, image: Path, args, log, what: str, req
     the page's url, the image, `path`) for a script to answer.
 
     With --no-interactive, or when nothing is saved within --click-timeout seconds, a RobotError says what to write."""
-    from anyokp.annotate import AnnotatorServer
-    from anyokp.annotate_session import AnnotationSession
+    import io
+
+    from anyokp.annotate import serve
     from anyokp.errors import AnyOKPError
     from anyokp.fileio import atomic_write_image, atomic_write_json
 
@@ -281,6 +282,12 @@ def ask_page(rgb: np.ndarray, path: Path, image: Path, args, log, what: str, req
                          "--no-interactive to click it in the browser")
     timeout = float(args.click_timeout)
     req = path.with_name(path.name[:-len(path.suffix)] + ".request.json")
+
+    def ready(url: str) -> None:
+        atomic_write_json(req, {**request, "url": url, "image": str(image), "answer": str(path)})
+        log(f"{what}: open {url} in a browser and {hint}; Save writes {path} (waiting up to {timeout:.0f} s, "
+            "--click-timeout)")
+
     try:
         with tempfile.TemporaryDirectory() as tmp:
             start = None
@@ -288,17 +295,14 @@ def ask_page(rgb: np.ndarray, path: Path, image: Path, args, log, what: str, req
                 start = Path(tmp) / "shown.json"
                 start.write_text(json.dumps({"names": list(shown),
                                              "keypoints": [np.asarray(uv, float).tolist() for uv in shown.values()]}))
-            session = AnnotationSession(rgb, path, start)
-        with AnnotatorServer(session, "127.0.0.1", args.annotate_port) as srv:
-            atomic_write_json(req, {**request, "url": srv.url, "image": str(image), "answer": str(path)})
-            log(f"{what}: open {srv.url} in a browser and {hint}; Save writes {path} (waiting up to {timeout:.0f} s, "
-                "--click-timeout)")
             try:
-                if srv.wait_saved(timeout) is None:
-                    raise RobotError(f"{what}, and nothing was saved within {timeout:.0f} s (--click-timeout): "
-                                     f"{todo}, or rerun with a longer --click-timeout")
+                saved = serve(rgb, path, start, host="127.0.0.1", port=args.annotate_port, on_ready=ready,
+                              log=io.StringIO(), timeout=timeout)
             finally:
                 req.unlink(missing_ok=True)
     except AnyOKPError as e:
         raise RobotError(str(e)) from None
+    if saved is None:
+        raise RobotError(f"{what}, and nothing was saved within {timeout:.0f} s (--click-timeout): {todo}, or rerun "
+                         "with a longer --click-timeout")
     return path

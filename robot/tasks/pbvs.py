@@ -410,8 +410,7 @@ class PBVSPicker:
         if qs is None:
             self.log("the crossing at the clearance height swings the tool low and no way over the dip or round the "
                      "base keeps it up: direct joint move")
-            self.backend.move_joints(q_over, speed, accel)
-        elif len(qs) == 1:
+        if qs is None or len(qs) == 1:
             self.backend.move_joints(q_over, speed, accel)
         else:
             self.backend.move_joints_path(qs, speed, accel, self.cfg.blend_m)  # one motion, not a stop at each

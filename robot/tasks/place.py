@@ -193,6 +193,12 @@ class Placer:
         height over it (`place`'s own check, nothing moves)."""
         return self._reach(T_place_object, T_tcp_object) is not None
 
+    def _over(self, T_over: np.ndarray, q_over: np.ndarray, q_from: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The joints over the place as reached from q_from (the nearer IK solution from there, when it converges,
+        else q_over) and tool0's pose there."""
+        q_near = self.reachable(T_over, q_from)
+        return (q_over if q_near is None else q_near), T_over @ np.linalg.inv(self.kin.frame_offset("tcp"))
+
     def carry_waypoints(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray, q_top: np.ndarray
                         ) -> list[np.ndarray] | None:
         """The carry's joint waypoints from q_top (the top of the lift, at the carry height) to over T_place_object,
@@ -205,9 +211,8 @@ class Placer:
         z_carry = float(T_over[2, 3])
         if self.kin.fk(q_top, "tcp")[2, 3] < z_carry - 0.005:
             return None
-        q_near = self.reachable(T_over, q_top)
-        q_over = unwrap_joints(q_over if q_near is None else q_near, q_top, self.kin.lower, self.kin.upper)
-        T_over_tool0 = T_over @ np.linalg.inv(self.kin.frame_offset("tcp"))
+        q_over, T_over_tool0 = self._over(T_over, q_over, q_top)
+        q_over = unwrap_joints(q_over, q_top, self.kin.lower, self.kin.upper)
         return self.p.cross_waypoints(q_top, q_over, T_over_tool0, z_carry, self.p.cfg.carry_joint_speed,
                                       self.p.cfg.carry_joint_accel)
 
@@ -234,9 +239,7 @@ class Placer:
             self.p.move_tcp_linear(T_up, cfg.linear_speed)
         dp, dr = pose_error(T_now, T_over)
         if dp > 0.005 or dr > np.radians(1.0):  # (over the place already: the lift went on into the carry)
-            q_near = self.reachable(T_over, b.joint_positions())  # from up here: the nearer solution, if it converges
-            q_over = q_over if q_near is None else q_near
-            T_over_tool0 = T_over @ np.linalg.inv(self.kin.frame_offset("tcp"))
+            q_over, T_over_tool0 = self._over(T_over, q_over, b.joint_positions())
             self.p._cross(q_over, T_over_tool0, z_carry, cfg.carry_joint_speed, cfg.carry_joint_accel)
         if not b.gripper_grasped():  # the vacuum read after the carry (the lift had no hold): nothing goes down
             return PlaceResult(False, T_place_object, "the object was not held after the carry: dropped on the "
