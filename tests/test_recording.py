@@ -376,3 +376,33 @@ def test_stream_foxglove_serves_the_frames_live(tmp_path, capsys):
     img = decoder("sensor_msgs/CompressedImage")(got["frame"][13:])
     bgr = cv2.imdecode(np.frombuffer(bytes(img.data), np.uint8), cv2.IMREAD_COLOR)
     assert img.format == "jpeg" and bgr.shape == (240, 320, 3) and img.header.frame_id == "camera"
+
+
+def test_an_attachment_is_written_on_the_writer_thread_in_order_with_the_messages():
+    """A threaded sink's bytes come from one thread only: an attachment given from the task's thread is queued
+    behind the messages given before it (robot.io.recording attached the URDF from the task's thread, and a pick's
+    recording once came out with a damaged attachment index)."""
+    import threading
+
+    from anyokp.recording.recorder import Recorder
+
+    class Sink(Recorder):
+        def __init__(self):
+            super().__init__(threaded=True)
+            self.seen = []
+
+        def write(self, topic, type_name, msg, t):
+            self.seen.append(("msg", topic, threading.current_thread().name))
+
+        def attach(self, name, media_type, data, t=0.0):
+            self.seen.append(("file", name, threading.current_thread().name))
+
+        def close(self, keep=True):
+            self._stop_thread()
+
+    rec = Sink()
+    rec.text(0.0, "a", "/phase")
+    rec.attachment("ur5.urdf", "application/xml", b"<robot/>", 0.0)
+    rec.text(0.1, "b", "/phase")
+    rec.close()
+    assert rec.seen == [("msg", "/phase", "recorder"), ("file", "ur5.urdf", "recorder"), ("msg", "/phase", "recorder")]

@@ -169,10 +169,17 @@ class Recorder(ABC):
     def robot_description(self, urdf: str, t: float = 0.0, name: str = "robot_description.urdf") -> None:
         """The arm's URDF on /robot_description (what Foxglove's 3D panel draws) and as an attachment."""
         self.text(t, urdf, "/robot_description")
-        self._put("", lambda: self._attach_now(name, "application/xml", urdf.encode("utf-8"), t), t)
+        self.attachment(name, "application/xml", urdf.encode("utf-8"), t)
+
+    def attachment(self, name: str, media_type: str, data: bytes, t: float = 0.0) -> None:
+        """A file stored beside the messages, in order with them: on the writer thread when there is one (a sink's
+        `attach` called from another thread would interleave its bytes with a message being written)."""
+        data = bytes(data)
+        self._put("", lambda: self._attach_now(name, media_type, data, t), t)
 
     def _attach_now(self, name: str, media_type: str, data: bytes, t: float) -> dict:
-        self.attach(name, media_type, data, t)
+        with self._lock:
+            self.attach(name, media_type, data, t)
         return {}
 
 

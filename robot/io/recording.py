@@ -62,7 +62,7 @@ class RobotRecording:
         self._joints = urdf_joints(urdf)
         t = self.now()
         self.rec.text(t, generate_urdf(model), "/robot_description")  # cylinder links: any viewer draws it
-        self.rec.attach(f"{model}.urdf", "application/xml", urdf.encode("utf-8"), t)  # the kinematics' URDF
+        self.rec.attachment(f"{model}.urdf", "application/xml", urdf.encode("utf-8"), t)  # the kinematics' URDF
         static = [(p, c, self._rel(np.zeros(6), p, c)) for ty, p, c in self._joints if ty == "fixed"]
         if T_tool0_camera is not None:
             self.T_tool0_camera = np.asarray(T_tool0_camera, float)
