@@ -302,6 +302,12 @@ def _coarse_factor(zq: torch.Tensor, coarse: torch.Tensor, span: tuple[int, int]
     return lo, hi, coarse.reshape(c, -1).T, np.ascontiguousarray(rows), weights
 
 
+def row_band(reach: np.ndarray, hq: int, wq: int) -> tuple[int, int]:
+    """(y0, y1): the smallest band of whole query rows holding every pixel of `reach` ((hq*wq,) bool; (0, 0) if none)."""
+    rows = np.flatnonzero(reach.reshape(hq, wq).any(axis=1))
+    return (int(rows[0]), int(rows[-1]) + 1) if len(rows) else (0, 0)
+
+
 def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None,
                            factor: tuple | None = None, views: Sequence[int] | None = None,
                            cells: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -309,24 +315,42 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
     views and their ring (`_support_blocks`, side by side up to FUSED_COLUMNS), then compiled passes for the pooled
     Gram and the 17 shifted terms, the support norm and the argmax over views (anyokp.bpp_cpu). With `factor`
     (`_coarse_factor`) the coarse channels' Gram is taken at the coarse resolution and resized into the plain one.
-    With `cells`, the Gram's rows are taken only for the query pixels the search of those reads (`bpp_cpu.query_reach`)."""
+    With `cells`, the Gram's rows are taken only for the query pixels the search of those reads (`bpp_cpu.query_reach`):
+    as one slice of whole rows when those lie in a band (`row_band`, e.g. a letterboxed frame's image rows), else
+    gathered."""
     zq, zs = zq.detach(), zs.detach()
     D, hq, wq = zq.shape
     nq = hq * wq
     q = zq.reshape(D, -1).T
     search_at = reach = None
+    band = (0, hq)  # the query rows the Gram and the passes run on, as one contiguous slice of the map
     if cells is not None:
         search_at = np.ascontiguousarray(cells.reshape(-1).cpu().numpy(), np.bool_)
         reach = bpp_cpu.query_reach(search_at, hq, wq)
-        if reach.mean() > SUBSET_ROWS:  # a few rows fewer cost more in the gather and scatter than they save
+        band = row_band(reach, hq, wq)
+        if (band[1] - band[0]) * wq <= reach.sum() / SUBSET_ROWS:  # a band of whole rows: a slice, no gather
             reach = None
+        elif reach.mean() > SUBSET_ROWS:  # a few rows fewer cost more in the gather and scatter than they save
+            reach, band = None, (0, hq)
         else:
+            band = (0, hq)
             rows_at = torch.from_numpy(np.flatnonzero(reach))
             q = q[rows_at]
             if factor is not None:
                 factor = (*factor[:4], np.where(reach[:, None], factor[4], np.float32(0.0)))
     best = np.full(nq, -np.inf, np.float32)
     arg = np.zeros(nq, np.int64)
+    y0, y1 = band
+    if band != (0, hq):  # the rows outside the band are never read: search the band as a map of its own
+        lo_q, hi_q = y0 * wq, y1 * wq
+        q = q[lo_q:hi_q]
+        search_at = search_at[lo_q:hi_q]
+        if factor is not None:
+            factor = (*factor[:3], np.ascontiguousarray(factor[3][lo_q:hi_q]), np.ascontiguousarray(factor[4][lo_q:hi_q]))
+    nb, hb = (y1 - y0) * wq, y1 - y0
+    if not nb:  # no query cell to search
+        return torch.from_numpy(arg), torch.from_numpy(best)
+    best_b, arg_b = best[y0 * wq:y1 * wq], arg[y0 * wq:y1 * wq]  # views: the passes update best / arg in place
     bpp_cpu.set_threads(torch.get_num_threads())
     blocks = _support_blocks(zs, sq, boxes, views)
     ws = _workspace()
@@ -345,7 +369,7 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
         parts = [b[0] for b in chunk] + ([chunk[0][0].new_zeros(D, pad)] if pad else [])
         s = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
         cols += pad
-        g, p = ws.get((nq, cols), zq.device, n=2)
+        g, p = ws.get((nb, cols), zq.device, n=2)
         gq = g if reach is None else _workspace("rows").get((len(q), cols), zq.device, n=1)[0]
         if factor is None:
             torch.mm(q, s, out=gq)
@@ -360,7 +384,7 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
             cg, = _workspace("coarse").get((coarse.shape[0], cols), zq.device, n=1)
             torch.mm(coarse, s[lo:hi], out=cg)
             bpp_cpu.add_upsampled(g.numpy(), cg.numpy(), taps, weights)
-        bpp_cpu.search(g.numpy(), p.numpy(), hq, wq, layout, best, arg, search_at)
+        bpp_cpu.search(g.numpy(), p.numpy(), hb, wq, layout, best_b, arg_b, search_at)
     norms = torch.from_numpy(bpp_cpu.query_sq_norms(zq.numpy()))
     return torch.from_numpy(arg), torch.from_numpy(best) * norms.reshape(-1).clamp_min(1e-24).rsqrt()
 

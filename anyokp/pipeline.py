@@ -58,6 +58,16 @@ class Letterbox:
         g = self.grid / self.size
         return np.stack([(uv[:, 0] + 0.5) * self.sx * g, (uv[:, 1] + 0.5) * self.sy * g], axis=1)
 
+    def image_cells(self) -> torch.Tensor | None:
+        """(grid*grid,) bool: the grid cells that hold image pixels (not only the padding); None when all do."""
+        rows = -(-self.new_h * self.grid // self.size)
+        cols = -(-self.new_w * self.grid // self.size)
+        if rows >= self.grid and cols >= self.grid:
+            return None
+        m = torch.zeros(self.grid, self.grid, dtype=torch.bool)
+        m[:rows, :cols] = True
+        return m.reshape(-1)
+
     def to_image(self, gxy: np.ndarray) -> np.ndarray:
         """Inverse of `to_grid`."""
         gxy = np.asarray(gxy, np.float64)
@@ -345,6 +355,11 @@ class AnyOKP:
                         cells = search_cells(z, o, protos, self.nms_radius)
                     else:
                         keep, cells = select(z, o, protos, self.views, self.nms_radius)
+            # the padding's cells hold no keypoint: not searched (a 4:3 frame's are a quarter of the map)
+            img = None if SEARCH_PADDING else lb.image_cells()
+            if img is not None:
+                img = img.to(z.device)
+                cells = img if cells is None else cells & img
             t1s = _sync_time(self.device)
             timings["select"] = t1s - t1
             if self.fast:
@@ -455,6 +470,10 @@ def _candidate_views(idx: torch.Tensor, cands: torch.Tensor, grid: int) -> np.nd
     x, y = candidate_cells(cands, grid)
     return (idx[y * grid + x] // (grid * grid)).cpu().numpy()
 
+
+#: True: the dense search also runs at the letterbox padding's query cells (as before 2026-12-24; the stream bench's
+#: "/pad" rows). False: only at the cells holding image pixels (`Letterbox.image_cells`), as one band of rows.
+SEARCH_PADDING = False
 
 #: torch threads for detect()'s stages of small ops on the CPU (ranking, NMS, recheck, edges); None: leave as set.
 #: Tuning seed 101, 2 shared cores: ranking 452 -> 239 ms and recheck 250 -> 130 ms with 1 thread instead of 2

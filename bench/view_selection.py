@@ -22,8 +22,9 @@ sequence with the sim pick's own prototypes (robot.tasks.sim_setup.learn_cached:
 turned by SURVEY_ROTATIONS), every frame processed in order, each of --stream-views (`--views all`, k = 8 ranked on
 every frame without the track's prior views "8/rank", 8 and 4 with it), alternated 3 times in one run: fps (frames
 processed / wall time), latency (grab to detection) median and p95, the views searched per frame, the four
-metrics of the frames' detections against the dataset's truth and the merged instances, and a second table of
-detect()'s stages per frame (medians).
+metrics of the frames' detections against the dataset's truth and the merged instances, the process CPU time per
+frame (every thread), and a second table of detect()'s stages per frame (medians). A "/pad" label (e.g. "8/pad")
+also searches the letterbox padding's query cells (anyokp.pipeline.SEARCH_PADDING, as before 2026-12-24).
 """
 from __future__ import annotations
 
@@ -221,7 +222,7 @@ def stream_bench(args) -> dict:
 
     import cv2
 
-    from anyokp import view_select
+    from anyokp import pipeline, view_select
     from anyokp.stream import SequentialSource, run_stream
     from anyokp.track import TrackerConfig
     from robot.tasks.sim_setup import learn_cached
@@ -251,22 +252,27 @@ def stream_bench(args) -> dict:
         vw.release()
         detect(frames[0], protos)  # warm-up (compiled kernels, buffers)
         okp.detect = kept_detect
-        rerank = view_select.RERANK_EVERY
+        rerank, search_padding = view_select.RERANK_EVERY, pipeline.SEARCH_PADDING
         for _ in range(3):
             for label in args.stream_views.split(","):
                 n, _, how = label.partition("/")  # "8/rank": every frame ranked, no track prior
                 okp.views = None if n == "all" else int(n)
-                view_select.RERANK_EVERY = 1 if how == "rank" else rerank
+                view_select.RERANK_EVERY = 1 if "rank" in how.split("+") else rerank
+                pipeline.SEARCH_PADDING = "pad" in how.split("+")  # "8/pad": the letterbox padding searched too
                 cap = cv2.VideoCapture(path)
                 dets.clear()
+                c0 = time.process_time()
                 try:
                     summ = run_stream(SequentialSource(cap, path), okp, protos, status_every=0,
                                       track=TrackerConfig(), log=open(os.devnull, "w"))
                 finally:
                     cap.release()
+                    pipeline.SEARCH_PADDING = search_padding
+                cpu_ms = 1000.0 * (time.process_time() - c0) / max(1, summ.processed)
                 r = out["runs"].setdefault(label, {"fps": [], "latency_ms": [], "scores": [], "merged": 0,
-                                                   "instances": 0, "views_searched": [], "stages": []})
+                                                   "instances": 0, "views_searched": [], "stages": [], "cpu_ms": []})
                 r["fps"].append(summ.fps)
+                r["cpu_ms"].append(cpu_ms)
                 r["latency_ms"] += summ.latencies_ms
                 W = frames[0].shape[1]
                 for d, gt in zip(dets, gts):
@@ -281,7 +287,7 @@ def stream_bench(args) -> dict:
         m = mean_metrics(r.pop("scores"))
         st = r.pop("stages")
         r["stage_median_ms"] = {k: float(np.median([t[k] for t in st])) for k in STREAM_STAGES}
-        r.update(fps_median=float(np.median(r["fps"])), latency_median_ms=float(np.median(lat)),
+        r.update(fps_median=float(np.median(r["fps"])), cpu_ms_median=float(np.median(r["cpu_ms"])), latency_median_ms=float(np.median(lat)),
                  latency_p95_ms=float(np.percentile(lat, 95)), views_mean=float(np.mean(r.pop("views_searched"))),
                  **{k: m[k] for k in SCORES})
     out["load"] = os.getloadavg()[0]
@@ -296,11 +302,12 @@ STREAM_STAGES = ("backbone", "select", "bpp", "nms", "recheck", "edges", "groupi
 def stream_table(res: dict) -> str:
     lines = [f"stream --track, {res['object']} sequence ({res['frames']} frames, {res['size']}), the sim pick's "
              f"prototypes ({res['views']} views); load {res['load']:.2f} at the end", "",
-             "| --views | views searched (mean) | fps (median of 3) | latency median ms | latency p95 ms | R_KP | P_KP | "
-             "R_INS | P_INS | merged / instances |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| --views | views searched (mean) | fps (median of 3) | latency median ms | latency p95 ms | CPU ms / frame | "
+             "R_KP | P_KP | R_INS | P_INS | merged / instances |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for label, r in res["runs"].items():
-        lines.append(f"| {label} | {r['views_mean']:.1f} | {r['fps_median']:.1f} | {r['latency_median_ms']:.0f} | "
-                     f"{r['latency_p95_ms']:.0f} | {r['R_KP']:.3f} | {r['P_KP']:.3f} | {r['R_INS']:.3f} | {r['P_INS']:.3f} | "
+        lines.append(f"| {label} | {r['views_mean']:.1f} | {r['fps_median']:.2f} | {r['latency_median_ms']:.0f} | "
+                     f"{r['latency_p95_ms']:.0f} | {r['cpu_ms_median']:.0f} | "
+                     f"{r['R_KP']:.3f} | {r['P_KP']:.3f} | {r['R_INS']:.3f} | {r['P_INS']:.3f} | "
                      f"{r['merged']} / {r['instances']} |")
     lines += ["", "detect() stages per frame, medians (ms):", "",
               "| --views | " + " | ".join(STREAM_STAGES) + " |", "|---|" + "---:|" * len(STREAM_STAGES)]

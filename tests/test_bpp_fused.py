@@ -195,3 +195,39 @@ def test_a_subset_of_query_cells_with_the_coarse_channels():
         i_sub, s_sub = best_prototypes(zs, zq, True, None, boxes, query_coarse=(coarse, (8, 20)), cells=cells)
     assert torch.equal(i_sub[cells], i_all[cells])
     torch.testing.assert_close(s_sub[cells], s_all[cells], atol=1e-5, rtol=0)
+
+
+def test_row_band_known_answers():
+    reach = torch.zeros(10, 6, dtype=torch.bool)
+    assert matching.row_band(reach.reshape(-1).numpy(), 10, 6) == (0, 0)
+    reach[2, 5] = reach[7, 0] = True
+    assert matching.row_band(reach.reshape(-1).numpy(), 10, 6) == (2, 8)
+
+
+@pytest.mark.parametrize("coarse", [False, True])
+def test_a_band_of_image_rows_is_searched_exactly(coarse):
+    """A letterboxed 4:3 frame's image rows (the top 48 of 64): the Gram and the passes run on the band of rows
+    the search reads (52 rows, one slice), and give the whole map's answer there; the padding's rows score -inf."""
+    g = torch.Generator().manual_seed(11)
+    if coarse:
+        cm = torch.randn(12, 16, 16, generator=g)
+        up = torch.nn.functional.interpolate(cm[None], size=(64, 64), mode="bilinear", align_corners=False)[0]
+        zq = torch.cat([torch.randn(12, 64, 64, generator=g), up * (torch.rand(64, 64, generator=g) + 0.5)])
+        qc = (cm, (12, 24))
+    else:
+        zq, qc = torch.randn(24, 64, 64, generator=g), None
+    zs = torch.randn(len(BOXES), 24, 64, 64, generator=g)
+    sq = torch.stack([binned_sq_norms(z) for z in zs])
+    boxes = torch.tensor(BOXES)
+    cells = torch.zeros(64, 64, dtype=torch.bool)
+    cells[:48] = True
+    cells = cells.reshape(-1)
+    reach = bpp_cpu.query_reach(cells.numpy(), 64, 64)
+    assert matching.row_band(reach, 64, 64) == (0, 52) and reach.mean() <= matching.SUBSET_ROWS  # not the gather
+    with torch.inference_mode():
+        i_all, s_all = best_prototypes(zs, zq, True, sq, boxes, query_coarse=qc)
+        i_sub, s_sub = best_prototypes(zs, zq, True, sq, boxes, query_coarse=qc, cells=cells)
+        i_none, s_none = best_prototypes(zs, zq, True, sq, boxes, query_coarse=qc, cells=torch.zeros_like(cells))
+    assert torch.equal(i_sub[cells], i_all[cells])
+    torch.testing.assert_close(s_sub[cells], s_all[cells], atol=1e-5, rtol=0)
+    assert torch.isneginf(s_sub[~cells]).all() and torch.isneginf(s_none).all()

@@ -39,6 +39,19 @@ def test_letterbox_round_trip(w, h, size):
     assert img[0, 0, 0] == 200 and (img[-1, -1] == 0).all() or (w == h)
 
 
+def test_letterbox_image_cells_known_answers():
+    """The grid cells holding image pixels: a 640x480 frame's top 48 rows (384 of 512 px), a 301x173 frame's
+    partly covered last row and column kept; a square frame: every cell (None)."""
+    m = Letterbox(640, 480, 512).image_cells().reshape(64, 64)
+    assert m[:48].all() and not m[48:].any()
+    m = Letterbox(173, 301, 455).image_cells().reshape(64, 64)  # new_w 262 px = 36.8 cells
+    assert m[:, :37].all() and not m[:, 37:].any()
+    assert Letterbox(512, 512, 520).image_cells() is None
+    uv = np.array([[639.0, 479.0], [0.0, 479.0]])  # the frame's last pixels lie in kept cells
+    g = np.floor(Letterbox(640, 480, 512).to_grid(uv)).astype(int)
+    assert (g[:, 1] == 47).all()
+
+
 def test_end_to_end_on_rotated_scaled_relit_copies(okp, protos):
     rows, cand_rows = [], []
     for seed in range(4):
