@@ -288,12 +288,13 @@ def test_stream_table_lists_each_settings_stage_medians():
     from bench.view_selection import STREAM_STAGES, stream_table
 
     stages = {k: float(i) for i, k in enumerate(STREAM_STAGES)}
-    run = {"views_mean": 3.25, "fps_median": 1.5, "latency_median_ms": 400.0, "latency_p95_ms": 900.0, "R_KP": 0.6,
+    run = {"views_mean": 3.25, "fps_median": 1.5, "latency_median_ms": 400.0, "latency_p95_ms": 900.0,
+           "cpu_ms_median": 250.4, "R_KP": 0.6,
            "P_KP": 0.7, "R_INS": 0.5, "P_INS": 0.6, "merged": 1, "instances": 24, "stage_median_ms": stages}
     res = {"object": "can", "frames": 8, "size": "640x480", "views": 32, "load": 1.0,
            "runs": {"all": dict(run, stage_median_ms={k: 10.0 * v for k, v in stages.items()}), "8": run}}
     lines = stream_table(res).splitlines()
-    assert "| 8 | 3.2 | 1.5 | 400 | 900 | 0.600 | 0.700 | 0.500 | 0.600 | 1 / 24 |" in lines
+    assert "| 8 | 3.2 | 1.50 | 400 | 900 | 250 | 0.600 | 0.700 | 0.500 | 0.600 | 1 / 24 |" in lines
     head = lines.index("| --views | " + " | ".join(STREAM_STAGES) + " |")
     assert lines[head + 2] == "| all | " + " | ".join(f"{10 * i}" for i in range(len(STREAM_STAGES))) + " |"
     assert lines[head + 3] == "| 8 | " + " | ".join(str(i) for i in range(len(STREAM_STAGES))) + " |"
