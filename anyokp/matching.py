@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
+from collections import OrderedDict
 from typing import Sequence
 
 import numpy as np
@@ -238,32 +240,106 @@ GRAM_ALIGN = 16
 def _support_blocks(zs: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None,
                     views: Sequence[int] | None = None) -> list[tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Per searchable view: its searched pixels with their ring as a (D, RH*RW) block (zero outside the map), the
-    layout row (see bpp_cpu.SearchLayout, offset 0), pooled-Gram mask, inverse norms and penalties (RH*RW,)."""
-    V, D, H, W = zs.shape
-    r = bpp_cpu.RING
+    layout row (see bpp_cpu.SearchLayout, offset 0), pooled-Gram mask, inverse norms and penalties (RH*RW,); kept
+    between calls (`BlockCache`: a stream searches the same views of the same card frame after frame)."""
+    V, _, H, W = zs.shape
     out = []
     for v in (range(V) if views is None else views):
-        vy0, vy1, vx0, vx1 = searched_rect(_box_of(boxes, v, H, W), H, W)
-        if vy1 <= vy0 or vx1 <= vx0:  # a box too small to search anything: no match from this view
-            continue
-        vh, vw = vy1 - vy0, vx1 - vx0
-        rh, rw = vh + 2 * r, vw + 2 * r
-        block = F.pad(zs[v, :, max(0, vy0 - r):vy1 + r, max(0, vx0 - r):vx1 + r],
-                      (max(0, r - vx0), max(0, vx1 + r - W), max(0, r - vy0), max(0, vy1 + r - H)))
-        rows = np.arange(vy0 - r, vy1 + r)
-        cols = np.arange(vx0 - r, vx1 + r)
-        inside = ((rows >= 0) & (rows < H))[:, None] & ((cols >= 0) & (cols < W))[None]
-        inside[[0, -1]] = False
-        inside[:, [0, -1]] = False
-        mask = np.where(inside, np.float32(1.0 / 81.0), np.float32(0.0)).astype(np.float32)
-        s = binned_sq_norms(zs[v]) if sq is None else sq[v]
-        inv = np.zeros((rh, rw), np.float32)
-        inv[:vh, :vw] = s[vy0:vy1, vx0:vx1].clamp_min(1e-24).rsqrt().cpu().numpy()
-        pen = np.full((rh, rw), -np.inf, np.float32)
-        pen[:vh, :vw] = 0.0
-        row = np.array([0, rh, rw, vh, vw, v * H * W + vy0 * W + vx0], np.int64)
-        out.append((block.reshape(D, -1), row, mask.reshape(-1), inv.reshape(-1), pen.reshape(-1)))
+        box = _box_of(boxes, int(v), H, W)
+        b = _BLOCKS.get(zs, sq, int(v), box)
+        if b is _MISSING:
+            b = _BLOCKS.put(zs, sq, int(v), box, _support_block(zs, sq, int(v), box))
+        if b is not None:
+            out.append(b)
     return out
+
+
+def _support_block(zs: torch.Tensor, sq: torch.Tensor | None, v: int, box: tuple[int, int, int, int]
+                   ) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """One view's entry of `_support_blocks` (None: its box is too small to search anything)."""
+    zs = zs.detach()
+    V, D, H, W = zs.shape
+    r = bpp_cpu.RING
+    vy0, vy1, vx0, vx1 = searched_rect(box, H, W)
+    if vy1 <= vy0 or vx1 <= vx0:  # a box too small to search anything: no match from this view
+        return None
+    vh, vw = vy1 - vy0, vx1 - vx0
+    rh, rw = vh + 2 * r, vw + 2 * r
+    block = F.pad(zs[v, :, max(0, vy0 - r):vy1 + r, max(0, vx0 - r):vx1 + r],
+                  (max(0, r - vx0), max(0, vx1 + r - W), max(0, r - vy0), max(0, vy1 + r - H)))
+    rows = np.arange(vy0 - r, vy1 + r)
+    cols = np.arange(vx0 - r, vx1 + r)
+    inside = ((rows >= 0) & (rows < H))[:, None] & ((cols >= 0) & (cols < W))[None]
+    inside[[0, -1]] = False
+    inside[:, [0, -1]] = False
+    mask = np.where(inside, np.float32(1.0 / 81.0), np.float32(0.0)).astype(np.float32)
+    s = binned_sq_norms(zs[v]) if sq is None else sq[v]
+    inv = np.zeros((rh, rw), np.float32)
+    inv[:vh, :vw] = s[vy0:vy1, vx0:vx1].clamp_min(1e-24).rsqrt().cpu().numpy()
+    pen = np.full((rh, rw), -np.inf, np.float32)
+    pen[:vh, :vw] = 0.0
+    row = np.array([0, rh, rw, vh, vw, v * H * W + vy0 * W + vx0], np.int64)
+    return block.reshape(D, -1).contiguous(), row, mask.reshape(-1), inv.reshape(-1), pen.reshape(-1)
+
+
+def _version(t: torch.Tensor | None) -> int:
+    """t's in-place write counter (0 for None and for inference tensors, which do not keep one)."""
+    if t is None:
+        return 0
+    try:
+        return int(t._version)
+    except RuntimeError:  # an inference tensor: written in place only inside inference mode
+        return 0
+
+
+_MISSING = object()
+
+
+class BlockCache:
+    """The last `size` support blocks built, keyed by the support stack (the object itself, held weakly, and its
+    write counter), its norms, the view and its box: a cached block is the one `_support_block` would build."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._items: OrderedDict[tuple, tuple] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def _key(self, zs: torch.Tensor, sq: torch.Tensor | None, v: int, box: tuple) -> tuple:
+        return (id(zs), _version(zs), id(sq), _version(sq), v, box, torch.is_inference_mode_enabled())
+
+    def get(self, zs: torch.Tensor, sq: torch.Tensor | None, v: int, box: tuple):
+        """The cached block, or _MISSING."""
+        key = self._key(zs, sq, v, box)
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is None or hit[0]() is not zs or hit[1] is not sq:  # an id reused by a newer tensor
+                return _MISSING
+            self._items.move_to_end(key)
+            return hit[2]
+
+    def put(self, zs: torch.Tensor, sq: torch.Tensor | None, v: int, box: tuple, block):
+        """Keep block (the oldest entry out beyond `size`); returns it."""
+        if self.size <= 0:
+            return block
+        with self._lock:
+            for k in [k for k, hit in self._items.items() if hit[0]() is None]:  # their stacks are gone
+                del self._items[k]
+            self._items[self._key(zs, sq, v, box)] = (weakref.ref(zs), sq, block)
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return block
+
+    def clear(self) -> None:
+        """Drop every entry."""
+        with self._lock:
+            self._items.clear()
+
+
+#: Support blocks kept (about 1.2 MB each for the sim pick's views, 3.6 MB at most): every view of a 32-view card,
+#: or the views frames keep selecting of an onboarding's card. Tuning seed 101, 3 prior views: building them took
+#: 94 ms of a frame's 891 ms search (load 12).
+BLOCK_CACHE_SIZE = 64
+_BLOCKS = BlockCache(BLOCK_CACHE_SIZE)
 
 
 def bilinear_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -318,6 +394,7 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
     With `cells`, the Gram's rows are taken only for the query pixels the search of those reads (`bpp_cpu.query_reach`):
     as one slice of whole rows when those lie in a band (`row_band`, e.g. a letterboxed frame's image rows), else
     gathered."""
+    stack = zs  # the caller's object: the key of its kept blocks (a detached view is a new object every call)
     zq, zs = zq.detach(), zs.detach()
     D, hq, wq = zq.shape
     nq = hq * wq
@@ -352,7 +429,7 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
         return torch.from_numpy(arg), torch.from_numpy(best)
     best_b, arg_b = best[y0 * wq:y1 * wq], arg[y0 * wq:y1 * wq]  # views: the passes update best / arg in place
     bpp_cpu.set_threads(torch.get_num_threads())
-    blocks = _support_blocks(zs, sq, boxes, views)
+    blocks = _support_blocks(stack, sq, boxes, views)
     ws = _workspace()
     while blocks:
         n, cols = 1, blocks[0][0].shape[1]

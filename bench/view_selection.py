@@ -24,7 +24,8 @@ every frame without the track's prior views "8/rank", 8 and 4 with it), alternat
 processed / wall time), latency (grab to detection) median and p95, the views searched per frame, the four
 metrics of the frames' detections against the dataset's truth and the merged instances, the process CPU time per
 frame (every thread), and a second table of detect()'s stages per frame (medians). A "/pad" label (e.g. "8/pad")
-also searches the letterbox padding's query cells (anyokp.pipeline.SEARCH_PADDING, as before 2026-12-24).
+also searches the letterbox padding's query cells (anyokp.pipeline.SEARCH_PADDING); "/main" that, and builds the
+support blocks afresh every frame (anyokp.matching.BlockCache off): the search as it was before 2026-12-24's pass.
 """
 from __future__ import annotations
 
@@ -222,7 +223,7 @@ def stream_bench(args) -> dict:
 
     import cv2
 
-    from anyokp import pipeline, view_select
+    from anyokp import matching, pipeline, view_select
     from anyokp.stream import SequentialSource, run_stream
     from anyokp.track import TrackerConfig
     from robot.tasks.sim_setup import learn_cached
@@ -252,13 +253,17 @@ def stream_bench(args) -> dict:
         vw.release()
         detect(frames[0], protos)  # warm-up (compiled kernels, buffers)
         okp.detect = kept_detect
-        rerank, search_padding = view_select.RERANK_EVERY, pipeline.SEARCH_PADDING
+        rerank, search_padding, cache_size = view_select.RERANK_EVERY, pipeline.SEARCH_PADDING, matching._BLOCKS.size
         for _ in range(3):
             for label in args.stream_views.split(","):
                 n, _, how = label.partition("/")  # "8/rank": every frame ranked, no track prior
                 okp.views = None if n == "all" else int(n)
                 view_select.RERANK_EVERY = 1 if "rank" in how.split("+") else rerank
-                pipeline.SEARCH_PADDING = "pad" in how.split("+")  # "8/pad": the letterbox padding searched too
+                # "8/pad": the letterbox padding searched too; "8/main": that, and the support blocks built every
+                # frame (anyokp.matching's BlockCache off): the search as it was before 2026-12-24's stream pass
+                pipeline.SEARCH_PADDING = bool({"pad", "main"} & set(how.split("+")))
+                matching._BLOCKS.size = 0 if "main" in how.split("+") else cache_size
+                matching._BLOCKS.clear()
                 cap = cv2.VideoCapture(path)
                 dets.clear()
                 c0 = time.process_time()
@@ -267,7 +272,7 @@ def stream_bench(args) -> dict:
                                       track=TrackerConfig(), log=open(os.devnull, "w"))
                 finally:
                     cap.release()
-                    pipeline.SEARCH_PADDING = search_padding
+                    pipeline.SEARCH_PADDING, matching._BLOCKS.size = search_padding, cache_size
                 cpu_ms = 1000.0 * (time.process_time() - c0) / max(1, summ.processed)
                 r = out["runs"].setdefault(label, {"fps": [], "latency_ms": [], "scores": [], "merged": 0,
                                                    "instances": 0, "views_searched": [], "stages": [], "cpu_ms": []})

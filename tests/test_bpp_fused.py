@@ -231,3 +231,28 @@ def test_a_band_of_image_rows_is_searched_exactly(coarse):
     assert torch.equal(i_sub[cells], i_all[cells])
     torch.testing.assert_close(s_sub[cells], s_all[cells], atol=1e-5, rtol=0)
     assert torch.isneginf(s_sub[~cells]).all() and torch.isneginf(s_none).all()
+
+
+def test_support_blocks_are_kept_between_searches_and_rebuilt_after_a_write(monkeypatch):
+    """The second search of the same stack reuses its blocks (none built again) and gives the same answer; an
+    in-place write to the stack, or another stack, builds them afresh (the reference agrees after the write)."""
+    zq, zs, sq = maps(5, d=16, views=3)
+    boxes = torch.tensor(BOXES[:3])
+    matching._BLOCKS.clear()
+    built = []
+    real = matching._support_block
+    monkeypatch.setattr(matching, "_support_block", lambda *a: built.append(a[2]) or real(*a))
+    i1, s1 = best_prototypes(zs, zq, True, sq, boxes)
+    assert sorted(built) == [0, 1, 2]
+    i2, s2 = best_prototypes(zs, zq, True, sq, boxes, views=[0, 2])
+    i3, s3 = best_prototypes(zs, zq, True, sq, boxes)
+    assert sorted(built) == [0, 1, 2] and torch.equal(i1, i3) and torch.equal(s1, s3)
+    zs[1].mul_(-1.0)  # a write: the stack's version counter moves
+    sq = torch.stack([binned_sq_norms(z) for z in zs])
+    i4, s4 = best_prototypes(zs, zq, True, sq, boxes)
+    assert sorted(built) == [0, 0, 1, 1, 2, 2]
+    i_ref, s_ref = best_prototypes_reference(zs, zq, True, boxes)
+    assert torch.equal(i4, i_ref) and not torch.equal(i4, i1)
+    torch.testing.assert_close(s4, s_ref, atol=1e-5, rtol=0)
+    best_prototypes(zs.clone(), zq, True, sq, boxes)  # another stack, same values
+    assert len(built) == 9
