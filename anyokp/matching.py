@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
+from collections import OrderedDict
 from typing import Sequence
 
 import numpy as np
@@ -238,32 +240,106 @@ GRAM_ALIGN = 16
 def _support_blocks(zs: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None,
                     views: Sequence[int] | None = None) -> list[tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Per searchable view: its searched pixels with their ring as a (D, RH*RW) block (zero outside the map), the
-    layout row (see bpp_cpu.SearchLayout, offset 0), pooled-Gram mask, inverse norms and penalties (RH*RW,)."""
-    V, D, H, W = zs.shape
-    r = bpp_cpu.RING
+    layout row (see bpp_cpu.SearchLayout, offset 0), pooled-Gram mask, inverse norms and penalties (RH*RW,); kept
+    between calls (`BlockCache`: a stream searches the same views of the same card frame after frame)."""
+    V, _, H, W = zs.shape
     out = []
     for v in (range(V) if views is None else views):
-        vy0, vy1, vx0, vx1 = searched_rect(_box_of(boxes, v, H, W), H, W)
-        if vy1 <= vy0 or vx1 <= vx0:  # a box too small to search anything: no match from this view
-            continue
-        vh, vw = vy1 - vy0, vx1 - vx0
-        rh, rw = vh + 2 * r, vw + 2 * r
-        block = F.pad(zs[v, :, max(0, vy0 - r):vy1 + r, max(0, vx0 - r):vx1 + r],
-                      (max(0, r - vx0), max(0, vx1 + r - W), max(0, r - vy0), max(0, vy1 + r - H)))
-        rows = np.arange(vy0 - r, vy1 + r)
-        cols = np.arange(vx0 - r, vx1 + r)
-        inside = ((rows >= 0) & (rows < H))[:, None] & ((cols >= 0) & (cols < W))[None]
-        inside[[0, -1]] = False
-        inside[:, [0, -1]] = False
-        mask = np.where(inside, np.float32(1.0 / 81.0), np.float32(0.0)).astype(np.float32)
-        s = binned_sq_norms(zs[v]) if sq is None else sq[v]
-        inv = np.zeros((rh, rw), np.float32)
-        inv[:vh, :vw] = s[vy0:vy1, vx0:vx1].clamp_min(1e-24).rsqrt().cpu().numpy()
-        pen = np.full((rh, rw), -np.inf, np.float32)
-        pen[:vh, :vw] = 0.0
-        row = np.array([0, rh, rw, vh, vw, v * H * W + vy0 * W + vx0], np.int64)
-        out.append((block.reshape(D, -1), row, mask.reshape(-1), inv.reshape(-1), pen.reshape(-1)))
+        box = _box_of(boxes, int(v), H, W)
+        b = _BLOCKS.get(zs, sq, int(v), box)
+        if b is _MISSING:
+            b = _BLOCKS.put(zs, sq, int(v), box, _support_block(zs, sq, int(v), box))
+        if b is not None:
+            out.append(b)
     return out
+
+
+def _support_block(zs: torch.Tensor, sq: torch.Tensor | None, v: int, box: tuple[int, int, int, int]
+                   ) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """One view's entry of `_support_blocks` (None: its box is too small to search anything)."""
+    zs = zs.detach()
+    V, D, H, W = zs.shape
+    r = bpp_cpu.RING
+    vy0, vy1, vx0, vx1 = searched_rect(box, H, W)
+    if vy1 <= vy0 or vx1 <= vx0:  # a box too small to search anything: no match from this view
+        return None
+    vh, vw = vy1 - vy0, vx1 - vx0
+    rh, rw = vh + 2 * r, vw + 2 * r
+    block = F.pad(zs[v, :, max(0, vy0 - r):vy1 + r, max(0, vx0 - r):vx1 + r],
+                  (max(0, r - vx0), max(0, vx1 + r - W), max(0, r - vy0), max(0, vy1 + r - H)))
+    rows = np.arange(vy0 - r, vy1 + r)
+    cols = np.arange(vx0 - r, vx1 + r)
+    inside = ((rows >= 0) & (rows < H))[:, None] & ((cols >= 0) & (cols < W))[None]
+    inside[[0, -1]] = False
+    inside[:, [0, -1]] = False
+    mask = np.where(inside, np.float32(1.0 / 81.0), np.float32(0.0)).astype(np.float32)
+    s = binned_sq_norms(zs[v]) if sq is None else sq[v]
+    inv = np.zeros((rh, rw), np.float32)
+    inv[:vh, :vw] = s[vy0:vy1, vx0:vx1].clamp_min(1e-24).rsqrt().cpu().numpy()
+    pen = np.full((rh, rw), -np.inf, np.float32)
+    pen[:vh, :vw] = 0.0
+    row = np.array([0, rh, rw, vh, vw, v * H * W + vy0 * W + vx0], np.int64)
+    return block.reshape(D, -1).contiguous(), row, mask.reshape(-1), inv.reshape(-1), pen.reshape(-1)
+
+
+def _version(t: torch.Tensor | None) -> int:
+    """t's in-place write counter (0 for None and for inference tensors, which do not keep one)."""
+    if t is None:
+        return 0
+    try:
+        return int(t._version)
+    except RuntimeError:  # an inference tensor: written in place only inside inference mode
+        return 0
+
+
+_MISSING = object()
+
+
+class BlockCache:
+    """The last `size` support blocks built, keyed by the support stack (the object itself, held weakly, and its
+    write counter), its norms, the view and its box: a cached block is the one `_support_block` would build."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._items: OrderedDict[tuple, tuple] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def _key(self, zs: torch.Tensor, sq: torch.Tensor | None, v: int, box: tuple) -> tuple:
+        return (id(zs), _version(zs), id(sq), _version(sq), v, box, torch.is_inference_mode_enabled())
+
+    def get(self, zs: torch.Tensor, sq: torch.Tensor | None, v: int, box: tuple):
+        """The cached block, or _MISSING."""
+        key = self._key(zs, sq, v, box)
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is None or hit[0]() is not zs or hit[1] is not sq:  # an id reused by a newer tensor
+                return _MISSING
+            self._items.move_to_end(key)
+            return hit[2]
+
+    def put(self, zs: torch.Tensor, sq: torch.Tensor | None, v: int, box: tuple, block):
+        """Keep block (the oldest entry out beyond `size`); returns it."""
+        if self.size <= 0:
+            return block
+        with self._lock:
+            for k in [k for k, hit in self._items.items() if hit[0]() is None]:  # their stacks are gone
+                del self._items[k]
+            self._items[self._key(zs, sq, v, box)] = (weakref.ref(zs), sq, block)
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return block
+
+    def clear(self) -> None:
+        """Drop every entry."""
+        with self._lock:
+            self._items.clear()
+
+
+#: Support blocks kept (about 1.2 MB each for the sim pick's views, 3.6 MB at most): every view of a 32-view card,
+#: or the views frames keep selecting of an onboarding's card. Tuning seed 101, 3 prior views: building them took
+#: 94 ms of a frame's 891 ms search (load 12).
+BLOCK_CACHE_SIZE = 64
+_BLOCKS = BlockCache(BLOCK_CACHE_SIZE)
 
 
 def bilinear_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -302,6 +378,12 @@ def _coarse_factor(zq: torch.Tensor, coarse: torch.Tensor, span: tuple[int, int]
     return lo, hi, coarse.reshape(c, -1).T, np.ascontiguousarray(rows), weights
 
 
+def row_band(reach: np.ndarray, hq: int, wq: int) -> tuple[int, int]:
+    """(y0, y1): the smallest band of whole query rows holding every pixel of `reach` ((hq*wq,) bool; (0, 0) if none)."""
+    rows = np.flatnonzero(reach.reshape(hq, wq).any(axis=1))
+    return (int(rows[0]), int(rows[-1]) + 1) if len(rows) else (0, 0)
+
+
 def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor | None, boxes: torch.Tensor | None,
                            factor: tuple | None = None, views: Sequence[int] | None = None,
                            cells: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -309,26 +391,45 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
     views and their ring (`_support_blocks`, side by side up to FUSED_COLUMNS), then compiled passes for the pooled
     Gram and the 17 shifted terms, the support norm and the argmax over views (anyokp.bpp_cpu). With `factor`
     (`_coarse_factor`) the coarse channels' Gram is taken at the coarse resolution and resized into the plain one.
-    With `cells`, the Gram's rows are taken only for the query pixels the search of those reads (`bpp_cpu.query_reach`)."""
+    With `cells`, the Gram's rows are taken only for the query pixels the search of those reads (`bpp_cpu.query_reach`):
+    as one slice of whole rows when those lie in a band (`row_band`, e.g. a letterboxed frame's image rows), else
+    gathered."""
+    stack = zs  # the caller's object: the key of its kept blocks (a detached view is a new object every call)
     zq, zs = zq.detach(), zs.detach()
     D, hq, wq = zq.shape
     nq = hq * wq
     q = zq.reshape(D, -1).T
     search_at = reach = None
+    band = (0, hq)  # the query rows the Gram and the passes run on, as one contiguous slice of the map
     if cells is not None:
         search_at = np.ascontiguousarray(cells.reshape(-1).cpu().numpy(), np.bool_)
         reach = bpp_cpu.query_reach(search_at, hq, wq)
-        if reach.mean() > SUBSET_ROWS:  # a few rows fewer cost more in the gather and scatter than they save
+        band = row_band(reach, hq, wq)
+        if (band[1] - band[0]) * wq <= reach.sum() / SUBSET_ROWS:  # a band of whole rows: a slice, no gather
             reach = None
+        elif reach.mean() > SUBSET_ROWS:  # a few rows fewer cost more in the gather and scatter than they save
+            reach, band = None, (0, hq)
         else:
+            band = (0, hq)
             rows_at = torch.from_numpy(np.flatnonzero(reach))
             q = q[rows_at]
             if factor is not None:
                 factor = (*factor[:4], np.where(reach[:, None], factor[4], np.float32(0.0)))
     best = np.full(nq, -np.inf, np.float32)
     arg = np.zeros(nq, np.int64)
+    y0, y1 = band
+    if band != (0, hq):  # the rows outside the band are never read: search the band as a map of its own
+        lo_q, hi_q = y0 * wq, y1 * wq
+        q = q[lo_q:hi_q]
+        search_at = search_at[lo_q:hi_q]
+        if factor is not None:
+            factor = (*factor[:3], np.ascontiguousarray(factor[3][lo_q:hi_q]), np.ascontiguousarray(factor[4][lo_q:hi_q]))
+    nb, hb = (y1 - y0) * wq, y1 - y0
+    if not nb:  # no query cell to search
+        return torch.from_numpy(arg), torch.from_numpy(best)
+    best_b, arg_b = best[y0 * wq:y1 * wq], arg[y0 * wq:y1 * wq]  # views: the passes update best / arg in place
     bpp_cpu.set_threads(torch.get_num_threads())
-    blocks = _support_blocks(zs, sq, boxes, views)
+    blocks = _support_blocks(stack, sq, boxes, views)
     ws = _workspace()
     while blocks:
         n, cols = 1, blocks[0][0].shape[1]
@@ -345,7 +446,7 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
         parts = [b[0] for b in chunk] + ([chunk[0][0].new_zeros(D, pad)] if pad else [])
         s = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
         cols += pad
-        g, p = ws.get((nq, cols), zq.device, n=2)
+        g, p = ws.get((nb, cols), zq.device, n=2)
         gq = g if reach is None else _workspace("rows").get((len(q), cols), zq.device, n=1)[0]
         if factor is None:
             torch.mm(q, s, out=gq)
@@ -360,7 +461,7 @@ def _best_prototypes_fused(zs: torch.Tensor, zq: torch.Tensor, sq: torch.Tensor 
             cg, = _workspace("coarse").get((coarse.shape[0], cols), zq.device, n=1)
             torch.mm(coarse, s[lo:hi], out=cg)
             bpp_cpu.add_upsampled(g.numpy(), cg.numpy(), taps, weights)
-        bpp_cpu.search(g.numpy(), p.numpy(), hq, wq, layout, best, arg, search_at)
+        bpp_cpu.search(g.numpy(), p.numpy(), hb, wq, layout, best_b, arg_b, search_at)
     norms = torch.from_numpy(bpp_cpu.query_sq_norms(zq.numpy()))
     return torch.from_numpy(arg), torch.from_numpy(best) * norms.reshape(-1).clamp_min(1e-24).rsqrt()
 
