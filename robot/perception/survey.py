@@ -520,8 +520,13 @@ class Surveyor:
                  crossing_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]] | None = None,
                  crossing_tries: int = 2, observe_leaning: Callable[[], "object"] | None = None,
                  relook_posed: bool = True, relook_min_keypoints: int = 0, moves_keep_clear: bool = False,
-                 wide_relook: Callable[[np.ndarray], "np.ndarray | None"] | None = None) -> None:
+                 wide_relook: Callable[[np.ndarray], "np.ndarray | None"] | None = None, empty_views: int = 0) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
+        #: a detection no pose explains gets no re-look where this many other survey views had its spot well in
+        #: view and saw no unexplained keypoint near it (`empty_at`; 0: the rule is off): one view's false grouping
+        self.empty_views = int(empty_views)
+        #: every survey view's (view id, T_base_camera, (N, 2) distorted pixels of the keypoints no pose explains)
+        self.looks: list[tuple[int, np.ndarray, np.ndarray]] = []
         #: table spot -> joints of a survey-distance view centred on it (None: not reachable): a re-look's first
         #: try, a joint move above the objects that sees whole what a survey view saw at its edge
         self.wide_relook = wide_relook
@@ -556,7 +561,10 @@ class Surveyor:
         number of detections)."""
         obs = self.observe()
         partial = []
-        self.sightings += unexplained(obs.candidates, obs.T_base_camera, view_id)
+        loose = unexplained(obs.candidates, obs.T_base_camera, view_id)
+        self.sightings += loose
+        uv = [xy for s in loose for xy in s.keypoints.values()]
+        self.looks.append((view_id, np.asarray(obs.T_base_camera, float), np.array(uv, float).reshape(-1, 2)))
         for c in obs.candidates:
             why = partial_reason(c, self.valid, self.card.keypoints_3d, obs.T_base_camera, self.camera.K, self.size)
             if c.T_base_object is not None:
@@ -566,6 +574,33 @@ class Surveyor:
                 if spot is not None:
                     partial.append((spot, c, obs.T_base_camera, why))
         return partial, len(obs.candidates)
+
+    def empty_at(self, spot: np.ndarray, T_base_camera: np.ndarray, inset: float = 0.25,
+                 near: float = 0.5) -> list[int]:
+        """The survey views other than the one at T_base_camera that had `spot` (its point at half the object's
+        height) at least `inset` of the object's projected length inside the valid image and saw no keypoint that
+        no pose explains within `near` of that length of it: views where an object standing there would have shown."""
+        X = np.array([float(spot[0]), float(spot[1]), self.table_z + 0.5 * float(self.size[2])])
+        K = np.asarray(self.camera.K, float)
+        dist = np.asarray(self.camera.dist, float).ravel() if self.camera.dist is not None else np.zeros(5)
+        H, W = self.valid.shape
+        ring = np.stack([np.cos(a := np.linspace(0, 2 * np.pi, 8, endpoint=False)), np.sin(a)], axis=1)
+        out = []
+        for vid, T, uv in self.looks:
+            if vid >= self._first_relook or np.allclose(T, T_base_camera, atol=1e-6):
+                continue
+            Xc = T[:3, :3].T @ (X - T[:3, 3])
+            if Xc[2] <= 0.05:
+                continue
+            p = cv2.projectPoints(Xc[None], np.zeros(3), np.zeros(3), K, dist)[0].reshape(2)
+            L = float(K[0, 0]) * float(max(self.size[:2])) / float(Xc[2])
+            pts = np.round(np.vstack([p, p + inset * L * ring])).astype(int)
+            if ((pts < 0) | (pts >= [W, H])).any() or not self.valid[pts[:, 1], pts[:, 0]].all():
+                continue
+            if len(uv) and (np.linalg.norm(uv - p, axis=1) < near * L).any():
+                continue
+            out.append(vid)
+        return out
 
     def _explained(self, c: Candidate, T_base_camera: np.ndarray, found: list[Found], max_px: float = 25.0) -> bool:
         """Whether some posed estimate (whole or partial) accounts for a detection: its own pose, or the detection's
@@ -742,7 +777,7 @@ class Surveyor:
 
     def run(self, survey_joints: list[np.ndarray], extra_joints: list[np.ndarray] | None = None) -> SurveyResult:
         found: list[Found] = []
-        self.sightings = []
+        self.sightings, self.looks = [], []
         pending: list = []
         n_det = 0
         views = list(survey_joints)
@@ -774,6 +809,12 @@ class Surveyor:
             if not self.relook_posed and self._explained(c, T_bc, found):
                 self.log(f"no re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: a posed estimate explains the detection there")
                 continue
+            empty = self.empty_at(spot, T_bc)
+            if self.empty_views and len(empty) >= self.empty_views:
+                self.log(f"no re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: survey view(s) {', '.join(map(str, empty))} "
+                         "had it well in view and saw nothing there that no pose explains")
+                unresolved.append(spot)
+                continue
             if len(c.instance.keypoints) < self.relook_min_keypoints:
                 self.log(f"a detection at ({spot[0]:.2f}, {spot[1]:.2f}) m with {len(c.instance.keypoints)} keypoint(s) "
                          "is too little evidence of an instance for a re-look")
@@ -804,7 +845,9 @@ class Surveyor:
                 frm = "a survey view centred on it" if self.wide_relook is not None and not attempt and q is q_wide \
                     else "its support view" if not attempt or self.wide_relook is not None else "another view"
                 self.log(f"re-look {relooks} at ({spot[0]:.2f}, {spot[1]:.2f}) m from {frm}: "
-                         + (why if not attempt else "still no pose there"))
+                         + (why if not attempt else "still no pose there")
+                         + (f" (survey view(s) {', '.join(map(str, empty))} had it in view, nothing there)"
+                            if empty and not attempt else ""))
                 if relooks > 1 and not self.moves_keep_clear:
                     self.move_to(q_seen)
                 if self.move_to(q) is False:

@@ -106,6 +106,11 @@ class PBVSConfig:
     #: the servo stops once the grasp point moves less than pose_tol_m between two looks and the yaw less than this
     #: (a suction grasp's own yaw is free; the yaw matters for where the grasp point lies and for a place)
     grasp_tol_deg: float = 5.0
+    #: ... or once the view the next step would move to stands within view_tol_m and view_tol_deg of the one that
+    #: saw the target (the update moved the view by next to nothing: its look would repeat this one's, which
+    #: TrackedTarget.fused already poses together with the survey's)
+    view_tol_m: float = 0.01
+    view_tol_deg: float = 3.0
     #: the guarded way down to a viewing pose (and a grasp's approach down to slow_zone_m above it): slower than
     #: linear_speed, faster than approach; its stop lag grows with the speed (robot.motion.trajectory.guard_lag_m:
     #: 8.8 mm here against a free-motion lag of 4.8 mm; a fixed 6 mm read as contact at 0.15 m/s in some re-looks)
@@ -188,6 +193,9 @@ class PBVSPicker:
         self.log = log or stderr_log
         self.on_phase: Callable[[str, str], None] = lambda phase, detail="": None  # the live view's phase line
         self.T_base_tcp_grasp: np.ndarray | None = None  # the TCP when the suction went on (the last grasp)
+        #: within one servo (refine): the index in view_poses of the view that saw the target last, and its pose
+        self._view_used: int | None = None
+        self._T_view_used: np.ndarray | None = None
         #: with a place after the pick: (the target's estimate, the joints at the top of the lift) -> the carry's
         #: joint waypoints on to over the place (robot.tasks.place.Placer.carry_waypoints), which the lift goes on
         #: into without a stop (RobotBackend.move_linear_into_path); None: the lift stops at its top
@@ -510,31 +518,39 @@ class PBVSPicker:
     def _look(self, T_est: np.ndarray, perceive: Perceive) -> np.ndarray:
         """Move to the best reachable view of the estimate and re-detect it there; when it is not seen, try the next
         views (up to `max_view_tries`). Views that keep the upper arm out of the objects' box come first, the others
-        (reachable with the elbow up) after them. TargetLost if never seen, RobotError if no view is reachable."""
+        (reachable with the elbow up) after them; within a servo the variant that saw the target last time comes
+        first of all (`_view_used`: a support view that did not pose it then rarely does 5 mm on). TargetLost if
+        never seen, RobotError if no view is reachable."""
         tried, best, later = 0, None, []
         around = getattr(perceive, "around", None)  # a tracked target (robot.perception.target_track) sees only itself
+        poses = list(enumerate(self.view_poses(T_est)))
+        if self._view_used is not None and self._view_used < len(poses):
+            poses.insert(0, poses.pop(self._view_used))
 
-        def look_from(q: np.ndarray) -> np.ndarray | None:
+        def look_from(i: int, T_view: np.ndarray, q: np.ndarray) -> np.ndarray | None:
             if not self.move_joints_clear(q):
                 return None
-            return self._match(around(T_est) if around is not None else perceive(), T_est)
+            T_new = self._match(around(T_est) if around is not None else perceive(), T_est)
+            if T_new is not None:
+                self._view_used, self._T_view_used = i, T_view
+            return T_new
 
-        for T_view in self.view_poses(T_est):
+        for i, T_view in poses:
             res = self.ik(T_view, "camera", keepout=True)
             if not (res.converged and self.arm_clear(res.q)):
                 best = res if best is None or res.pos_err < best.pos_err else best
                 continue
             if not self.arm_clear(res.q, keepout=True):
-                later.append(res.q)
+                later.append((i, T_view, res.q))
                 continue
-            T_new = look_from(res.q)
+            T_new = look_from(i, T_view, res.q)
             if T_new is not None:
                 return T_new
             tried += 1
             if tried >= self.cfg.max_view_tries:
                 break
-        for q in later[:max(0, self.cfg.max_view_tries - tried)]:
-            T_new = look_from(q)
+        for i, T_view, q in later[:max(0, self.cfg.max_view_tries - tried)]:
+            T_new = look_from(i, T_view, q)
             if T_new is not None:
                 return T_new
             tried += 1
@@ -543,11 +559,25 @@ class PBVSPicker:
                              "move the object closer to the robot")
         raise TargetLost(f"the target was not seen again from {tried} view(s) while servoing: nothing picked")
 
+    def next_view_moves(self, T_new: np.ndarray) -> tuple[float, float]:
+        """How far (m, deg) the view that saw the target last would move for the estimate T_new: next to nothing
+        means the next step would look again from where this one looked."""
+        if self._view_used is None or self._T_view_used is None:
+            return float("inf"), float("inf")
+        poses = self.view_poses(T_new)
+        if self._view_used >= len(poses):
+            return float("inf"), float("inf")
+        dm, dr = pose_error(self._T_view_used, poses[self._view_used])
+        return float(dm), float(np.degrees(dr))
+
     def refine(self, T_base_object: np.ndarray, perceive: Perceive) -> tuple[np.ndarray, list[ServoStep]]:
-        """Move the camera to a view of the estimate, re-detect, correct; stop once the update is below tolerance
-        (or when the target, already confirmed from close, is not seen again: the last estimate then stands)."""
+        """Move the camera to a view of the estimate, re-detect, correct; stop once the update is below tolerance,
+        or once the next view would stand where this one stood (`view_tol_m`, `view_tol_deg`: another look would
+        repeat this one; the looks are fused instead), or when the target, already confirmed from close, is not seen
+        again (the last estimate then stands)."""
         steps: list[ServoStep] = []
         T_est = T_base_object
+        self._view_used, self._T_view_used = None, None
         for it in range(1, self.cfg.max_iters + 1):
             self.on_phase("servo", f"step {it}/{self.cfg.max_iters}")
             try:
@@ -559,13 +589,18 @@ class PBVSPicker:
                 break
             dm, dr = pose_error(T_est, T_new)
             steps.append(ServoStep(it, dm, float(np.degrees(dr)), T_new))
-            self.log(f"servo step {it}: pose update {1000 * dm:.1f} mm, {np.degrees(dr):.1f} deg")
             moved = float(np.linalg.norm((T_new @ self.card.grasp_pose)[:3, 3] - (T_est @ self.card.grasp_pose)[:3, 3]))
+            vm, vr = self.next_view_moves(T_new)
+            self.log(f"servo step {it}: pose update {1000 * dm:.1f} mm, {np.degrees(dr):.1f} deg (grasp point "
+                     f"{1000 * moved:.1f} mm, next view {1000 * vm:.0f} mm, {vr:.1f} deg away)")
             T_est = T_new
             if dm <= self.cfg.pose_tol_m and np.degrees(dr) <= self.cfg.pose_tol_deg:
                 break
             if moved <= self.cfg.pose_tol_m and np.degrees(dr) <= self.cfg.grasp_tol_deg:
                 self.log(f"  the grasp point moved {1000 * moved:.1f} mm: close enough")
+                break
+            if vm <= self.cfg.view_tol_m and vr <= self.cfg.view_tol_deg:
+                self.log("  the next view would stand where this one stood: the looks are fused instead")
                 break
         fused = getattr(perceive, "fused", None)  # a tracked target (robot.perception.target_track): every look's
         T_all = fused(T_est) if fused is not None and steps else None  # keypoints (and the survey's) posed together
