@@ -355,3 +355,48 @@ def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place
     res = placer.place(T_place, T_tcp_object)
     assert res.placed
     assert [k for k, _ in arm.moves][:2] == ["guarded", "guarded"]  # straight down: no carry move first
+
+
+def _servo(shift_m: float, view_tol_m: float = 0.01):
+    """A servo on a fake arm whose target is seen only from the second of two views looking down at the estimate
+    (from 40 cm, then 45 cm) and each look puts it `shift_m` further along base x. Returns (camera heights of the
+    looks, steps, log)."""
+    kin, ctrl = URKinematics(T_tool0_tcp=np.eye(4)), None
+    ctrl = Controller(kin)
+    card = SimpleNamespace(size=np.array([0.2, 0.07, 0.19]), grasp_pose=np.eye(4))
+    arm = KinArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
+    lines = []
+    picker = PBVSPicker(arm, ctrl, card, PBVSConfig(max_iters=3, view_tol_m=view_tol_m), log=lines.append)
+    picker.view_poses = lambda T: [look_down_pose(T[:3, 3], h, np.array([0.0, -1.0, 0.0])) for h in (0.40, 0.45)]
+    heights, T_obj = [], np.eye(4)
+    T_obj[:3, 3] = [0.45, 0.0, TABLE_Z]
+
+    def perceive():
+        z = kin.fk(arm.q, "camera")[2, 3]
+        heights.append(round(float(z), 2))
+        if z < 0.42:
+            return []
+        T_obj[0, 3] += shift_m
+        return [T_obj.copy()]
+
+    T_est, steps = picker.refine(T_obj.copy(), perceive)
+    return heights, steps, lines
+
+
+def test_the_servo_looks_first_from_the_view_that_saw_the_target():
+    """Step 1 tries the support view (nothing there), then the next (seen); step 2 looks from that one at once."""
+    heights, steps, _ = _servo(0.02)
+    assert heights[:3] == [0.40, 0.45, 0.45] and len(steps) >= 2
+
+
+def test_the_servo_stops_when_the_next_view_would_stand_where_this_one_stood():
+    """An update that moves the next view by 6 mm (under view_tol_m) ends the servo after one step, though the pose
+    moved 6 mm (over pose_tol_m); 2 cm, or with the view rule off, it steps again."""
+    _, steps, lines = _servo(0.006)
+    assert len(steps) == 1 and steps[0].delta_m == pytest.approx(0.006)
+    assert any("the next view would stand where this one stood" in s for s in lines)
+    assert any("next view 6 mm" in s for s in lines)
+    _, steps, _ = _servo(0.02)
+    assert len(steps) == 3
+    _, steps, _ = _servo(0.006, view_tol_m=0.0)
+    assert len(steps) == 3
