@@ -673,40 +673,46 @@ def test_a_detection_mixing_two_posed_neighbours_keypoints_is_explained():
     assert not sv._explained(_refused(mixed), T_bc, [found[0]])  # half of it on no posed box
 
 
-def _empty_view_run(seen_again: bool, empty_views: int = 2):
-    """Three survey views over a box-card detection at (0.5, 0): the first sees it refused (no pose), the second
-    (10 cm aside) and third (from (0.5, 0.1)) have its spot well in view and see nothing there, or (`seen_again`)
-    the third sees it refused again; a fourth, 0.6 m off, never had it in view. Returns (result, log)."""
+def _empty_view_run(seen_again: bool, max_miss: float = 0.05):
+    """Three survey views over a box-card detection at (0.5, 0) beside a whole instance at (0.42, 0.06) that all
+    three pose (so these views miss 1 in 5 of what stands in them, with the prior): the first sees the detection
+    refused (no pose), the second (10 cm aside) and third (from (0.5, 0.1)) have its spot well in view and see
+    nothing there, or (`seen_again`) the third sees it refused again; a fourth, 0.6 m off, never had it in view.
+    Returns (surveyor, result, log)."""
     from types import SimpleNamespace
 
     from robot.perception.survey import Surveyor
 
     card, project = _box_card()
-    T_a = np.eye(4)
-    T_a[:3, 3] = [0.5, 0.0, 0.0]
+    T_a, T_b = np.eye(4), np.eye(4)
+    T_a[:3, 3], T_b[:3, 3] = [0.5, 0.0, 0.0], [0.42, 0.06, 0.0]
     cams = [_down(0.5, 0.0, 0.5), _down(0.4, 0.0, 0.5), _down(0.5, 0.1, 0.5), _down(0.5, 0.6, 0.5)]
-    frames = iter([[_refused(project(cams[0], T_a))], [], [_refused(project(cams[2], T_a))] if seen_again else [], [],
-                   [], [], []])
+    b = [[_cand(project(T, T_b), T_b)] for T in cams[:3]]
+    frames = iter([b[0] + [_refused(project(cams[0], T_a))], b[1],
+                   b[2] + ([_refused(project(cams[2], T_a))] if seen_again else []), [], [], [], []])
     cam_it = iter(cams + [cams[0]] * 3)
     lines = []
     sv = Surveyor(lambda: SimpleNamespace(candidates=next(frames), T_base_camera=next(cam_it)), lambda q: None,
                   lambda T: np.zeros(6), lambda T_bo, T_ov: [cams[0]], CAM, None, card, 0.0, log=lines.append,
-                  relook_posed=False, relook_min_keypoints=3, empty_views=empty_views, tries_per_spot=1)
+                  relook_posed=False, relook_min_keypoints=3, max_miss=max_miss, tries_per_spot=1)
     return sv, sv.run([np.zeros(6)] * 4), lines
 
 
 def test_no_relook_where_other_survey_views_had_the_spot_in_view_and_saw_nothing():
-    """One view's refused detection that two other views, with its spot well inside them, did not see at all is a
-    false grouping: no re-look, the spot unresolved; seen again (refused) by one of them it is evidence (here the two
-    views pose it together); with the rule off it is re-looked; the far view never counts."""
+    """One view's refused detection that two other views, with its spot well inside them, did not see at all, in a
+    survey whose views missed 1 in 5 (0.2 ** 2 <= 0.05), is a false grouping: no re-look, the spot unresolved; seen
+    again (refused) by one of them it is evidence (here the two views pose it together); a stricter bound, or the
+    rule off, re-looks; the far view never counts."""
     sv, res, lines = _empty_view_run(False)
     spot = res.unresolved[0]
     assert sv.empty_at(spot, _down(0.5, 0.0, 0.5)) == [2, 3]
-    assert res.relooks == 0 and len(res.unresolved) == 1
-    assert any("survey view(s) 2, 3 had it well in view" in s for s in lines)
+    assert sv.miss_rate(res.found) == pytest.approx(0.2)
+    assert res.relooks == 0 and len(res.unresolved) == 1 and len(res.found) == 1
+    assert any("survey view(s) 2, 3 had it well in view" in s and "4.0 % likely" in s for s in lines)
     sv, res, lines = _empty_view_run(True)
     assert sv.empty_at(spot, _down(0.5, 0.0, 0.5)) == [2]
     assert not any("had it well in view" in s for s in lines)
-    assert len(res.found) == 1 and res.found[0].multiview  # the two views' keypoints posed together
-    _, res, lines = _empty_view_run(False, empty_views=0)
-    assert res.relooks == 1 and any("survey view(s) 2, 3 had it in view, nothing there" in s for s in lines)
+    assert len(res.found) == 2 and sum(f.multiview for f in res.found) == 1  # the two views' keypoints together
+    for bound in (0.03, 0.0):
+        _, res, lines = _empty_view_run(False, max_miss=bound)
+        assert res.relooks == 1 and any("survey view(s) 2, 3 had it in view, nothing there" in s for s in lines)

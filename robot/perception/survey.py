@@ -520,11 +520,13 @@ class Surveyor:
                  crossing_poses: Callable[[np.ndarray, "np.ndarray | None"], list[np.ndarray]] | None = None,
                  crossing_tries: int = 2, observe_leaning: Callable[[], "object"] | None = None,
                  relook_posed: bool = True, relook_min_keypoints: int = 0, moves_keep_clear: bool = False,
-                 wide_relook: Callable[[np.ndarray], "np.ndarray | None"] | None = None, empty_views: int = 0) -> None:
+                 wide_relook: Callable[[np.ndarray], "np.ndarray | None"] | None = None, max_miss: float = 0.0) -> None:
         self.observe, self.move_to, self.reach, self.relook_poses = observe, move_to, reach, relook_poses
-        #: a detection no pose explains gets no re-look where this many other survey views had its spot well in
-        #: view and saw no unexplained keypoint near it (`empty_at`; 0: the rule is off): one view's false grouping
-        self.empty_views = int(empty_views)
+        #: a detection no pose explains gets no re-look where the other survey views that had its spot well in view
+        #: and saw nothing there that no pose explains (`empty_at`) would all have missed an object standing there
+        #: with at most this probability (each as often as this survey's views missed its posed instances,
+        #: `miss_rate`; 0: the rule is off): one view's false grouping of keypoints, not an instance at its edge
+        self.max_miss = float(max_miss)
         #: every survey view's (view id, T_base_camera, (N, 2) distorted pixels of the keypoints no pose explains)
         self.looks: list[tuple[int, np.ndarray, np.ndarray]] = []
         #: table spot -> joints of a survey-distance view centred on it (None: not reachable): a re-look's first
@@ -575,19 +577,19 @@ class Surveyor:
                     partial.append((spot, c, obs.T_base_camera, why))
         return partial, len(obs.candidates)
 
-    def empty_at(self, spot: np.ndarray, T_base_camera: np.ndarray, inset: float = 0.25,
-                 near: float = 0.5) -> list[int]:
-        """The survey views other than the one at T_base_camera that had `spot` (its point at half the object's
-        height) at least `inset` of the object's projected length inside the valid image and saw no keypoint that
-        no pose explains within `near` of that length of it: views where an object standing there would have shown."""
+    def _in_view(self, spot: np.ndarray, inset: float = 0.25, near: float = 0.5) -> list[tuple[int, np.ndarray, bool]]:
+        """The survey views that had `spot` (its point at half the object's height) at least `inset` of the object's
+        projected length inside the valid image: (view id, T_base_camera, whether the view saw no keypoint that no
+        pose explains within `near` of that length of it)."""
         X = np.array([float(spot[0]), float(spot[1]), self.table_z + 0.5 * float(self.size[2])])
         K = np.asarray(self.camera.K, float)
         dist = np.asarray(self.camera.dist, float).ravel() if self.camera.dist is not None else np.zeros(5)
         H, W = self.valid.shape
-        ring = np.stack([np.cos(a := np.linspace(0, 2 * np.pi, 8, endpoint=False)), np.sin(a)], axis=1)
+        a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+        ring = np.stack([np.cos(a), np.sin(a)], axis=1)
         out = []
         for vid, T, uv in self.looks:
-            if vid >= self._first_relook or np.allclose(T, T_base_camera, atol=1e-6):
+            if vid >= self._first_relook:
                 continue
             Xc = T[:3, :3].T @ (X - T[:3, 3])
             if Xc[2] <= 0.05:
@@ -597,10 +599,26 @@ class Surveyor:
             pts = np.round(np.vstack([p, p + inset * L * ring])).astype(int)
             if ((pts < 0) | (pts >= [W, H])).any() or not self.valid[pts[:, 1], pts[:, 0]].all():
                 continue
-            if len(uv) and (np.linalg.norm(uv - p, axis=1) < near * L).any():
-                continue
-            out.append(vid)
+            out.append((vid, T, not (len(uv) and (np.linalg.norm(uv - p, axis=1) < near * L).any())))
         return out
+
+    def empty_at(self, spot: np.ndarray, T_base_camera: np.ndarray) -> list[int]:
+        """The survey views other than the one at T_base_camera that had `spot` well in view (`_in_view`) and saw
+        nothing there that no pose explains: views where an object standing there would have shown."""
+        return [vid for vid, T, empty in self._in_view(spot) if empty and not np.allclose(T, T_base_camera, atol=1e-6)]
+
+    def miss_rate(self, found: list[Found]) -> float:
+        """How often this survey's views missed what stood well in them: of the (whole posed instance, survey view
+        with it well in view) pairs, the share where the view neither posed it nor saw anything there that no pose
+        explains, with one miss and one sighting added (a few pairs prove little)."""
+        seen = missed = 0
+        for f in found:
+            if f.partial or f.multiview:
+                continue
+            for vid, _, empty in self._in_view(f.cand.T_base_object[:3, 3]):
+                seen += 1
+                missed += empty and vid not in f.views
+        return (missed + 1) / (seen + 2)
 
     def _explained(self, c: Candidate, T_base_camera: np.ndarray, found: list[Found], max_px: float = 25.0) -> bool:
         """Whether some posed estimate (whole or partial) accounts for a detection: its own pose, or the detection's
@@ -810,9 +828,11 @@ class Surveyor:
                 self.log(f"no re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: a posed estimate explains the detection there")
                 continue
             empty = self.empty_at(spot, T_bc)
-            if self.empty_views and len(empty) >= self.empty_views:
+            if empty and self.max_miss > 0 and (p_miss := self.miss_rate(found)) ** len(empty) <= self.max_miss:
                 self.log(f"no re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: survey view(s) {', '.join(map(str, empty))} "
-                         "had it well in view and saw nothing there that no pose explains")
+                         f"had it well in view and saw nothing there that no pose explains (these views missed "
+                         f"{100 * p_miss:.0f} % of what stood in them: all {len(empty)} missing one is "
+                         f"{100 * p_miss ** len(empty):.1f} % likely)")
                 unresolved.append(spot)
                 continue
             if len(c.instance.keypoints) < self.relook_min_keypoints:

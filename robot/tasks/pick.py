@@ -311,9 +311,10 @@ SURVEY_BACK_M = 0.08
 #: between neighbouring views then stay above it without a rise, an arc and a guarded descent
 SURVEY_CLEAR_MARGIN_M = 0.005
 RELOOK_MIN_KEYPOINTS = 3
-#: No re-look at a detection that this many other survey views had well in view without seeing anything there that
-#: no pose explains (Surveyor.empty_at): one view's false grouping of keypoints, not an instance at a view's edge.
-RELOOK_EMPTY_VIEWS = 2
+#: No re-look at a detection where the other survey views that had it well in view and saw nothing there would all
+#: have missed a real instance with at most this probability (Surveyor.empty_at, miss_rate): one view's false
+#: grouping of keypoints, not an instance at a view's edge.
+RELOOK_MAX_MISS = 0.05
 
 
 class PickRun:
@@ -512,7 +513,7 @@ class PickRun:
                       getattr(perc.protos, "meta", {}).get("view_poses"), log=self.log, keeps_out=self._keeps_out,
                       crossing_poses=lambda T_bo, T_ov: self._relook_poses(T_bo, T_ov, None),
                       observe_leaning=observe_leaning, max_relooks=self.relook_budget, relook_posed=False,
-                      relook_min_keypoints=RELOOK_MIN_KEYPOINTS, moves_keep_clear=True, empty_views=RELOOK_EMPTY_VIEWS,
+                      relook_min_keypoints=RELOOK_MIN_KEYPOINTS, moves_keep_clear=True, max_miss=RELOOK_MAX_MISS,
                       wide_relook=self._wide_relook if self.plan is not None else None)
         res = sv.run(views, self.s.extra_observe_joints)
         self.survey_result = res
