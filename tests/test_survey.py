@@ -715,4 +715,4 @@ def test_no_relook_where_other_survey_views_had_the_spot_in_view_and_saw_nothing
     assert len(res.found) == 2 and sum(f.multiview for f in res.found) == 1  # the two views' keypoints together
     for bound in (0.03, 0.0):
         _, res, lines = _empty_view_run(False, max_miss=bound)
-        assert res.relooks == 1 and any("survey view(s) 2, 3 had it in view, nothing there" in s for s in lines)
+        assert res.relooks == 1 and any("survey view(s) 2, 3 had it in view, nothing there; they missed 20 %" in s for s in lines)

@@ -866,7 +866,8 @@ class Surveyor:
                     else "its support view" if not attempt or self.wide_relook is not None else "another view"
                 self.log(f"re-look {relooks} at ({spot[0]:.2f}, {spot[1]:.2f}) m from {frm}: "
                          + (why if not attempt else "still no pose there")
-                         + (f" (survey view(s) {', '.join(map(str, empty))} had it in view, nothing there)"
+                         + (f" (survey view(s) {', '.join(map(str, empty))} had it in view, nothing there; they "
+                            f"missed {100 * self.miss_rate(found):.0f} % of what stood in them)"
                             if empty and not attempt else ""))
                 if relooks > 1 and not self.moves_keep_clear:
                     self.move_to(q_seen)
