@@ -61,6 +61,18 @@ class RobotBackend(ABC):
         if len(qs):
             self.move_joints_path(qs, joint_speed, joint_accel, blend_m)
 
+    def move_joints_into_guarded(self, qs: list[np.ndarray], joint_speed: float, joint_accel: float,
+                                 T_base_tool: np.ndarray, speed: float, accel: float, stop_lag_m: float,
+                                 lead_m: float = 0.03, blend_m: float = 0.02) -> bool:
+        """Joint moves through qs (rad/s, rad/s^2) going on without a stop into move_linear_guarded's line of tool0
+        to T_base_tool (m/s, m/s^2, stopped where tool0 lags stop_lag_m), the line started as the joint moves brake
+        where the backend blends, at most lead_m of it run before its guard is on (from the joint moves' end); True
+        when the line arrived. This default, for a backend that cannot blend a joint move into a line, stops
+        between them."""
+        if len(qs):
+            self.move_joints_path(qs, joint_speed, joint_accel, blend_m)
+        return self.move_linear_guarded(T_base_tool, speed, accel, stop_lag_m)
+
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:
         """A straight-line move of tool0 that stops, and holds there, where the arm meets something (tool0 more

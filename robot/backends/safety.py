@@ -282,6 +282,16 @@ class SafeBackend(RobotBackend):
         self.inner.move_linear_into_path(np.asarray(T_base_tool, float), speed, accel, qs, joint_speed, joint_accel,
                                          blend_m)
 
+    def move_joints_into_guarded(self, qs: list[np.ndarray], joint_speed: float, joint_accel: float,
+                                 T_base_tool: np.ndarray, speed: float, accel: float, stop_lag_m: float,
+                                 lead_m: float = 0.03, blend_m: float = 0.02) -> bool:
+        """The joint moves into the guarded line after move_joints_path's checks (each leg from here) and
+        move_linear's (the line's target; the blended corner lies in the hull of the last leg and the line)."""
+        qs, joint_speed, joint_accel = self._joints(list(qs), joint_speed, joint_accel) if len(qs) else ([], 0.0, 0.0)
+        speed, accel = self._line(T_base_tool, speed, accel)
+        return bool(self.inner.move_joints_into_guarded(qs, joint_speed, joint_accel, np.asarray(T_base_tool, float),
+                                                        speed, accel, stop_lag_m, lead_m, blend_m))
+
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:
         """The guarded straight-line move after the same checks as move_linear."""

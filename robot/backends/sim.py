@@ -14,7 +14,8 @@ from robot.backends.base import CameraInfo, RobotBackend
 from robot.errors import RobotError
 from robot.motion.controller import Controller, pose_error
 from robot.motion.kinematics import URKinematics
-from robot.motion.trajectory import JointTrajectory, OverlappedTrajectory, blend_start, joint_move, joint_path
+from robot.motion.trajectory import (JointTrajectory, OverlappedTrajectory, blend_start, joint_move, joint_path,
+                                     lead_start)
 
 FrameHook = Callable[[np.ndarray], None]
 
@@ -23,6 +24,10 @@ FrameHook = Callable[[np.ndarray], None]
 #: for PRESS_REST_S: a guarded press short of its target (a grasp's push into the object) is at its end.
 PRESS_REST_RAD_S = 0.01
 PRESS_REST_S = 0.05
+#: A guarded line a joint move goes on into is watched from this long after the joint move's end: the sim's servos
+#: still lag 8 mm behind a 2 rad/s, 4 rad/s^2 move as it ends (as much as the guard's stop lag at 0.15 m/s), 3.4 mm
+#: 0.1 s later, when the line alone leads them.
+GUARD_SETTLE_S = 0.1
 
 
 class SimBackend(RobotBackend):
@@ -94,13 +99,15 @@ class SimBackend(RobotBackend):
         if not self.kin.within_limits(q):
             raise RobotError(f"target joints are outside the {self.robot_model} joint limits: refusing the move")
 
-    def _run(self, traj: JointTrajectory, settle_s: float = 1.0, stop_lag_m: float | None = None) -> bool:
+    def _run(self, traj: JointTrajectory, settle_s: float = 1.0, stop_lag_m: float | None = None,
+             guard_from_s: float = 0.0) -> bool:
         """Stream a trajectory, then settle at its end; with stop_lag_m, stop and hold where tool0 falls that far
-        behind where the streamed joints put it (False: stopped short)."""
+        behind where the streamed joints put it, from guard_from_s into the trajectory on (False: stopped short)."""
         n = int(np.ceil(traj.duration / self.dt))
-        for q in traj.sample(np.arange(1, n + 1) * self.dt):
+        t = np.arange(1, n + 1) * self.dt
+        for q, ti in zip(traj.sample(t), t):
             self._step(q)
-            if stop_lag_m is not None and np.linalg.norm(self.kin.fk(self.joint_positions(), "tool0")[:3, 3]
+            if stop_lag_m is not None and ti >= guard_from_s - 1e-9 and np.linalg.norm(self.kin.fk(self.joint_positions(), "tool0")[:3, 3]
                                                          - self.kin.fk(q, "tool0")[:3, 3]) > stop_lag_m:
                 q_hold = self.joint_positions()
                 for _ in range(int(round(0.2 / self.dt))):
@@ -150,9 +157,11 @@ class SimBackend(RobotBackend):
         if len(qs):
             self._run(self._joint_path(list(qs), speed, accel))
 
-    def _linear(self, T_base_tool: np.ndarray, speed: float, accel: float) -> JointTrajectory:
-        """The straight tool0 line by IK of interpolated poses (1 cm apart), timed to the speed and joint limits."""
-        q0 = self.joint_positions()
+    def _linear(self, T_base_tool: np.ndarray, speed: float, accel: float, q0: np.ndarray | None = None
+                ) -> JointTrajectory:
+        """The straight tool0 line by IK of interpolated poses (1 cm apart), timed to the speed and joint limits;
+        from q0 (default: here)."""
+        q0 = self.joint_positions() if q0 is None else np.asarray(q0, float)
         T0 = self.kin.fk(q0, "tool0")
         path = self.ctrl.linear_path(q0, T_base_tool, "tool0", step_m=0.01)
         dp, dr = pose_error(T0, T_base_tool)
@@ -173,6 +182,22 @@ class SimBackend(RobotBackend):
             return
         path = self._joint_path(list(qs), joint_speed, joint_accel, q0=line.q[-1])
         self._run(OverlappedTrajectory(line, path, blend_start(line, path, blend_m)))
+
+    def move_joints_into_guarded(self, qs: list[np.ndarray], joint_speed: float, joint_accel: float,
+                                 T_base_tool: np.ndarray, speed: float, accel: float, stop_lag_m: float,
+                                 lead_m: float = 0.03, blend_m: float = 0.02) -> bool:
+        """The joint path through qs (`_joint_path`) going on into move_linear_guarded's line from its end as one
+        motion, the guard on GUARD_SETTLE_S after the path's end (robot.motion.trajectory.lead_start: the line
+        starts as the path brakes, at most lead_m of it run by then); True when the line arrived."""
+        if not len(qs):
+            return self.move_linear_guarded(T_base_tool, speed, accel, stop_lag_m)
+        path = self._joint_path(list(qs), joint_speed, joint_accel)
+        line = self._linear(T_base_tool, speed, accel, q0=path.q[-1])
+        start = lead_start(path, line, lead_m, GUARD_SETTLE_S)
+        if not self._run(OverlappedTrajectory(path, line, start), stop_lag_m=stop_lag_m,
+                         guard_from_s=path.duration + GUARD_SETTLE_S):
+            return False
+        return float(np.linalg.norm(self.tcp_pose()[:3, 3] - np.asarray(T_base_tool, float)[:3, 3])) <= stop_lag_m
 
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:

@@ -108,6 +108,14 @@ def blend_start(first: JointTrajectory, second: JointTrajectory, blend: float) -
     return max(t_left, t_brake, first.duration - t_speed_up)
 
 
+def lead_start(first: JointTrajectory, line: JointTrajectory, lead: float, guard_delay: float = 0.0) -> float:
+    """When a straight line (path units: metres) starts in an OverlappedTrajectory after `first`: as early as
+    blend_start allows, but late enough that the line has covered at most `lead` by guard_delay after the end of
+    `first` (a guard that comes on then watches all but `lead` of the line)."""
+    t_lead = trapezoid_time_at(min(max(float(lead), 0.0), line.length), line.length, line.vmax, line.amax)
+    return max(blend_start(first, line, first.length), first.duration + float(guard_delay) - t_lead)
+
+
 def joint_path(q0: np.ndarray, qs: list[np.ndarray], speed: float, accel: float, per_segment: int = 16
                ) -> JointTrajectory:
     """Through joint waypoints without stopping at them: the polyline q0 -> qs[0] -> ... resampled equally spaced

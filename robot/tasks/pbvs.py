@@ -121,6 +121,10 @@ class PBVSConfig:
     place_stop_lag_m: float = 0.02
     #: the slow, guarded last part of a place's way down: the place's height is known (not estimated like a grasp's)
     place_slow_zone_m: float = 0.015
+    #: a joint move going on into a guarded line (the pre-grasp move into the approach) starts the line as the
+    #: joint move brakes, at most this much of the line run before its guard is on: inside the clearance height's
+    #: 5 cm margin, where the line starts (it starts at or above the clearance height)
+    approach_lead_m: float = 0.03
 
 
 def link_axis(kin, q: np.ndarray, link: str, child: str, start: float, n: int = 8) -> np.ndarray:
@@ -638,18 +642,25 @@ class PBVSPicker:
         T_press[:3, 3] += approach * self.cfg.push_m
         self.backend.gripper_open()
         self.on_phase("grasp", "approach")
-        try:
-            self.move_frame(T_pre, "tcp", "the pre-grasp pose")
-        except WayBlocked as e:
-            return T_press, str(e)
+        T_slow = T_grasp.copy()
+        T_slow[:3, 3] -= approach * self.cfg.slow_zone_m
+        chained = self.cfg.slow_zone_m < self.cfg.pregrasp_m and self._chained_approach(T_pre, T_slow)
+        if isinstance(chained, str):
+            return T_press, chained
+        if chained is None:
+            try:
+                self.move_frame(T_pre, "tcp", "the pre-grasp pose")
+            except WayBlocked as e:
+                return T_press, str(e)
 
         def short_of_press() -> float:
             return float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))
 
-        T_slow = T_grasp.copy()
-        T_slow[:3, 3] -= approach * self.cfg.slow_zone_m
-        met = (self.cfg.slow_zone_m < self.cfg.pregrasp_m
-               and not self.move_tcp_guarded(T_slow, self.cfg.view_descent_speed))
+        if chained is None:
+            met = (self.cfg.slow_zone_m < self.cfg.pregrasp_m
+                   and not self.move_tcp_guarded(T_slow, self.cfg.view_descent_speed))
+        else:
+            met = not chained
         if ((met or not self.move_tcp_guarded(T_press, self.cfg.approach_speed)) and short_of_press() > self.cfg.blocked_m
                 and push):
             self.log(f"the approach met something {100 * short_of_press():.1f} cm short of the grasp: going on with "
@@ -673,6 +684,45 @@ class PBVSPicker:
             return T_press, (f"the approach was blocked {100 * short:.1f} cm short of the grasp: something stands "
                              "where the arm must go (the arm stopped on it and backed off)")
         return T_press, None
+
+    def _chained_approach(self, T_pre: np.ndarray, T_slow: np.ndarray) -> bool | str | None:
+        """The joint move to the pre-grasp (or, where that stands under the clearance height, to straight above it
+        there) going on without a stop into the guarded line down to T_slow (RobotBackend.move_joints_into_guarded:
+        the guard on before the line has run `approach_lead_m`, inside the clearance margin). Only where the
+        approach is vertical (the line over the pre-grasp then is the approach's own) and the arm starts up at the
+        clearance height. True / False: the line arrived / stopped at or under the pre-grasp (met something there);
+        a string: it stopped above the pre-grasp (the way down to it is blocked; the arm went back up); None:
+        nothing moved (the pre-grasp move and the approach go as two moves)."""
+        cfg, z = self.cfg, self.cfg.clear_z
+        q0 = self.backend.joint_positions()
+        if z is None or T_pre[2, 2] > -np.cos(np.radians(1.0)) or self.lowest(q0) < z:
+            return None
+        res = self.ik(T_pre, "tcp")
+        if not (res.converged and self.arm_clear(res.q)):
+            return None
+        T_top, q_top = T_pre.copy(), res.q
+        rise = z - self.lowest(res.q)
+        if rise > 0:  # the pre-grasp stands under the clearance height: the line starts straight above it there
+            T_top[2, 3] += rise
+            res = self.ik(T_top, "tcp")
+            if not (res.converged and self.arm_clear(res.q)):
+                return None
+            q_top = res.q
+        q_top = unwrap_joints(q_top, q0, self.kin.lower, self.kin.upper)
+        off = np.linalg.inv(self.kin.frame_offset("tcp"))
+        qs = self.cross_waypoints(q0, q_top, T_top @ off, z)
+        if qs is None:
+            return None
+        arrived = self.backend.move_joints_into_guarded(
+            qs, cfg.joint_speed, cfg.joint_accel, T_slow @ off, cfg.view_descent_speed, cfg.linear_accel,
+            guard_lag_m(cfg.view_descent_speed, cfg.stop_lag_m), cfg.approach_lead_m, cfg.blend_m)
+        dz = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - T_pre[2, 3])
+        if arrived or dz <= 0.005:
+            return bool(arrived)
+        self.log(f"the way down to the pre-grasp pose met something {100 * dz:.1f} cm above it: back up")
+        self.move_tcp_linear(T_top, cfg.linear_speed)
+        return ("the pre-grasp pose: the way down to it is blocked: something stands there (the arm stopped on it "
+                "and went back up)")
 
     def pick(self, T_base_object: np.ndarray, perceive: Perceive, carry: bool = False) -> PickOutcome:
         """Refine the estimate by servoing, then grasp and lift (with `carry`, on up to the carry height over

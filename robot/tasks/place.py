@@ -264,10 +264,24 @@ class Placer:
             self.p.move_tcp_linear(T_up, cfg.rise_speed, cfg.rise_accel)
         return PlaceResult(True, T_place_object, released=True, chained_s=chained or 0.0)
 
+    def rise_top(self, T_up: np.ndarray) -> np.ndarray:
+        """T_up (TCP), raised straight up where the arm there would have a frame of PBVSPicker.CLEAR_FRAMES under the
+        clearance height (a low object's release: 12 cm over a bin's floor is under it): the top of a rise that a
+        joint move may go on from."""
+        z = self.cfg.clear_z
+        q = self.p.backend.joint_positions()
+        res = self.p.ctrl.solve_ik(q, T_up, "tcp", q_posture=q, max_steps=400)
+        if z is None or not res.converged:
+            return T_up
+        out = T_up.copy()
+        out[2, 3] += max(0.0, z + 0.005 - self.p.lowest(res.q))
+        return out
+
     def rise_into(self, T_up: np.ndarray, T_next: np.ndarray, step_m: float = 0.03) -> float | None:
-        """The rise to T_up (TCP) and the joint move on to the first servo view of the next target (estimated at
-        T_next) as one chained joint motion (RobotBackend.move_joints_path): the rise through IK waypoints step_m
-        apart on the vertical line, the move on only where its joint path stays above the clearance height. Its
+        """The rise to T_up (TCP; on up to the clearance height where it is under it: `rise_top`) and the joint move
+        on to the first servo view of the next target (estimated at T_next) as one chained joint motion
+        (RobotBackend.move_joints_path): the rise through IK waypoints step_m apart on the vertical line, the move on
+        only where its joint path stays above the clearance height. Its
         robot seconds; None (nothing moved) where the rise's waypoints or the view are not reached, or the move on
         would dip lower."""
         p, b, z = self.p, self.p.backend, self.cfg.clear_z
@@ -275,6 +289,7 @@ class Placer:
         if q_view is None or z is None:
             return None
         T_now = self.kin.fk(b.joint_positions(), "tcp")
+        T_up = self.rise_top(T_up)
         n = max(1, int(np.ceil((T_up[2, 3] - T_now[2, 3]) / step_m)))
         qs, q = [], b.joint_positions()
         for k in range(1, n + 1):
