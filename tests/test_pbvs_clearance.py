@@ -342,8 +342,16 @@ def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place
     q_top = ctrl.solve_ik(picker.canonical_q(T_top[:3, 3]), T_top, "tcp", max_steps=600).q
     T_place = np.eye(4)
     T_place[:3, 3] = [0.45, -0.3, TABLE_Z]
-    qs = placer.carry_waypoints(T_place, T_tcp_object, q_top)
+    carry = placer.carry_waypoints(T_place, T_tcp_object, q_top)
+    qs = carry.qs
     assert qs
+    # the carry goes on into the guarded way down to the slow zone: 1.5 cm over the TCP's goal (the drill's bottom
+    # 2 mm over the place, its top 19 cm up), at the place's descent speed and stop lag
+    T_down = carry.down.T_base_tool @ kin.frame_offset("tcp")
+    np.testing.assert_allclose(T_down[:3, 3], [0.45, -0.3, 0.19 + 0.002 + 0.015], atol=1e-6)
+    cfg = picker.cfg
+    assert (carry.down.speed, carry.down.stop_lag_m, carry.down.lead_m) == (
+        cfg.place_descent_speed, cfg.place_stop_lag_m, cfg.guard_lead_m)
     T_end = kin.fk(qs[-1], "tcp")
     np.testing.assert_allclose(T_end[:3, 3], [0.45, -0.3, z_carry], atol=2e-3)
     assert min(picker.path_min_z(a, b) for a, b in zip([q_top] + qs[:-1], qs)) >= z_carry - 0.005
@@ -355,3 +363,17 @@ def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place
     res = placer.place(T_place, T_tcp_object)
     assert res.placed
     assert [k for k, _ in arm.moves][:2] == ["guarded", "guarded"]  # straight down: no carry move first
+    # at the slow zone already (the carry went on down there): only the slow last part and the rise
+    arm.q = ctrl.solve_ik(qs[-1], carry.down.T_base_tool, "tool0", max_steps=600).q
+    arm.moves = []
+    assert placer.place(T_place, T_tcp_object).placed
+    assert [k for k, _ in arm.moves] == ["guarded", "linear"]
+    assert arm.moves[0][1] == pytest.approx(0.192, abs=1e-3)  # down to the goal: the TCP 19.2 cm up
+    # stopped 6 cm above the slow zone on the way down (something stands in the place): back up, nothing let go
+    T_stop = carry.down.T_base_tool.copy()
+    T_stop[2, 3] += 0.06
+    arm.q = ctrl.solve_ik(qs[-1], T_stop, "tool0", max_steps=600).q
+    arm.moves = []
+    res = placer.place(T_place, T_tcp_object)
+    assert not res.placed and not res.released and "blocked" in res.reason
+    assert [k for k, _ in arm.moves] == ["linear"] and kin.fk(arm.q, "tcp")[2, 3] >= z_carry - 1e-3

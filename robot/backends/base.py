@@ -22,6 +22,19 @@ class CameraInfo:
                 "K": np.asarray(self.K, float).tolist(), "dist": np.asarray(self.dist, float).ravel().tolist()}
 
 
+@dataclass
+class GuardedLine:
+    """A guarded straight line of tool0 that a chained move ends with: move_linear_guarded's target (4x4), speed
+    (m/s), acceleration (m/s^2) and stop lag (m), and at most how much of it (m) may run before its guard is on (the
+    line starts as the move before it brakes, where the backend blends)."""
+
+    T_base_tool: np.ndarray
+    speed: float
+    accel: float
+    stop_lag_m: float
+    lead_m: float = 0.03
+
+
 class RobotBackend(ABC):
     """A UR5 with a gripper and a wrist camera. Poses are 4x4 matrices of tool0 (flange) in the `base` frame."""
 
@@ -53,25 +66,28 @@ class RobotBackend(ABC):
         """Blocking straight-line Cartesian move of tool0 to a pose (4x4), speed in m/s, accel in m/s^2."""
 
     def move_linear_into_path(self, T_base_tool: np.ndarray, speed: float, accel: float, qs: list[np.ndarray],
-                              joint_speed: float, joint_accel: float, blend_m: float = 0.02) -> None:
+                              joint_speed: float, joint_accel: float, blend_m: float = 0.02,
+                              then: GuardedLine | None = None) -> bool:
         """A straight line of tool0 to T_base_tool (m/s, m/s^2) going on into joint moves through qs (rad/s,
-        rad/s^2) without a stop, started as the line has blend_m left where the backend blends. This default, for a
-        backend that cannot blend a line into joint moves, stops at the line's end."""
+        rad/s^2) without a stop, started as the line has blend_m left where the backend blends; with `then`, on
+        into that guarded line (as move_joints_into_guarded). True unless `then` stopped short. This default, for a
+        backend that cannot blend, stops at the end of each."""
         self.move_linear(T_base_tool, speed, accel)
+        if then is not None:
+            return self.move_joints_into_guarded(qs, joint_speed, joint_accel, then, blend_m)
         if len(qs):
             self.move_joints_path(qs, joint_speed, joint_accel, blend_m)
+        return True
 
     def move_joints_into_guarded(self, qs: list[np.ndarray], joint_speed: float, joint_accel: float,
-                                 T_base_tool: np.ndarray, speed: float, accel: float, stop_lag_m: float,
-                                 lead_m: float = 0.03, blend_m: float = 0.02) -> bool:
-        """Joint moves through qs (rad/s, rad/s^2) going on without a stop into move_linear_guarded's line of tool0
-        to T_base_tool (m/s, m/s^2, stopped where tool0 lags stop_lag_m), the line started as the joint moves brake
-        where the backend blends, at most lead_m of it run before its guard is on (from the joint moves' end); True
-        when the line arrived. This default, for a backend that cannot blend a joint move into a line, stops
-        between them."""
+                                 line: GuardedLine, blend_m: float = 0.02) -> bool:
+        """Joint moves through qs (rad/s, rad/s^2) going on without a stop into the guarded line (as
+        move_linear_guarded: stopped where tool0 lags its stop lag), the line started as the joint moves brake where
+        the backend blends, at most line.lead_m of it run before its guard is on; True when the line arrived. This
+        default, for a backend that cannot blend a joint move into a line, stops between them."""
         if len(qs):
             self.move_joints_path(qs, joint_speed, joint_accel, blend_m)
-        return self.move_linear_guarded(T_base_tool, speed, accel, stop_lag_m)
+        return self.move_linear_guarded(line.T_base_tool, line.speed, line.accel, line.stop_lag_m)
 
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from anyokp.cli_io import log as stderr_log  # dry-run lines are progress for people: stderr
-from robot.backends.base import CameraInfo, RobotBackend
+from robot.backends.base import CameraInfo, GuardedLine, RobotBackend
 from robot.errors import RobotError, SafetyError
 
 log = logging.getLogger(__name__)
@@ -274,23 +274,29 @@ class SafeBackend(RobotBackend):
         self.inner.move_linear(np.asarray(T_base_tool, float), *self._line(T_base_tool, speed, accel))
 
     def move_linear_into_path(self, T_base_tool: np.ndarray, speed: float, accel: float, qs: list[np.ndarray],
-                              joint_speed: float, joint_accel: float, blend_m: float = 0.02) -> None:
-        """The line into the joint path after move_linear's and move_joints_path's checks (the legs checked from
-        here: the line's end has no joints here; each leg's box check holds for the blended corner's hull)."""
+                              joint_speed: float, joint_accel: float, blend_m: float = 0.02,
+                              then: GuardedLine | None = None) -> bool:
+        """The line into the joint path (and `then`'s guarded line) after move_linear's and move_joints_path's
+        checks (the legs checked from here: the line's end has no joints here; each leg's box check holds for the
+        blended corner's hull)."""
         speed, accel = self._line(T_base_tool, speed, accel)
         qs, joint_speed, joint_accel = self._joints(list(qs), joint_speed, joint_accel) if len(qs) else ([], 0.0, 0.0)
-        self.inner.move_linear_into_path(np.asarray(T_base_tool, float), speed, accel, qs, joint_speed, joint_accel,
-                                         blend_m)
+        return bool(self.inner.move_linear_into_path(np.asarray(T_base_tool, float), speed, accel, qs, joint_speed,
+                                                     joint_accel, blend_m,
+                                                     None if then is None else self._guarded_line(then)))
+
+    def _guarded_line(self, line: GuardedLine) -> GuardedLine:
+        """A chained move's guarded line after move_linear's checks (its target in the box, its speeds clamped)."""
+        speed, accel = self._line(line.T_base_tool, line.speed, line.accel)
+        return GuardedLine(np.asarray(line.T_base_tool, float), speed, accel, line.stop_lag_m, line.lead_m)
 
     def move_joints_into_guarded(self, qs: list[np.ndarray], joint_speed: float, joint_accel: float,
-                                 T_base_tool: np.ndarray, speed: float, accel: float, stop_lag_m: float,
-                                 lead_m: float = 0.03, blend_m: float = 0.02) -> bool:
+                                 line: GuardedLine, blend_m: float = 0.02) -> bool:
         """The joint moves into the guarded line after move_joints_path's checks (each leg from here) and
         move_linear's (the line's target; the blended corner lies in the hull of the last leg and the line)."""
         qs, joint_speed, joint_accel = self._joints(list(qs), joint_speed, joint_accel) if len(qs) else ([], 0.0, 0.0)
-        speed, accel = self._line(T_base_tool, speed, accel)
-        return bool(self.inner.move_joints_into_guarded(qs, joint_speed, joint_accel, np.asarray(T_base_tool, float),
-                                                        speed, accel, stop_lag_m, lead_m, blend_m))
+        return bool(self.inner.move_joints_into_guarded(qs, joint_speed, joint_accel, self._guarded_line(line),
+                                                        blend_m))
 
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:

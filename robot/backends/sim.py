@@ -10,7 +10,7 @@ from typing import Callable
 import mujoco
 import numpy as np
 
-from robot.backends.base import CameraInfo, RobotBackend
+from robot.backends.base import CameraInfo, GuardedLine, RobotBackend
 from robot.errors import RobotError
 from robot.motion.controller import Controller, pose_error
 from robot.motion.kinematics import URKinematics
@@ -173,31 +173,44 @@ class SimBackend(RobotBackend):
         self._run(self._linear(T_base_tool, speed, accel))
 
     def move_linear_into_path(self, T_base_tool: np.ndarray, speed: float, accel: float, qs: list[np.ndarray],
-                              joint_speed: float, joint_accel: float, blend_m: float = 0.02) -> None:
+                              joint_speed: float, joint_accel: float, blend_m: float = 0.02,
+                              then: GuardedLine | None = None) -> bool:
         """move_linear's line, going on into the joint path through qs (`_joint_path`) as the line has blend_m left
-        (robot.motion.trajectory.blend_start): one motion, the speed blended across the corner, settled at the end."""
+        (robot.motion.trajectory.blend_start): one motion, the speed blended across the corner, settled at the end;
+        with `then`, on into that guarded line as move_joints_into_guarded goes (its guard on GUARD_SETTLE_S after
+        the joint path's end). True unless `then` stopped short."""
         line = self._linear(T_base_tool, speed, accel)
         if not len(qs):
             self._run(line)
-            return
+            return True if then is None else self.move_linear_guarded(then.T_base_tool, then.speed, then.accel,
+                                                                      then.stop_lag_m)
         path = self._joint_path(list(qs), joint_speed, joint_accel, q0=line.q[-1])
-        self._run(OverlappedTrajectory(line, path, blend_start(line, path, blend_m)))
+        corner = OverlappedTrajectory(line, path, blend_start(line, path, blend_m))
+        if then is None:
+            self._run(corner)
+            return True
+        return self._into_guarded(corner, corner.start, path, then)
 
     def move_joints_into_guarded(self, qs: list[np.ndarray], joint_speed: float, joint_accel: float,
-                                 T_base_tool: np.ndarray, speed: float, accel: float, stop_lag_m: float,
-                                 lead_m: float = 0.03, blend_m: float = 0.02) -> bool:
-        """The joint path through qs (`_joint_path`) going on into move_linear_guarded's line from its end as one
-        motion, the guard on GUARD_SETTLE_S after the path's end (robot.motion.trajectory.lead_start: the line
-        starts as the path brakes, at most lead_m of it run by then); True when the line arrived."""
+                                 line: GuardedLine, blend_m: float = 0.02) -> bool:
+        """The joint path through qs (`_joint_path`) going on into the guarded line from its end as one motion, the
+        guard on GUARD_SETTLE_S after the path's end (robot.motion.trajectory.lead_start: the line starts as the
+        path brakes, at most line.lead_m of it run by then); True when the line arrived."""
         if not len(qs):
-            return self.move_linear_guarded(T_base_tool, speed, accel, stop_lag_m)
+            return self.move_linear_guarded(line.T_base_tool, line.speed, line.accel, line.stop_lag_m)
         path = self._joint_path(list(qs), joint_speed, joint_accel)
-        line = self._linear(T_base_tool, speed, accel, q0=path.q[-1])
-        start = lead_start(path, line, lead_m, GUARD_SETTLE_S)
-        if not self._run(OverlappedTrajectory(path, line, start), stop_lag_m=stop_lag_m,
-                         guard_from_s=path.duration + GUARD_SETTLE_S):
+        return self._into_guarded(path, 0.0, path, line)
+
+    def _into_guarded(self, before, path_start: float, path: JointTrajectory, then: GuardedLine) -> bool:
+        """Run `before` (ending with the joint path `path`, started path_start s into it) going on into the guarded
+        line `then` (`lead_start`), the guard on GUARD_SETTLE_S after the path's end; True when the line arrived."""
+        line = self._linear(then.T_base_tool, then.speed, then.accel, q0=path.q[-1])
+        start = path_start + lead_start(path, line, then.lead_m, GUARD_SETTLE_S)
+        if not self._run(OverlappedTrajectory(before, line, start), stop_lag_m=then.stop_lag_m,
+                         guard_from_s=path_start + path.duration + GUARD_SETTLE_S):
             return False
-        return float(np.linalg.norm(self.tcp_pose()[:3, 3] - np.asarray(T_base_tool, float)[:3, 3])) <= stop_lag_m
+        return float(np.linalg.norm(self.tcp_pose()[:3, 3] - np.asarray(then.T_base_tool, float)[:3, 3])
+                     ) <= then.stop_lag_m
 
     def move_linear_guarded(self, T_base_tool: np.ndarray, speed: float = 0.05, accel: float = 0.5,
                             stop_lag_m: float = 0.01) -> bool:

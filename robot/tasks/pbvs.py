@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from robot.backends.base import RobotBackend
+from robot.backends.base import GuardedLine, RobotBackend
 from robot.errors import RobotError
 from robot.geometry.footprint import crossing, may_cross, same_instance
 from robot.geometry.frames import look_at, look_down_pose, rot4, rot_z
@@ -121,10 +121,10 @@ class PBVSConfig:
     place_stop_lag_m: float = 0.02
     #: the slow, guarded last part of a place's way down: the place's height is known (not estimated like a grasp's)
     place_slow_zone_m: float = 0.015
-    #: a joint move going on into a guarded line (the pre-grasp move into the approach) starts the line as the
-    #: joint move brakes, at most this much of the line run before its guard is on: inside the clearance height's
-    #: 5 cm margin, where the line starts (it starts at or above the clearance height)
-    approach_lead_m: float = 0.03
+    #: a joint move going on into a guarded line (the pre-grasp move into the approach, the carry into the way down
+    #: to the place) starts the line as the joint move brakes, at most this much of the line run before its guard
+    #: is on: inside the clearance height's 5 cm margin (the line starts at or above the clearance height)
+    guard_lead_m: float = 0.03
 
 
 def link_axis(kin, q: np.ndarray, link: str, child: str, start: float, n: int = 8) -> np.ndarray:
@@ -167,6 +167,15 @@ class ServoStep:
 
 
 @dataclass
+class Carry:
+    """A held object's way from the top of the lift to a place: joint waypoints to over it at the carry height, and
+    the guarded way down from there (None: the place goes down on its own)."""
+
+    qs: list[np.ndarray]
+    down: GuardedLine | None = None
+
+
+@dataclass
 class PickOutcome:
     """What happened: success, the final target estimate, the servo corrections and the lift measured by the TCP."""
 
@@ -192,10 +201,11 @@ class PBVSPicker:
         self.log = log or stderr_log
         self.on_phase: Callable[[str, str], None] = lambda phase, detail="": None  # the live view's phase line
         self.T_base_tcp_grasp: np.ndarray | None = None  # the TCP when the suction went on (the last grasp)
-        #: with a place after the pick: (the target's estimate, the joints at the top of the lift) -> the carry's
-        #: joint waypoints on to over the place (robot.tasks.place.Placer.carry_waypoints), which the lift goes on
-        #: into without a stop (RobotBackend.move_linear_into_path); None: the lift stops at its top
-        self.carry_plan: Callable[[np.ndarray, np.ndarray], list[np.ndarray] | None] | None = None
+        #: with a place after the pick: (the target's estimate, the joints at the top of the lift) -> the carry
+        #: (robot.tasks.place.Placer.carry_waypoints: its joint waypoints on to over the place and the guarded way
+        #: down there), which the lift goes on into without a stop (RobotBackend.move_linear_into_path); None: the
+        #: lift stops at its top
+        self.carry_plan: Callable[[np.ndarray, np.ndarray], Carry | None] | None = None
 
     # --- poses -------------------------------------------------------------------------------------------------
     def view_distance(self) -> float:
@@ -606,21 +616,28 @@ class PBVSPicker:
             T_up[2, 3] = max(T_up[2, 3], lift_to_z)
         self.on_phase("lift", f"{100 * (T_up[2, 3] - T_press[2, 3]):.0f} cm")
         carry = None
-        if lift_to_z is not None and self.carry_plan is not None:
+        # the vacuum read before the lift goes on into the carry (and down to the place): what is not held is not
+        # carried; it is read again over the place (Placer.place)
+        if lift_to_z is not None and self.carry_plan is not None and self.backend.gripper_grasped():
             q = self.backend.joint_positions()  # the line's end as the backend's line reaches it: IK from here
             res = self.ctrl.solve_ik(q, T_up, "tcp", q_posture=q, max_steps=400)
             carry = self.carry_plan(T_base_object, res.q) if res.converged else None
+        lifted = None
         if carry:
-            self.log("the lift goes on into the carry to the place without a stop")
+            self.log("the lift goes on into the carry to the place without a stop"
+                     + (" and on into the guarded way down there" if carry.down is not None else ""))
             T_tool0 = T_up @ np.linalg.inv(self.kin.frame_offset("tcp"))
-            self.backend.move_linear_into_path(T_tool0, self.cfg.lift_speed, self.cfg.linear_accel, carry,
+            self.backend.move_linear_into_path(T_tool0, self.cfg.lift_speed, self.cfg.linear_accel, carry.qs,
                                                self.cfg.carry_joint_speed, self.cfg.carry_joint_accel,
-                                               self.cfg.lift_blend_m)
+                                               self.cfg.lift_blend_m, carry.down)
+            if carry.down is not None:  # on the way down to the place now: the lift was the line's, to T_up
+                lifted = float(T_up[2, 3] - T_press[2, 3])
         else:
             self.move_tcp_linear(T_up, self.cfg.lift_speed)
         if lift_to_z is None:  # with a place after it the vacuum is read again over the place (Placer.place)
             self.hold(self.cfg.hold_s)
-        lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)
+        if lifted is None:
+            lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)
         held = self.backend.gripper_grasped()
         if not held:
             return False, lifted, "the object was not held after the lift"
@@ -688,7 +705,7 @@ class PBVSPicker:
     def _chained_approach(self, T_pre: np.ndarray, T_slow: np.ndarray) -> bool | str | None:
         """The joint move to the pre-grasp (or, where that stands under the clearance height, to straight above it
         there) going on without a stop into the guarded line down to T_slow (RobotBackend.move_joints_into_guarded:
-        the guard on before the line has run `approach_lead_m`, inside the clearance margin). Only where the
+        the guard on before the line has run `guard_lead_m`, inside the clearance margin). Only where the
         approach is vertical (the line over the pre-grasp then is the approach's own) and the arm starts up at the
         clearance height. True / False: the line arrived / stopped at or under the pre-grasp (met something there);
         a string: it stopped above the pre-grasp (the way down to it is blocked; the arm went back up); None:
@@ -714,8 +731,9 @@ class PBVSPicker:
         if qs is None:
             return None
         arrived = self.backend.move_joints_into_guarded(
-            qs, cfg.joint_speed, cfg.joint_accel, T_slow @ off, cfg.view_descent_speed, cfg.linear_accel,
-            guard_lag_m(cfg.view_descent_speed, cfg.stop_lag_m), cfg.approach_lead_m, cfg.blend_m)
+            qs, cfg.joint_speed, cfg.joint_accel, GuardedLine(T_slow @ off, cfg.view_descent_speed, cfg.linear_accel,
+                                                              guard_lag_m(cfg.view_descent_speed, cfg.stop_lag_m),
+                                                              cfg.guard_lead_m), cfg.blend_m)
         dz = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - T_pre[2, 3])
         if arrived or dz <= 0.005:
             return bool(arrived)

@@ -15,11 +15,13 @@ from typing import Callable
 
 import numpy as np
 
+from robot.backends.base import GuardedLine
 from robot.errors import RobotError
 from robot.geometry.frames import rot_z
 from robot.io.cards import read_mapping
 from robot.motion.controller import pose_error
 from robot.perception.survey import unwrap_joints
+from robot.tasks.pbvs import Carry
 
 #: Gap between two objects set down side by side at one place (m).
 PLACE_GAP_M = 0.03
@@ -200,21 +202,36 @@ class Placer:
         return (q_over if q_near is None else q_near), T_over @ np.linalg.inv(self.kin.frame_offset("tcp"))
 
     def carry_waypoints(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray, q_top: np.ndarray
-                        ) -> list[np.ndarray] | None:
-        """The carry's joint waypoints from q_top (the top of the lift, at the carry height) to over T_place_object,
-        as `place` would cross (PBVSPicker.cross_waypoints); None where the place is not reached, q_top is below the
-        carry height, or no crossing keeps the tool up (`place` then carries as it does after a plain lift)."""
+                        ) -> Carry | None:
+        """The carry from q_top (the top of the lift, at the carry height) to over T_place_object: its joint
+        waypoints, as `place` would cross (PBVSPicker.cross_waypoints), and the guarded way down to the place's slow
+        zone that it goes on into (`place` then starts there); None where the place is not reached, q_top is below
+        the carry height, or no crossing keeps the tool up (`place` then carries as it does after a plain lift)."""
         reach = self._reach(T_place_object, T_tcp_object)
         if reach is None:
             return None
-        _, T_over, q_over = reach
+        T_goal, T_over, q_over = reach
         z_carry = float(T_over[2, 3])
         if self.kin.fk(q_top, "tcp")[2, 3] < z_carry - 0.005:
             return None
         q_over, T_over_tool0 = self._over(T_over, q_over, q_top)
         q_over = unwrap_joints(q_over, q_top, self.kin.lower, self.kin.upper)
-        return self.p.cross_waypoints(q_top, q_over, T_over_tool0, z_carry, self.p.cfg.carry_joint_speed,
-                                      self.p.cfg.carry_joint_accel)
+        qs = self.p.cross_waypoints(q_top, q_over, T_over_tool0, z_carry, self.p.cfg.carry_joint_speed,
+                                    self.p.cfg.carry_joint_accel)
+        if qs is None:
+            return None
+        T_slow = self._slow(T_goal)
+        cfg = self.cfg
+        down = (GuardedLine(T_slow @ np.linalg.inv(self.kin.frame_offset("tcp")), cfg.place_descent_speed,
+                            cfg.linear_accel, cfg.place_stop_lag_m, cfg.guard_lead_m)
+                if T_over[2, 3] > T_slow[2, 3] else None)
+        return Carry(qs, down)
+
+    def _slow(self, T_goal: np.ndarray) -> np.ndarray:
+        """Where the place's way down goes slow: place_slow_zone_m over the TCP's goal."""
+        T = T_goal.copy()
+        T[2, 3] += self.cfg.place_slow_zone_m
+        return T
 
     def place(self, T_place_object: np.ndarray, T_tcp_object: np.ndarray, then_view: np.ndarray | None = None
               ) -> PlaceResult:
@@ -231,23 +248,30 @@ class Placer:
             return PlaceResult(False, T_place_object, "nothing is held (the vacuum reads no object): nothing to place",
                                dropped=True)
         z_carry = float(T_over[2, 3])
+        T_slow = self._slow(T_goal)
         T_now = self.kin.fk(b.joint_positions(), "tcp")
-        if T_now[2, 3] < z_carry - 0.005:  # straight up first: the held object hangs below the tool (the lift ends
-            # at the carry height, a few mm under it with the load: no second move for those)
+        # on the way down over the place already (the lift went on into the carry and down: Carry.down): at the slow
+        # zone, or stopped above it on the vertical line
+        lowered = (np.linalg.norm(T_now[:2, 3] - T_goal[:2, 3]) < 0.005 and T_now[2, 3] < z_carry - 0.005
+                   and pose_error(T_now, T_goal)[1] < np.radians(1.0))
+        if T_now[2, 3] < z_carry - 0.005 and not lowered:  # straight up first: the held object hangs below the
+            # tool (the lift ends at the carry height, a few mm under it with the load: no second move for those)
             T_up = T_now.copy()
             T_up[2, 3] = z_carry
             self.p.move_tcp_linear(T_up, cfg.linear_speed)
         dp, dr = pose_error(T_now, T_over)
-        if dp > 0.005 or dr > np.radians(1.0):  # (over the place already: the lift went on into the carry)
+        if not lowered and (dp > 0.005 or dr > np.radians(1.0)):  # (over the place already: the lift went on into
+            # the carry)
             q_over, T_over_tool0 = self._over(T_over, q_over, b.joint_positions())
             self.p._cross(q_over, T_over_tool0, z_carry, cfg.carry_joint_speed, cfg.carry_joint_accel)
         if not b.gripper_grasped():  # the vacuum read after the carry (the lift had no hold): nothing goes down
             return PlaceResult(False, T_place_object, "the object was not held after the carry: dropped on the "
                                                       "way to the place", dropped=True)
-        T_slow = T_goal.copy()
-        T_slow[2, 3] += cfg.place_slow_zone_m
-        arrived = (self.p.move_tcp_guarded(T_slow, cfg.place_descent_speed, cfg.place_stop_lag_m)
-                   if T_over[2, 3] > T_slow[2, 3] else True)
+        if lowered:
+            arrived = bool(np.linalg.norm(T_now[:3, 3] - T_slow[:3, 3]) <= 0.003)
+        else:
+            arrived = (self.p.move_tcp_guarded(T_slow, cfg.place_descent_speed, cfg.place_stop_lag_m)
+                       if T_over[2, 3] > T_slow[2, 3] else True)
         if arrived:
             self.p.move_tcp_guarded(T_goal, cfg.approach_speed)
         short = float(self.kin.fk(b.joint_positions(), "tcp")[2, 3] - T_goal[2, 3])
