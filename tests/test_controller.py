@@ -137,3 +137,22 @@ def test_an_overlapped_trajectory_blends_a_line_into_a_joint_move_without_a_spee
     assert blend_start(line, move, 0.2) == pytest.approx(0.6)
     with pytest.raises(RobotError):
         OverlappedTrajectory(line, joint_move(np.zeros(6), np.ones(6), 1.0, 1.0), 0.5)
+
+
+def test_a_guarded_line_after_a_joint_move_starts_as_it_brakes_with_at_most_its_lead_unwatched():
+    from robot.motion.trajectory import JointTrajectory, joint_move, lead_start, trapezoid_progress
+
+    # A joint move of 1 rad (2 rad/s, 4 rad/s^2: 1.0 s, braking from 0.5 s), then a 10 cm line (0.15 m/s,
+    # 1.2 m/s^2: its speed-up 0.125 s covers 9.4 mm). A 3 cm lead with the guard on 0.1 s after the joint move's end
+    # allows the line to start 0.262 - 0.1 = 0.162 s before that end, but blend_start's rule (not longer before the
+    # end than the line takes to reach its speed) starts it 0.125 s before: at 0.875 s.
+    move = joint_move(np.zeros(6), np.array([1.0, 0, 0, 0, 0, 0]), 2.0, 4.0)
+    line = JointTrajectory(np.vstack([move.q[-1], move.q[-1] + [0, 0.1, 0, 0, 0, 0]]), 0.1, 0.15, 1.2)
+    assert lead_start(move, line, 0.03, 0.1) == pytest.approx(0.875)
+    # A 1 cm lead binds: the line has covered 1 cm when the guard comes on (t_lead = 0.125 + 0.625 mm / 0.15 m/s).
+    start = lead_start(move, line, 0.01, 0.1)
+    assert start == pytest.approx(1.0 + 0.1 - (0.125 + 0.000625 / 0.15), abs=1e-9)
+    covered = 0.1 * trapezoid_progress(np.array([1.1 - start]), 0.1, 0.15, 1.2)[0]
+    assert covered == pytest.approx(0.01, abs=1e-6)
+    # No lead at all with the guard on at the end: the line starts there (one stop-free motion, no blend).
+    assert lead_start(move, line, 0.0) == pytest.approx(1.0)

@@ -152,3 +152,34 @@ def test_a_descent_stopped_a_little_short_with_nothing_held_goes_on_once(kin_ctr
     assert held and lifted > 0.1 and reason == ""
     assert [k for k, _ in arm.log].count("guarded") == 3  # fast to the slow zone, slow (stopped short), once more
     assert any("stopped 1.0 cm short of the grasp with nothing held: going on with a bounded push" in m for m in logs)
+
+
+@pytest.mark.parametrize("stop_z", [None, 0.20, 0.085])
+def test_the_pre_grasp_move_goes_on_into_the_guarded_approach_and_a_stop_above_the_pre_grasp_is_a_blocked_way(
+        kin_ctrl, stop_z):
+    """With a clearance height (25 cm) over a pre-grasp under it (16 cm), the joint move goes to straight above the
+    pre-grasp at the clearance height and on into one guarded line down to the slow zone (no stop at the
+    pre-grasp); stopped above the pre-grasp (20 cm: something tall stands there) the arm goes back up and the grasp
+    is blocked there; stopped under it (8.5 cm) it is the approach meeting something: the bounded push, then back
+    off, as before."""
+    kin, ctrl = kin_ctrl
+    arm = StopArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]), stop_z=stop_z, holds=stop_z is None)
+    cfg = PBVSConfig(free_yaw=False, clear_z=0.25)
+    picker = PBVSPicker(arm, ctrl, card(), cfg, log=lambda s: None)
+    assert picker.lowest(arm.q) >= cfg.clear_z
+    held, lifted, reason = picker.grasp_and_lift(object_at(0.45, 0.1))
+    kinds = [k for k, _ in arm.log]
+    assert kinds[0] == "joint" and arm.log[0][1] >= cfg.clear_z - 1e-3  # over the pre-grasp, up at the clearance
+    if stop_z is None:
+        assert held and lifted > 0.1 and reason == ""
+        assert kinds[:3] == ["joint", "guarded", "guarded"]  # one line down to the slow zone, then the slow part
+        assert arm.log[1][1] == pytest.approx(0.04 + cfg.slow_zone_m, abs=2e-3)
+        return
+    assert not held and lifted == 0.0
+    if stop_z == 0.20:
+        assert "the pre-grasp pose: the way down to it is blocked" in reason
+        assert kinds == ["joint", "guarded", "linear"] and arm.log[-1][1] >= cfg.clear_z - 1e-3  # back up
+    else:
+        assert "blocked 4.9 cm short of the grasp" in reason
+        assert kinds == ["joint", "guarded", "guarded", "linear"]  # the bounded push, then back to the pre-grasp
+        assert arm.log[-1][1] == pytest.approx(0.04 + cfg.pregrasp_m, abs=2e-3)

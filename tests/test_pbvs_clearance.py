@@ -377,3 +377,26 @@ def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place
     res = placer.place(T_place, T_tcp_object)
     assert not res.placed and not res.released and "blocked" in res.reason
     assert [k for k, _ in arm.moves] == ["linear"] and kin.fk(arm.q, "tcp")[2, 3] >= z_carry - 1e-3
+
+
+def test_a_rise_from_a_low_release_goes_on_up_to_the_clearance_height_before_the_move_on(setup):
+    """Placer.rise_into after a release 4 cm over the table with the clearance height at 30 cm: 12 cm up would leave
+    the tool under it, so the rise's vertical line goes on to where the lowest of the clear frames stands 5 mm over
+    it, and the move on to the next view starts there, in the same chained path."""
+    from robot.tasks.place import Placer
+
+    kin, ctrl, card = setup
+    arm = PathArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
+    picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=0.30), log=lambda s: None)
+    arm.q, arm.moves = low_q(picker, 0.45, 0.25), []
+    T_rel = kin.fk(arm.q, "tcp")
+    T_up = T_rel.copy()
+    T_up[2, 3] += 0.12
+    T_next = np.eye(4)
+    T_next[:3, 3] = [0.5, -0.2, TABLE_Z]
+    assert Placer(picker).rise_into(T_up, T_next) is not None
+    qs = arm.moves[0][1]
+    top = qs[-2]
+    np.testing.assert_allclose(kin.fk(top, "tcp")[:2, 3], T_rel[:2, 3], atol=1e-3)  # on the vertical line
+    assert picker.lowest(top) == pytest.approx(0.305, abs=2e-3)
+    assert picker.path_min_z(top, qs[-1]) >= 0.30

@@ -123,3 +123,35 @@ def test_guarded_linear_move_stops_on_what_it_meets_and_arrives_in_free_space(si
     z_tcp = sim.kin.fk(sim.joint_positions(), "tcp")[2, 3]
     assert -0.01 < z_tcp < 0.02  # held at the table, not 3 cm into it
     sim.move_joints(Q_OVER, 1.0, 2.0)
+
+
+def test_a_joint_move_going_on_into_a_guarded_line_is_quicker_and_still_stops_on_what_it_meets(sim):
+    """move_joints_into_guarded: a 0.6 rad swing into a 10 cm line down arrives at the line's end sooner than the
+    same two moves one after the other (no stop, no settle between); driven into the table, the line stops and
+    holds at the surface instead of pressing on."""
+    from robot.backends.base import GuardedLine
+
+    q_b = Q_OVER + np.array([0.6, 0, 0, 0, 0, 0.3])
+    T_end = sim.kin.fk(q_b, "tool0")
+    T_end[2, 3] -= 0.10
+    line = GuardedLine(T_end, 0.15, 1.2, 0.0088)
+    times = []
+    for chained in (False, True):
+        sim.move_joints(Q_OVER, 1.0, 2.0)
+        t0 = sim.time()
+        if chained:
+            assert sim.move_joints_into_guarded([q_b], 2.0, 4.0, line)
+        else:
+            sim.move_joints(q_b, 2.0, 4.0)
+            assert sim.move_linear_guarded(T_end, 0.15, 1.2, 0.0088)
+        times.append(sim.time() - t0)
+        assert np.linalg.norm(sim.tcp_pose()[:3, 3] - T_end[:3, 3]) < 2e-3
+    assert times[1] < times[0] - 0.15
+    tcp_len = float(np.linalg.norm(sim.kin.frame_offset("tcp")[:3, 3]))
+    T_down = T_end.copy()
+    T_down[2, 3] = tcp_len - 0.03  # the TCP 3 cm under the table top
+    sim.move_joints(Q_OVER, 1.0, 2.0)
+    assert not sim.move_joints_into_guarded([q_b], 2.0, 4.0, GuardedLine(T_down, 0.15, 1.2, 0.0088))
+    z_tcp = sim.kin.fk(sim.joint_positions(), "tcp")[2, 3]
+    assert -0.01 < z_tcp < 0.02  # held at the table, not 3 cm into it
+    sim.move_joints(Q_OVER, 1.0, 2.0)
