@@ -400,3 +400,30 @@ def test_a_rise_from_a_low_release_goes_on_up_to_the_clearance_height_before_the
     np.testing.assert_allclose(kin.fk(top, "tcp")[:2, 3], T_rel[:2, 3], atol=1e-3)  # on the vertical line
     assert picker.lowest(top) == pytest.approx(0.305, abs=2e-3)
     assert picker.path_min_z(top, qs[-1]) >= 0.30
+
+
+@pytest.mark.parametrize("held", [True, False])
+def test_a_backend_that_cannot_blend_makes_the_carrys_way_down_only_while_the_vacuum_holds(setup, held):
+    """RobotBackend.move_linear_into_path's default (rtde's): the lift, the carry, a stop, and the guarded way down
+    only where the vacuum reads held there, over the place (else nothing goes down: False)."""
+    from robot.backends.base import GuardedLine
+
+    kin, ctrl, card = setup
+
+    class Arm(PathArm):
+        def gripper_grasped(self): return held
+
+        def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
+            self.move_linear(T, speed, accel)
+            self.moves[-1] = ("guarded", self.moves[-1][1])
+            return True
+
+    q0 = np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0])
+    arm = Arm(kin, ctrl, q0)
+    T_top = kin.fk(q0, "tool0")
+    T_top[2, 3] += 0.05
+    q1 = ctrl.solve_ik(q0, T_top, "tool0", max_steps=600).q + np.array([0.5, 0, 0, 0, 0, 0])
+    T_down = kin.fk(q1, "tool0")
+    T_down[2, 3] -= 0.1
+    assert arm.move_linear_into_path(T_top, 0.5, 1.2, [q1], 1.05, 1.4, 0.04, GuardedLine(T_down, 0.4, 1.2, 0.02)) is held
+    assert [k for k, _ in arm.moves] == ["linear", "path"] + (["guarded"] if held else [])

@@ -69,15 +69,17 @@ class RobotBackend(ABC):
                               joint_speed: float, joint_accel: float, blend_m: float = 0.02,
                               then: GuardedLine | None = None) -> bool:
         """A straight line of tool0 to T_base_tool (m/s, m/s^2) going on into joint moves through qs (rad/s,
-        rad/s^2) without a stop, started as the line has blend_m left where the backend blends; with `then`, on
-        into that guarded line (as move_joints_into_guarded). True unless `then` stopped short. This default, for a
-        backend that cannot blend, stops at the end of each."""
+        rad/s^2) without a stop, started as the line has blend_m left where the backend blends; with `then` (a held
+        object's way down to a place), on into that guarded line (as move_joints_into_guarded). True unless `then`
+        stopped short or was not made. This default, for a backend that cannot blend, stops at the end of each and
+        makes `then` only while the vacuum reads held there (over the place, as a place that crosses on its own)."""
         self.move_linear(T_base_tool, speed, accel)
-        if then is not None:
-            return self.move_joints_into_guarded(qs, joint_speed, joint_accel, then, blend_m)
         if len(qs):
             self.move_joints_path(qs, joint_speed, joint_accel, blend_m)
-        return True
+        if then is None:
+            return True
+        return self.gripper_grasped() and self.move_linear_guarded(then.T_base_tool, then.speed, then.accel,
+                                                                   then.stop_lag_m)
 
     def move_joints_into_guarded(self, qs: list[np.ndarray], joint_speed: float, joint_accel: float,
                                  line: GuardedLine, blend_m: float = 0.02) -> bool:
