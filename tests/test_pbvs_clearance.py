@@ -260,13 +260,9 @@ class PathArm(KinArm):
         self.q = np.array(qs[-1], float)
 
 
-@pytest.mark.parametrize("clear_z", [0.15, 0.80])
-def test_the_rise_after_a_release_goes_on_into_the_next_view_in_one_path(setup, clear_z):
-    """Placer.rise_into: the rise straight up from the release and the move on to the next target's first view as
-    one chained joint path, the rise's waypoints on the vertical line; where the move on would dip under the
-    clearance height (0.8 m: above the view itself) nothing moves and the place rises on its own."""
-    from robot.tasks.place import Placer
-
+def _released_low(setup, clear_z):
+    """A PathArm just released 4 cm over the table at (0.45, 0.25): (kin, arm, picker, the TCP there, 12 cm over it,
+    the next target's estimate at (0.5, -0.2))."""
     kin, ctrl, card = setup
     arm = PathArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
     picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=clear_z), log=lambda s: None)
@@ -276,6 +272,17 @@ def test_the_rise_after_a_release_goes_on_into_the_next_view_in_one_path(setup, 
     T_up[2, 3] += 0.12
     T_next = np.eye(4)
     T_next[:3, 3] = [0.5, -0.2, TABLE_Z]
+    return kin, arm, picker, T_rel, T_up, T_next
+
+
+@pytest.mark.parametrize("clear_z", [0.15, 0.80])
+def test_the_rise_after_a_release_goes_on_into_the_next_view_in_one_path(setup, clear_z):
+    """Placer.rise_into: the rise straight up from the release and the move on to the next target's first view as
+    one chained joint path, the rise's waypoints on the vertical line; where the move on would dip under the
+    clearance height (0.8 m: above the view itself) nothing moves and the place rises on its own."""
+    from robot.tasks.place import Placer
+
+    kin, arm, picker, T_rel, T_up, T_next = _released_low(setup, clear_z)
     q_view = picker.first_view_joints(T_next)
     chained = Placer(picker).rise_into(T_up, T_next)
     if clear_z > 0.5:
@@ -315,6 +322,21 @@ def test_a_crossing_takes_the_quicker_of_the_raised_waypoint_and_the_arc():
     assert abs(d[0] - d[1]) > 0.05  # the two differ: the choice is tested
 
 
+class HeldArm(PathArm):
+    """PathArm whose vacuum reads `held` and whose guarded lines arrive (recorded as 'guarded')."""
+
+    def __init__(self, kin, ctrl, q, held=True):
+        super().__init__(kin, ctrl, q)
+        self.held = held
+
+    def gripper_grasped(self): return self.held
+
+    def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
+        self.move_linear(T, speed, accel)
+        self.moves[-1] = ("guarded", self.moves[-1][1])
+        return True
+
+
 def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place_does_not_cross_again(setup):
     """Placer.carry_waypoints: from the joints at the top of a lift (at the carry height) the waypoints end with the
     TCP over the place at the carry height, each leg staying up there; from below the carry height there are none.
@@ -322,15 +344,6 @@ def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place
     from robot.tasks.place import Placer
 
     kin, ctrl, card = setup
-
-    class HeldArm(PathArm):
-        def gripper_grasped(self): return True
-
-        def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
-            self.move_linear(T, speed, accel)
-            self.moves[-1] = ("guarded", self.moves[-1][1])
-            return True
-
     arm = HeldArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
     picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=0.25), log=lambda s: None)
     placer = Placer(picker)
@@ -385,15 +398,7 @@ def test_a_rise_from_a_low_release_goes_on_up_to_the_clearance_height_before_the
     it, and the move on to the next view starts there, in the same chained path."""
     from robot.tasks.place import Placer
 
-    kin, ctrl, card = setup
-    arm = PathArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
-    picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=0.30), log=lambda s: None)
-    arm.q, arm.moves = low_q(picker, 0.45, 0.25), []
-    T_rel = kin.fk(arm.q, "tcp")
-    T_up = T_rel.copy()
-    T_up[2, 3] += 0.12
-    T_next = np.eye(4)
-    T_next[:3, 3] = [0.5, -0.2, TABLE_Z]
+    kin, arm, picker, T_rel, T_up, T_next = _released_low(setup, 0.30)
     assert Placer(picker).rise_into(T_up, T_next) is not None
     qs = arm.moves[0][1]
     top = qs[-2]
@@ -409,17 +414,8 @@ def test_a_backend_that_cannot_blend_makes_the_carrys_way_down_only_while_the_va
     from robot.backends.base import GuardedLine
 
     kin, ctrl, card = setup
-
-    class Arm(PathArm):
-        def gripper_grasped(self): return held
-
-        def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
-            self.move_linear(T, speed, accel)
-            self.moves[-1] = ("guarded", self.moves[-1][1])
-            return True
-
     q0 = np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0])
-    arm = Arm(kin, ctrl, q0)
+    arm = HeldArm(kin, ctrl, q0, held)
     T_top = kin.fk(q0, "tool0")
     T_top[2, 3] += 0.05
     q1 = ctrl.solve_ik(q0, T_top, "tool0", max_steps=600).q + np.array([0.5, 0, 0, 0, 0, 0])
