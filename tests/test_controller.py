@@ -156,3 +156,23 @@ def test_a_guarded_line_after_a_joint_move_starts_as_it_brakes_with_at_most_its_
     assert covered == pytest.approx(0.01, abs=1e-6)
     # No lead at all with the guard on at the end: the line starts there (one stop-free motion, no blend).
     assert lead_start(move, line, 0.0) == pytest.approx(1.0)
+
+
+def test_a_joint_move_led_by_wrist_3_runs_it_faster_and_keeps_the_others_at_their_limit():
+    from robot.motion.trajectory import joint_path, leading_speeds
+
+    q0 = np.zeros(6)
+    # the pan 1.84 rad, wrist 3 3.12 rad (a carry turning a held object to the place's yaw): wrist 3 leads; the pan
+    # at its 1.05 rad/s, 1.4 rad/s^2 allows the profile 1.05 * 3.12 / 1.84 = 1.780 rad/s (under wrist 3's 2.1) and
+    # 1.4 * 3.12 / 1.84 = 2.374 rad/s^2 (under its 2.8)
+    q1 = np.array([1.84, 0.3, 0, 0, 0, 3.12])
+    v, a = leading_speeds(q0, [q1], 1.05, 1.4, 2.1, 2.8)
+    assert (v, a) == (pytest.approx(1.05 * 3.12 / 1.84), pytest.approx(1.4 * 3.12 / 1.84))
+    tr = joint_path(q0, [q1], v, a)
+    dt = 1e-3
+    vel = np.abs(np.diff(tr.sample(np.arange(0, tr.duration + dt, dt)), axis=0)) / dt
+    assert vel[:, 0].max() == pytest.approx(1.05, rel=1e-2) and vel[:, 5].max() <= 2.1
+    assert tr.duration < joint_path(q0, [q1], 1.05, 1.4).duration - 1.0  # 2.50 s, not 3.72 s
+    # wrist 3 within 2.1 / 2.8 caps it where the pan's share is small; where an arm joint leads, nothing changes
+    assert leading_speeds(q0, [np.array([0.2, 0, 0, 0, 0, 3.0])], 1.05, 1.4, 2.1, 2.8) == (2.1, 2.8)
+    assert leading_speeds(q0, [np.array([1.8, 0, 0, 0, 0, 1.0])], 1.05, 1.4, 2.1, 2.8) == (1.05, 1.4)

@@ -133,6 +133,23 @@ def joint_path(q0: np.ndarray, qs: list[np.ndarray], speed: float, accel: float,
     return JointTrajectory(W, float(s[-1]), speed, accel)
 
 
+def leading_speeds(q0: np.ndarray, qs: list[np.ndarray], speed: float, accel: float, wrist_speed: float,
+                   wrist_accel: float, wrist: tuple[int, ...] = (5,)) -> tuple[float, float]:
+    """The speed and acceleration (rad/s, rad/s^2) to give joint_path (its profile's: the leading joint's) through
+    qs from q0 so that the joints but `wrist` (default: wrist 3, which turns the tool about its own axis) keep
+    within speed and accel and those within wrist_speed and wrist_accel: (speed, accel) unless a wrist leads."""
+    Q = np.vstack([np.asarray(q0, float)] + [np.asarray(q, float) for q in qs])
+    D = np.abs(np.diff(Q, axis=0))
+    seg = D.max(axis=1)
+    if not (seg > 1e-9).any():
+        return float(speed), float(accel)
+    share = D[seg > 1e-9] / seg[seg > 1e-9, None]  # each joint's speed per unit of the profile's, per segment
+    mask = np.zeros(Q.shape[1], bool)
+    mask[list(wrist)] = True
+    arm, wr = max(float(share[:, ~mask].max()), 1e-9), max(float(share[:, mask].max()), 1e-9)
+    return min(speed / arm, wrist_speed / wr), min(accel / arm, wrist_accel / wr)
+
+
 def joint_move(q0: np.ndarray, q1: np.ndarray, speed: float, accel: float) -> JointTrajectory:
     """Straight joint-space move timed so that the joint moving furthest obeys speed and accel (rad/s, rad/s^2)."""
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)

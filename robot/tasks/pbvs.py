@@ -115,6 +115,14 @@ class PBVSConfig:
     #: at 2 rad/s, 4 rad/s^2; 9-11 mm at these; 8 mm at 0.8 rad/s, 0.8 rad/s^2, taking 1 s longer: it creeps in time)
     carry_joint_speed: float = 1.05
     carry_joint_accel: float = 1.4
+    #: wrist 3 (the held object turned about the pad's axis: a sim place's own yaw turns it up to half a turn) may
+    #: lead a carry this fast, the other joints kept at the carry's (robot.motion.trajectory.leading_speeds)
+    carry_wrist_speed: float = 2.1
+    carry_wrist_accel: float = 2.8
+    #: and a free joint move chained after a release (Placer.rise_into), the others at joint_speed, joint_accel
+    #: (a UR5's wrist 3 turns at up to 3.14 rad/s)
+    wrist_speed: float = 3.0
+    wrist_accel: float = 6.0
     #: the guarded way down to a place, to place_slow_zone_m above it (then approach_speed), and the lag that stops
     #: it there (15 mm at 0.25 m/s grown as guard_lag_m grows, 0.04 per m/s)
     place_descent_speed: float = 0.4
@@ -168,10 +176,13 @@ class ServoStep:
 
 @dataclass
 class Carry:
-    """A held object's way from the top of the lift to a place: joint waypoints to over it at the carry height, and
-    the guarded way down from there (None: the place goes down on its own)."""
+    """A held object's way from the top of the lift to a place: joint waypoints to over it at the carry height, the
+    speed and acceleration of that joint move (its leading joint's), and the guarded way down from there (None: the
+    place goes down on its own)."""
 
     qs: list[np.ndarray]
+    speed: float
+    accel: float
     down: GuardedLine | None = None
 
 
@@ -628,8 +639,7 @@ class PBVSPicker:
                      + (" and on into the guarded way down there" if carry.down is not None else ""))
             T_tool0 = T_up @ np.linalg.inv(self.kin.frame_offset("tcp"))
             self.backend.move_linear_into_path(T_tool0, self.cfg.lift_speed, self.cfg.linear_accel, carry.qs,
-                                               self.cfg.carry_joint_speed, self.cfg.carry_joint_accel,
-                                               self.cfg.lift_blend_m, carry.down)
+                                               carry.speed, carry.accel, self.cfg.lift_blend_m, carry.down)
             if carry.down is not None:  # on the way down to the place now: the lift was the line's, to T_up
                 lifted = float(T_up[2, 3] - T_press[2, 3])
         else:

@@ -20,6 +20,7 @@ from robot.errors import RobotError
 from robot.geometry.frames import rot_z
 from robot.io.cards import read_mapping
 from robot.motion.controller import pose_error
+from robot.motion.trajectory import leading_speeds
 from robot.perception.survey import unwrap_joints
 from robot.tasks.pbvs import Carry
 
@@ -225,7 +226,8 @@ class Placer:
         down = (GuardedLine(T_slow @ np.linalg.inv(self.kin.frame_offset("tcp")), cfg.place_descent_speed,
                             cfg.linear_accel, cfg.place_stop_lag_m, cfg.guard_lead_m)
                 if T_over[2, 3] > T_slow[2, 3] else None)
-        return Carry(qs, down)
+        return Carry(qs, *leading_speeds(q_top, qs, cfg.carry_joint_speed, cfg.carry_joint_accel,
+                                         cfg.carry_wrist_speed, cfg.carry_wrist_accel), down)
 
     def _slow(self, T_goal: np.ndarray) -> np.ndarray:
         """Where the place's way down goes slow: place_slow_zone_m over the TCP's goal."""
@@ -329,7 +331,10 @@ class Placer:
             return None
         self.log("the rise after the release goes on into the next target's first view")
         t0 = b.time()
-        b.move_joints_path(qs + [q_view], self.cfg.joint_speed, self.cfg.joint_accel, self.cfg.blend_m)
+        cfg = self.cfg
+        speed, accel = leading_speeds(b.joint_positions(), qs + [q_view], cfg.joint_speed, cfg.joint_accel,
+                                      cfg.wrist_speed, cfg.wrist_accel)
+        b.move_joints_path(qs + [q_view], speed, accel, cfg.blend_m)
         return b.time() - t0
 
 
