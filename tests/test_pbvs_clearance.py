@@ -421,5 +421,6 @@ def test_a_backend_that_cannot_blend_makes_the_carrys_way_down_only_while_the_va
     q1 = ctrl.solve_ik(q0, T_top, "tool0", max_steps=600).q + np.array([0.5, 0, 0, 0, 0, 0])
     T_down = kin.fk(q1, "tool0")
     T_down[2, 3] -= 0.1
-    assert arm.move_linear_into_path(T_top, 0.5, 1.2, [q1], 1.05, 1.4, 0.04, GuardedLine(T_down, 0.4, 1.2, 0.02)) is held
+    down = GuardedLine(T_down, 0.4, 1.2, 0.02)
+    assert arm.move_linear_into_path(T_top, 0.5, 1.2, [q1], 1.05, 1.4, 0.04, down) is held
     assert [k for k, _ in arm.moves] == ["linear", "path"] + (["guarded"] if held else [])

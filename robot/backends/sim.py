@@ -107,8 +107,9 @@ class SimBackend(RobotBackend):
         t = np.arange(1, n + 1) * self.dt
         for q, ti in zip(traj.sample(t), t):
             self._step(q)
-            if stop_lag_m is not None and ti >= guard_from_s - 1e-9 and np.linalg.norm(self.kin.fk(self.joint_positions(), "tool0")[:3, 3]
-                                                         - self.kin.fk(q, "tool0")[:3, 3]) > stop_lag_m:
+            watched = stop_lag_m is not None and ti >= guard_from_s - 1e-9
+            if watched and np.linalg.norm(self.kin.fk(self.joint_positions(), "tool0")[:3, 3]
+                                          - self.kin.fk(q, "tool0")[:3, 3]) > stop_lag_m:
                 q_hold = self.joint_positions()
                 for _ in range(int(round(0.2 / self.dt))):
                     self._step(q_hold)

@@ -671,7 +671,7 @@ class PBVSPicker:
         self.on_phase("grasp", "approach")
         T_slow = T_grasp.copy()
         T_slow[:3, 3] -= approach * self.cfg.slow_zone_m
-        chained = self.cfg.slow_zone_m < self.cfg.pregrasp_m and self._chained_approach(T_pre, T_slow)
+        chained = self._chained_approach(T_pre, T_slow) if self.cfg.slow_zone_m < self.cfg.pregrasp_m else None
         if isinstance(chained, str):
             return T_press, chained
         if chained is None:
