@@ -86,8 +86,11 @@ class RobotBackend(ABC):
         """Joint moves through qs (rad/s, rad/s^2) going on without a stop into the guarded line (as
         move_linear_guarded: stopped where tool0 lags its stop lag), the line started as the joint moves brake where
         the backend blends, at most line.lead_m of it run before its guard is on; True when the line arrived. This
-        default, for a backend that cannot blend a joint move into a line, stops between them."""
-        if len(qs):
+        default, for a backend that cannot blend a joint move into a line, stops between them (one waypoint: a
+        plain move_joints)."""
+        if len(qs) == 1:
+            self.move_joints(qs[0], joint_speed, joint_accel)
+        elif len(qs):
             self.move_joints_path(qs, joint_speed, joint_accel, blend_m)
         return self.move_linear_guarded(line.T_base_tool, line.speed, line.accel, line.stop_lag_m)
 
