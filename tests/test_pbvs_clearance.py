@@ -260,13 +260,9 @@ class PathArm(KinArm):
         self.q = np.array(qs[-1], float)
 
 
-@pytest.mark.parametrize("clear_z", [0.15, 0.80])
-def test_the_rise_after_a_release_goes_on_into_the_next_view_in_one_path(setup, clear_z):
-    """Placer.rise_into: the rise straight up from the release and the move on to the next target's first view as
-    one chained joint path, the rise's waypoints on the vertical line; where the move on would dip under the
-    clearance height (0.8 m: above the view itself) nothing moves and the place rises on its own."""
-    from robot.tasks.place import Placer
-
+def _released_low(setup, clear_z):
+    """A PathArm just released 4 cm over the table at (0.45, 0.25): (kin, arm, picker, the TCP there, 12 cm over it,
+    the next target's estimate at (0.5, -0.2))."""
     kin, ctrl, card = setup
     arm = PathArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
     picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=clear_z), log=lambda s: None)
@@ -276,6 +272,17 @@ def test_the_rise_after_a_release_goes_on_into_the_next_view_in_one_path(setup, 
     T_up[2, 3] += 0.12
     T_next = np.eye(4)
     T_next[:3, 3] = [0.5, -0.2, TABLE_Z]
+    return kin, arm, picker, T_rel, T_up, T_next
+
+
+@pytest.mark.parametrize("clear_z", [0.15, 0.80])
+def test_the_rise_after_a_release_goes_on_into_the_next_view_in_one_path(setup, clear_z):
+    """Placer.rise_into: the rise straight up from the release and the move on to the next target's first view as
+    one chained joint path, the rise's waypoints on the vertical line; where the move on would dip under the
+    clearance height (0.8 m: above the view itself) nothing moves and the place rises on its own."""
+    from robot.tasks.place import Placer
+
+    kin, arm, picker, T_rel, T_up, T_next = _released_low(setup, clear_z)
     q_view = picker.first_view_joints(T_next)
     chained = Placer(picker).rise_into(T_up, T_next)
     if clear_z > 0.5:
@@ -315,6 +322,21 @@ def test_a_crossing_takes_the_quicker_of_the_raised_waypoint_and_the_arc():
     assert abs(d[0] - d[1]) > 0.05  # the two differ: the choice is tested
 
 
+class HeldArm(PathArm):
+    """PathArm whose vacuum reads `held` and whose guarded lines arrive (recorded as 'guarded')."""
+
+    def __init__(self, kin, ctrl, q, held=True):
+        super().__init__(kin, ctrl, q)
+        self.held = held
+
+    def gripper_grasped(self): return self.held
+
+    def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
+        self.move_linear(T, speed, accel)
+        self.moves[-1] = ("guarded", self.moves[-1][1])
+        return True
+
+
 def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place_does_not_cross_again(setup):
     """Placer.carry_waypoints: from the joints at the top of a lift (at the carry height) the waypoints end with the
     TCP over the place at the carry height, each leg staying up there; from below the carry height there are none.
@@ -322,15 +344,6 @@ def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place
     from robot.tasks.place import Placer
 
     kin, ctrl, card = setup
-
-    class HeldArm(PathArm):
-        def gripper_grasped(self): return True
-
-        def move_linear_guarded(self, T, speed=0.05, accel=0.5, stop_lag_m=0.01):
-            self.move_linear(T, speed, accel)
-            self.moves[-1] = ("guarded", self.moves[-1][1])
-            return True
-
     arm = HeldArm(kin, ctrl, np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0]))
     picker = PBVSPicker(arm, ctrl, card, PBVSConfig(clear_z=0.25), log=lambda s: None)
     placer = Placer(picker)
@@ -342,8 +355,16 @@ def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place
     q_top = ctrl.solve_ik(picker.canonical_q(T_top[:3, 3]), T_top, "tcp", max_steps=600).q
     T_place = np.eye(4)
     T_place[:3, 3] = [0.45, -0.3, TABLE_Z]
-    qs = placer.carry_waypoints(T_place, T_tcp_object, q_top)
+    carry = placer.carry_waypoints(T_place, T_tcp_object, q_top)
+    qs = carry.qs
     assert qs
+    # the carry goes on into the guarded way down to the slow zone: 1.5 cm over the TCP's goal (the drill's bottom
+    # 2 mm over the place, its top 19 cm up), at the place's descent speed and stop lag
+    T_down = carry.down.T_base_tool @ kin.frame_offset("tcp")
+    np.testing.assert_allclose(T_down[:3, 3], [0.45, -0.3, 0.19 + 0.002 + 0.015], atol=1e-6)
+    cfg = picker.cfg
+    assert (carry.down.speed, carry.down.stop_lag_m, carry.down.lead_m) == (
+        cfg.place_descent_speed, cfg.place_stop_lag_m, cfg.guard_lead_m)
     T_end = kin.fk(qs[-1], "tcp")
     np.testing.assert_allclose(T_end[:3, 3], [0.45, -0.3, z_carry], atol=2e-3)
     assert min(picker.path_min_z(a, b) for a, b in zip([q_top] + qs[:-1], qs)) >= z_carry - 0.005
@@ -355,6 +376,54 @@ def test_the_carry_goes_from_the_top_of_the_lift_to_over_the_place_and_the_place
     res = placer.place(T_place, T_tcp_object)
     assert res.placed
     assert [k for k, _ in arm.moves][:2] == ["guarded", "guarded"]  # straight down: no carry move first
+    # at the slow zone already (the carry went on down there): only the slow last part and the rise
+    arm.q = ctrl.solve_ik(qs[-1], carry.down.T_base_tool, "tool0", max_steps=600).q
+    arm.moves = []
+    assert placer.place(T_place, T_tcp_object).placed
+    assert [k for k, _ in arm.moves] == ["guarded", "linear"]
+    assert arm.moves[0][1] == pytest.approx(0.192, abs=1e-3)  # down to the goal: the TCP 19.2 cm up
+    # stopped 6 cm above the slow zone on the way down (something stands in the place): back up, nothing let go
+    T_stop = carry.down.T_base_tool.copy()
+    T_stop[2, 3] += 0.06
+    arm.q = ctrl.solve_ik(qs[-1], T_stop, "tool0", max_steps=600).q
+    arm.moves = []
+    res = placer.place(T_place, T_tcp_object)
+    assert not res.placed and not res.released and "blocked" in res.reason
+    assert [k for k, _ in arm.moves] == ["linear"] and kin.fk(arm.q, "tcp")[2, 3] >= z_carry - 1e-3
+
+
+def test_a_rise_from_a_low_release_goes_on_up_to_the_clearance_height_before_the_move_on(setup):
+    """Placer.rise_into after a release 4 cm over the table with the clearance height at 30 cm: 12 cm up would leave
+    the tool under it, so the rise's vertical line goes on to where the lowest of the clear frames stands 5 mm over
+    it, and the move on to the next view starts there, in the same chained path."""
+    from robot.tasks.place import Placer
+
+    kin, arm, picker, T_rel, T_up, T_next = _released_low(setup, 0.30)
+    assert Placer(picker).rise_into(T_up, T_next) is not None
+    qs = arm.moves[0][1]
+    top = qs[-2]
+    np.testing.assert_allclose(kin.fk(top, "tcp")[:2, 3], T_rel[:2, 3], atol=1e-3)  # on the vertical line
+    assert picker.lowest(top) == pytest.approx(0.305, abs=2e-3)
+    assert picker.path_min_z(top, qs[-1]) >= 0.30
+
+
+@pytest.mark.parametrize("held", [True, False])
+def test_a_backend_that_cannot_blend_makes_the_carrys_way_down_only_while_the_vacuum_holds(setup, held):
+    """RobotBackend.move_linear_into_path's default (rtde's): the lift, the carry, a stop, and the guarded way down
+    only where the vacuum reads held there, over the place (else nothing goes down: False)."""
+    from robot.backends.base import GuardedLine
+
+    kin, ctrl, card = setup
+    q0 = np.array([np.pi, -1.6, 1.6, -1.57, -1.57, 0.0])
+    arm = HeldArm(kin, ctrl, q0, held)
+    T_top = kin.fk(q0, "tool0")
+    T_top[2, 3] += 0.05
+    q1 = ctrl.solve_ik(q0, T_top, "tool0", max_steps=600).q + np.array([0.5, 0, 0, 0, 0, 0])
+    T_down = kin.fk(q1, "tool0")
+    T_down[2, 3] -= 0.1
+    down = GuardedLine(T_down, 0.4, 1.2, 0.02)
+    assert arm.move_linear_into_path(T_top, 0.5, 1.2, [q1], 1.05, 1.4, 0.04, down) is held
+    assert [k for k, _ in arm.moves] == ["linear", "path"] + (["guarded"] if held else [])
 
 
 def _servo(shift_m: float, view_tol_m: float = 0.01):

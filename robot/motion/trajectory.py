@@ -108,6 +108,14 @@ def blend_start(first: JointTrajectory, second: JointTrajectory, blend: float) -
     return max(t_left, t_brake, first.duration - t_speed_up)
 
 
+def lead_start(first: JointTrajectory, line: JointTrajectory, lead: float, guard_delay: float = 0.0) -> float:
+    """When a straight line (path units: metres) starts in an OverlappedTrajectory after `first`: as early as
+    blend_start allows, but late enough that the line has covered at most `lead` by guard_delay after the end of
+    `first` (a guard that comes on then watches all but `lead` of the line)."""
+    t_lead = trapezoid_time_at(min(max(float(lead), 0.0), line.length), line.length, line.vmax, line.amax)
+    return max(blend_start(first, line, first.length), first.duration + float(guard_delay) - t_lead)
+
+
 def joint_path(q0: np.ndarray, qs: list[np.ndarray], speed: float, accel: float, per_segment: int = 16
                ) -> JointTrajectory:
     """Through joint waypoints without stopping at them: the polyline q0 -> qs[0] -> ... resampled equally spaced
@@ -123,6 +131,23 @@ def joint_path(q0: np.ndarray, qs: list[np.ndarray], speed: float, accel: float,
     su = np.linspace(0.0, s[-1], per_segment * len(seg) + 1)
     W = np.column_stack([np.interp(su, s, Q[:, j]) for j in range(Q.shape[1])])
     return JointTrajectory(W, float(s[-1]), speed, accel)
+
+
+def leading_speeds(q0: np.ndarray, qs: list[np.ndarray], speed: float, accel: float, wrist_speed: float,
+                   wrist_accel: float, wrist: tuple[int, ...] = (5,)) -> tuple[float, float]:
+    """The speed and acceleration (rad/s, rad/s^2) to give joint_path (its profile's: the leading joint's) through
+    qs from q0 so that the joints but `wrist` (default: wrist 3, which turns the tool about its own axis) keep
+    within speed and accel and those within wrist_speed and wrist_accel: (speed, accel) unless a wrist leads."""
+    Q = np.vstack([np.asarray(q0, float)] + [np.asarray(q, float) for q in qs])
+    D = np.abs(np.diff(Q, axis=0))
+    seg = D.max(axis=1)
+    if not (seg > 1e-9).any():
+        return float(speed), float(accel)
+    share = D[seg > 1e-9] / seg[seg > 1e-9, None]  # each joint's speed per unit of the profile's, per segment
+    mask = np.zeros(Q.shape[1], bool)
+    mask[list(wrist)] = True
+    arm, wr = max(float(share[:, ~mask].max()), 1e-9), max(float(share[:, mask].max()), 1e-9)
+    return min(speed / arm, wrist_speed / wr), min(accel / arm, wrist_accel / wr)
 
 
 def joint_move(q0: np.ndarray, q1: np.ndarray, speed: float, accel: float) -> JointTrajectory:

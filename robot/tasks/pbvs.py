@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from robot.backends.base import RobotBackend
+from robot.backends.base import GuardedLine, RobotBackend
 from robot.errors import RobotError
 from robot.geometry.footprint import crossing, may_cross, same_instance
 from robot.geometry.frames import look_at, look_down_pose, rot4, rot_z
@@ -120,12 +120,24 @@ class PBVSConfig:
     #: at 2 rad/s, 4 rad/s^2; 9-11 mm at these; 8 mm at 0.8 rad/s, 0.8 rad/s^2, taking 1 s longer: it creeps in time)
     carry_joint_speed: float = 1.05
     carry_joint_accel: float = 1.4
+    #: wrist 3 (the held object turned about the pad's axis: a sim place's own yaw turns it up to half a turn) may
+    #: lead a carry this fast, the other joints kept at the carry's (robot.motion.trajectory.leading_speeds)
+    carry_wrist_speed: float = 2.1
+    carry_wrist_accel: float = 2.8
+    #: and a free joint move chained after a release (Placer.rise_into), the others at joint_speed, joint_accel
+    #: (a UR5's wrist 3 turns at up to 3.14 rad/s)
+    wrist_speed: float = 3.0
+    wrist_accel: float = 6.0
     #: the guarded way down to a place, to place_slow_zone_m above it (then approach_speed), and the lag that stops
     #: it there (15 mm at 0.25 m/s grown as guard_lag_m grows, 0.04 per m/s)
     place_descent_speed: float = 0.4
     place_stop_lag_m: float = 0.02
     #: the slow, guarded last part of a place's way down: the place's height is known (not estimated like a grasp's)
     place_slow_zone_m: float = 0.015
+    #: a joint move going on into a guarded line (the pre-grasp move into the approach, the carry into the way down
+    #: to the place) starts the line as the joint move brakes, at most this much of the line run before its guard
+    #: is on: inside the clearance height's 5 cm margin (the line starts at or above the clearance height)
+    guard_lead_m: float = 0.03
 
 
 def link_axis(kin, q: np.ndarray, link: str, child: str, start: float, n: int = 8) -> np.ndarray:
@@ -168,6 +180,18 @@ class ServoStep:
 
 
 @dataclass
+class Carry:
+    """A held object's way from the top of the lift to a place: joint waypoints to over it at the carry height, the
+    speed and acceleration of that joint move (its leading joint's), and the guarded way down from there (None: the
+    place goes down on its own)."""
+
+    qs: list[np.ndarray]
+    speed: float
+    accel: float
+    down: GuardedLine | None = None
+
+
+@dataclass
 class PickOutcome:
     """What happened: success, the final target estimate, the servo corrections and the lift measured by the TCP."""
 
@@ -196,10 +220,11 @@ class PBVSPicker:
         #: within one servo (refine): the index in view_poses of the view that saw the target last, and its pose
         self._view_used: int | None = None
         self._T_view_used: np.ndarray | None = None
-        #: with a place after the pick: (the target's estimate, the joints at the top of the lift) -> the carry's
-        #: joint waypoints on to over the place (robot.tasks.place.Placer.carry_waypoints), which the lift goes on
-        #: into without a stop (RobotBackend.move_linear_into_path); None: the lift stops at its top
-        self.carry_plan: Callable[[np.ndarray, np.ndarray], list[np.ndarray] | None] | None = None
+        #: with a place after the pick: (the target's estimate, the joints at the top of the lift) -> the carry
+        #: (robot.tasks.place.Placer.carry_waypoints: its joint waypoints on to over the place and the guarded way
+        #: down there), which the lift goes on into without a stop (RobotBackend.move_linear_into_path); None: the
+        #: lift stops at its top
+        self.carry_plan: Callable[[np.ndarray, np.ndarray], Carry | None] | None = None
 
     # --- poses -------------------------------------------------------------------------------------------------
     def view_distance(self) -> float:
@@ -637,21 +662,27 @@ class PBVSPicker:
             T_up[2, 3] = max(T_up[2, 3], lift_to_z)
         self.on_phase("lift", f"{100 * (T_up[2, 3] - T_press[2, 3]):.0f} cm")
         carry = None
-        if lift_to_z is not None and self.carry_plan is not None:
+        # the vacuum read before the lift goes on into the carry (and down to the place): what is not held is not
+        # carried; it is read again over the place (Placer.place)
+        if lift_to_z is not None and self.carry_plan is not None and self.backend.gripper_grasped():
             q = self.backend.joint_positions()  # the line's end as the backend's line reaches it: IK from here
             res = self.ctrl.solve_ik(q, T_up, "tcp", q_posture=q, max_steps=400)
             carry = self.carry_plan(T_base_object, res.q) if res.converged else None
+        lifted = None
         if carry:
-            self.log("the lift goes on into the carry to the place without a stop")
+            self.log("the lift goes on into the carry to the place without a stop"
+                     + (" and on into the guarded way down there" if carry.down is not None else ""))
             T_tool0 = T_up @ np.linalg.inv(self.kin.frame_offset("tcp"))
-            self.backend.move_linear_into_path(T_tool0, self.cfg.lift_speed, self.cfg.linear_accel, carry,
-                                               self.cfg.carry_joint_speed, self.cfg.carry_joint_accel,
-                                               self.cfg.lift_blend_m)
+            self.backend.move_linear_into_path(T_tool0, self.cfg.lift_speed, self.cfg.linear_accel, carry.qs,
+                                               carry.speed, carry.accel, self.cfg.lift_blend_m, carry.down)
+            if carry.down is not None:  # on the way down to the place now: the lift was the line's, to T_up
+                lifted = float(T_up[2, 3] - T_press[2, 3])
         else:
             self.move_tcp_linear(T_up, self.cfg.lift_speed)
         if lift_to_z is None:  # with a place after it the vacuum is read again over the place (Placer.place)
             self.hold(self.cfg.hold_s)
-        lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)
+        if lifted is None:
+            lifted = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - z0)
         held = self.backend.gripper_grasped()
         if not held:
             return False, lifted, "the object was not held after the lift"
@@ -673,18 +704,25 @@ class PBVSPicker:
         T_press[:3, 3] += approach * self.cfg.push_m
         self.backend.gripper_open()
         self.on_phase("grasp", "approach")
-        try:
-            self.move_frame(T_pre, "tcp", "the pre-grasp pose")
-        except WayBlocked as e:
-            return T_press, str(e)
+        T_slow = T_grasp.copy()
+        T_slow[:3, 3] -= approach * self.cfg.slow_zone_m
+        chained = self._chained_approach(T_pre, T_slow) if self.cfg.slow_zone_m < self.cfg.pregrasp_m else None
+        if isinstance(chained, str):
+            return T_press, chained
+        if chained is None:
+            try:
+                self.move_frame(T_pre, "tcp", "the pre-grasp pose")
+            except WayBlocked as e:
+                return T_press, str(e)
 
         def short_of_press() -> float:
             return float(np.linalg.norm(self.kin.fk(self.backend.joint_positions(), "tcp")[:3, 3] - T_press[:3, 3]))
 
-        T_slow = T_grasp.copy()
-        T_slow[:3, 3] -= approach * self.cfg.slow_zone_m
-        met = (self.cfg.slow_zone_m < self.cfg.pregrasp_m
-               and not self.move_tcp_guarded(T_slow, self.cfg.view_descent_speed))
+        if chained is None:
+            met = (self.cfg.slow_zone_m < self.cfg.pregrasp_m
+                   and not self.move_tcp_guarded(T_slow, self.cfg.view_descent_speed))
+        else:
+            met = not chained
         if ((met or not self.move_tcp_guarded(T_press, self.cfg.approach_speed)) and short_of_press() > self.cfg.blocked_m
                 and push):
             self.log(f"the approach met something {100 * short_of_press():.1f} cm short of the grasp: going on with "
@@ -708,6 +746,46 @@ class PBVSPicker:
             return T_press, (f"the approach was blocked {100 * short:.1f} cm short of the grasp: something stands "
                              "where the arm must go (the arm stopped on it and backed off)")
         return T_press, None
+
+    def _chained_approach(self, T_pre: np.ndarray, T_slow: np.ndarray) -> bool | str | None:
+        """The joint move to the pre-grasp (or, where that stands under the clearance height, to straight above it
+        there) going on without a stop into the guarded line down to T_slow (RobotBackend.move_joints_into_guarded:
+        the guard on before the line has run `guard_lead_m`, inside the clearance margin). Only where the
+        approach is vertical (the line over the pre-grasp then is the approach's own) and the arm starts up at the
+        clearance height. True / False: the line arrived / stopped at or under the pre-grasp (met something there);
+        a string: it stopped above the pre-grasp (the way down to it is blocked; the arm went back up); None:
+        nothing moved (the pre-grasp move and the approach go as two moves)."""
+        cfg, z = self.cfg, self.cfg.clear_z
+        q0 = self.backend.joint_positions()
+        if z is None or T_pre[2, 2] > -np.cos(np.radians(1.0)) or self.lowest(q0) < z:
+            return None
+        res = self.ik(T_pre, "tcp")
+        if not (res.converged and self.arm_clear(res.q)):
+            return None
+        T_top, q_top = T_pre.copy(), res.q
+        rise = z - self.lowest(res.q)
+        if rise > 0:  # the pre-grasp stands under the clearance height: the line starts straight above it there
+            T_top[2, 3] += rise
+            res = self.ik(T_top, "tcp")
+            if not (res.converged and self.arm_clear(res.q)):
+                return None
+            q_top = res.q
+        q_top = unwrap_joints(q_top, q0, self.kin.lower, self.kin.upper)
+        off = np.linalg.inv(self.kin.frame_offset("tcp"))
+        qs = self.cross_waypoints(q0, q_top, T_top @ off, z)
+        if qs is None:
+            return None
+        arrived = self.backend.move_joints_into_guarded(
+            qs, cfg.joint_speed, cfg.joint_accel, GuardedLine(T_slow @ off, cfg.view_descent_speed, cfg.linear_accel,
+                                                              guard_lag_m(cfg.view_descent_speed, cfg.stop_lag_m),
+                                                              cfg.guard_lead_m), cfg.blend_m)
+        dz = float(self.kin.fk(self.backend.joint_positions(), "tcp")[2, 3] - T_pre[2, 3])
+        if arrived or dz <= 0.005:
+            return bool(arrived)
+        self.log(f"the way down to the pre-grasp pose met something {100 * dz:.1f} cm above it: back up")
+        self.move_tcp_linear(T_top, cfg.linear_speed)
+        return ("the pre-grasp pose: the way down to it is blocked: something stands there (the arm stopped on it "
+                "and went back up)")
 
     def pick(self, T_base_object: np.ndarray, perceive: Perceive, carry: bool = False) -> PickOutcome:
         """Refine the estimate by servoing, then grasp and lift (with `carry`, on up to the carry height over
