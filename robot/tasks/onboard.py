@@ -30,6 +30,7 @@ from robot.geometry.frames import look_at
 from robot.geometry.triangulate import TriangulationError, project, projection_matrix, triangulate
 from robot.motion.controller import Controller
 from robot.motion.kinematics import build_kinematics
+from robot.tasks.onboard_evidence import other_views_evidence, truth_error_mm
 
 #: The onboarding output folder's files (DESIGN.md, "Second wave").
 CARD, PROTOTYPES, REPORT, VIEWS = "card.yaml", "prototypes.okp", "report.json", "views"
@@ -563,6 +564,10 @@ class Onboarder:
                        "other view detects it: the click's patch may show the table past the object's outline")
             det_px = None if fit is None else self._detections_rms(fit.point, [(visited[i], v.keypoints[name])
                                                                              for i, v in obs])
+            ev = None if fit is None else other_views_evidence(
+                self.K, T0, fit.point, [v.T_base_camera for i, v in obs if i > 0],
+                self.undistort(np.array([v.keypoints[name] for i, v in obs if i > 0]).reshape(-1, 2)),
+                self.cfg.triangulate_px, self.cfg.min_angle_deg)
             doubt = None if why is not None else self._uncertain_why(fit, len(obs), det_px)
             why = why or doubt
             two = None if why is None else self.second_click(name, why, visited, uv0, fit.point if doubt else X0)
@@ -590,7 +595,10 @@ class Onboarder:
                    "small_patch_mm": round(1000 * fit.small_shift_m, 1), "small_ncc": round(fit.small_ncc, 3),
                    "view_ncc": np.round(fit.per_view, 3).tolist()}
             rep.update(views=seen[name], detected_in=[i for i, _ in obs],
-                       residual_px=None if det_px is None else round(det_px, 3))
+                       residual_px=None if det_px is None else round(det_px, 3), **ev.to_json())
+            truth = self._truth_error(name, fit.point, visited)
+            if truth is not None:
+                rep["sim_truth"] = truth
             report[name] = rep
         refused = self.settle_uncertain(uncertain, points, seen, report, dropped, need)
         if len(points) < need:
@@ -847,6 +855,14 @@ class Onboarder:
             if len(out) >= self.cfg.aimed_views:
                 break
         return out
+
+    def _truth_error(self, name: str, X: np.ndarray, visited: list[View]) -> dict | None:
+        """Sim only, for the report: X against the truth triangulated from the views' true pixels."""
+        tv = [v for v in visited if v.truth is not None and name in v.truth]
+        if len(tv) < 2:
+            return None
+        return truth_error_mm(self.K, X, [v.T_base_camera for v in tv],
+                              self.undistort(np.array([v.truth[name] for v in tv], float)))
 
     def _detections_rms(self, X: np.ndarray, det: list) -> float | None:
         """RMS (px) of the keypoint's 2D detections (view, distorted pixel) against X's projections; None without."""
