@@ -225,3 +225,38 @@ def test_a_rival_depth_nearly_as_good_with_one_view_inverted_is_in_doubt():
     assert ob._uncertain_why(_fit(ncc=0.795, rival_ncc=0.723, per_view=calm), 4) is None  # no view sees it inverted
     calm[1] = -1.0
     assert ob._uncertain_why(_fit(ncc=0.795, rival_ncc=0.723, per_view=calm), 4) is None  # -1: the patch left the image
+
+
+def test_a_fit_the_other_views_detections_disagree_with_is_in_doubt():
+    from robot.tasks.onboard_evidence import Evidence
+
+    ob = _onboarder(lambda v, i: None, [])
+    D, P = ob.cfg.others_depth_mm, ob.cfg.others_px
+    near = Evidence(4, 2.0, -(D + 0.5), D, 0.5, 1.0)  # their triangulation lies beyond the fit: the fit is too high
+    assert f"triangulate {D + 0.5:.1f} mm from its depth fit" in ob._uncertain_why(_fit(), 5, 2.0, near)
+    assert "nearer the camera (higher)" in ob._uncertain_why(_fit(), 5, 2.0, near)
+    far = Evidence(4, 2.0, D + 0.5, -D, 0.5, 1.0)
+    assert "farther from the camera (lower)" in ob._uncertain_why(_fit(), 5, 2.0, far)
+    assert ob._uncertain_why(_fit(), 5, 2.0, Evidence(4, 2.0, D - 0.5, -1.0, 0.5, 1.0)) is None  # they agree
+    assert ob._uncertain_why(_fit(), 5, 2.0, Evidence(4, 2.0, -(D - 0.5), 1.0, 0.5, 1.0)) is None
+    off = Evidence(1, P + 0.5, None, None, None, None)  # one other detection, far off the fit's projection
+    assert f"lies {P + 0.5:.1f} px off" in ob._uncertain_why(_fit(), 2, 2.0, off)
+    assert ob._uncertain_why(_fit(), 2, 2.0, Evidence(1, P - 0.5, None, None, None, None)) is None
+    # where the others triangulate, their depth decides: one of them far off is an outlier they outvote
+    assert ob._uncertain_why(_fit(), 5, 2.0, Evidence(4, P + 5.0, 1.0, -1.0, 0.5, 1.0)) is None
+    assert ob._uncertain_why(_fit(), 1, None, Evidence(0, None, None, None, None, None)) is None  # nothing to say
+    assert ob._uncertain_why(_fit(), 5, 2.0) is None  # no evidence passed: the other rules only
+
+
+def test_the_extinguishers_silent_misses_on_2727_and_2929_are_in_doubt_by_their_other_views():
+    from robot.tasks.onboard_evidence import Evidence
+
+    ob = _onboarder(lambda v, i: None, [])
+    # the gauge on 2727 (8.4 mm off, 7.2 mm too high): sharp, a rival 0.18 below, one view at -0.54
+    gauge = _fit(rival_ncc=0.95 - 0.18, per_view=np.array([0.9, -0.54, 0.8, 0.7]))
+    assert ob._uncertain_why(gauge, 5, 2.0) is None  # every rule on the fit alone lets it pass
+    assert "triangulate 6.9 mm from its depth fit" in ob._uncertain_why(gauge, 5, 2.0, Evidence(4, 8.0, -6.9, 5.0, 3.1, 1.6))
+    # the nozzle on 2929 (14.6 mm off, 13.7 mm too high): a rival 0.07 below, its most inverted view -0.29
+    nozzle = _fit(rival_ncc=0.95 - 0.07, per_view=np.array([0.9, -0.29, 0.8, 0.7]))
+    assert ob._uncertain_why(nozzle, 4, 2.0) is None
+    assert "30.3 mm" in ob._uncertain_why(nozzle, 4, 2.0, Evidence(3, 11.6, -30.3, 29.6, 4.0, 1.4))

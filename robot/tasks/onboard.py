@@ -30,7 +30,7 @@ from robot.geometry.frames import look_at
 from robot.geometry.triangulate import TriangulationError, project, projection_matrix, triangulate
 from robot.motion.controller import Controller
 from robot.motion.kinematics import build_kinematics
-from robot.tasks.onboard_evidence import other_views_evidence, truth_error_mm
+from robot.tasks.onboard_evidence import Evidence, other_views_evidence, truth_error_mm
 
 #: The onboarding output folder's files (DESIGN.md, "Second wave").
 CARD, PROTOTYPES, REPORT, VIEWS = "card.yaml", "prototypes.okp", "report.json", "views"
@@ -123,6 +123,12 @@ class OnboardConfig:
     #: and 2626, 9.0 and 8.6 mm off, 2 of the 30 keypoints > 5 mm off, and 1 of the 402 within 2.5 mm)
     near_margin: float = 0.1
     near_against_views: int = 1
+    #: as is a ray fit that the evidence independent of it disagrees with (robot.tasks.onboard_evidence): the other
+    #: views' detections, triangulated among themselves, lie others_depth_mm or more from it along the click's ray,
+    #: or, where they do not triangulate, one of them lies others_px or more off its projection (set on seeds
+    #: 2727-3131, see docs/benchmarks.md: the extinguisher's gauge on 2727 and nozzle on 2929, 8.4 and 14.6 mm off)
+    others_depth_mm: float = 5.0
+    others_px: float = 10.0
     #: up to this many keypoints more, asked off the line where the placed ones cannot fix the pose's rotation
     more_keypoints: int = 2
 
@@ -568,7 +574,7 @@ class Onboarder:
                 self.K, T0, fit.point, [v.T_base_camera for i, v in obs if i > 0],
                 self.undistort(np.array([v.keypoints[name] for i, v in obs if i > 0]).reshape(-1, 2)),
                 self.cfg.triangulate_px, self.cfg.min_angle_deg)
-            doubt = None if why is not None else self._uncertain_why(fit, len(obs), det_px)
+            doubt = None if why is not None else self._uncertain_why(fit, len(obs), det_px, ev)
             why = why or doubt
             two = None if why is None else self.second_click(name, why, visited, uv0, fit.point if doubt else X0)
             if two is not None:
@@ -870,12 +876,12 @@ class Onboarder:
                                     - self.undistort(np.asarray(q)[None])[0])) for v, q in det]
         return float(np.sqrt(np.mean(np.square(res)))) if res else None
 
-    def _uncertain_why(self, fit, n_found: int, det_px: float | None = None) -> str | None:
+    def _uncertain_why(self, fit, n_found: int, det_px: float | None = None, ev: Evidence | None = None) -> str | None:
         """Why a ray fit that passed _unconfirmed_why may still be several mm off (None when none): its peak is wide,
         a smaller patch fits elsewhere on the ray, several views show the patch inverted at it (or one does, and a
         rival depth fits nearly as well), the keypoint was
         detected in `n_found` views only and another view disagrees, or a soft peak that its detections miss by
-        `det_px` RMS."""
+        `det_px` RMS, or the other views' detections `ev` disagree with it."""
         if fit.peak_width_m >= self.cfg.wide_peak_m - 1e-9:
             return (f"its depth fit is not sharp (NCC within 0.02 of its best over {1000 * fit.peak_width_m:.0f} mm "
                     "of the ray): it lies on an outline or on an edge the views slide along")
@@ -902,6 +908,17 @@ class Onboarder:
             return (f"its depth fit is soft ({1000 * fit.peak_width_m:.0f} mm wide, {fit.ncc - fit.rival_ncc:.2f} above "
                     f"another depth) and its detections miss it by {det_px:.1f} px: it may lie on a plain rounded "
                     "surface's outline, a few mm off")
+        return None if ev is None else self._others_disagree(ev)
+
+    def _others_disagree(self, ev: Evidence) -> str | None:
+        """Why the other views' detections contradict a ray fit (None when they do not, or cannot say)."""
+        if ev.tri_depth_mm is not None and abs(ev.tri_depth_mm) >= self.cfg.others_depth_mm:
+            side = "nearer the camera (higher)" if ev.tri_depth_mm < 0 else "farther from the camera (lower)"
+            return (f"the other views' detections triangulate {abs(ev.tri_depth_mm):.1f} mm from its depth fit along "
+                    f"the ray (the fit {side}): the fit may have locked on another depth")
+        if ev.tri_depth_mm is None and ev.max_px is not None and ev.max_px >= self.cfg.others_px:
+            return (f"a detection in another view lies {ev.max_px:.1f} px off its depth fit's projection, and the "
+                    "others do not triangulate: the fit may have locked on another depth")
         return None
 
     def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
