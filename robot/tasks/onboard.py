@@ -30,6 +30,7 @@ from robot.geometry.frames import look_at
 from robot.geometry.triangulate import TriangulationError, project, projection_matrix, triangulate
 from robot.motion.controller import Controller
 from robot.motion.kinematics import build_kinematics
+from robot.tasks.onboard_evidence import Evidence, other_views_evidence, truth_error_mm
 
 #: The onboarding output folder's files (DESIGN.md, "Second wave").
 CARD, PROTOTYPES, REPORT, VIEWS = "card.yaml", "prototypes.okp", "report.json", "views"
@@ -122,6 +123,12 @@ class OnboardConfig:
     #: and 2626, 9.0 and 8.6 mm off, 2 of the 30 keypoints > 5 mm off, and 1 of the 402 within 2.5 mm)
     near_margin: float = 0.1
     near_against_views: int = 1
+    #: as is a ray fit that the evidence independent of it disagrees with (robot.tasks.onboard_evidence): the other
+    #: views' detections, triangulated among themselves, lie others_depth_mm or more from it along the click's ray,
+    #: or, where they do not triangulate, one of them lies others_px or more off its projection (set on seeds
+    #: 2727-3131, see docs/benchmarks.md: the extinguisher's gauge on 2727 and nozzle on 2929, 8.4 and 14.6 mm off)
+    others_depth_mm: float = 5.0
+    others_px: float = 10.0
     #: up to this many keypoints more, asked off the line where the placed ones cannot fix the pose's rotation
     more_keypoints: int = 2
 
@@ -563,7 +570,11 @@ class Onboarder:
                        "other view detects it: the click's patch may show the table past the object's outline")
             det_px = None if fit is None else self._detections_rms(fit.point, [(visited[i], v.keypoints[name])
                                                                              for i, v in obs])
-            doubt = None if why is not None else self._uncertain_why(fit, len(obs), det_px)
+            ev = None if fit is None else other_views_evidence(
+                self.K, T0, fit.point, [v.T_base_camera for i, v in obs if i > 0],
+                self.undistort(np.array([v.keypoints[name] for i, v in obs if i > 0]).reshape(-1, 2)),
+                self.cfg.triangulate_px, self.cfg.min_angle_deg)
+            doubt = None if why is not None else self._uncertain_why(fit, len(obs), det_px, ev)
             why = why or doubt
             two = None if why is None else self.second_click(name, why, visited, uv0, fit.point if doubt else X0)
             if two is not None:
@@ -590,7 +601,10 @@ class Onboarder:
                    "small_patch_mm": round(1000 * fit.small_shift_m, 1), "small_ncc": round(fit.small_ncc, 3),
                    "view_ncc": np.round(fit.per_view, 3).tolist()}
             rep.update(views=seen[name], detected_in=[i for i, _ in obs],
-                       residual_px=None if det_px is None else round(det_px, 3))
+                       residual_px=None if det_px is None else round(det_px, 3), **ev.to_json())
+            truth = self._truth_error(name, fit.point, visited)
+            if truth is not None:
+                rep["sim_truth"] = truth
             report[name] = rep
         refused = self.settle_uncertain(uncertain, points, seen, report, dropped, need)
         if len(points) < need:
@@ -848,18 +862,26 @@ class Onboarder:
                 break
         return out
 
+    def _truth_error(self, name: str, X: np.ndarray, visited: list[View]) -> dict | None:
+        """Sim only, for the report: X against the truth triangulated from the views' true pixels."""
+        tv = [v for v in visited if v.truth is not None and name in v.truth]
+        if len(tv) < 2:
+            return None
+        return truth_error_mm(self.K, X, [v.T_base_camera for v in tv],
+                              self.undistort(np.array([v.truth[name] for v in tv], float)))
+
     def _detections_rms(self, X: np.ndarray, det: list) -> float | None:
         """RMS (px) of the keypoint's 2D detections (view, distorted pixel) against X's projections; None without."""
         res = [float(np.linalg.norm(project(projection_matrix(self.K, v.T_base_camera), X[None])[0]
                                     - self.undistort(np.asarray(q)[None])[0])) for v, q in det]
         return float(np.sqrt(np.mean(np.square(res)))) if res else None
 
-    def _uncertain_why(self, fit, n_found: int, det_px: float | None = None) -> str | None:
+    def _uncertain_why(self, fit, n_found: int, det_px: float | None = None, ev: Evidence | None = None) -> str | None:
         """Why a ray fit that passed _unconfirmed_why may still be several mm off (None when none): its peak is wide,
         a smaller patch fits elsewhere on the ray, several views show the patch inverted at it (or one does, and a
         rival depth fits nearly as well), the keypoint was
         detected in `n_found` views only and another view disagrees, or a soft peak that its detections miss by
-        `det_px` RMS."""
+        `det_px` RMS, or the other views' detections `ev` disagree with it."""
         if fit.peak_width_m >= self.cfg.wide_peak_m - 1e-9:
             return (f"its depth fit is not sharp (NCC within 0.02 of its best over {1000 * fit.peak_width_m:.0f} mm "
                     "of the ray): it lies on an outline or on an edge the views slide along")
@@ -886,6 +908,17 @@ class Onboarder:
             return (f"its depth fit is soft ({1000 * fit.peak_width_m:.0f} mm wide, {fit.ncc - fit.rival_ncc:.2f} above "
                     f"another depth) and its detections miss it by {det_px:.1f} px: it may lie on a plain rounded "
                     "surface's outline, a few mm off")
+        return None if ev is None else self._others_disagree(ev)
+
+    def _others_disagree(self, ev: Evidence) -> str | None:
+        """Why the other views' detections contradict a ray fit (None when they do not, or cannot say)."""
+        if ev.tri_depth_mm is not None and abs(ev.tri_depth_mm) >= self.cfg.others_depth_mm:
+            side = "nearer the camera (higher)" if ev.tri_depth_mm < 0 else "farther from the camera (lower)"
+            return (f"the other views' detections triangulate {abs(ev.tri_depth_mm):.1f} mm from its depth fit along "
+                    f"the ray (the fit {side}): the fit may have locked on another depth")
+        if ev.tri_depth_mm is None and ev.max_px is not None and ev.max_px >= self.cfg.others_px:
+            return (f"a detection in another view lies {ev.max_px:.1f} px off its depth fit's projection, and the "
+                    "others do not triangulate: the fit may have locked on another depth")
         return None
 
     def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
