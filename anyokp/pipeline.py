@@ -13,7 +13,7 @@ import torch
 from . import backbones as _bb
 from .enhance import binned_sq_norms, objectness_attention, objectness_map
 from .errors import AnyOKPError
-from .grouping import edge_descriptors, edge_similarity, group_candidates, view_layouts
+from .grouping import LAYOUT_TOL, edge_descriptors, edge_similarity, group_candidates, view_layouts
 from .imageio import to_rgb_uint8
 from .matching import (CROP_RING, EXCLUDED_SQ_NORM, best_prototypes, best_prototypes_reference, candidate_cells,
                        candidate_keypoints)
@@ -73,7 +73,7 @@ class AnyOKP:
                  tau_e: float | None = None, nms_radius: int = 3, n_seg: int = 8, min_keypoints: int | None = None,
                  fast: bool = True, rotations: Sequence[float] | None = None, tau_ins: float = 0.0,
                  runtime: str | None = None, scales: Sequence[float] | None = None,
-                 views: int | str | None = DEFAULT_VIEWS, layout_tol: float | None = None):
+                 views: int | str | None = DEFAULT_VIEWS, layout_tol: float | None = LAYOUT_TOL):
         # runtime: who runs the backbone (torch | onnxruntime | openvino; None: fastest installed on CPU, torch on CUDA)
         self.backbone = _bb.get_backbone(backbone, device=device, weights=weights, runtime=runtime)
         self.device = self.backbone.device
@@ -95,8 +95,7 @@ class AnyOKP:
         #: full search); prototypes with at most this many views are always searched whole.
         self.views = parse_views(views)
         #: The grouping's layout check against merged duplicates (anyokp.grouping.layout_consistent_split): a point's
-        #: miss allowed, relative to the view's keypoint radius (LAYOUT_TOL = 0.4 tuned); None, the default, is off
-        #: (on, it cost the sim demo pick's servo view keypoints: pose 0.96 -> 2.54 mm, docs/benchmarks.md).
+        #: miss allowed, relative to the view's keypoint radius (default LAYOUT_TOL = 0.4, tuned); None turns it off.
         self.layout_tol = None if layout_tol is None else float(layout_tol)
 
     @classmethod
