@@ -14,8 +14,8 @@ a shared machine it moves less with the load than the wall time). The ranking re
 (the candidates kept in instances) is among the top k ranked views ("selected": among the views searched with k,
 the top k and each identity's own). Merged instances (an output instance whose
 keypoints are true positives of two GT instances) are counted per row. "recheck" is the selected search's check of
-its candidates against every view's prototypes of the other identities (anyokp.view_select.own_identity). --layout-tol 0.4 runs with the
-grouping's layout check (anyokp.grouping.layout_consistent_split; off by default, as in AnyOKP()).
+its candidates against every view's prototypes of the other identities (anyokp.view_select.own_identity). --layout-tol off runs without the
+grouping's layout check (anyokp.grouping.layout_consistent_split; on by default, as in AnyOKP()).
 
 --stream OBJECT: `anyokp stream --track` (anyokp.stream.run_stream) on a 640x480 MP4 of the dataset's OBJECT
 sequence with the sim pick's own prototypes (robot.tasks.sim_setup.learn_cached: the support and side views, each
@@ -330,9 +330,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=DEFAULT_VIEWS)
     ap.add_argument("--recall-k", default="1,2,4,8,16,32")
     ap.add_argument("--tau-ins", type=float, default=0.55)
-    ap.add_argument("--layout-tol", type=_layout_tol, default=None, metavar="TOL|off",
-                    help=f"the grouping's layout check (tuned: anyokp.grouping.LAYOUT_TOL = {LAYOUT_TOL}); off (the "
-                         "default, as AnyOKP()): without it")
+    ap.add_argument("--layout-tol", type=_layout_tol, default=LAYOUT_TOL, metavar="TOL|off",
+                    help=f"the grouping's layout check (default anyokp.grouping.LAYOUT_TOL = {LAYOUT_TOL}, as AnyOKP()); "
+                         "off: without it")
     ap.add_argument("--stream-views", default="all,8/rank,8,4", help="with --stream: the --views settings compared")
     ap.add_argument("--no-full", action="store_true", help="selected views only (no full-search rows)")
     ap.add_argument("--json-out", default=None)
