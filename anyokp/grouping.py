@@ -10,6 +10,7 @@ import torch.nn.functional as F
 
 
 LAYOUT_TOL = 0.4  # layout check: the worst point's miss / the view's keypoint radius, mapped into the query
+LAYOUT_WHOLE_FACTOR = 1.5  # an instance is split only if its whole misses by more than this x tol (parts: tol)
 LAYOUT_MAX_POINTS = 14  # larger sub-graphs are not split (2^(n-1) partitions tried)
 LAYOUT_MAX_CUT = 1  # the layout check splits a sub-graph only across this many of its edges (a bridge)
 LAYOUT_MIN_PART = 3  # a part the layout check splits off is kept with this many keypoints (or min_keypoints if fewer)
@@ -194,21 +195,18 @@ def layout_radius(layouts: np.ndarray) -> np.ndarray:
 
 
 def layout_error(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, masks: np.ndarray,
-                 covisible: np.ndarray | None = None, affine: bool = False) -> np.ndarray:
+                 covisible: np.ndarray | None = None) -> np.ndarray:
     """(S,) for each subset masks (S, n) of an instance's points xy (n, 2): the least worst miss, over the views that
-    show every point of it, of the least-squares similarity (affine: an affine map, which foreshortens as a slanted
-    view does; needs 4 points) from the view's layout w (V, n, 2) (NaN absent), relative to the view's keypoint radius
-    (V,) mapped into the query. inf where no view shows the subset or it has < 3 (< 4 affine).
+    show every point of it, of the least-squares similarity from the view's layout w (V, n, 2) (NaN absent), relative
+    to the view's keypoint radius (V,) mapped into the query. inf where no view shows the subset or it has < 3.
     covisible (V, n) bool: what each view shows, pooled with its near views (a view may lack a position of those);
     None: only the view's own positions."""
     z = xy[:, 0] + 1j * xy[:, 1]
     c = w[..., 0] + 1j * w[..., 1]  # (V, n)
     there = masks[None] & ~np.isnan(c)[:, None]  # (V, S, n) the subset's points each view has a position of
     seen = ~np.isnan(c) if covisible is None else np.asarray(covisible, bool)
-    shown = ~(masks[None] & ~seen[:, None]).any(-1) & (there.sum(-1) >= (4 if affine else 3))  # (V, S)
+    shown = ~(masks[None] & ~seen[:, None]).any(-1) & (there.sum(-1) >= 3)  # (V, S)
     m = there.astype(np.float64)
-    if affine:
-        return np.where(shown, _affine_miss(xy, w, radius, m), np.inf).min(0)
     c = np.nan_to_num(c)[:, None]  # (V, 1, n)
     cnt = m.sum(-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):  # a view without the subset's points: NaN, never shown
@@ -216,26 +214,6 @@ def layout_error(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, masks: np.nd
         a = (m * np.conj(cw) * cz).sum(-1, keepdims=True) / (m * np.abs(cw) ** 2).sum(-1, keepdims=True)
         miss = (m * np.abs(a * cw - cz)).max(-1) / (np.abs(a[..., 0]) * radius[:, None])  # (V, S)
     return np.where(shown & np.isfinite(miss), miss, np.inf).min(0)
-
-
-def _affine_miss(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """(V, S) worst miss of the least-squares affine map from each view's layout w (V, n, 2) onto xy (n, 2) over the
-    points m (V, S, n) weights, relative to the view's radius (V,) times the map's scale sqrt|det|; inf if degenerate."""
-    w0 = np.nan_to_num(w)[:, None]  # (V, 1, n, 2)
-    cnt = m.sum(-1)[..., None, None]  # (V, S, 1, 1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cw = w0 - (m[..., None] * w0).sum(-2, keepdims=True) / cnt  # (V, S, n, 2) centred view points
-        cz = xy[None, None] - (m[..., None] * xy[None, None]).sum(-2, keepdims=True) / cnt
-        ww = np.einsum("vsn,vsni,vsnj->vsij", m, cw, cw)  # (V, S, 2, 2)
-        zw = np.einsum("vsn,vsni,vsnj->vsij", m, cz, cw)
-        det_ww = ww[..., 0, 0] * ww[..., 1, 1] - ww[..., 0, 1] * ww[..., 1, 0]
-        inv = np.stack([np.stack([ww[..., 1, 1], -ww[..., 0, 1]], -1),
-                        np.stack([-ww[..., 1, 0], ww[..., 0, 0]], -1)], -2) / det_ww[..., None, None]
-        a = zw @ inv  # (V, S, 2, 2): query = a @ view (centred)
-        scale = np.sqrt(np.abs(a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]))
-        res = np.linalg.norm(np.einsum("vsij,vsnj->vsni", a, cw) - cz, axis=-1)  # (V, S, n)
-        miss = (m * res).max(-1) / (scale * radius[:, None])
-    return np.where(np.isfinite(miss) & (det_ww > 1e-12), miss, np.inf)
 
 
 def layout_partition(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, score: np.ndarray, edges: np.ndarray,
@@ -264,7 +242,8 @@ def layout_partition(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, score: n
 def layout_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.ndarray, xy: np.ndarray,
                             layouts: np.ndarray, tol: float, covisible: np.ndarray | None = None,
                             pairs: np.ndarray | None = None) -> list[np.ndarray]:
-    """Split a sub-graph of 4 or more keypoints that no support view's layout explains within tol (`layout_error`)
+    """Split a sub-graph of 4 or more keypoints that no support view's layout explains within LAYOUT_WHOLE_FACTOR x
+    tol (`layout_error`; a true instance seen slanted misses the similarity by up to ~0.5, merges by 0.78 or more)
     where one of its edges pairs (P, 2; None: any split) joins two parts the views explain (`layout_partition`); kept
     whole when no such cut fits or no view can test it. Two instances side by side, merged by an edge across the gap,
     fit no single view; their parts do."""
@@ -274,9 +253,9 @@ def layout_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.nd
     radius = layout_radius(layouts)
     lay = layouts[:, ident[m]]
     cov = None if covisible is None else np.asarray(covisible, bool)[:, ident[m]]
-    whole = layout_error(xy[m], lay, radius, np.ones((1, len(m)), bool), cov, affine=True)[0]
-    if whole <= tol or not np.isfinite(whole):
-        return [m]  # some view's layout, foreshortened as a slanted view sees it, explains the instance
+    whole = layout_error(xy[m], lay, radius, np.ones((1, len(m)), bool), cov)[0]
+    if whole <= LAYOUT_WHOLE_FACTOR * tol or not np.isfinite(whole):
+        return [m]  # a slanted view's foreshortening misses a similarity by up to ~0.5: kept whole
     pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
     local = np.full(int(max(m.max(), pairs.max(initial=0))) + 1, -1)
     local[m] = np.arange(len(m))

@@ -266,40 +266,30 @@ def _slant(xy: np.ndarray, across: float = 0.4) -> np.ndarray:
     return xy @ (rot(-20.0) @ np.diag([across, 1.0]) @ rot(30.0)).T + [25.0, 8.0]
 
 
-def test_affine_layout_error_explains_a_slanted_view_the_similarity_does_not():
-    xy = _slant(_LAYOUT)
-    all6 = np.ones((1, 6), bool)
-    assert layout_error(xy, _views(), layout_radius(_views()), all6)[0] > 0.4  # no similarity foreshortens
-    assert layout_error(xy, _views(), layout_radius(_views()), all6, affine=True)[0] < 1e-9
-    three = np.zeros((1, 6), bool)
-    three[0, :3] = True
-    assert np.isinf(layout_error(xy, _views(), layout_radius(_views()), three, affine=True))[0]  # an affine needs 4
-
-
 def test_layout_check_keeps_one_instance_seen_slanted():
-    # the demo pick's survey view 4: one drill of 4 keypoints seen slanted, one keypoint on its one edge; the
-    # similarity test split it (whole miss 0.498 > 0.4) and the pick lost its pose there; the affine test keeps it
+    # the demo pick's survey view 4: one drill of 4 keypoints seen slanted, one keypoint on its one edge; split at a
+    # whole miss over tol (0.498 > 0.4) the pick lost its pose there; the whole is split only over 1.5 x tol
     rng = np.random.default_rng(1)
     for members, pairs in (([0, 1, 2, 3], np.array([[0, 1], [0, 2], [1, 2], [2, 3]])), (list(range(6)), _chain(6)[0])):
         xy = _slant(_LAYOUT) + rng.normal(0, 0.1, (6, 2))
         ident, score = np.arange(6)[members], np.full(len(members), 0.8)
-        assert layout_error(xy[members], _views()[:, members], layout_radius(_views()),
-                            np.ones((1, len(members)), bool))[0] > 0.4
+        miss = layout_error(xy[members], _views()[:, members], layout_radius(_views()), np.ones((1, len(members)), bool))
+        assert 0.4 < miss[0] < 0.6
         groups = group_candidates(ident, score, pairs, np.full(len(pairs), 0.8), 0.3, 3, xy=xy[members],
                                   layouts=_views()[:, members], layout_tol=0.4)
         assert [sorted(g.vertices) for g in groups] == [list(range(len(members)))]
 
 
 def test_layout_check_splits_the_merged_cans_seen_slanted():
-    # the stream's merge seen 53 deg slanted: no foreshortening explains the two cans whole (the affine miss does not
-    # change with the slant), each can's three keypoints still fit a view's similarity, so it is still split
+    # the stream's merge seen 53 deg slanted: the two cans miss the views' layouts by far more than the slant does,
+    # each can's three keypoints still fit a view's similarity, so it is still split
     a, b = [NOZZLE, HANDLE_TOP, FRONT_BADGE], [FILLER_CAP, SCALE_TOP, FLOWER_LABEL]
     xy = _LAYOUT.copy()
     xy[b] += [12.0, 0.0]
     xy = _slant(xy, across=0.6)
     ident, score = np.arange(6), np.array([0.9, 0.8, 0.85, 0.7, 0.75, 0.8])
     pairs = np.concatenate([_complete(a), _complete(b), [[FRONT_BADGE, FLOWER_LABEL]]])
-    assert layout_error(xy, _views(), layout_radius(_views()), np.ones((1, 6), bool), affine=True)[0] > 0.4
+    assert layout_error(xy, _views(), layout_radius(_views()), np.ones((1, 6), bool))[0] > 0.6
     split = group_candidates(ident, score, pairs, np.full(len(pairs), 0.8), 0.3, 3, xy=xy, layouts=_views(),
                              layout_tol=0.4)
     assert sorted(sorted(g.vertices) for g in split) == [sorted(a), sorted(b)]
@@ -309,6 +299,7 @@ def test_layout_check_is_on_by_default():
     import inspect
 
     from anyokp import AnyOKP
-    from anyokp.grouping import LAYOUT_TOL
+    from anyokp.grouping import LAYOUT_TOL, LAYOUT_WHOLE_FACTOR
 
     assert inspect.signature(AnyOKP.__init__).parameters["layout_tol"].default == LAYOUT_TOL == 0.4
+    assert abs(LAYOUT_WHOLE_FACTOR * LAYOUT_TOL - 0.6) < 1e-12  # the whole split above 0.6, the parts within 0.4
