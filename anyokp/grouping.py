@@ -10,6 +10,7 @@ import torch.nn.functional as F
 
 
 LAYOUT_TOL = 0.4  # layout check: the worst point's miss / the view's keypoint radius, mapped into the query
+LAYOUT_WHOLE_FACTOR = 1.5  # an instance is split only if its whole misses by more than this x tol (parts: tol)
 LAYOUT_MAX_POINTS = 14  # larger sub-graphs are not split (2^(n-1) partitions tried)
 LAYOUT_MAX_CUT = 1  # the layout check splits a sub-graph only across this many of its edges (a bridge)
 LAYOUT_MIN_PART = 3  # a part the layout check splits off is kept with this many keypoints (or min_keypoints if fewer)
@@ -241,7 +242,8 @@ def layout_partition(xy: np.ndarray, w: np.ndarray, radius: np.ndarray, score: n
 def layout_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.ndarray, xy: np.ndarray,
                             layouts: np.ndarray, tol: float, covisible: np.ndarray | None = None,
                             pairs: np.ndarray | None = None) -> list[np.ndarray]:
-    """Split a sub-graph of 4 or more keypoints that no support view's layout explains within tol (`layout_error`)
+    """Split a sub-graph of 4 or more keypoints that no support view's layout explains within LAYOUT_WHOLE_FACTOR x
+    tol (`layout_error`; a true instance seen slanted misses the similarity by up to ~0.5, merges by 0.78 or more)
     where one of its edges pairs (P, 2; None: any split) joins two parts the views explain (`layout_partition`); kept
     whole when no such cut fits or no view can test it. Two instances side by side, merged by an edge across the gap,
     fit no single view; their parts do."""
@@ -252,8 +254,8 @@ def layout_consistent_split(members: np.ndarray, ident: np.ndarray, score: np.nd
     lay = layouts[:, ident[m]]
     cov = None if covisible is None else np.asarray(covisible, bool)[:, ident[m]]
     whole = layout_error(xy[m], lay, radius, np.ones((1, len(m)), bool), cov)[0]
-    if whole <= tol or not np.isfinite(whole):
-        return [m]
+    if whole <= LAYOUT_WHOLE_FACTOR * tol or not np.isfinite(whole):
+        return [m]  # a slanted view's foreshortening misses a similarity by up to ~0.5: kept whole
     pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
     local = np.full(int(max(m.max(), pairs.max(initial=0))) + 1, -1)
     local[m] = np.arange(len(m))
