@@ -241,10 +241,9 @@ def test_a_fit_the_other_views_detections_disagree_with_is_in_doubt():
     assert ob._uncertain_why(_fit(), 5, 2.0, Evidence(4, 2.0, -(D - 0.5), 1.0, 0.5, 1.0)) is None
     off = Evidence(1, P + 0.5, None, None, None, None)  # one other detection, far off the fit's projection
     assert f"lies {P + 0.5:.1f} px off" in ob._uncertain_why(_fit(), 2, 2.0, off)
-    assert ob._uncertain_why(_fit(), 2, 2.0, Evidence(1, P - 0.5, None, None, None, None)) is None
+    assert ob._uncertain_why(_fit(), 3, 2.0, Evidence(2, P - 0.5, None, None, None, None)) is None
     # where the others triangulate, their depth decides: one of them far off is an outlier they outvote
     assert ob._uncertain_why(_fit(), 5, 2.0, Evidence(4, P + 5.0, 1.0, -1.0, 0.5, 1.0)) is None
-    assert ob._uncertain_why(_fit(), 1, None, Evidence(0, None, None, None, None, None)) is None  # nothing to say
     assert ob._uncertain_why(_fit(), 5, 2.0) is None  # no evidence passed: the other rules only
 
 
@@ -260,3 +259,25 @@ def test_the_extinguishers_silent_misses_on_2727_and_2929_are_in_doubt_by_their_
     nozzle = _fit(rival_ncc=0.95 - 0.07, per_view=np.array([0.9, -0.29, 0.8, 0.7]))
     assert ob._uncertain_why(nozzle, 4, 2.0) is None
     assert "30.3 mm" in ob._uncertain_why(nozzle, 4, 2.0, Evidence(3, 11.6, -30.3, 29.6, 4.0, 1.4))
+
+
+def test_a_fit_too_few_other_views_detected_has_no_independent_check_and_is_in_doubt():
+    from robot.tasks.onboard_evidence import Evidence
+
+    ob = _onboarder(lambda v, i: None, [])
+    P, M = ob.cfg.others_px, ob.cfg.others_min_detections
+    assert M == 2  # two other detections are the fewest that triangulate
+    # the hammer's face on 3232 (9.3 mm off, 8.9 mm too high): one other detection, 6.3 px off, under P
+    face = ob._uncertain_why(_fit(), 2, 2.0, Evidence(1, 6.33, None, None, None, None))
+    assert face == ("only one other view detected it (6.3 px off the fit's projection): no independent check of its "
+                    "depth, and the fit may have locked on another depth")
+    none = ob._uncertain_why(_fit(), 1, None, Evidence(0, None, None, None, None, None))
+    assert none.startswith("no other view detected it: no independent check of its depth")
+    # one detection far off is still named by the px test first
+    assert f"lies {P + 0.5:.1f} px off" in ob._uncertain_why(_fit(), 2, 2.0, Evidence(1, P + 0.5, None, None, None, None))
+    # two or more that do not triangulate and lie within P: the px test alone, as before (the paper box's
+    # corner_fragile on 3535, three at 7.0 px, 0.5 mm off)
+    assert ob._uncertain_why(_fit(), 4, 2.0, Evidence(3, 6.96, None, None, None, None)) is None
+    assert ob._uncertain_why(_fit(), 3, 2.0, Evidence(M, 1.0, None, None, None, None)) is None
+    # a keypoint detected in the clicked view and two others that triangulate with it: no doubt
+    assert ob._uncertain_why(_fit(), 3, 2.0, Evidence(M, 1.0, 0.3, 0.2, 0.1, 0.4)) is None

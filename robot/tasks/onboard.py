@@ -129,6 +129,10 @@ class OnboardConfig:
     #: 2727-3131, see docs/benchmarks.md: the extinguisher's gauge on 2727 and nozzle on 2929, 8.4 and 14.6 mm off)
     others_depth_mm: float = 5.0
     others_px: float = 10.0
+    #: as is a ray fit that fewer than others_min_detections other views detected: nothing independent of the fit
+    #: can check its depth (set on seeds 3232-3636: the hammer's face on 3232, 9.3 mm off, one other detection 6.3 px
+    #: off; 1 of the 145 keypoints on 2727-3131 and 1 on 3232-3636 asked so)
+    others_min_detections: int = 2
     #: up to this many keypoints more, asked off the line where the placed ones cannot fix the pose's rotation
     more_keypoints: int = 2
 
@@ -881,7 +885,7 @@ class Onboarder:
         a smaller patch fits elsewhere on the ray, several views show the patch inverted at it (or one does, and a
         rival depth fits nearly as well), the keypoint was
         detected in `n_found` views only and another view disagrees, or a soft peak that its detections miss by
-        `det_px` RMS, or the other views' detections `ev` disagree with it."""
+        `det_px` RMS, or the other views' detections `ev` disagree with it or are too few to check it."""
         if fit.peak_width_m >= self.cfg.wide_peak_m - 1e-9:
             return (f"its depth fit is not sharp (NCC within 0.02 of its best over {1000 * fit.peak_width_m:.0f} mm "
                     "of the ray): it lies on an outline or on an edge the views slide along")
@@ -911,7 +915,7 @@ class Onboarder:
         return None if ev is None else self._others_disagree(ev)
 
     def _others_disagree(self, ev: Evidence) -> str | None:
-        """Why the other views' detections contradict a ray fit (None when they do not, or cannot say)."""
+        """Why the other views' detections contradict a ray fit, or are too few to check it (None when they agree)."""
         if ev.tri_depth_mm is not None and abs(ev.tri_depth_mm) >= self.cfg.others_depth_mm:
             side = "nearer the camera (higher)" if ev.tri_depth_mm < 0 else "farther from the camera (lower)"
             return (f"the other views' detections triangulate {abs(ev.tri_depth_mm):.1f} mm from its depth fit along "
@@ -919,6 +923,11 @@ class Onboarder:
         if ev.tri_depth_mm is None and ev.max_px is not None and ev.max_px >= self.cfg.others_px:
             return (f"a detection in another view lies {ev.max_px:.1f} px off its depth fit's projection, and the "
                     "others do not triangulate: the fit may have locked on another depth")
+        if ev.n_other < self.cfg.others_min_detections:
+            seen = ("no other view detected it" if ev.n_other == 0 else
+                    f"only {'one' if ev.n_other == 1 else ev.n_other} other view{'s' if ev.n_other > 1 else ''} "
+                    f"detected it ({ev.max_px:.1f} px off the fit's projection)")
+            return f"{seen}: no independent check of its depth, and the fit may have locked on another depth"
         return None
 
     def _unconfirmed_why(self, fit, triangulated: bool, sees: list[int], n_found: int) -> str | None:
