@@ -33,7 +33,7 @@ from robot.perception.select import ORDERS, Candidate, left_to_right, parse_poli
 from robot.perception.survey import (SURVEY_ELEVATIONS, Surveyor, ToolGeometry, Workspace, centred_view, lies_across,
                                      plan_survey, survey_distance, tool_mask)
 from robot.perception.target_track import TrackedTarget
-from robot.tasks.pbvs import PBVSConfig, PBVSPicker, TargetLost
+from robot.tasks.pbvs import Carry, PBVSConfig, PBVSPicker, TargetLost
 
 Truth = Callable[[], list[tuple[np.ndarray, bool]]]
 
@@ -723,11 +723,12 @@ class PickRun:
                      and placer.can_place(spots[j][0].pose(yaw_of(T_est), spots[j][1]), T_tcp_object)), None)
 
     def _carry_plan(self, picker: PBVSPicker):
-        """PBVSPicker.carry_plan for the run's place: the carry's waypoints from the lift's top to over the spot
-        `_place_held` will choose (Placer.carry_waypoints), None where there is none."""
+        """PBVSPicker.carry_plan for the run's place: the carry (Placer.carry_waypoints: its joint waypoints from the
+        lift's top to over the spot `_place_held` will choose, and the guarded way down there), None where there is
+        none."""
         from robot.tasks.place import Placer, yaw_of
 
-        def plan(T_est: np.ndarray, q_top: np.ndarray) -> list[np.ndarray] | None:
+        def plan(T_est: np.ndarray, q_top: np.ndarray) -> Carry | None:
             if picker.T_base_tcp_grasp is None:
                 return None
             T_tcp_object = np.linalg.inv(picker.T_base_tcp_grasp) @ T_est
