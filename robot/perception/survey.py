@@ -828,7 +828,8 @@ class Surveyor:
                 self.log(f"no re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: a posed estimate explains the detection there")
                 continue
             empty = self.empty_at(spot, T_bc)
-            if empty and self.max_miss > 0 and (p_miss := self.miss_rate(found)) ** len(empty) <= self.max_miss:
+            p_miss = self.miss_rate(found) if empty else 1.0
+            if empty and self.max_miss > 0 and p_miss ** len(empty) <= self.max_miss:
                 self.log(f"no re-look at ({spot[0]:.2f}, {spot[1]:.2f}) m: survey view(s) {', '.join(map(str, empty))} "
                          f"had it well in view and saw nothing there that no pose explains (these views missed "
                          f"{100 * p_miss:.0f} % of what stood in them: all {len(empty)} missing one is "
@@ -867,7 +868,7 @@ class Surveyor:
                 self.log(f"re-look {relooks} at ({spot[0]:.2f}, {spot[1]:.2f}) m from {frm}: "
                          + (why if not attempt else "still no pose there")
                          + (f" (survey view(s) {', '.join(map(str, empty))} had it in view, nothing there; they "
-                            f"missed {100 * self.miss_rate(found):.0f} % of what stood in them)"
+                            f"missed {100 * p_miss:.0f} % of what stood in them)"
                             if empty and not attempt else ""))
                 if relooks > 1 and not self.moves_keep_clear:
                     self.move_to(q_seen)

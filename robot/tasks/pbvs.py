@@ -29,6 +29,11 @@ class WayBlocked(RobotError):
     """The guarded way down to a pose met something; the arm went back up without reaching it."""
 
 
+def way_blocked(what: str) -> str:
+    """The one line for a guarded way down to `what` that met something (the arm went back up)."""
+    return f"{what}: the way down to it is blocked: something stands there (the arm stopped on it and went back up)"
+
+
 Perceive = Callable[[], list[np.ndarray]]  # T_base_object (4x4) of every instance with a valid pose in view now
 
 
@@ -483,8 +488,7 @@ class PBVSPicker:
                 continue
             best = res if best is None or res.pos_err < best.pos_err else best
         if blocked:
-            raise WayBlocked(f"{what}: the way down to it is blocked: something stands there (the arm stopped on it "
-                             "and went back up)")
+            raise WayBlocked(way_blocked(what))
         raise RobotError(f"{what} is unreachable ({1000 * best.pos_err:.0f} mm, {np.degrees(best.rot_err):.0f} deg "
                          "from the closest reachable pose, or only with the elbow down): move the object closer to "
                          "the robot")
@@ -784,8 +788,7 @@ class PBVSPicker:
             return bool(arrived)
         self.log(f"the way down to the pre-grasp pose met something {100 * dz:.1f} cm above it: back up")
         self.move_tcp_linear(T_top, cfg.linear_speed)
-        return ("the pre-grasp pose: the way down to it is blocked: something stands there (the arm stopped on it "
-                "and went back up)")
+        return way_blocked("the pre-grasp pose")
 
     def pick(self, T_base_object: np.ndarray, perceive: Perceive, carry: bool = False) -> PickOutcome:
         """Refine the estimate by servoing, then grasp and lift (with `carry`, on up to the carry height over
